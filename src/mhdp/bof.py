@@ -1,0 +1,671 @@
+"""Bag-of-features (BoF) encoding of raw feature vectors, one k-means codebook per modality.
+
+Section 5.1 of the paper turns the raw sensor features of every object into histograms:
+the 128-d SIFT descriptors of all images, the 13-d MFCC frames of the two sounds and the
+3-d haptic joint-angle vectors are each quantised by a k-means codebook trained on all
+training feature vectors of all objects pooled, and an object is then described, per
+modality, by how many of its feature vectors fall on each codeword ("visual word").
+
+:class:`Codebook` is that quantiser for one modality; :class:`BagOfFeatures` holds one
+codebook per modality.  Both follow the scikit-learn estimator conventions (the
+constructor only stores its parameters, fitted attributes end in ``_``) but take a list
+of per-object ``(n_i, dim)`` arrays instead of one matrix.
+
+A fitted :class:`BagOfFeatures` can be stored without pickle: :meth:`BagOfFeatures.state_dict`
+returns plain numpy arrays (suitable for :func:`numpy.savez`) and
+:meth:`BagOfFeatures.from_state_dict` rebuilds an encoder whose :meth:`~BagOfFeatures.transform`
+gives identical histograms.
+
+Examples
+--------
+>>> import numpy as np
+>>> rng = np.random.default_rng(0)
+>>> objects = [rng.normal(size=(40, 3)) for _ in range(4)]
+>>> hist = Codebook(5, random_state=0).fit_transform(objects)
+>>> hist.shape, hist.dtype.name, hist.sum(axis=1).tolist()
+((4, 5), 'int64', [40, 40, 40, 40])
+"""
+
+from __future__ import annotations
+
+import numbers
+import warnings
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+from sklearn.base import BaseEstimator
+from sklearn.cluster import KMeans, MiniBatchKMeans
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.metrics import pairwise_distances_argmin
+from sklearn.utils.validation import check_is_fitted
+
+from mhdp._random import check_random_state, spawn_seed
+from mhdp.errors import DataError, InputError, ModelFileError
+
+__all__ = ["PAPER_WORDS", "Codebook", "BagOfFeatures", "STATE_VERSION"]
+
+#: Codebook sizes used in the paper (section 5.1): vision, audio (shake), audio (hit), haptics.
+PAPER_WORDS: dict[str, int] = {"v": 25, "as": 25, "ah": 25, "h": 5}
+
+#: Version of the array layout written by :meth:`BagOfFeatures.state_dict`.
+STATE_VERSION = 1
+
+_STATE_PREFIX = "bof_"
+
+
+# --------------------------------------------------------------------------- helpers
+
+
+def _check_positive_int(value, name: str, *, allow_none: bool = False):
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (numbers.Integral, np.integer)) or int(value) < 1:
+        raise InputError(f"{name} must be a positive integer, got {value!r}")
+    return int(value)
+
+
+def _as_object_list(features, modality) -> list:
+    """Check that ``features`` is a sequence of per-object arrays and return it as a list."""
+    if isinstance(features, np.ndarray) and features.ndim < 3:
+        raise DataError(
+            "expected a list with one (n_i, dim) array of feature vectors per object, "
+            f"got a single array of shape {features.shape}",
+            modality=modality,
+        )
+    if isinstance(features, (str, bytes, Mapping)) or not isinstance(features, (Sequence, np.ndarray)):
+        raise DataError(
+            "expected a list with one (n_i, dim) array of feature vectors per object, "
+            f"got {type(features).__name__}",
+            modality=modality,
+        )
+    return list(features)
+
+
+def _validate_objects(features, *, dim, allow_empty: bool, modality, require_objects: bool):
+    """Validate per-object feature arrays.
+
+    Returns
+    -------
+    pooled : ndarray of shape (sum n_i, dim)
+        All feature vectors stacked (float32 if every input is float32, else float64).
+    counts : ndarray of shape (J,)
+        Number of feature vectors of each object.
+    dim : int or None
+        Feature dimension (``None`` only when there are no vectors at all and ``dim`` was
+        not given).
+    """
+    objects = _as_object_list(features, modality)
+    if require_objects and not objects:
+        raise DataError("no objects given (empty list)", modality=modality)
+
+    arrays = []
+    empty_dims = []  # (object index, dim) of empty (0, dim) arrays, checked once dim is known
+    all_float32 = True
+    for j, obj in enumerate(objects):
+        try:
+            arr = np.asarray(obj)
+        except Exception as exc:  # ragged nested lists and the like
+            raise DataError(f"object {j}: cannot be read as an array of feature vectors ({exc})", modality=modality) from None
+        if arr.dtype.kind not in "biuf":
+            if arr.dtype.kind == "O":
+                try:
+                    arr = arr.astype(np.float64)
+                except (TypeError, ValueError):
+                    arr = None
+            if arr is None or arr.dtype.kind not in "biuf":
+                raise DataError(
+                    f"object {j}: feature vectors must be real numbers, got dtype {np.asarray(obj).dtype}",
+                    modality=modality,
+                )
+        if arr.size == 0 and arr.ndim in (1, 2):
+            # No feature vectors for this object: shape (0,), (0, dim) or (0, 0).
+            if arr.ndim == 2 and arr.shape[0] > 0:
+                raise DataError(f"object {j}: feature vectors of dimension 0", modality=modality)
+            if not allow_empty:
+                raise DataError(
+                    f"object {j} has no feature vectors (pass allow_empty=True to encode it as an all-zero histogram)",
+                    modality=modality,
+                )
+            if arr.ndim == 2 and arr.shape[1] > 0:
+                empty_dims.append((j, arr.shape[1]))
+            arrays.append(None)
+            continue
+        if arr.ndim != 2:
+            raise DataError(
+                f"object {j}: expected a 2-D (n_vectors, dim) array, got shape {arr.shape}",
+                modality=modality,
+            )
+        if dim is None:
+            dim = arr.shape[1]
+        elif arr.shape[1] != dim:
+            raise DataError(
+                f"object {j}: feature vectors have dimension {arr.shape[1]}, expected {dim}",
+                modality=modality,
+            )
+        if arr.dtype.kind == "f":
+            finite = np.isfinite(arr)
+            if not finite.all():
+                row, col = np.argwhere(~finite)[0]
+                raise DataError(
+                    f"object {j}, feature vector {row} (column {col}) is not finite ({arr[row, col]})",
+                    modality=modality,
+                )
+        if arr.dtype != np.float32:
+            all_float32 = False
+        arrays.append(arr)
+
+    for j, d in empty_dims:
+        if dim is not None and d != dim:
+            raise DataError(f"object {j}: feature vectors have dimension {d}, expected {dim}", modality=modality)
+        dim = d if dim is None else dim
+
+    counts = np.array([0 if a is None else a.shape[0] for a in arrays], dtype=np.int64)
+    dtype = np.float32 if all_float32 else np.float64
+    present = [a for a in arrays if a is not None]
+    if present:
+        pooled = np.concatenate([a.astype(dtype, copy=False) for a in present], axis=0)
+    else:
+        pooled = np.empty((0, 0 if dim is None else dim), dtype=dtype)
+    return pooled, counts, dim
+
+
+def _histograms(labels: np.ndarray, counts: np.ndarray, n_words: int) -> np.ndarray:
+    """Per-object word counts from the word labels of the pooled vectors."""
+    owner = np.repeat(np.arange(counts.size, dtype=np.int64), counts)
+    flat = np.bincount(owner * n_words + labels, minlength=counts.size * n_words)
+    return flat.reshape(counts.size, n_words).astype(np.int64, copy=False)
+
+
+# --------------------------------------------------------------------------- Codebook
+
+
+class Codebook(BaseEstimator):
+    """k-means codebook that turns per-object feature vectors into word-count histograms.
+
+    Parameters
+    ----------
+    n_words : int
+        Number of codewords (k-means clusters), i.e. the dimension of the histograms.
+    random_state : None, int or numpy.random.Generator, default=None
+        Seeds the k-means initialisation; the same int gives an identical codebook.  A
+        Generator is advanced by one draw per :meth:`fit`.
+    n_init : int, default=4
+        Number of k-means restarts; the run with the lowest inertia is kept.
+    max_iter : int, default=300
+        Maximum number of k-means iterations per restart.
+    tol : float, default=1e-4
+        Relative tolerance of :class:`sklearn.cluster.KMeans`.
+    allow_empty : bool, default=False
+        If True, an object without any feature vector is encoded as an all-zero histogram;
+        otherwise it raises :class:`~mhdp.errors.DataError`.
+    minibatch_above : int or None, default=200_000
+        When more than this many feature vectors are pooled for :meth:`fit`,
+        :class:`sklearn.cluster.MiniBatchKMeans` is used instead of the exact (Lloyd)
+        :class:`sklearn.cluster.KMeans`.  ``None`` always uses the exact algorithm.
+    batch_size : int, default=4096
+        Mini-batch size of :class:`~sklearn.cluster.MiniBatchKMeans`.
+    modality : str or None, default=None
+        Name of the modality, only used in error messages.
+
+    Attributes
+    ----------
+    cluster_centers_ : ndarray of shape (n_words, n_features_in_)
+        The codewords (float64).
+    n_features_in_ : int
+        Dimension of the feature vectors seen during :meth:`fit`.
+    algorithm_ : {"kmeans", "minibatch"}
+        The clustering algorithm that was used.
+    inertia_ : float
+        Sum of squared distances of the training vectors to their nearest codeword.
+
+    Notes
+    -----
+    Vectors are assigned to the nearest codeword in Euclidean distance (ties go to the
+    lower word index), by :meth:`transform` in every case, so ``fit_transform(X)`` equals
+    ``fit(X).transform(X)`` and a codebook rebuilt by :meth:`from_centers` encodes
+    identically.  The int seed given to scikit-learn is
+    ``spawn_seed(check_random_state(random_state)) % 2**32``.
+    """
+
+    def __init__(
+        self,
+        n_words,
+        random_state=None,
+        n_init=4,
+        max_iter=300,
+        tol=1e-4,
+        allow_empty=False,
+        minibatch_above=200_000,
+        batch_size=4096,
+        modality=None,
+    ):
+        self.n_words = n_words
+        self.random_state = random_state
+        self.n_init = n_init
+        self.max_iter = max_iter
+        self.tol = tol
+        self.allow_empty = allow_empty
+        self.minibatch_above = minibatch_above
+        self.batch_size = batch_size
+        self.modality = modality
+
+    # -- fitting -------------------------------------------------------------------
+
+    def _fit_pooled(self, pooled: np.ndarray, n_objects: int):
+        n_words = _check_positive_int(self.n_words, "n_words")
+        n_init = _check_positive_int(self.n_init, "n_init")
+        max_iter = _check_positive_int(self.max_iter, "max_iter")
+        batch_size = _check_positive_int(self.batch_size, "batch_size")
+        minibatch_above = _check_positive_int(self.minibatch_above, "minibatch_above", allow_none=True)
+        n_vectors = pooled.shape[0]
+        if n_vectors < n_words:
+            raise DataError(
+                f"only {n_vectors} feature vectors pooled over {n_objects} objects, "
+                f"fewer than n_words={n_words}: cannot train {n_words} codewords",
+                modality=self.modality,
+            )
+        seed = spawn_seed(check_random_state(self.random_state)) % 2**32
+        use_minibatch = minibatch_above is not None and n_vectors > minibatch_above
+        if use_minibatch:
+            km = MiniBatchKMeans(
+                n_clusters=n_words,
+                n_init=n_init,
+                max_iter=max_iter,
+                batch_size=batch_size,
+                random_state=seed,
+            )
+        else:
+            km = KMeans(n_clusters=n_words, n_init=n_init, max_iter=max_iter, tol=self.tol, random_state=seed)
+        with warnings.catch_warnings():
+            # Reported below as a DataError instead.
+            warnings.filterwarnings("ignore", message="Number of distinct clusters", category=ConvergenceWarning)
+            km.fit(pooled)
+        centers = np.asarray(km.cluster_centers_, dtype=np.float64)
+        n_distinct = np.unique(centers, axis=0).shape[0]
+        if n_distinct < n_words:
+            raise DataError(
+                f"the {n_vectors} pooled feature vectors contain fewer than n_words={n_words} "
+                f"distinct vectors (only {n_distinct} distinct codewords found)",
+                modality=self.modality,
+            )
+        self.cluster_centers_ = centers
+        self.n_features_in_ = int(pooled.shape[1])
+        self.algorithm_ = "minibatch" if use_minibatch else "kmeans"
+        self.inertia_ = float(km.inertia_)
+        return self
+
+    def fit(self, features_per_object, y=None):
+        """Train the codebook on all feature vectors of all objects pooled.
+
+        Parameters
+        ----------
+        features_per_object : list of array-like of shape (n_i, dim)
+            The feature vectors of each object (all objects must share ``dim``).
+        y : ignored
+
+        Returns
+        -------
+        self : Codebook
+
+        Raises
+        ------
+        mhdp.errors.DataError
+            If an array is not 2-D, holds NaN/inf, has the wrong dimension, an object has no
+            vector while ``allow_empty`` is False, or fewer than ``n_words`` (distinct)
+            vectors are pooled.
+        """
+        pooled, counts, _ = _validate_objects(
+            features_per_object, dim=None, allow_empty=bool(self.allow_empty), modality=self.modality, require_objects=True
+        )
+        return self._fit_pooled(pooled, counts.size)
+
+    # -- encoding ------------------------------------------------------------------
+
+    def _encode_pooled(self, pooled: np.ndarray, counts: np.ndarray) -> np.ndarray:
+        n_words = self.cluster_centers_.shape[0]
+        if pooled.shape[0] == 0:
+            return np.zeros((counts.size, n_words), dtype=np.int64)
+        labels = pairwise_distances_argmin(pooled.astype(np.float64, copy=False), self.cluster_centers_)
+        return _histograms(labels.astype(np.int64, copy=False), counts, n_words)
+
+    def predict(self, X) -> np.ndarray:
+        """Word index (nearest codeword) of every row of one ``(n, dim)`` array.
+
+        Parameters
+        ----------
+        X : array-like of shape (n, dim)
+
+        Returns
+        -------
+        labels : ndarray of shape (n,), dtype int64
+        """
+        check_is_fitted(self, "cluster_centers_")
+        pooled, _, _ = _validate_objects(
+            [X], dim=self.n_features_in_, allow_empty=True, modality=self.modality, require_objects=False
+        )
+        if pooled.shape[0] == 0:
+            return np.zeros(0, dtype=np.int64)
+        return pairwise_distances_argmin(pooled.astype(np.float64, copy=False), self.cluster_centers_).astype(np.int64)
+
+    def transform(self, features_per_object) -> np.ndarray:
+        """Encode each object as the counts of its feature vectors per codeword.
+
+        Parameters
+        ----------
+        features_per_object : list of array-like of shape (n_i, dim)
+
+        Returns
+        -------
+        histograms : ndarray of shape (J, n_words), dtype int64
+            Row ``j`` sums to ``n_j``, the number of feature vectors of object ``j``.
+
+        Raises
+        ------
+        mhdp.errors.DataError
+            On bad arrays, as for :meth:`fit`.
+        """
+        check_is_fitted(self, "cluster_centers_")
+        pooled, counts, _ = _validate_objects(
+            features_per_object,
+            dim=self.n_features_in_,
+            allow_empty=bool(self.allow_empty),
+            modality=self.modality,
+            require_objects=False,
+        )
+        return self._encode_pooled(pooled, counts)
+
+    def fit_transform(self, features_per_object, y=None) -> np.ndarray:
+        """Fit the codebook and encode the same objects (validates the input once).
+
+        Parameters
+        ----------
+        features_per_object : list of array-like of shape (n_i, dim)
+        y : ignored
+
+        Returns
+        -------
+        histograms : ndarray of shape (J, n_words), dtype int64
+        """
+        pooled, counts, _ = _validate_objects(
+            features_per_object, dim=None, allow_empty=bool(self.allow_empty), modality=self.modality, require_objects=True
+        )
+        self._fit_pooled(pooled, counts.size)
+        return self._encode_pooled(pooled, counts)
+
+    # -- plain-array state -------------------------------------------------------
+
+    @classmethod
+    def from_centers(cls, centers, *, allow_empty=False, modality=None) -> "Codebook":
+        """Rebuild a fitted codebook from its codewords.
+
+        Parameters
+        ----------
+        centers : array-like of shape (n_words, dim)
+            Finite codewords, e.g. a stored ``cluster_centers_``.
+        allow_empty : bool, default=False
+        modality : str or None, default=None
+
+        Returns
+        -------
+        codebook : Codebook
+            Fitted; ``algorithm_`` is ``"stored"`` and ``inertia_`` is NaN.
+        """
+        arr = np.asarray(centers)
+        if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] < 1 or arr.dtype.kind not in "biuf":
+            raise ModelFileError(
+                f"codebook centers for modality {modality!r} must be a non-empty 2-D real array, "
+                f"got shape {arr.shape} and dtype {arr.dtype}"
+            )
+        arr = arr.astype(np.float64)
+        if not np.isfinite(arr).all():
+            raise ModelFileError(f"codebook centers for modality {modality!r} contain NaN or inf")
+        book = cls(arr.shape[0], allow_empty=allow_empty, modality=modality)
+        book.cluster_centers_ = arr
+        book.n_features_in_ = int(arr.shape[1])
+        book.algorithm_ = "stored"
+        book.inertia_ = float("nan")
+        return book
+
+
+# --------------------------------------------------------------------------- BagOfFeatures
+
+
+class BagOfFeatures(BaseEstimator):
+    """One :class:`Codebook` per modality: raw feature vectors to MHDP count histograms.
+
+    Parameters
+    ----------
+    n_words : dict of str to int
+        Codebook size per modality, e.g. :data:`PAPER_WORDS`.
+    random_state : None, int or numpy.random.Generator, default=None
+        Seeds every codebook.  One child seed is drawn per modality, in sorted order of the
+        modality names, so the same int gives identical codebooks whatever the dict order.
+    n_init, max_iter, allow_empty, minibatch_above : see :class:`Codebook`
+        Shared by all codebooks.
+
+    Attributes
+    ----------
+    codebooks_ : dict of str to Codebook
+        The fitted codebook of each modality, in the order of ``n_words``.
+    modalities_ : list of str
+        The modality names.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(1)
+    >>> feats = {"v": [rng.normal(size=(30, 8)) for _ in range(3)],
+    ...          "h": [rng.normal(size=(10, 3)) for _ in range(3)]}
+    >>> bof = BagOfFeatures({"v": 6, "h": 2}, random_state=0)
+    >>> {m: h.shape for m, h in bof.fit_transform(feats).items()}
+    {'v': (3, 6), 'h': (3, 2)}
+    >>> again = BagOfFeatures.from_state_dict(bof.state_dict())
+    >>> all((again.transform(feats)[m] == bof.transform(feats)[m]).all() for m in feats)
+    True
+    """
+
+    def __init__(self, n_words, random_state=None, n_init=4, max_iter=300, allow_empty=False, minibatch_above=200_000):
+        self.n_words = n_words
+        self.random_state = random_state
+        self.n_init = n_init
+        self.max_iter = max_iter
+        self.allow_empty = allow_empty
+        self.minibatch_above = minibatch_above
+
+    def _checked_n_words(self) -> dict[str, int]:
+        if not isinstance(self.n_words, Mapping) or not self.n_words:
+            raise InputError(f"n_words must be a non-empty dict of modality name to int, got {self.n_words!r}")
+        out = {}
+        for m, k in self.n_words.items():
+            if not isinstance(m, str) or not m:
+                raise InputError(f"modality names must be non-empty strings, got {m!r}")
+            out[m] = _check_positive_int(k, f"n_words[{m!r}]")
+        return out
+
+    def _check_modalities(self, features, known, *, require_all: bool) -> dict:
+        if not isinstance(features, Mapping):
+            raise DataError(f"expected a dict of modality name to list of arrays, got {type(features).__name__}")
+        for m in features:
+            if m not in known:
+                raise DataError(f"unknown modality (known: {', '.join(map(repr, known))})", modality=m)
+        if require_all:
+            for m in known:
+                if m not in features:
+                    raise DataError("no feature vectors given for this modality", modality=m)
+        if not features:
+            raise DataError("no modality given")
+        n_objects = {}
+        for m in features:
+            n_objects[m] = len(_as_object_list(features[m], m))
+        first = next(iter(n_objects))
+        for m, n in n_objects.items():
+            if n != n_objects[first]:
+                raise DataError(
+                    f"{n} objects given, but {n_objects[first]} for modality {first!r}: "
+                    "every modality must list the same objects",
+                    modality=m,
+                )
+        return features
+
+    def _make_codebooks(self) -> dict[str, Codebook]:
+        n_words = self._checked_n_words()
+        rng = check_random_state(self.random_state)
+        seeds = {m: spawn_seed(rng) for m in sorted(n_words)}
+        return {
+            m: Codebook(
+                k,
+                random_state=seeds[m],
+                n_init=self.n_init,
+                max_iter=self.max_iter,
+                allow_empty=self.allow_empty,
+                minibatch_above=self.minibatch_above,
+                modality=m,
+            )
+            for m, k in n_words.items()
+        }
+
+    def fit(self, features, y=None):
+        """Train one codebook per modality.
+
+        Parameters
+        ----------
+        features : dict of str to list of array-like of shape (n_i, dim_m)
+            For every modality of ``n_words``, the feature vectors of each object.
+        y : ignored
+
+        Returns
+        -------
+        self : BagOfFeatures
+
+        Raises
+        ------
+        mhdp.errors.DataError
+            Unknown or missing modality, different object counts across modalities, or any
+            error of :meth:`Codebook.fit` (naming the modality).
+        """
+        books = self._make_codebooks()
+        self._check_modalities(features, list(books), require_all=True)
+        for m, book in books.items():
+            book.fit(features[m])
+        self.codebooks_ = books
+        self.modalities_ = list(books)
+        return self
+
+    def transform(self, features) -> dict[str, np.ndarray]:
+        """Encode objects as count histograms, per given modality.
+
+        Parameters
+        ----------
+        features : dict of str to list of array-like of shape (n_i, dim_m)
+            Any non-empty subset of the fitted modalities.
+
+        Returns
+        -------
+        histograms : dict of str to ndarray of shape (J, n_words[m]), dtype int64
+
+        Raises
+        ------
+        mhdp.errors.DataError
+            Unknown modality, different object counts across modalities, or bad arrays.
+        """
+        check_is_fitted(self, "codebooks_")
+        self._check_modalities(features, self.modalities_, require_all=False)
+        return {m: self.codebooks_[m].transform(features[m]) for m in features}
+
+    def fit_transform(self, features, y=None) -> dict[str, np.ndarray]:
+        """Fit all codebooks and encode the same objects.
+
+        Parameters
+        ----------
+        features : dict of str to list of array-like of shape (n_i, dim_m)
+        y : ignored
+
+        Returns
+        -------
+        histograms : dict of str to ndarray of shape (J, n_words[m]), dtype int64
+        """
+        books = self._make_codebooks()
+        self._check_modalities(features, list(books), require_all=True)
+        out = {m: book.fit_transform(features[m]) for m, book in books.items()}
+        self.codebooks_ = books
+        self.modalities_ = list(books)
+        return out
+
+    # -- plain-array state -------------------------------------------------------
+
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The fitted codebooks as plain numpy arrays (no object arrays, no pickle needed).
+
+        Returns
+        -------
+        state : dict of str to ndarray
+            ``bof_version`` (int64 scalar), ``bof_modalities`` (unicode array of names),
+            ``bof_allow_empty`` (bool array, one per modality) and ``bof_centers_<i>``
+            (float64 ``(n_words, dim)`` centers of the ``i``-th modality).  The ``bof_``
+            prefix lets the arrays share one ``.npz`` with other model arrays.
+        """
+        check_is_fitted(self, "codebooks_")
+        state = {
+            _STATE_PREFIX + "version": np.array(STATE_VERSION, dtype=np.int64),
+            _STATE_PREFIX + "modalities": np.array(self.modalities_, dtype=np.str_),
+            _STATE_PREFIX + "allow_empty": np.array(
+                [bool(self.codebooks_[m].allow_empty) for m in self.modalities_], dtype=bool
+            ),
+        }
+        for i, m in enumerate(self.modalities_):
+            state[f"{_STATE_PREFIX}centers_{i}"] = self.codebooks_[m].cluster_centers_.copy()
+        return state
+
+    @classmethod
+    def from_state_dict(cls, state) -> "BagOfFeatures":
+        """Rebuild a fitted encoder from :meth:`state_dict` arrays.
+
+        Parameters
+        ----------
+        state : mapping of str to ndarray
+            E.g. the dict itself or ``numpy.load(path)`` of a saved ``.npz``; keys without the
+            ``bof_`` prefix are ignored.
+
+        Returns
+        -------
+        bof : BagOfFeatures
+            Its :meth:`transform` gives the same histograms as the encoder that was saved.
+
+        Raises
+        ------
+        mhdp.errors.ModelFileError
+            Missing keys, an unknown version or malformed arrays.
+        """
+        def get(key):
+            try:
+                return np.asarray(state[_STATE_PREFIX + key])
+            except KeyError:
+                raise ModelFileError(f"bag-of-features state lacks the array {_STATE_PREFIX + key!r}") from None
+
+        version = get("version")
+        if version.shape != () or version.dtype.kind not in "iu" or int(version) != STATE_VERSION:
+            raise ModelFileError(
+                f"unsupported bag-of-features state version {version!r} (this library reads {STATE_VERSION})"
+            )
+        modalities = get("modalities")
+        allow_empty = get("allow_empty")
+        if modalities.ndim != 1 or modalities.dtype.kind != "U" or modalities.size == 0:
+            raise ModelFileError("bag-of-features state: 'bof_modalities' must be a 1-D array of names")
+        if allow_empty.shape != modalities.shape or allow_empty.dtype != bool:
+            raise ModelFileError("bag-of-features state: 'bof_allow_empty' must be one bool per modality")
+        names = [str(m) for m in modalities]
+        if len(set(names)) != len(names):
+            raise ModelFileError("bag-of-features state: duplicate modality names")
+        books = {
+            m: Codebook.from_centers(get(f"centers_{i}"), allow_empty=bool(allow_empty[i]), modality=m)
+            for i, m in enumerate(names)
+        }
+        allow = bool(allow_empty.all())
+        bof = cls({m: b.cluster_centers_.shape[0] for m, b in books.items()}, allow_empty=allow)
+        bof.codebooks_ = books
+        bof.modalities_ = names
+        return bof
+
+    # sklearn-style aliases named in the project brief
+    to_arrays = state_dict
+    from_arrays = from_state_dict
