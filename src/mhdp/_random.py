@@ -6,6 +6,8 @@ import numbers
 
 import numpy as np
 
+from .errors import InputError
+
 __all__ = ["check_random_state", "spawn_seed"]
 
 
@@ -24,9 +26,9 @@ def check_random_state(random_state) -> np.random.Generator:
         return random_state
     if isinstance(random_state, (numbers.Integral, np.integer)) and not isinstance(random_state, bool):
         if int(random_state) < 0:
-            raise ValueError(f"random_state must be a non-negative integer, got {random_state}")
+            raise InputError(f"random_state must be a non-negative integer, got {random_state}")
         return np.random.default_rng(int(random_state))
-    raise TypeError(
+    raise InputError(
         f"random_state must be None, an int or a numpy.random.Generator, got {type(random_state).__name__}"
     )
 

@@ -1,0 +1,605 @@
+"""Active perception on a fitted MHDP: information gain of actions and the simulated protocol.
+
+This module joins three independent parts: the model (:mod:`mhdp.model`,
+recognition gives posterior samples), the objective (:mod:`mhdp.infogain`,
+the Monte Carlo information gain of a set of modalities) and the optimizers
+(:mod:`mhdp.selection`). An *action* is a name mapped to the modalities it
+yields (one modality each in the paper).
+
+* :class:`ActivePerception` computes the IG of candidate actions for one
+  object from its observed modalities, sharing one set of posterior samples
+  across all candidates of a decision.
+* :class:`AdaptiveObjective` is the robot's loop for the optimizers: after an
+  action is committed its real observation is revealed (from stored data or
+  a callback), the posterior is updated, and later gains are conditioned on it.
+* :func:`evaluate` runs the simulated protocol of sections 5 and 6 of the
+  paper on a test set: KL divergence to the full-information posterior and
+  recognition accuracy after every step, for greedy, lazy greedy, random and
+  the brute-force best / worst / average over all orders.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+
+from . import selection as _sel
+from ._random import check_random_state, spawn_seed
+from .errors import InputError
+from .infogain import IGEstimate, information_gain
+
+__all__ = [
+    "ActivePerception",
+    "AdaptiveObjective",
+    "PlanObjective",
+    "kl_divergence",
+    "plan",
+    "evaluate",
+    "default_actions",
+    "EVAL_METHODS",
+]
+
+EVAL_METHODS = ("greedy", "lazy", "random", "best", "worst", "average")
+_KL_FLOOR = 1e-10
+
+
+def default_actions(modalities: Sequence[str]) -> dict:
+    """One action per modality, named after it (the paper's setting)."""
+    return {m: (m,) for m in modalities}
+
+
+def kl_divergence(p, q, floor: float = _KL_FLOOR) -> float:
+    """KL(p || q) in nats between two category distributions.
+
+    Both are floored at ``floor`` and renormalised, so that a category with
+    no posterior mass in ``q`` gives a large but finite value.
+    """
+    p = np.maximum(np.asarray(p, dtype=np.float64), floor)
+    q = np.maximum(np.asarray(q, dtype=np.float64), floor)
+    p = p / p.sum()
+    q = q / q.sum()
+    return float(np.sum(p * (np.log(p) - np.log(q))))
+
+
+def _check_actions(actions, modalities) -> dict:
+    if actions is None:
+        return default_actions(modalities)
+    out = {}
+    for name, mods in dict(actions).items():
+        mods = (mods,) if isinstance(mods, str) else tuple(mods)
+        if not mods:
+            raise InputError(f"action {name!r} yields no modality")
+        for m in mods:
+            if m not in modalities:
+                raise InputError(f"action {name!r} yields unknown modality {m!r}; the model has {list(modalities)}")
+        out[str(name)] = mods
+    return out
+
+
+class ActivePerception:
+    """Information gain of actions for new objects, on a fitted :class:`~mhdp.model.MHDP`.
+
+    Parameters
+    ----------
+    model : MHDP
+        A fitted model.
+    actions : dict, optional
+        Action name -> modalities it yields. Default: one action per modality.
+    n_samples : int, default=5000
+        K, the posterior samples used by the Monte Carlo estimator (the paper
+        uses 5,000).
+    burn_in : int, default=100
+        Recognition sweeps discarded per chain.
+    n_chains : int, default=4
+        Independent recognition chains the K samples are split over (they run
+        in parallel; more chains lower the autocorrelation of the samples,
+        which is the main source of error of the IG estimate).
+    random_state : None, int or numpy.random.Generator
+    """
+
+    def __init__(self, model, actions=None, n_samples: int = 5000, burn_in: int = 100, n_chains: int = 4, random_state=None):
+        model._check_fitted()
+        self.model = model
+        self.actions = _check_actions(actions, model.modalities_)
+        if n_samples % n_chains:
+            raise InputError(f"n_samples ({n_samples}) must be a multiple of n_chains ({n_chains})")
+        self.n_samples = int(n_samples)
+        self.burn_in = int(burn_in)
+        self.n_chains = int(n_chains)
+        self.rng = check_random_state(random_state)
+
+    def recognize(self, observation: Mapping, modalities=None, random_state=None):
+        """Posterior samples of an object from the given modalities of ``observation``."""
+        obs = observation if modalities is None else {m: observation[m] for m in modalities}
+        rng = self.rng if random_state is None else check_random_state(random_state)
+        return self.model.recognize(obs, self.n_samples, burn_in=self.burn_in, n_chains=self.n_chains, random_state=rng)
+
+    def recognize_many(self, observations: Sequence[Mapping], random_state=None):
+        """:meth:`recognize` for several observations at once (chains in parallel)."""
+        rng = self.rng if random_state is None else check_random_state(random_state)
+        return self.model.recognize_batch(list(observations), self.n_samples, burn_in=self.burn_in, n_chains=self.n_chains, random_state=rng)
+
+    def modalities_of(self, actions: Sequence[str]) -> tuple:
+        """The union of the modalities the given actions yield, in model order."""
+        mods = set()
+        for a in actions:
+            if a not in self.actions:
+                raise InputError(f"unknown action {a!r}; the actions are {list(self.actions)}")
+            mods.update(self.actions[a])
+        return tuple(m for m in self.model.modalities_ if m in mods)
+
+    def set_gain(self, recognition, actions: Sequence[str], random_state=None) -> IGEstimate:
+        """IG(z; X^A | observed) of the set of actions ``A`` from a recognition's posterior samples.
+
+        The joint IG of every modality the actions yield (conditionally
+        independent given the category distribution).
+        """
+        mods = self.modalities_of(actions)
+        if not mods:
+            return IGEstimate(0.0, 0.0, 0, 0)
+        rng = self.rng if random_state is None else check_random_state(random_state)
+        em = [self.model.emissions_[m] for m in mods]
+        counts = [self.model.n_features(m) for m in mods]
+        return information_gain(recognition.samples, em, counts, n_samples=None, random_state=rng)
+
+    def gains(self, observation: Mapping, candidates: Sequence[str] | None = None, random_state=None) -> dict:
+        """IG of each candidate action given the observed modalities of ``observation``.
+
+        One recognition is shared by all candidates. Candidates default to
+        the actions that yield a modality not yet observed.
+        """
+        rng = self.rng if random_state is None else check_random_state(random_state)
+        rec = self.recognize(observation, random_state=rng)
+        if candidates is None:
+            candidates = [a for a, ms in self.actions.items() if not set(ms) <= set(observation)]
+        return {a: self.set_gain(rec, [a], random_state=rng) for a in candidates}
+
+
+class AdaptiveObjective:
+    """The robot's objective for :mod:`mhdp.selection`: gains given all that has been revealed.
+
+    Parameters
+    ----------
+    ap : ActivePerception
+    observed : mapping
+        Modality -> counts already observed.
+    reveal : mapping or callable
+        Where the observation of a committed action comes from: a mapping
+        modality -> counts (stored data, a simulation), or a callable
+        ``reveal(action_name, modalities) -> mapping`` (a robot controller).
+    candidates : sequence of str, optional
+        The actions to choose from (default: those yielding an unobserved modality).
+    random_state : None, int or numpy.random.Generator
+    recognize : callable, optional
+        ``recognize(frozenset_of_modalities) -> Recognition`` to share
+        recognitions between methods (a cache); default: recognise afresh.
+    """
+
+    adaptive = True
+
+    def __init__(self, ap: ActivePerception, observed: Mapping, reveal, candidates=None, random_state=None, recognize=None):
+        self.ap = ap
+        self.observed = {m: np.asarray(v) for m, v in observed.items()}
+        self._reveal = reveal
+        self.rng = check_random_state(random_state)
+        if candidates is None:
+            candidates = [a for a, ms in ap.actions.items() if not set(ms) <= set(self.observed)]
+        self.actions = tuple(candidates)
+        self._recognize = recognize
+        self._rec = None
+        self.history = []  # (action, posterior after it)
+
+    @property
+    def recognition(self):
+        """The recognition given everything observed so far (computed on demand)."""
+        if self._rec is None:
+            if self._recognize is not None:
+                self._rec = self._recognize(frozenset(self.observed))
+            else:
+                self._rec = self.ap.recognize(self.observed, random_state=self.rng)
+        return self._rec
+
+    def gain_with_error(self, action: str):
+        est = self.ap.set_gain(self.recognition, [action], random_state=self.rng)
+        return est.value, est.stderr
+
+    def gain(self, action: str) -> float:
+        return self.gain_with_error(action)[0]
+
+    def confidence(self) -> float:
+        """Probability of the posterior's top category."""
+        return float(np.max(self.recognition.posterior))
+
+    def commit(self, action: str) -> None:
+        mods = self.ap.actions[action]
+        if callable(self._reveal):
+            got = self._reveal(action, mods)
+        else:
+            got = {m: self._reveal[m] for m in mods}
+        for m in mods:
+            if m not in got:
+                raise InputError(f"the observation of action {action!r} lacks modality {m!r}")
+            self.observed[m] = np.asarray(got[m])
+        self._rec = None
+        self.history.append(action)
+
+
+class PlanObjective(_sel.SetFunctionObjective):
+    """Non-adaptive planning from the observed modalities only: F(A) = IG(z; X^A | observed).
+
+    Every set's IG is estimated jointly from the same posterior samples.
+    """
+
+    adaptive = False
+
+    def __init__(self, ap: ActivePerception, recognition, candidates: Sequence[str], random_state=None):
+        rng = check_random_state(random_state)
+        self.ap = ap
+        self.recognition = recognition
+        self.errors = {}
+        seed = spawn_seed(rng)
+
+        def fn(subset: frozenset) -> float:
+            if not subset:
+                return 0.0
+            # the same virtual-observation stream for every set: common random numbers
+            est = ap.set_gain(recognition, sorted(subset), random_state=seed)
+            self.errors[subset] = est.stderr
+            return est.value
+
+        super().__init__(tuple(candidates), fn)
+
+
+def plan(ap: ActivePerception, observation: Mapping, budget: int = 1, method: str = "lazy", random_state=None, **options):
+    """Choose the next ``budget`` actions from the observed modalities only (no observation revealed).
+
+    Returns the :class:`~mhdp.selection.SelectionResult` and the IG of every
+    candidate action on its own (an :class:`~mhdp.infogain.IGEstimate` each).
+    """
+    rng = check_random_state(random_state)
+    rec = ap.recognize(observation, random_state=rng)
+    candidates = [a for a, ms in ap.actions.items() if not set(ms) <= set(observation)]
+    if not candidates:
+        raise InputError("every action's modalities are observed already: nothing to plan")
+    obj = PlanObjective(ap, rec, candidates, random_state=rng)
+    single = {a: ap.set_gain(rec, [a], random_state=spawn_seed(rng)) for a in candidates}
+    res = _sel.select(obj, method, budget, random_state=rng, **options)
+    return res, single, rec
+
+
+# ---------------------------------------------------------------------------
+# The simulated protocol
+# ---------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class _ObjectCache:
+    """Recognitions of one object per observed set of modalities."""
+
+    ap: ActivePerception
+    full: Mapping
+    seed: int
+    recs: dict = dataclasses.field(default_factory=dict)
+
+    def __call__(self, mods: frozenset):
+        key = frozenset(mods)
+        if key not in self.recs:
+            # a seed per set: the same set gives the same posterior whichever method reaches it
+            sub = {m: self.full[m] for m in self.ap.model.modalities_ if m in key}
+            self.recs[key] = self.ap.recognize(sub, random_state=np.random.default_rng([self.seed, _set_code(self.ap.model.modalities_, key)]))
+        return self.recs[key]
+
+
+def _set_code(modalities, key) -> int:
+    return int(sum(1 << i for i, m in enumerate(modalities) if m in key))
+
+
+def _reference_categories(model, test, reference):
+    """Reference category per test object: the training twin's category, or via labels."""
+    if reference is not None and not isinstance(reference, str):
+        ref = np.asarray(reference, dtype=np.int64)
+        if ref.shape != (test.n_objects,):
+            raise InputError(f"reference must hold one category per test object ({test.n_objects})")
+        return ref
+    ids = list(model.object_ids_)
+    if reference in (None, "twin"):
+        if all(o in ids for o in test.object_ids):
+            return np.array([model.training_argmax_[ids.index(o)] for o in test.object_ids])
+        if test.n_objects == len(ids):
+            return model.training_argmax_.copy()
+        if reference == "twin":
+            raise InputError("reference 'twin' needs test objects with the training objects' ids")
+    if test.labels is None:
+        raise InputError("no reference: the test objects have neither training twins nor labels")
+    raise InputError("reference by labels needs training labels; pass reference categories explicitly")
+
+
+def evaluate(
+    model,
+    test,
+    initial: Sequence[str],
+    methods: Sequence[str] = ("greedy", "lazy", "random"),
+    *,
+    actions=None,
+    n_samples: int = 5000,
+    n_chains: int = 4,
+    burn_in: int = 100,
+    seeds: int = 1,
+    random_state=0,
+    reference=None,
+    objects=None,
+    costs=None,
+    time_budget=None,
+    stop_gain_below=None,
+    stop_confidence_above=None,
+    progress: bool = False,
+) -> dict:
+    """The simulated active-perception protocol of sections 5 and 6 of the paper.
+
+    For every test object: start from the ``initial`` modalities, reveal the
+    modalities of each action as each method chooses it, and record after
+    every step the KL divergence KL(P(k | X^M) || P(k | X^observed)) to the
+    full-information posterior, whether the argmax category matches the
+    reference, and the number of IG evaluations.
+
+    Methods: ``greedy`` (Algorithm 1), ``lazy`` (Algorithm 2, Minoux),
+    ``random``, and the exhaustive baselines over all sets of actions:
+    ``best`` / ``worst`` (the set of each size with the lowest / highest KL,
+    chosen after the fact) and ``average`` (the mean over all orders, which
+    equals the mean over all sets of each size).
+
+    Returns
+    -------
+    dict
+        JSON-ready: per method ``kl`` (mean over objects per step, step 0 =
+        initial only), ``kl_per_object``, ``accuracy`` per step,
+        ``sequences``, ``ig_evaluations`` (``mean``, ``sd``, ``per_object``),
+        and with costs ``time`` (mean time spent per step).
+    """
+    rng = check_random_state(random_state)
+    model._check_fitted()
+    for m in methods:
+        if m not in EVAL_METHODS:
+            raise InputError(f"unknown method {m!r}; choose from {', '.join(EVAL_METHODS)}")
+    initial = tuple(initial)
+    for m in initial:
+        if m not in model.modalities_:
+            raise InputError(f"--initial: unknown modality {m!r}; the model has {list(model.modalities_)}")
+    ap = ActivePerception(model, actions, n_samples=n_samples, burn_in=burn_in, n_chains=n_chains, random_state=rng)
+    cand = [a for a, ms in ap.actions.items() if not set(ms) <= set(initial)]
+    n_steps = len(cand)
+    exhaustive = [m for m in methods if m in ("best", "worst", "average")]
+    if exhaustive and n_steps > 12:
+        raise InputError(f"best/worst/average enumerate all 2^{n_steps} sets of actions: too many; leave them out")
+    ref = _reference_categories(model, test, reference)
+    idx = list(range(test.n_objects)) if objects is None else list(objects)
+    C = model.n_categories_
+    out = {m: {"kl_per_seed": [], "acc_per_seed": [], "sequences": [], "ig_evaluations_per_object": [], "time_per_seed": []} for m in methods}
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=seeds * len(idx) * len(methods), desc="evaluate", unit="run", leave=False, disable=None)
+    full_post_all = []
+    for s in range(seeds):
+        seed_s = spawn_seed(rng)
+        kl_s = {m: np.full((len(idx), n_steps + 1), np.nan) for m in methods}
+        acc_s = {m: np.full((len(idx), n_steps + 1), np.nan) for m in methods}
+        time_s = {m: np.full((len(idx), n_steps + 1), np.nan) for m in methods}
+        fulls = []
+        for oi, j in enumerate(idx):
+            full_obs = test.observation(j)
+            present = {m for m in model.modalities_ if full_obs[m].sum() > 0}
+            cache = _ObjectCache(ap, full_obs, seed=seed_s + j)
+            all_mods = frozenset(present)
+            p_full = cache(all_mods).posterior
+            fulls.append(p_full.tolist())
+
+            def score(mods: frozenset) -> float:
+                return kl_divergence(p_full, cache(mods).posterior)
+
+            def correct(mods: frozenset) -> float:
+                return float(np.argmax(cache(mods).posterior) == ref[j])
+
+            init_set = frozenset(initial)
+
+            def after(actions_taken):
+                return init_set | frozenset(ap.modalities_of(actions_taken))
+
+            for meth in methods:
+                if meth in ("greedy", "lazy", "random"):
+                    obj = AdaptiveObjective(ap, {m: full_obs[m] for m in initial}, full_obs, candidates=cand,
+                                            random_state=np.random.default_rng([seed_s, j, 17]), recognize=cache)
+                    res = _sel.select(obj, meth, None, costs=costs, time_budget=time_budget, stop_gain_below=stop_gain_below,
+                                      stop_confidence_above=stop_confidence_above,
+                                      random_state=np.random.default_rng([seed_s, j, 29]))
+                    seq = list(res.sequence)
+                    out[meth]["ig_evaluations_per_object"].append(res.n_evaluations)
+                    out[meth]["sequences"].append(seq)
+                    taken = []
+                    spent = 0.0
+                    for step in range(n_steps + 1):
+                        if step > 0 and step <= len(seq):
+                            taken.append(seq[step - 1])
+                            spent += costs[seq[step - 1]] if costs else 1.0
+                        mods = after(taken)
+                        kl_s[meth][oi, step] = score(mods)
+                        acc_s[meth][oi, step] = correct(mods)
+                        time_s[meth][oi, step] = spent
+                else:
+                    bf = _sel.brute_force(lambda A: score(after(A)), cand)
+                    if meth == "average":
+                        kl_s[meth][oi] = bf.average
+                        acc_s[meth][oi] = [np.mean([correct(after(c)) for c in _combos(cand, L)]) for L in range(n_steps + 1)]
+                        out[meth]["sequences"].append(None)
+                    else:
+                        sets = bf.best_sets if meth == "best" else bf.worst_sets
+                        kl_s[meth][oi] = bf.best if meth == "best" else bf.worst
+                        acc_s[meth][oi] = [correct(after(A)) for A in sets]
+                        out[meth]["sequences"].append([sorted(A) for A in sets])
+                    out[meth]["ig_evaluations_per_object"].append(0)
+                if bar is not None:
+                    bar.update(1)
+        full_post_all.append(fulls)
+        for m in methods:
+            out[m]["kl_per_seed"].append(kl_s[m])
+            out[m]["acc_per_seed"].append(acc_s[m])
+            out[m]["time_per_seed"].append(time_s[m])
+    if bar is not None:
+        bar.close()
+    result = {"methods": list(methods), "initial": list(initial), "candidates": cand, "n_samples": n_samples,
+              "seeds": seeds, "objects": [test.object_ids[j] for j in idx], "reference": ref[idx].tolist(),
+              "n_categories": C, "full_posterior": full_post_all[0]}
+    for m in methods:
+        kl = np.stack(out[m]["kl_per_seed"])  # (seeds, objects, steps)
+        acc = np.stack(out[m]["acc_per_seed"])
+        ev = np.asarray(out[m]["ig_evaluations_per_object"], dtype=np.float64)
+        entry = {
+            "kl": np.nanmean(kl, axis=(0, 1)).tolist(),
+            "kl_sd_over_seeds": np.nanmean(kl, axis=1).std(axis=0).tolist() if seeds > 1 else None,
+            "kl_per_object": np.nanmean(kl, axis=0).tolist(),
+            "accuracy": np.nanmean(acc, axis=(0, 1)).tolist(),
+            "recognized_per_step": np.nanmean(acc.sum(axis=1), axis=0).tolist(),
+            "sequences": out[m]["sequences"],
+            "ig_evaluations": {"mean": float(ev.mean()) if ev.size else 0.0, "sd": float(ev.std(ddof=1)) if ev.size > 1 else 0.0,
+                               "per_object": ev.tolist()},
+        }
+        if costs:
+            entry["time"] = np.nanmean(np.stack(out[m]["time_per_seed"]), axis=(0, 1)).tolist()
+        result[m] = entry
+    return result
+
+
+def _combos(actions, L):
+    import itertools
+
+    return itertools.combinations(actions, L)
+
+
+# ---------------------------------------------------------------------------
+# CLI
+# ---------------------------------------------------------------------------
+
+
+def _actions_arg(text, model):
+    if not text:
+        return None
+    acts = {}
+    for part in text.split(";"):
+        part = part.strip()
+        if not part:
+            continue
+        if "=" not in part:
+            raise InputError(f"--actions: expected name=mod+mod;name=mod, got {part!r}")
+        name, mods = part.split("=", 1)
+        acts[name.strip()] = tuple(m.strip() for m in mods.split("+") if m.strip())
+    return acts
+
+
+def add_cli_commands(sub, cmd_plan, cmd_evaluate):
+    """Register ``mhdp plan`` and ``mhdp evaluate``."""
+    p = sub.add_parser("plan", help="the next action(s) by information gain, from the observed modalities")
+    p.add_argument("model")
+    p.add_argument("objects", nargs="+", metavar="OBJECT", help="histogram files <name>_<modality>.csv or a directory")
+    p.add_argument("--observed", required=True, help="modalities already observed: v or v,h")
+    p.add_argument("--budget", type=int, default=1, help="number of actions to plan (default 1)")
+    p.add_argument("--method", default="lazy", choices=sorted(_sel.OPTIMIZERS), help="optimizer (default lazy)")
+    p.add_argument("--samples", type=int, default=5000, help="Monte Carlo samples K (default 5000)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--actions", default=None, help="actions yielding several modalities: shake=as+h;hit=ah")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_plan)
+
+    e = sub.add_parser("evaluate", help="the simulated active-perception protocol on a test set")
+    e.add_argument("model")
+    e.add_argument("testdata", help="test dataset directory (e.g. the authors' test/ folder)")
+    e.add_argument("--initial", required=True, help="modalities observed at the start: v")
+    e.add_argument("--methods", default="greedy,lazy,random", help=f"comma list of {','.join(EVAL_METHODS)}")
+    e.add_argument("--samples", type=int, default=5000, help="Monte Carlo samples K (default 5000)")
+    e.add_argument("--seeds", type=int, default=1, help="repeat the protocol with this many seeds")
+    e.add_argument("--seed", type=int, default=0)
+    e.add_argument("--actions", default=None, help="actions yielding several modalities: shake=as+h;hit=ah")
+    e.add_argument("--json", dest="json_out", default=None, metavar="OUT", help="write the results as JSON to OUT")
+    e.add_argument("-q", "--quiet", action="store_true")
+    e.set_defaults(func=cmd_evaluate)
+
+
+def plan_cli(args) -> int:
+    from .io import load_object
+    from .model import MHDP
+
+    model = MHDP.load(args.model)
+    name, obs = load_object(args.objects, dims=model.dims_)
+    observed = [m.strip() for m in args.observed.split(",") if m.strip()]
+    for m in observed:
+        if m not in model.dims_:
+            raise InputError(f"--observed: unknown modality {m!r}; the model has {list(model.modalities_)}")
+        if m not in obs:
+            raise InputError(f"--observed: object {name!r} has no {m!r} histogram")
+    if args.budget < 1:
+        raise InputError("--budget must be at least 1")
+    ap = ActivePerception(model, _actions_arg(args.actions, model), n_samples=_samples(args.samples), random_state=args.seed)
+    res, single, rec = plan(ap, {m: obs[m] for m in observed}, budget=args.budget, method=args.method, random_state=args.seed)
+    doc = {
+        "object": name,
+        "observed": observed,
+        "method": args.method,
+        "plan": list(res.sequence),
+        "gains": [float(g) for g in res.chosen_gains],
+        "information_gain": {a: {"value": e.value, "stderr": e.stderr} for a, e in single.items()},
+        "ig_evaluations": res.n_evaluations,
+        "posterior": rec.posterior.tolist(),
+    }
+    if args.json:
+        print(json.dumps(doc, indent=2))
+    else:
+        print(f"{name}: observed {','.join(observed)}; category {rec.argmax} (p = {rec.posterior.max():.3f})")
+        for a, e in sorted(single.items(), key=lambda kv: -kv[1].value):
+            print(f"  IG({a}) = {e.value:.4f} ± {e.stderr:.4f} nats")
+        print(f"next: {' -> '.join(res.sequence)}  ({args.method}, {res.n_evaluations} IG evaluations)")
+    return 0
+
+
+def _samples(k):
+    if k < 4 or k % 4:
+        raise InputError(f"--samples must be a positive multiple of 4 (the chains), got {k}")
+    return k
+
+
+def evaluate_cli(args) -> int:
+    from .io import load_dataset
+    from .model import MHDP
+
+    model = MHDP.load(args.model)
+    test = load_dataset(args.testdata, split="test")
+    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
+    initial = [m.strip() for m in args.initial.split(",") if m.strip()]
+    if args.seeds < 1:
+        raise InputError("--seeds must be at least 1")
+    res = evaluate(model, test, initial, methods, actions=_actions_arg(args.actions, model), n_samples=_samples(args.samples),
+                   seeds=args.seeds, random_state=args.seed, progress=not args.quiet)
+    if args.json_out:
+        from .util import atomic_write_text
+
+        atomic_write_text(args.json_out, json.dumps(res, indent=2) + "\n")
+    print(format_evaluation(res))
+    return 0
+
+
+def format_evaluation(res: dict) -> str:
+    """A plain-text table of an :func:`evaluate` result."""
+    lines = [f"initial {','.join(res['initial'])}; {len(res['objects'])} objects; K = {res['n_samples']}; seeds {res['seeds']}"]
+    n_steps = len(res["candidates"]) + 1
+    head = "method    " + "".join(f"  KL@{s:<3d}" for s in range(n_steps)) + "   acc@0  acc@1  acc@end  IG evals (sd)"
+    lines.append(head)
+    for m in res["methods"]:
+        r = res[m]
+        kl = "".join(f"  {v:6.3f}" for v in r["kl"])
+        acc = r["accuracy"]
+        ev = r["ig_evaluations"]
+        lines.append(f"{m:<10s}{kl}   {acc[0]:5.2f}  {acc[1]:5.2f}  {acc[-1]:5.2f}    {ev['mean']:.1f} ({ev['sd']:.1f})")
+    return "\n".join(lines)

@@ -1,0 +1,38 @@
+import os
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = ROOT.parent / "shared" / "data" / "active-perception-mhdp"
+
+
+@pytest.fixture(scope="session")
+def real_data_dir():
+    """The authors' Experiment 1 data, read in place from ../shared (never copied)."""
+    if not (SHARED_DATA / "training").is_dir():
+        pytest.skip(f"the authors' Experiment 1 data is not at {SHARED_DATA} (see README: where it is published)")
+    return SHARED_DATA
+
+
+@pytest.fixture(scope="session")
+def synthetic_small():
+    from mhdp.datasets import synthetic
+
+    return synthetic(random_state=0)
+
+
+@pytest.fixture(scope="session")
+def fitted_synthetic(synthetic_small):
+    from mhdp.model import MHDP
+
+    return MHDP(n_iter=150, random_state=1).fit(synthetic_small)
+
+
+@pytest.fixture(scope="session")
+def fitted_real(real_data_dir):
+    from mhdp.io import PAPER_RESAMPLE, load_dataset
+    from mhdp.model import MHDP
+
+    tr = load_dataset(real_data_dir)
+    return MHDP(n_iter=200, resample=PAPER_RESAMPLE, random_state=0).fit(tr)
