@@ -203,13 +203,15 @@ def draw_counts(prob, alias, rows, n_features, uniforms, out, offset):
 
 @njit(fastmath=_FM, cache=True, boundscheck=False)
 def _products4(x, i, lt, buf):
-    """``buf[r, :] = x[i + r, :] @ lt`` for r = 0..3 (lt is (Dp, U), Dp % 4 == 0).
+    """``buf[r, :] = x[i + r, :] @ lt`` for r = 0..3 (``lt`` is (D, U)).
 
     Four rows at a time and four features per pass, so that each loaded
-    column of ``lt`` feeds 16 multiply-adds; the inner loop over the U
-    distinct rows is contiguous and vectorised.
+    element of ``lt`` feeds 16 multiply-adds; the inner loops run over the U
+    distinct rows (contiguous, vectorised). A remainder of 1-3 features is
+    done one feature per pass.
     """
     dp, n_u = lt.shape
+    n4 = (dp // 4) * 4
     b0 = buf[0]
     b1 = buf[1]
     b2 = buf[2]
@@ -218,12 +220,13 @@ def _products4(x, i, lt, buf):
     x1 = x[i + 1]
     x2 = x[i + 2]
     x3 = x[i + 3]
-    for u in range(n_u):
-        b0[u] = 0.0
-        b1[u] = 0.0
-        b2[u] = 0.0
-        b3[u] = 0.0
-    for c in range(0, dp, 4):
+    if n4 == 0:
+        for u in range(n_u):
+            b0[u] = 0.0
+            b1[u] = 0.0
+            b2[u] = 0.0
+            b3[u] = 0.0
+    for c in range(0, n4, 4):
         p00 = x0[c]
         p01 = x0[c + 1]
         p02 = x0[c + 2]
@@ -244,25 +247,78 @@ def _products4(x, i, lt, buf):
         l1 = lt[c + 1]
         l2 = lt[c + 2]
         l3 = lt[c + 3]
+        if c == 0:
+            for u in range(n_u):
+                q0 = l0[u]
+                q1 = l1[u]
+                q2 = l2[u]
+                q3 = l3[u]
+                b0[u] = (p00 * q0 + p01 * q1) + (p02 * q2 + p03 * q3)
+                b1[u] = (p10 * q0 + p11 * q1) + (p12 * q2 + p13 * q3)
+                b2[u] = (p20 * q0 + p21 * q1) + (p22 * q2 + p23 * q3)
+                b3[u] = (p30 * q0 + p31 * q1) + (p32 * q2 + p33 * q3)
+        else:
+            for u in range(n_u):
+                q0 = l0[u]
+                q1 = l1[u]
+                q2 = l2[u]
+                q3 = l3[u]
+                b0[u] += (p00 * q0 + p01 * q1) + (p02 * q2 + p03 * q3)
+                b1[u] += (p10 * q0 + p11 * q1) + (p12 * q2 + p13 * q3)
+                b2[u] += (p20 * q0 + p21 * q1) + (p22 * q2 + p23 * q3)
+                b3[u] += (p30 * q0 + p31 * q1) + (p32 * q2 + p33 * q3)
+    for c in range(n4, dp):
+        p0 = x0[c]
+        p1 = x1[c]
+        p2 = x2[c]
+        p3 = x3[c]
+        l0 = lt[c]
         for u in range(n_u):
             q0 = l0[u]
-            q1 = l1[u]
-            q2 = l2[u]
-            q3 = l3[u]
-            b0[u] += (p00 * q0 + p01 * q1) + (p02 * q2 + p03 * q3)
-            b1[u] += (p10 * q0 + p11 * q1) + (p12 * q2 + p13 * q3)
-            b2[u] += (p20 * q0 + p21 * q1) + (p22 * q2 + p23 * q3)
-            b3[u] += (p30 * q0 + p31 * q1) + (p32 * q2 + p33 * q3)
+            b0[u] += p0 * q0
+            b1[u] += p1 * q0
+            b2[u] += p2 * q0
+            b3[u] += p3 * q0
 
 
 @njit(fastmath=_FM, cache=True, boundscheck=False)
-def _row_lse(row, w):
+def _row_max(row, mv):
+    """``max(row)`` with 8 independent running maxima (kept in ``mv``).
+
+    A plain ``m = max(m, row[u])`` loop is one serial dependency chain
+    (numba does not mark the select as NaN-free, so LLVM does not vectorise
+    it); eight interleaved chains run about 5x faster.
+    """
+    n_u = row.shape[0]
+    if n_u < 16:
+        m = row[0]
+        for u in range(1, n_u):
+            v = row[u]
+            m = v if v > m else m
+        return m
+    for j in range(8):
+        mv[j] = row[j]
+    n8 = n_u // 8
+    for b in range(1, n8):
+        base = b * 8
+        for j in range(8):
+            v = row[base + j]
+            mv[j] = v if v > mv[j] else mv[j]
+    for u in range(n8 * 8, n_u):
+        v = row[u]
+        mv[0] = v if v > mv[0] else mv[0]
+    m = mv[0]
+    for j in range(1, 8):
+        m = mv[j] if mv[j] > m else m
+    return m
+
+
+@njit(fastmath=_FM, cache=True, boundscheck=False)
+def _row_lse(row, w, mv):
     """In place: ``row[u] <- exp(row[u] - m)``; returns ``(m, s)`` with
     ``m = max_u row[u]`` and ``s = sum_u w[u] exp(row[u] - m)``."""
     n_u = row.shape[0]
-    m = row[0]
-    for u in range(1, n_u):
-        m = max(m, row[u])
+    m = _row_max(row, mv)
     s = 0.0
     for u in range(n_u):
         e = exp_nonpos(row[u] - m)
@@ -272,7 +328,7 @@ def _row_lse(row, w):
 
 
 @njit(fastmath=_FM, cache=True, boundscheck=False)
-def _block(x, lt, w, own, n_rows, blk, buf, g, rpart):
+def _block(x, lt, w, own, n_rows, blk, buf, mv, g, rpart):
     i0 = blk * BLOCK_ROWS
     i1 = min(n_rows, i0 + BLOCK_ROWS)
     n_u = lt.shape[1]
@@ -287,7 +343,7 @@ def _block(x, lt, w, own, n_rows, blk, buf, g, rpart):
             if i < i1:
                 row = buf[r]
                 a_own = row[own[i]]
-                m, s = _row_lse(row, w)
+                m, s = _row_lse(row, w, mv)
                 g[i] = (a_own - m) - np.log(s)
                 inv = 1.0 / s
             else:  # padding row: contributes nothing to r_u
@@ -314,13 +370,12 @@ def ig_terms(x, lt, w, own, n_rows):
 
     Parameters
     ----------
-    x : ndarray of float64, shape (K4, Dp)
+    x : ndarray of float64, shape (K4, D)
         Simulated count vectors (all modalities concatenated), C-contiguous,
-        rows padded with zeros to a multiple of 4 (``K4 >= n_rows``) and
-        columns padded with zeros to a multiple of 4.
-    lt : ndarray of float64, shape (Dp, U)
-        ``lt[x, u] = log p_u[x]`` (``LOG_ZERO`` for zero probabilities, 0 in
-        the padding rows), C-contiguous.
+        rows padded with zeros to a multiple of 4 (``K4 >= n_rows``).
+    lt : ndarray of float64, shape (D, U)
+        ``lt[x, u] = log p_u[x]`` (``LOG_ZERO`` for zero probabilities),
+        C-contiguous.
     w : ndarray of float64, shape (U,)
         Weight of each distinct row in the inner mean (multiplicity / K).
     own : ndarray of int64, shape (n_rows,)
@@ -342,5 +397,6 @@ def ig_terms(x, lt, w, own, n_rows):
     rpart = np.zeros((n_blocks, n_u))
     for blk in prange(n_blocks):
         buf = np.empty((4, n_u))
-        _block(x, lt, w, own, n_rows, blk, buf, g, rpart[blk])
+        mv = np.empty(8)
+        _block(x, lt, w, own, n_rows, blk, buf, mv, g, rpart[blk])
     return g, rpart

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import sys
 from typing import Callable, Mapping, Sequence
 
@@ -97,7 +98,8 @@ class ActivePerception:
     n_chains : int, default=4
         Independent recognition chains the K samples are split over (they run
         in parallel; more chains lower the autocorrelation of the samples,
-        which is the main source of error of the IG estimate).
+        which is the main source of error of the IG estimate). When K is not
+        a multiple, the largest divisor of K below it is used.
     random_state : None, int or numpy.random.Generator
     """
 
@@ -105,11 +107,14 @@ class ActivePerception:
         model._check_fitted()
         self.model = model
         self.actions = _check_actions(actions, model.modalities_)
-        if n_samples % n_chains:
-            raise InputError(f"n_samples ({n_samples}) must be a multiple of n_chains ({n_chains})")
+        if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 2:
+            raise InputError(f"n_samples must be an integer >= 2, got {n_samples!r}")
+        if isinstance(n_chains, bool) or not isinstance(n_chains, (int, np.integer)) or n_chains < 1:
+            raise InputError(f"n_chains must be a positive integer, got {n_chains!r}")
         self.n_samples = int(n_samples)
         self.burn_in = int(burn_in)
-        self.n_chains = int(n_chains)
+        # the samples are split evenly: the largest chain count <= n_chains that divides K
+        self.n_chains = math.gcd(int(n_samples), int(n_chains))
         self.rng = check_random_state(random_state)
 
     def recognize(self, observation: Mapping, modalities=None, random_state=None):
@@ -277,8 +282,12 @@ def plan(ap: ActivePerception, observation: Mapping, budget: int = 1, method: st
 
 
 @dataclasses.dataclass
-class _ObjectCache:
-    """Recognitions of one object per observed set of modalities."""
+class RecognitionCache:
+    """Recognitions of one object per observed set of modalities.
+
+    Every set gets its own seed, so the same set gives the same posterior
+    whichever method reaches it (paired comparisons between methods).
+    """
 
     ap: ActivePerception
     full: Mapping
@@ -336,6 +345,7 @@ def evaluate(
     time_budget=None,
     stop_gain_below=None,
     stop_confidence_above=None,
+    caches=None,
     progress: bool = False,
 ) -> dict:
     """The simulated active-perception protocol of sections 5 and 6 of the paper.
@@ -358,7 +368,12 @@ def evaluate(
         JSON-ready: per method ``kl`` (mean over objects per step, step 0 =
         initial only), ``kl_per_object``, ``accuracy`` per step,
         ``sequences``, ``ig_evaluations`` (``mean``, ``sd``, ``per_object``),
-        and with costs ``time`` (mean time spent per step).
+        and with costs ``time`` (mean time spent per step). For the first seed
+    also ``gains`` (per object, the IG values seen at each step) and
+    ``posteriors`` (per object, the posterior after each step).
+
+    ``caches`` (one :class:`RecognitionCache` per evaluated object) lets a
+    caller share the first seed's recognitions with other analyses.
     """
     rng = check_random_state(random_state)
     model._check_fitted()
@@ -378,7 +393,8 @@ def evaluate(
     ref = _reference_categories(model, test, reference)
     idx = list(range(test.n_objects)) if objects is None else list(objects)
     C = model.n_categories_
-    out = {m: {"kl_per_seed": [], "acc_per_seed": [], "sequences": [], "ig_evaluations_per_object": [], "time_per_seed": []} for m in methods}
+    out = {m: {"kl_per_seed": [], "acc_per_seed": [], "sequences": [], "ig_evaluations_per_object": [], "time_per_seed": [],
+               "gains": [], "posteriors": []} for m in methods}
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -394,7 +410,7 @@ def evaluate(
         for oi, j in enumerate(idx):
             full_obs = test.observation(j)
             present = {m for m in model.modalities_ if full_obs[m].sum() > 0}
-            cache = _ObjectCache(ap, full_obs, seed=seed_s + j)
+            cache = caches[oi] if caches is not None and s == 0 else RecognitionCache(ap, full_obs, seed=seed_s + j)
             all_mods = frozenset(present)
             p_full = cache(all_mods).posterior
             fulls.append(p_full.tolist())
@@ -422,6 +438,7 @@ def evaluate(
                     out[meth]["sequences"].append(seq)
                     taken = []
                     spent = 0.0
+                    posts = []
                     for step in range(n_steps + 1):
                         if step > 0 and step <= len(seq):
                             taken.append(seq[step - 1])
@@ -430,6 +447,10 @@ def evaluate(
                         kl_s[meth][oi, step] = score(mods)
                         acc_s[meth][oi, step] = correct(mods)
                         time_s[meth][oi, step] = spent
+                        posts.append(cache(mods).posterior.tolist())
+                    if s == 0:
+                        out[meth]["gains"].append([{a: float(v) for a, v in g.items()} for g in res.gains])
+                        out[meth]["posteriors"].append(posts)
                 else:
                     bf = _sel.brute_force(lambda A: score(after(A)), cand)
                     if meth == "average":
@@ -465,6 +486,8 @@ def evaluate(
             "accuracy": np.nanmean(acc, axis=(0, 1)).tolist(),
             "recognized_per_step": np.nanmean(acc.sum(axis=1), axis=0).tolist(),
             "sequences": out[m]["sequences"],
+            "gains": out[m]["gains"],
+            "posteriors": out[m]["posteriors"],
             "ig_evaluations": {"mean": float(ev.mean()) if ev.size else 0.0, "sd": float(ev.std(ddof=1)) if ev.size > 1 else 0.0,
                                "per_object": ev.tolist()},
         }

@@ -87,15 +87,17 @@ def cmd_fit(args):
     from .io import load_dataset
     from .model import MHDP
 
-    ds = load_dataset(args.data, split=args.split)
     weights = _kv_list(args.weights, float, "--weights") or None
+    resample = _resample_arg(args.resample)
+    alpha0 = _alpha_arg(args.alpha0) if args.alpha0 is not None else 2.0
+    ds = load_dataset(args.data, split=args.split)
     model = MHDP(
         n_iter=args.iterations,
         lam=args.lam,
         gamma=args.gamma,
-        alpha0=_alpha_arg(args.alpha0) if args.alpha0 is not None else 2.0,
+        alpha0=alpha0,
         weights=weights,
-        resample=_resample_arg(args.resample),
+        resample=resample,
         resample_hyper=args.resample_hyper,
         random_state=args.seed,
         progress=not args.quiet,

@@ -262,7 +262,7 @@ class MHDP:
         if self.progress:
             from tqdm.auto import tqdm
 
-            bar = tqdm(total=n_iter, desc="Gibbs sweeps", unit="sweep", leave=False)
+            bar = tqdm(total=n_iter, desc="Gibbs sweeps", unit="sweep", leave=False, disable=None)
         for i in it:
             start = 0
             while True:
@@ -285,7 +285,7 @@ class MHDP:
             gamma_trace[i] = gamma
             if bar is not None:
                 bar.update(1)
-                bar.set_postfix(categories=int(st.n_dishes[0]), tables=int(st.total_tables[0]))
+                bar.set_postfix(categories=int(st.n_dishes[0]), tables=int(st.total_tables[0]), refresh=False)
         if bar is not None:
             bar.close()
 

@@ -1,0 +1,167 @@
+"""Figures of the paper's experiments, drawn from plain result data (matplotlib, no display needed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+__all__ = [
+    "posterior_map",
+    "kl_curves",
+    "first_action_panels",
+    "kl_boxplot",
+    "posterior_steps",
+    "ig_steps",
+    "ig_sd_vs_k",
+]
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    tmp.replace(path)
+    _plt().close(fig)
+    return path
+
+
+def posterior_map(post, path, title="Categorisation: P(k | X_j)", object_labels=None):
+    """Objects x categories heat map of the training posteriors (paper figures 4 and 13)."""
+    plt = _plt()
+    post = np.asarray(post)
+    fig, ax = plt.subplots(figsize=(max(4, 0.35 * post.shape[1] + 2), max(3, 0.22 * post.shape[0] + 1)))
+    im = ax.imshow(post, aspect="auto", cmap="gray", vmin=0, vmax=1, interpolation="nearest")
+    ax.set_xlabel("category")
+    ax.set_ylabel("object")
+    ax.set_xticks(range(post.shape[1]))
+    if object_labels is not None and len(object_labels) <= 70:
+        ax.set_yticks(range(len(object_labels)))
+        ax.set_yticklabels(object_labels, fontsize=6)
+    fig.colorbar(im, ax=ax, fraction=0.04)
+    ax.set_title(title)
+    return _save(fig, path)
+
+
+def kl_curves(curves: Mapping[str, Sequence[float]], path, title="KL divergence from the final state", xlabel="step", sd=None):
+    """Mean KL to the full-information posterior per step, one line per method (figures 9 and 14)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(6, 4))
+    styles = {"greedy": ("C0", "-", "o"), "lazy": ("C1", "--", "x"), "random": ("C2", ":", "s"), "best": ("C3", "-.", "^"),
+              "worst": ("C4", "-.", "v"), "average": ("C5", ":", "d")}
+    for name, y in curves.items():
+        c, ls, mk = styles.get(name, (None, "-", "."))
+        y = np.asarray(y, dtype=float)
+        ax.plot(np.arange(len(y)), y, color=c, linestyle=ls, marker=mk, markersize=4, label=name)
+        if sd is not None and sd.get(name) is not None:
+            s = np.asarray(sd[name], dtype=float)
+            ax.fill_between(np.arange(len(y)), y - s, y + s, color=c, alpha=0.12)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("KL(P(k|X^M) || P(k|X^observed)) [nats]")
+    ax.set_title(title)
+    ax.legend()
+    ax.grid(alpha=0.3)
+    return _save(fig, path)
+
+
+def first_action_panels(kl_initial, ig, kl_after, actions, path, object_labels=None):
+    """Figure 5: per object, KL of the initial state, IG of each action, KL after each action."""
+    plt = _plt()
+    kl_initial = np.asarray(kl_initial)
+    ig = np.asarray(ig)
+    kl_after = np.asarray(kl_after)
+    J = kl_initial.shape[0]
+    x = np.arange(J)
+    fig, axes = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
+    axes[0].bar(x, kl_initial, color="0.4")
+    axes[0].set_ylabel("KL, v only")
+    w = 0.8 / len(actions)
+    for i, a in enumerate(actions):
+        axes[1].bar(x + (i - (len(actions) - 1) / 2) * w, ig[:, i], width=w, label=a)
+        axes[2].bar(x + (i - (len(actions) - 1) / 2) * w, kl_after[:, i], width=w, label=a)
+    axes[1].set_ylabel("IG [nats]")
+    axes[2].set_ylabel("KL after action")
+    axes[1].legend(ncol=len(actions), fontsize=8)
+    axes[2].set_xticks(x)
+    axes[2].set_xticklabels(object_labels if object_labels is not None else [str(j + 1) for j in x], rotation=90, fontsize=7)
+    fig.suptitle("First action after vision: KL before, IG of each action, KL after")
+    return _save(fig, path)
+
+
+def kl_boxplot(groups: Mapping[str, Sequence[float]], path, title="KL to the final state after one action"):
+    """Figure 6: box plot of KL after the IG.min, IG.mid and IG.max action."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5, 4))
+    names = list(groups)
+    ax.boxplot([np.asarray(groups[n], dtype=float) for n in names])
+    ax.set_xticks(range(1, len(names) + 1))
+    ax.set_xticklabels(names)
+    ax.set_ylabel("KL [nats]")
+    ax.set_title(title)
+    ax.grid(alpha=0.3, axis="y")
+    return _save(fig, path)
+
+
+def posterior_steps(rows: Mapping[str, Sequence[Sequence[float]]], path, title="Posterior after each action"):
+    """Figures 7, 8, 11 and 15: one bar chart of P(k | ...) per labelled state (or per method, stacked rows)."""
+    plt = _plt()
+    names = list(rows)
+    fig, axes = plt.subplots(len(names), 1, figsize=(6, 1.4 * len(names) + 0.8), sharex=True, squeeze=False)
+    for ax, n in zip(axes[:, 0], names):
+        p = np.asarray(rows[n], dtype=float)
+        if p.ndim == 1:
+            ax.bar(np.arange(p.shape[0]), p, color="C0")
+            ax.set_ylim(0, 1)
+            ax.set_ylabel(n, rotation=0, ha="right", fontsize=8)
+        else:  # steps x categories: image
+            ax.imshow(p.T, aspect="auto", cmap="Blues", vmin=0, vmax=1, interpolation="nearest", origin="lower")
+            ax.set_ylabel(f"{n}\ncategory", fontsize=8)
+    axes[-1, 0].set_xlabel("category" if np.asarray(rows[names[-1]]).ndim == 1 else "step")
+    fig.suptitle(title)
+    return _save(fig, path)
+
+
+def ig_steps(gains: Sequence[Mapping[str, float]], actions: Sequence[str], path, title="IG of each action per step"):
+    """Figure 10: IG of each action at each greedy step (0 once the action has been taken)."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    n = len(gains)
+    w = 0.8 / max(1, len(actions))
+    for i, a in enumerate(actions):
+        y = [g.get(a, 0.0) for g in gains]
+        ax.bar(np.arange(n) + (i - (len(actions) - 1) / 2) * w, y, width=w, label=a)
+    ax.set_xticks(range(n))
+    ax.set_xlabel("step")
+    ax.set_ylabel("IG [nats]")
+    ax.legend()
+    ax.set_title(title)
+    return _save(fig, path)
+
+
+def ig_sd_vs_k(ks, sds: Mapping[str, Sequence[float]], path, title="SD of the IG estimate against K", stderr=None):
+    """Figure 12: standard deviation of repeated IG estimates against the number of samples K."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    for i, (a, y) in enumerate(sds.items()):
+        ax.plot(ks, y, marker="o", color=f"C{i}", label=f"{a}: SD of repeats")
+        if stderr is not None and a in stderr:
+            ax.plot(ks, stderr[a], marker="x", linestyle="--", color=f"C{i}", label=f"{a}: mean reported stderr")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel("K")
+    ax.set_ylabel("SD [nats]")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    ax.set_title(title)
+    return _save(fig, path)
