@@ -50,7 +50,7 @@ Usage::
     PYTHONPATH=src python bench/bench_sampler.py --json bench/sampler.json
     PYTHONPATH=src python bench/bench_sampler.py --sizes 6300 --profile 6300
 
-``--profile N`` adds a breakdown of mhdp's time at N objects: fraction of the
+``--profile N [N ...]`` adds a breakdown of mhdp's time at N objects: fraction of the
 fit in the kernel, in the numpy log joint and elsewhere; and, within the
 kernel, token (table-of-feature) moves vs table (dish) moves, measured on the
 same chain by running, before every real sweep, the kernel on a copy of the
@@ -76,6 +76,8 @@ DATA_SEED, CHAIN_SEED = 20240501, 7
 
 def default_sweeps(n):
     """Timed sweeps per size (so the full bench stays well under 10 minutes)."""
+    if n <= 63:
+        return 200
     if n <= 630:
         return 50
     if n <= 6300:
@@ -164,6 +166,8 @@ class _KernelTimer:
         self.sweep_s = []  # kernel seconds per sweep (restarts after a grow are added)
         self.tok_only_s = []  # token-moves-only seconds per sweep (split_tokens)
         self.lj_s = 0.0
+        self.first_call = None  # perf_counter of the first kernel call (end of fit's setup)
+        self.last_lj_end = None  # perf_counter at the end of the last log joint (start of the final state)
 
     def __enter__(self):
         timer = self
@@ -180,6 +184,8 @@ class _KernelTimer:
                 else:
                     timer.tok_only_s[-1] += dt
             t0 = time.perf_counter()
+            if timer.first_call is None:
+                timer.first_call = t0
             r = timer.kernel(*args)
             dt = time.perf_counter() - t0
             if args[1] == 0:  # start_token 0: a new sweep
@@ -191,7 +197,8 @@ class _KernelTimer:
         def timed_lj(st, *a, **k):
             t0 = time.perf_counter()
             r = timer.log_joint(st, *a, **k)
-            timer.lj_s += time.perf_counter() - t0
+            timer.last_lj_end = time.perf_counter()
+            timer.lj_s += timer.last_lj_end - t0
             return r
 
         self._gibbs.gibbs_sweep = timed_sweep
@@ -213,7 +220,8 @@ def work_mhdp(n, sweeps):
     with _KernelTimer() as kt:
         t0 = time.perf_counter()
         est = MHDP(n_iter=sweeps, random_state=CHAIN_SEED, lam=LAM, gamma=GAMMA, alpha0=ALPHA0).fit(ds)
-        wall = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        wall = t1 - t0
     out = {
         "lib": "mhdp",
         "n_objects": n,
@@ -223,6 +231,8 @@ def work_mhdp(n, sweeps):
         "kernel_s": float(sum(kt.sweep_s)),
         "kernel_sweep_s": kt.sweep_s,
         "log_joint_s": kt.lj_s,
+        "setup_s": kt.first_call - t0,
+        "final_s": t1 - kt.last_lj_end,
         "n_topics": int(est.n_categories_),
         "n_tables": int(est.n_tables_),
     }
@@ -281,7 +291,8 @@ def work_profile(n, sweeps):
     with _KernelTimer() as kt:
         t0 = time.perf_counter()
         MHDP(**params).fit(ds)
-        wall = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        wall = t1 - t0
     with _KernelTimer(split_tokens=True) as ks:
         MHDP(**params).fit(ds)
     kern = sum(kt.sweep_s)
@@ -297,6 +308,8 @@ def work_profile(n, sweeps):
         "kernel_s": kern,
         "log_joint_s": kt.lj_s,
         "other_s": wall - kern - kt.lj_s,
+        "setup_s": kt.first_call - t0,
+        "final_s": t1 - kt.last_lj_end,
         "frac_kernel": kern / wall,
         "frac_log_joint": kt.lj_s / wall,
         "frac_other": (wall - kern - kt.lj_s) / wall,
@@ -377,12 +390,12 @@ def print_table(rows):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sizes", type=int, nargs="+", help=f"numbers of objects (default {ALL_SIZES})")
+    ap.add_argument("--sizes", type=int, nargs="*", help=f"numbers of objects (default {ALL_SIZES}; empty: none)")
     ap.add_argument("--quick", action="store_true", help=f"only {QUICK_SIZES}")
-    ap.add_argument("--sweeps", type=int, default=0, help="timed sweeps per size (default: 50 / 50 / 20 / 8)")
+    ap.add_argument("--sweeps", type=int, default=0, help="timed sweeps per size (default: 200 / 50 / 20 / 8)")
     ap.add_argument("--repeats", type=int, default=0, help="repeats per size (default: 3, 1 above 6,300 objects)")
     ap.add_argument("--json", type=Path, help="write the results here")
-    ap.add_argument("--profile", type=int, metavar="N", help="also profile mhdp's fit at N objects")
+    ap.add_argument("--profile", type=int, nargs="+", metavar="N", help="also profile mhdp's fit at N objects")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--n", type=int, default=0, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -397,7 +410,7 @@ def main(argv=None):
         print(json.dumps(res))
         return 0
 
-    sizes = a.sizes or (QUICK_SIZES if a.quick else ALL_SIZES)
+    sizes = a.sizes if a.sizes is not None else (QUICK_SIZES if a.quick else ALL_SIZES)
     t_start = time.perf_counter()
     run_child("warmup")  # compile and cache numba's kernels once
     rows, raw = [], []
@@ -417,19 +430,18 @@ def main(argv=None):
             file=sys.stderr,
             flush=True,
         )
-    prof = None
-    if a.profile:
-        prof = run_child("profile", a.profile, a.sweeps or default_sweeps(a.profile))
-    print()
-    print_table(rows)
+    profs = [run_child("profile", n, a.sweeps or default_sweeps(n)) for n in (a.profile or ())]
+    if rows:
+        print()
+        print_table(rows)
     print()
     print("single-threaded: NUMBA_NUM_THREADS=1 for mhdp, train(workers=1) for tomotopy; fresh process per run")
-    if prof:
+    for prof in profs:
         print()
         print(f"mhdp profile at {prof['n_objects']} objects, {prof['sweeps']} sweeps, fit {prof['fit_s']:.2f} s:")
         print(
             f"  kernel {prof['frac_kernel']:.1%}, numpy log joint {prof['frac_log_joint']:.1%}, "
-            f"other (setup, final state) {prof['frac_other']:.1%}"
+            f"other {prof['frac_other']:.1%} (setup {prof['setup_s']:.2f} s, final state {prof['final_s']:.2f} s)"
         )
         print(
             f"  within the kernel (sweeps 2..{prof['sweeps']}): token moves {prof['frac_kernel_token_moves']:.1%}, "
@@ -455,7 +467,7 @@ def main(argv=None):
             "total_seconds": total,
         }
         a.json.parent.mkdir(parents=True, exist_ok=True)
-        a.json.write_text(json.dumps({"meta": meta, "rows": rows, "profile": prof, "runs": raw}, indent=2))
+        a.json.write_text(json.dumps({"meta": meta, "rows": rows, "profile": profs, "runs": raw}, indent=2))
     return 0
 
 

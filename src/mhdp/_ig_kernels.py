@@ -35,7 +35,17 @@ from llvmlite import ir
 from numba import njit, prange, types
 from numba.extending import intrinsic
 
-__all__ = ["BLOCK_ROWS", "LOG_ZERO", "exp_nonpos", "alias_tables", "draw_counts", "ig_terms"]
+__all__ = [
+    "BLOCK_ROWS",
+    "LOG_ZERO",
+    "PARALLEL_MIN_WORK",
+    "exp_nonpos",
+    "alias_tables",
+    "draw_counts",
+    "ig_terms",
+    "ig_terms_serial",
+    "compute_terms",
+]
 
 #: Rows of simulated observations handled as one unit of parallel work.
 #: Fixed (a multiple of 4), never derived from the thread count.
@@ -48,6 +58,11 @@ BLOCK_ROWS = 64
 #: maximum) is exactly 0, as it should be. Exact as long as the number of
 #: features is below ~1e57.
 LOG_ZERO = -1.0e250
+
+#: Below this many multiply-adds (K * U * D) :func:`compute_terms` runs the
+#: serial kernel: waking threads costs more than it saves (and can cost
+#: milliseconds when the cores are busy). Both kernels give identical bits.
+PARALLEL_MIN_WORK = 10_000_000
 
 _INV_LN2 = 1.4426950408889634
 _LN2_HI = 6.93147180369123816490e-01  # high part of ln 2, trailing zero bits
@@ -108,7 +123,7 @@ def exp_nonpos(x):
 # ---------------------------------------------------------------------------
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True)
 def alias_tables(p):
     """Walker alias tables of the rows of ``p`` (U, d), Vose's construction.
 
@@ -120,10 +135,10 @@ def alias_tables(p):
     n_rows, d = p.shape
     prob = np.zeros((n_rows, d))
     alias = np.zeros((n_rows, d), dtype=np.int64)
-    for u in prange(n_rows):
-        scaled = np.empty(d)
-        small = np.empty(d, dtype=np.int64)
-        large = np.empty(d, dtype=np.int64)
+    scaled = np.empty(d)
+    small = np.empty(d, dtype=np.int64)
+    large = np.empty(d, dtype=np.int64)
+    for u in range(n_rows):
         n_small = 0
         n_large = 0
         best = 0
@@ -172,28 +187,36 @@ def alias_tables(p):
     return prob, alias
 
 
-@njit(cache=True, parallel=True)
+@njit(cache=True, boundscheck=False)
 def draw_counts(prob, alias, rows, n_features, uniforms, out, offset):
     """Add multinomial count vectors to ``out[:, offset:offset + d]``.
 
     Row ``i`` of ``out`` receives ``n_features`` categorical draws from the
     alias tables of distinct row ``rows[i]``, using the uniforms
-    ``uniforms[i * n_features:(i + 1) * n_features]`` (one per feature).
-    ``out`` must be zero in those columns beforehand.
+    ``uniforms[i * n_features:(i + 1) * n_features]`` (one per feature);
+    ``out`` must be zero in those columns beforehand. Serial: it takes a few
+    milliseconds at most, less than what waking threads can cost on a busy
+    machine.
     """
     d = prob.shape[1]
     n = rows.shape[0]
-    for i in prange(n):
+    for i in range(n):
         u = rows[i]
+        pu = prob[u]
+        au = alias[u]
+        o = out[i]
         base = i * n_features
         for t in range(n_features):
             v = uniforms[base + t] * d
-            j = int(v)
-            if j >= d:
-                j = d - 1
-            if v - j >= prob[u, j]:
-                j = alias[u, j]
-            out[i, offset + j] += 1.0
+            j = min(int(v), d - 1)
+            # keep = 1 if v - j < pu[j] else 0, computed without a compare:
+            # pu[j] - (v - j) lies in (-1, 1], so its ceiling is 0 or 1. A
+            # data-dependent branch here mispredicts half the time (LLVM turns
+            # the select into one), which made this loop 3x slower.
+            keep = np.int64(np.ceil(pu[j] - (v - j)))
+            alt = au[j]
+            j = alt + keep * (j - alt)
+            o[offset + j] += 1.0
 
 
 # ---------------------------------------------------------------------------
@@ -400,3 +423,27 @@ def ig_terms(x, lt, w, own, n_rows):
         mv = np.empty(8)
         _block(x, lt, w, own, n_rows, blk, buf, mv, g, rpart[blk])
     return g, rpart
+
+
+@njit(fastmath=_FM, cache=True)
+def ig_terms_serial(x, lt, w, own, n_rows):
+    """:func:`ig_terms` on one thread (same blocks, same bits)."""
+    n_u = lt.shape[1]
+    n_blocks = (n_rows + BLOCK_ROWS - 1) // BLOCK_ROWS
+    g = np.empty(n_rows)
+    rpart = np.zeros((n_blocks, n_u))
+    buf = np.empty((4, n_u))
+    mv = np.empty(8)
+    for blk in range(n_blocks):
+        _block(x, lt, w, own, n_rows, blk, buf, mv, g, rpart[blk])
+    return g, rpart
+
+
+def compute_terms(x, lt, w, own, n_rows):
+    """``(g, r)`` of the estimator: :func:`ig_terms` or, for small problems,
+    :func:`ig_terms_serial`; ``r`` is the block partial sums added in block
+    order and divided by K (independent of the thread count)."""
+    work = n_rows * lt.shape[0] * lt.shape[1]
+    kern = ig_terms if work >= PARALLEL_MIN_WORK else ig_terms_serial
+    g, rpart = kern(x, lt, w, own, n_rows)
+    return g, rpart.sum(axis=0) / n_rows

@@ -117,16 +117,27 @@ class ActivePerception:
         self.n_chains = math.gcd(int(n_samples), int(n_chains))
         self.rng = check_random_state(random_state)
 
-    def recognize(self, observation: Mapping, modalities=None, random_state=None):
-        """Posterior samples of an object from the given modalities of ``observation``."""
+    def prepare(self, observation: Mapping, random_state=None) -> dict:
+        """Validate an observation and resample it once to the model's N^m (see :meth:`MHDP.prepare_observation`)."""
+        rng = self.rng if random_state is None else check_random_state(random_state)
+        return self.model.prepare_observation(observation, rng)
+
+    def recognize(self, observation: Mapping, modalities=None, random_state=None, prepared: bool = False):
+        """Posterior samples of an object from the given modalities of ``observation``.
+
+        With ``prepared=True`` the observation was already resampled by
+        :meth:`prepare` and is used as it is.
+        """
         obs = observation if modalities is None else {m: observation[m] for m in modalities}
         rng = self.rng if random_state is None else check_random_state(random_state)
-        return self.model.recognize(obs, self.n_samples, burn_in=self.burn_in, n_chains=self.n_chains, random_state=rng)
+        return self.model.recognize(obs, self.n_samples, burn_in=self.burn_in, n_chains=self.n_chains, random_state=rng,
+                                    resample=not prepared)
 
-    def recognize_many(self, observations: Sequence[Mapping], random_state=None):
+    def recognize_many(self, observations: Sequence[Mapping], random_state=None, prepared: bool = False):
         """:meth:`recognize` for several observations at once (chains in parallel)."""
         rng = self.rng if random_state is None else check_random_state(random_state)
-        return self.model.recognize_batch(list(observations), self.n_samples, burn_in=self.burn_in, n_chains=self.n_chains, random_state=rng)
+        return self.model.recognize_batch(list(observations), self.n_samples, burn_in=self.burn_in, n_chains=self.n_chains,
+                                          random_state=rng, resample=not prepared)
 
     def modalities_of(self, actions: Sequence[str]) -> tuple:
         """The union of the modalities the given actions yield, in model order."""
@@ -158,7 +169,7 @@ class ActivePerception:
         the actions that yield a modality not yet observed.
         """
         rng = self.rng if random_state is None else check_random_state(random_state)
-        rec = self.recognize(observation, random_state=rng)
+        rec = self.recognize(self.prepare(observation, rng), random_state=rng, prepared=True)
         if candidates is None:
             candidates = [a for a, ms in self.actions.items() if not set(ms) <= set(observation)]
         return {a: self.set_gain(rec, [a], random_state=rng) for a in candidates}
@@ -182,15 +193,21 @@ class AdaptiveObjective:
     recognize : callable, optional
         ``recognize(frozenset_of_modalities) -> Recognition`` to share
         recognitions between methods (a cache); default: recognise afresh.
+    prepared : bool, default=False
+        With ``recognize``: the observations are already resampled (as a
+        :class:`RecognitionCache` holds them).
     """
 
     adaptive = True
 
-    def __init__(self, ap: ActivePerception, observed: Mapping, reveal, candidates=None, random_state=None, recognize=None):
+    def __init__(self, ap: ActivePerception, observed: Mapping, reveal, candidates=None, random_state=None, recognize=None,
+                 prepared: bool = False):
         self.ap = ap
-        self.observed = {m: np.asarray(v) for m, v in observed.items()}
-        self._reveal = reveal
         self.rng = check_random_state(random_state)
+        self._prepared = bool(prepared)
+        # observations are resampled once, when they arrive
+        self.observed = dict(observed) if self._prepared else ap.prepare(observed, self.rng)
+        self._reveal = reveal
         if candidates is None:
             candidates = [a for a, ms in ap.actions.items() if not set(ms) <= set(self.observed)]
         self.actions = tuple(candidates)
@@ -205,7 +222,7 @@ class AdaptiveObjective:
             if self._recognize is not None:
                 self._rec = self._recognize(frozenset(self.observed))
             else:
-                self._rec = self.ap.recognize(self.observed, random_state=self.rng)
+                self._rec = self.ap.recognize(self.observed, random_state=self.rng, prepared=True)
         return self._rec
 
     def gain_with_error(self, action: str):
@@ -228,7 +245,8 @@ class AdaptiveObjective:
         for m in mods:
             if m not in got:
                 raise InputError(f"the observation of action {action!r} lacks modality {m!r}")
-            self.observed[m] = np.asarray(got[m])
+        got = {m: got[m] for m in mods}
+        self.observed.update(got if self._prepared else self.ap.model.prepare_observation(got, self.rng))
         self._rec = None
         self.history.append(action)
 
@@ -266,7 +284,7 @@ def plan(ap: ActivePerception, observation: Mapping, budget: int = 1, method: st
     candidate action on its own (an :class:`~mhdp.infogain.IGEstimate` each).
     """
     rng = check_random_state(random_state)
-    rec = ap.recognize(observation, random_state=rng)
+    rec = ap.recognize(ap.prepare(observation, rng), random_state=rng, prepared=True)
     candidates = [a for a, ms in ap.actions.items() if not set(ms) <= set(observation)]
     if not candidates:
         raise InputError("every action's modalities are observed already: nothing to plan")
@@ -290,16 +308,21 @@ class RecognitionCache:
     """
 
     ap: ActivePerception
-    full: Mapping
+    observation: Mapping
     seed: int
     recs: dict = dataclasses.field(default_factory=dict)
+
+    def __post_init__(self):
+        # the object's histograms are resampled once, then shared by every subset
+        self.full = self.ap.prepare(self.observation, np.random.default_rng([self.seed, 0]))
 
     def __call__(self, mods: frozenset):
         key = frozenset(mods)
         if key not in self.recs:
             # a seed per set: the same set gives the same posterior whichever method reaches it
             sub = {m: self.full[m] for m in self.ap.model.modalities_ if m in key}
-            self.recs[key] = self.ap.recognize(sub, random_state=np.random.default_rng([self.seed, _set_code(self.ap.model.modalities_, key)]))
+            rng = np.random.default_rng([self.seed, 1 + _set_code(self.ap.model.modalities_, key)])
+            self.recs[key] = self.ap.recognize(sub, random_state=rng, prepared=True)
         return self.recs[key]
 
 
@@ -428,8 +451,8 @@ def evaluate(
 
             for meth in methods:
                 if meth in ("greedy", "lazy", "random"):
-                    obj = AdaptiveObjective(ap, {m: full_obs[m] for m in initial}, full_obs, candidates=cand,
-                                            random_state=np.random.default_rng([seed_s, j, 17]), recognize=cache)
+                    obj = AdaptiveObjective(ap, {m: cache.full[m] for m in initial}, cache.full, candidates=cand,
+                                            random_state=np.random.default_rng([seed_s, j, 17]), recognize=cache, prepared=True)
                     res = _sel.select(obj, meth, None, costs=costs, time_budget=time_budget, stop_gain_below=stop_gain_below,
                                       stop_confidence_above=stop_confidence_above,
                                       random_state=np.random.default_rng([seed_s, j, 29]))

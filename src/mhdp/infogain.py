@@ -44,7 +44,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
-from scipy.special import gammaln, logsumexp, xlogy
+from scipy.special import gammaln, logsumexp
 
 from . import _ig_kernels
 from ._random import check_random_state
@@ -359,13 +359,16 @@ def information_gain(pi, emissions, counts, n_samples=5000, random_state=None) -
     or no modality) or a single distinct row among the draws the value is
     0 with standard error 0.
 
-    The result is bit-identical for any number of numba threads.
+    *Threads.* Problems with K * U * D >= ``PARALLEL_MIN_WORK`` multiply-adds
+    (see :mod:`mhdp._ig_kernels`) use numba's threads; the result is
+    bit-identical for any number of threads. On a machine whose cores are
+    busy with other work, waking threads can cost more than it saves;
+    ``numba.set_num_threads(1)`` then helps.
     """
     dr, trivial = _prepare(pi, emissions, counts, n_samples, random_state)
     if trivial is not None:
         return trivial
-    g, rpart = _ig_kernels.ig_terms(dr.x, dr.lt, dr.w, dr.own, dr.n_samples)
-    r = rpart.sum(axis=0) / dr.n_samples
+    g, r = _ig_kernels.compute_terms(dr.x, dr.lt, dr.w, dr.own, dr.n_samples)
     return _finish(dr, g, r)
 
 
@@ -445,12 +448,18 @@ def _compositions(n: int, d: int) -> np.ndarray:
 
 
 def _log_pmf_table(n: int, p: np.ndarray) -> np.ndarray:
-    """``log Multinomial(x; n, p_u)`` for every row u of ``p`` (U, d) and count vector x: (U, n_x)."""
-    xs = _compositions(n, p.shape[1])
+    """``log Multinomial(x; n, p_u)`` for every row u of ``p`` (U, d) and count vector x: (U, n_x).
+
+    ``log 0`` is replaced by :data:`mhdp._ig_kernels.LOG_ZERO`, so an
+    impossible outcome gets a log pmf near ``-1e250`` (pmf exactly 0 after
+    exponentiation) and ``0 * log 0`` is 0.
+    """
+    xs = _compositions(n, p.shape[1]).astype(np.float64)
     log_coef = gammaln(n + 1.0) - gammaln(xs + 1.0).sum(axis=1)
-    # xlogy(0, 0) = 0 and xlogy(x > 0, 0) = -inf
-    ll = np.stack([xlogy(xs, p_u[None, :]).sum(axis=1) for p_u in p])
-    return ll + log_coef[None, :]
+    with np.errstate(divide="ignore"):
+        logp = np.log(p)
+    logp[p <= 0.0] = _ig_kernels.LOG_ZERO
+    return logp @ xs.T + log_coef[None, :]
 
 
 def exact_information_gain(pi, emissions, counts, max_outcomes=DEFAULT_MAX_OUTCOMES) -> float:
@@ -500,7 +509,7 @@ def exact_information_gain(pi, emissions, counts, max_outcomes=DEFAULT_MAX_OUTCO
     n_u = rows.shape[0]
     chunk = max(1, (1 << 20) // n_u)
     parts = []
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+    with np.errstate(under="ignore"):
         for start in range(0, total, chunk):
             flat = np.arange(start, min(total, start + chunk))
             idx = np.unravel_index(flat, shape)
@@ -508,7 +517,6 @@ def exact_information_gain(pi, emissions, counts, max_outcomes=DEFAULT_MAX_OUTCO
             for t, ix in zip(tables[1:], idx[1:]):
                 logp = logp + t[:, ix]
             log_px = logsumexp(logp + log_w, axis=0)
-            p = np.exp(logp)
-            term = np.where(p > 0.0, p * (logp - log_px[None, :]), 0.0)
+            term = np.exp(logp) * (logp - log_px[None, :])
             parts.append(float(np.sum(w @ term)))
     return float(math.fsum(parts))

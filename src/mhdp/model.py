@@ -353,15 +353,34 @@ class MHDP:
             raise InputError("this MHDP is not fitted yet: call fit(dataset) or MHDP.load(path)")
 
     # -------------------------------------------------------------- recognise
-    def _tokens(self, observation, rng, resample: bool):
+    def prepare_observation(self, observation: Mapping, random_state=None, resample: bool = True) -> dict:
+        """Validate a new object's observation and resample it to the model's N^m.
+
+        Resample an object once and pass the result on with ``resample=False``
+        when it is recognised from several subsets of its modalities (as the
+        active-perception protocol does): otherwise every recognition sees a
+        different resampled histogram.
+
+        Returns
+        -------
+        dict
+            Modality -> (d_m,) int64 counts.
+        """
+        self._check_fitted()
+        rng = check_random_state(random_state)
         obs = validate_observation(observation, self.dims_)
+        if resample:
+            obs = {m: (resample_counts(c, self.resample_[m], rng) if self.resample_.get(m) is not None and c.sum() > 0 else c)
+                   for m, c in obs.items()}
+        return obs
+
+    def _tokens(self, observation, rng, resample: bool):
+        obs = self.prepare_observation(observation, rng, resample)
         toks = []
         for i, m in enumerate(self.modalities_):
             if m not in obs:
                 continue
             c = obs[m]
-            if resample and self.resample_.get(m) is not None and c.sum() > 0:
-                c = resample_counts(c, self.resample_[m], rng)
             toks.append(np.repeat(self._bin_offset[i] + np.arange(c.shape[0]), c))
         tok = np.concatenate(toks).astype(np.int64) if toks else np.zeros(0, np.int64)
         rng.shuffle(tok)
