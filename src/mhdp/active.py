@@ -289,7 +289,10 @@ def plan(ap: ActivePerception, observation: Mapping, budget: int = 1, method: st
     if not candidates:
         raise InputError("every action's modalities are observed already: nothing to plan")
     obj = PlanObjective(ap, rec, candidates, random_state=rng)
-    single = {a: ap.set_gain(rec, [a], random_state=spawn_seed(rng)) for a in candidates}
+    single = {}
+    for a in candidates:
+        value = obj.value([a])
+        single[a] = IGEstimate(value, obj.errors[frozenset([a])], ap.n_samples, 0)
     res = _sel.select(obj, method, budget, random_state=rng, **options)
     return res, single, rec
 
@@ -514,10 +517,86 @@ def evaluate(
             "ig_evaluations": {"mean": float(ev.mean()) if ev.size else 0.0, "sd": float(ev.std(ddof=1)) if ev.size > 1 else 0.0,
                                "per_object": ev.tolist()},
         }
-        if costs:
-            entry["time"] = np.nanmean(np.stack(out[m]["time_per_seed"]), axis=(0, 1)).tolist()
+        entry["accuracy_per_object"] = np.nanmean(acc, axis=0).tolist()
+        if costs and m in ("greedy", "lazy", "random"):
+            tm = np.stack(out[m]["time_per_seed"])
+            entry["time"] = np.nanmean(tm, axis=(0, 1)).tolist()
+            entry["vs_time"] = _curves_vs_time(tm, kl, acc, costs, cand)
+        if m == "greedy":
+            entry["stopping"] = stopping_analysis(entry, kl[0], acc[0], costs=costs)
         result[m] = entry
     return result
+
+
+def _curves_vs_time(tm, kl, acc, costs, cand):
+    """KL and accuracy against time spent: at each time t, the state reached by time t (mean over runs)."""
+    total = float(sum(costs[a] for a in cand))
+    grid = np.unique(np.concatenate([[0.0], np.linspace(0, total, 41), tm[np.isfinite(tm)].ravel()]))
+    t = tm.reshape(-1, tm.shape[-1])
+    k = kl.reshape(-1, kl.shape[-1])
+    a = acc.reshape(-1, acc.shape[-1])
+    kl_t, acc_t = [], []
+    for g in grid:
+        # index of the last step whose cumulative time is <= g (step 0 always is)
+        idx = np.maximum((np.nan_to_num(t, nan=np.inf) <= g + 1e-9).sum(axis=1) - 1, 0)
+        kl_t.append(float(np.mean(k[np.arange(k.shape[0]), idx])))
+        acc_t.append(float(np.mean(a[np.arange(a.shape[0]), idx])))
+    return {"time": grid.tolist(), "kl": kl_t, "accuracy": acc_t}
+
+
+def stopping_analysis(entry: dict, kl_first_seed, acc_first_seed, costs=None, gain_thresholds=(0.01, 0.05, 0.1, 0.2, 0.5),
+                      confidence_thresholds=(0.8, 0.9, 0.95, 0.99)) -> dict:
+    """What stopping rules would have saved along greedy's runs, and what they would have given up.
+
+    Greedy evaluates every remaining action at every step, so the rule
+    "stop when the best remaining IG is below tau" and the rule "stop when
+    the top category's probability exceeds p" can be replayed exactly on its
+    recorded trajectory (first seed): the run stops at the first step where
+    the rule fires, and its KL and accuracy are those of that step.
+
+    Returns, per rule and threshold, the mean number of actions (and
+    seconds, with costs) saved, the mean final KL, and the accuracy, beside
+    those of running to the end.
+    """
+    gains = entry["gains"]
+    posts = entry["posteriors"]
+    seqs = entry["sequences"][: len(gains)]
+    klo = np.asarray(kl_first_seed)
+    acco = np.asarray(acc_first_seed)
+    n = len(gains)
+    if n == 0:
+        return {}
+    n_steps = klo.shape[1] - 1
+
+    def replay(stop_at):
+        steps = np.array([stop_at(j) for j in range(n)])
+        saved = n_steps - steps
+        res = {"actions_saved": float(saved.mean()), "kl": float(np.mean(klo[np.arange(n), steps])),
+               "accuracy": float(np.mean(acco[np.arange(n), steps]))}
+        if costs:
+            res["seconds_saved"] = float(np.mean([sum(costs[a] for a in seqs[j][steps[j]:]) for j in range(n)]))
+        return res
+
+    def by_gain(tau):
+        def stop_at(j):
+            for step, g in enumerate(gains[j][:n_steps]):
+                if g and max(g.values()) < tau:
+                    return step
+            return n_steps
+        return stop_at
+
+    def by_conf(p):
+        def stop_at(j):
+            for step in range(n_steps):
+                if max(posts[j][step]) > p:
+                    return step
+            return n_steps
+        return stop_at
+
+    out = {"run_to_end": {"actions_saved": 0.0, "kl": float(klo[:, -1].mean()), "accuracy": float(acco[:, -1].mean())},
+           "gain_below": {str(t): replay(by_gain(t)) for t in gain_thresholds},
+           "confidence_above": {str(p): replay(by_conf(p)) for p in confidence_thresholds}}
+    return out
 
 
 def _combos(actions, L):
@@ -557,6 +636,7 @@ def add_cli_commands(sub, cmd_plan, cmd_evaluate):
     p.add_argument("--samples", type=int, default=5000, help="Monte Carlo samples K (default 5000)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--actions", default=None, help="actions yielding several modalities: shake=as+h;hit=ah")
+    _cost_options(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_plan)
 
@@ -569,9 +649,42 @@ def add_cli_commands(sub, cmd_plan, cmd_evaluate):
     e.add_argument("--seeds", type=int, default=1, help="repeat the protocol with this many seeds")
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--actions", default=None, help="actions yielding several modalities: shake=as+h;hit=ah")
+    _cost_options(e)
     e.add_argument("--json", dest="json_out", default=None, metavar="OUT", help="write the results as JSON to OUT")
     e.add_argument("-q", "--quiet", action="store_true")
     e.set_defaults(func=cmd_evaluate)
+
+
+def _cost_options(p):
+    p.add_argument("--costs", default=None, help="seconds each action takes: v=5,as=30,ah=30,h=40 (cost-benefit selection)")
+    p.add_argument("--time-budget", type=float, default=None, help="seconds available for the actions")
+    p.add_argument("--stop-gain", type=float, default=None, help="stop when the best remaining IG is below this (nats)")
+    p.add_argument("--stop-confidence", type=float, default=None, help="stop when the top category's probability exceeds this")
+
+
+def _cost_args(args, actions) -> dict:
+    from .cli import _kv_list
+
+    costs = _kv_list(args.costs, float, "--costs") or None
+    if costs is not None:
+        unknown = [a for a in costs if a not in actions]
+        if unknown:
+            raise InputError(f"--costs: unknown action {unknown[0]!r}; the actions are {list(actions)}")
+    if args.time_budget is not None and args.time_budget < 0:
+        raise InputError("--time-budget must be >= 0")
+    if args.stop_confidence is not None and not 0 < args.stop_confidence <= 1:
+        raise InputError("--stop-confidence must be in (0, 1]")
+    return {"costs": costs, "time_budget": args.time_budget, "stop_gain_below": args.stop_gain,
+            "stop_confidence_above": args.stop_confidence}
+
+
+def _full_costs(costs, candidates):
+    if costs is None:
+        return None
+    missing = [a for a in candidates if a not in costs]
+    if missing:
+        raise InputError(f"--costs: no cost given for action {missing[0]!r}")
+    return {a: costs[a] for a in candidates}
 
 
 def plan_cli(args) -> int:
@@ -589,7 +702,13 @@ def plan_cli(args) -> int:
     if args.budget < 1:
         raise InputError("--budget must be at least 1")
     ap = ActivePerception(model, _actions_arg(args.actions, model), n_samples=_samples(args.samples), random_state=args.seed)
-    res, single, rec = plan(ap, {m: obs[m] for m in observed}, budget=args.budget, method=args.method, random_state=args.seed)
+    opts = _cost_args(args, ap.actions)
+    cand = [a for a, ms in ap.actions.items() if not set(ms) <= set(observed)]
+    opts["costs"] = _full_costs(opts["costs"], cand)
+    budget = None if opts["time_budget"] is not None else args.budget
+    if opts["stop_confidence_above"] is not None:
+        raise InputError("--stop-confidence needs observations revealed as actions are taken: use it with mhdp evaluate")
+    res, single, rec = plan(ap, {m: obs[m] for m in observed}, budget=budget, method=args.method, random_state=args.seed, **opts)
     doc = {
         "object": name,
         "observed": observed,
@@ -598,6 +717,8 @@ def plan_cli(args) -> int:
         "gains": [float(g) for g in res.chosen_gains],
         "information_gain": {a: {"value": e.value, "stderr": e.stderr} for a, e in single.items()},
         "ig_evaluations": res.n_evaluations,
+        "stopped_by": res.stopped_by,
+        "cost_spent": res.cost_spent,
         "posterior": rec.posterior.tolist(),
     }
     if args.json:
@@ -626,8 +747,12 @@ def evaluate_cli(args) -> int:
     initial = [m.strip() for m in args.initial.split(",") if m.strip()]
     if args.seeds < 1:
         raise InputError("--seeds must be at least 1")
-    res = evaluate(model, test, initial, methods, actions=_actions_arg(args.actions, model), n_samples=_samples(args.samples),
-                   seeds=args.seeds, random_state=args.seed, progress=not args.quiet)
+    actions = _actions_arg(args.actions, model)
+    acts = _check_actions(actions, model.modalities_)
+    opts = _cost_args(args, acts)
+    opts["costs"] = _full_costs(opts["costs"], [a for a, ms in acts.items() if not set(ms) <= set(initial)])
+    res = evaluate(model, test, initial, methods, actions=actions, n_samples=_samples(args.samples),
+                   seeds=args.seeds, random_state=args.seed, progress=not args.quiet, **opts)
     if args.json_out:
         from .util import atomic_write_text
 
@@ -648,4 +773,15 @@ def format_evaluation(res: dict) -> str:
         acc = r["accuracy"]
         ev = r["ig_evaluations"]
         lines.append(f"{m:<10s}{kl}   {acc[0]:5.2f}  {acc[1]:5.2f}  {acc[-1]:5.2f}    {ev['mean']:.1f} ({ev['sd']:.1f})")
+    for m in res["methods"]:
+        if "time" in res[m]:
+            lines.append(f"{m}: mean seconds spent per step " + ", ".join(f"{t:.0f}" for t in res[m]["time"]))
+    st = res.get("greedy", {}).get("stopping")
+    if st:
+        end = st["run_to_end"]
+        lines.append(f"stopping rules replayed on greedy's runs (run to the end: KL {end['kl']:.3f}, accuracy {end['accuracy']:.2f}):")
+        for rule, d in (("best IG <", st["gain_below"]), ("top p >", st["confidence_above"])):
+            for thr, r in d.items():
+                extra = f", {r['seconds_saved']:.0f} s saved" if "seconds_saved" in r else ""
+                lines.append(f"  {rule} {thr:>5s}: {r['actions_saved']:.2f} actions saved{extra}, KL {r['kl']:.3f}, accuracy {r['accuracy']:.2f}")
     return "\n".join(lines)

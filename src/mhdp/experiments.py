@@ -143,7 +143,8 @@ def exp1(data_dir, out, seeds: int = 5, n_samples: int = 5000, n_iter: int = 200
 
     # ---- Figure 12: SD of the IG estimate against K (object 15, vision only)
     model, ap0 = first["model"], first["ap"]
-    obj15 = test.observation(14, ["v"])
+    # the object's histogram is resampled once (as in the protocol); each repeat reruns the chain
+    obj15 = model.prepare_observation(test.observation(14, ["v"]), np.random.default_rng([random_state, 15]))
     sd = {a: [] for a in acts}
     sd_virtual = {a: [] for a in acts}
     se_mean = {a: [] for a in acts}
@@ -154,13 +155,13 @@ def exp1(data_dir, out, seeds: int = 5, n_samples: int = 5000, n_iter: int = 200
         vals = {a: [] for a in acts}
         ses = {a: [] for a in acts}
         for r in range(sd_repeats):
-            rk = apk.recognize(obj15, random_state=rng)
+            rk = apk.recognize(obj15, random_state=rng, prepared=True)
             for a in acts:
                 e = apk.set_gain(rk, [a], random_state=rng)
                 vals[a].append(e.value)
                 ses[a].append(e.stderr)
             bar.update(1)
-        rk = apk.recognize(obj15, random_state=rng)
+        rk = apk.recognize(obj15, random_state=rng, prepared=True)
         for a in acts:
             sd[a].append(float(np.std(vals[a], ddof=1)))
             se_mean[a].append(float(np.mean(ses[a])))
