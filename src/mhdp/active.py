@@ -35,6 +35,7 @@ from .infogain import IGEstimate, information_gain
 
 __all__ = [
     "ActivePerception",
+    "AdaptiveMC",
     "AdaptiveObjective",
     "PlanObjective",
     "kl_divergence",
@@ -79,6 +80,27 @@ def _check_actions(actions, modalities) -> dict:
                 raise InputError(f"action {name!r} yields unknown modality {m!r}; the model has {list(modalities)}")
         out[str(name)] = mods
     return out
+
+
+@dataclasses.dataclass(frozen=True)
+class AdaptiveMC:
+    """Adaptive Monte Carlo: how many posterior samples an IG evaluation uses.
+
+    An evaluation starts on the first ``k_min`` samples (taken evenly from
+    every chain) and doubles them until its standard error is at most
+    ``target_se`` nats, or, when its result is about to be compared with a
+    known value (the best gain so far, or the next bound of lazy greedy),
+    until the comparison is settled: the value lies more than ``z`` standard
+    errors from it. It never uses more than the recognition's K samples.
+    """
+
+    target_se: float = 0.02
+    k_min: int = 500
+    z: float = 2.0
+
+    def __post_init__(self):
+        if not (self.target_se > 0 and self.k_min >= 2 and self.z > 0):
+            raise InputError(f"adaptive Monte Carlo needs target_se > 0, k_min >= 2 and z > 0, got {self}")
 
 
 class ActivePerception:
@@ -148,11 +170,12 @@ class ActivePerception:
             mods.update(self.actions[a])
         return tuple(m for m in self.model.modalities_ if m in mods)
 
-    def set_gain(self, recognition, actions: Sequence[str], random_state=None) -> IGEstimate:
+    def set_gain(self, recognition, actions: Sequence[str], random_state=None, n_samples: int | None = None) -> IGEstimate:
         """IG(z; X^A | observed) of the set of actions ``A`` from a recognition's posterior samples.
 
         The joint IG of every modality the actions yield (conditionally
-        independent given the category distribution).
+        independent given the category distribution). With ``n_samples``
+        only the first ``n_samples / n_chains`` samples of every chain are used.
         """
         mods = self.modalities_of(actions)
         if not mods:
@@ -160,7 +183,21 @@ class ActivePerception:
         rng = self.rng if random_state is None else check_random_state(random_state)
         em = [self.model.emissions_[m] for m in mods]
         counts = [self.model.n_features(m) for m in mods]
-        return information_gain(recognition.samples, em, counts, n_samples=None, random_state=rng)
+        return information_gain(_chain_prefix(recognition, n_samples), em, counts, n_samples=None, random_state=rng)
+
+    def adaptive_gain(self, recognition, actions: Sequence[str], mc: AdaptiveMC, threshold: float | None = None,
+                      random_state=None) -> IGEstimate:
+        """IG of a set of actions with as few posterior samples as the target error allows (see :class:`AdaptiveMC`)."""
+        rng = self.rng if random_state is None else check_random_state(random_state)
+        total = recognition.samples.shape[0]
+        k = min(max(mc.k_min, recognition.n_chains), total)
+        while True:
+            est = self.set_gain(recognition, actions, random_state=rng, n_samples=k)
+            if k >= total or est.stderr <= mc.target_se:
+                return est
+            if threshold is not None and abs(est.value - threshold) > mc.z * est.stderr:
+                return est
+            k = min(2 * k, total)
 
     def gains(self, observation: Mapping, candidates: Sequence[str] | None = None, random_state=None) -> dict:
         """IG of each candidate action given the observed modalities of ``observation``.
@@ -173,6 +210,19 @@ class ActivePerception:
         if candidates is None:
             candidates = [a for a, ms in self.actions.items() if not set(ms) <= set(observation)]
         return {a: self.set_gain(rec, [a], random_state=rng) for a in candidates}
+
+
+def _chain_prefix(recognition, n_samples):
+    """About ``n_samples`` of the posterior samples, evenly spaced along every chain (in chain order).
+
+    Spacing them out (rather than taking the first ones) keeps a subset as
+    close to the whole set as the chains' autocorrelation allows.
+    """
+    smp = recognition.samples
+    if n_samples is None or n_samples >= smp.shape[0]:
+        return smp
+    stride = max(1, smp.shape[0] // max(int(n_samples), 1))
+    return smp[::stride]
 
 
 class AdaptiveObjective:
@@ -196,12 +246,15 @@ class AdaptiveObjective:
     prepared : bool, default=False
         With ``recognize``: the observations are already resampled (as a
         :class:`RecognitionCache` holds them).
+    mc : AdaptiveMC, optional
+        Adaptive Monte Carlo: evaluations use only as many samples as needed
+        (``samples_used`` counts them). Default: every evaluation uses all K.
     """
 
     adaptive = True
 
     def __init__(self, ap: ActivePerception, observed: Mapping, reveal, candidates=None, random_state=None, recognize=None,
-                 prepared: bool = False):
+                 prepared: bool = False, mc: AdaptiveMC | None = None):
         self.ap = ap
         self.rng = check_random_state(random_state)
         self._prepared = bool(prepared)
@@ -213,7 +266,9 @@ class AdaptiveObjective:
         self.actions = tuple(candidates)
         self._recognize = recognize
         self._rec = None
-        self.history = []  # (action, posterior after it)
+        self.mc = mc
+        self.samples_used = []  # K of every evaluation
+        self.history = []  # actions committed
 
     @property
     def recognition(self):
@@ -226,7 +281,19 @@ class AdaptiveObjective:
         return self._rec
 
     def gain_with_error(self, action: str):
-        est = self.ap.set_gain(self.recognition, [action], random_state=self.rng)
+        if self.mc is not None:
+            est = self.ap.adaptive_gain(self.recognition, [action], self.mc, random_state=self.rng)
+        else:
+            est = self.ap.set_gain(self.recognition, [action], random_state=self.rng)
+        self.samples_used.append(est.n_samples)
+        return est.value, est.stderr
+
+    def gain_with_error_vs(self, action: str, threshold: float):
+        """An evaluation about to be compared with ``threshold``: adaptive MC stops once that is settled."""
+        if self.mc is None:
+            return self.gain_with_error(action)
+        est = self.ap.adaptive_gain(self.recognition, [action], self.mc, threshold=threshold, random_state=self.rng)
+        self.samples_used.append(est.n_samples)
         return est.value, est.stderr
 
     def gain(self, action: str) -> float:
@@ -526,6 +593,82 @@ def evaluate(
             entry["stopping"] = stopping_analysis(entry, kl[0], acc[0], costs=costs)
         result[m] = entry
     return result
+
+
+def compare_adaptive_mc(model, test, initial, methods=("greedy", "lazy"), mc: AdaptiveMC | None = None, *, actions=None,
+                        n_samples: int = 5000, n_chains: int = 4, objects=None, random_state=0, progress: bool = False) -> dict:
+    """Adaptive Monte Carlo against fixed K, decision by decision, on the states of the fixed-K runs.
+
+    For every object, the fixed-K run of each method is replayed; at every
+    step, from the same recognition (same posterior samples), the decision is
+    taken again (a) with adaptive Monte Carlo and (b) with fixed K but a
+    different stream of virtual observations, and (c) with fixed K on a new
+    recognition chain (how often fixed K agrees with itself). Returns the shares of decisions that agree with the fixed-K
+    choice, the IG evaluation time of each, and the samples used.
+    """
+    import time as _time
+
+    mc = mc or AdaptiveMC()
+    rng = check_random_state(random_state)
+    ap = ActivePerception(model, actions, n_samples=n_samples, n_chains=n_chains, random_state=rng)
+    cand = [a for a, ms in ap.actions.items() if not set(ms) <= set(initial)]
+    idx = list(range(test.n_objects)) if objects is None else list(objects)
+    seed = spawn_seed(rng)
+    out = {}
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(idx) * len(methods), desc="adaptive MC vs fixed K", leave=False, disable=None)
+    for meth in methods:
+        agree_mc = agree_fixed = agree_chain = n_dec = 0
+        t_fixed = t_mc = t_rec = 0.0
+        k_used = []
+        for j in idx:
+            cache = RecognitionCache(ap, test.observation(j), seed=seed + j)
+            state = list(initial)
+            remaining = list(cand)
+            for step in range(len(cand) - 1):  # the last action is no decision
+                key = frozenset(initial) | frozenset(ap.modalities_of([a for a in cand if a not in remaining]))
+                t0 = _time.perf_counter()
+                cache(key)
+                t_rec += _time.perf_counter() - t0
+                sub = {m: cache.full[m] for m in key}
+
+                def decide(rs, mc_=None):
+                    obj = AdaptiveObjective(ap, sub, cache.full, candidates=remaining, random_state=rs, recognize=cache,
+                                            prepared=True, mc=mc_)
+                    t1 = _time.perf_counter()
+                    res = _sel.select(obj, "greedy" if meth == "greedy" else "lazy", 1, evaluate_last=True)
+                    return res.sequence[0], _time.perf_counter() - t1, obj.samples_used
+
+                ref, dt, _ = decide(np.random.default_rng([seed, j, step, 1]))
+                t_fixed += dt
+                again, _, _ = decide(np.random.default_rng([seed, j, step, 2]))
+                # fixed K with a new recognition chain: how much the chain alone moves the decision
+                fresh = ap.recognize(sub, random_state=np.random.default_rng([seed, j, step, 4]), prepared=True)
+                obj = AdaptiveObjective(ap, sub, cache.full, candidates=remaining, random_state=np.random.default_rng([seed, j, step, 5]),
+                                        recognize=lambda _key, _r=fresh: _r, prepared=True)
+                agree_chain += _sel.select(obj, "greedy" if meth == "greedy" else "lazy", 1, evaluate_last=True).sequence[0] == ref
+                choice, dt, used = decide(np.random.default_rng([seed, j, step, 3]), mc)
+                t_mc += dt
+                k_used.extend(used)
+                agree_fixed += again == ref
+                agree_mc += choice == ref
+                n_dec += 1
+                remaining.remove(ref)
+                state.append(ref)
+            if bar is not None:
+                bar.update(1)
+        out[meth] = {"decisions": n_dec, "share_same_as_fixed": agree_mc / max(n_dec, 1),
+                     "share_fixed_rerun_same": agree_fixed / max(n_dec, 1),
+                     "share_fixed_new_chain_same": agree_chain / max(n_dec, 1),
+                     "ig_seconds_fixed": t_fixed, "ig_seconds_adaptive": t_mc, "time_ratio": t_mc / max(t_fixed, 1e-12),
+                     "recognition_seconds": t_rec, "mean_samples_per_evaluation": float(np.mean(k_used)) if k_used else 0.0}
+    if bar is not None:
+        bar.close()
+    return {"n_samples": n_samples, "mc": dataclasses.asdict(mc), "initial": list(initial), "objects": [test.object_ids[j] for j in idx],
+            **out}
 
 
 def _curves_vs_time(tm, kl, acc, costs, cand):

@@ -31,6 +31,11 @@ Optional members, used when present:
 ``gain_with_error(action) -> (value, stderr)``
     Used instead of ``gain`` (Monte Carlo objectives); the standard errors are
     kept in :attr:`SelectionResult.gain_errors`.
+``gain_with_error_vs(action, threshold) -> (value, stderr)``
+    Used, when present, for evaluations whose result is about to be compared
+    with a known value (the best gain so far in a greedy step, the next stale
+    bound in a lazy step): an adaptive Monte Carlo objective may stop refining
+    its estimate once the comparison is settled.
 ``confidence() -> float``
     The posterior probability of the most probable category, for the
     ``stop_confidence_above`` stopping rule.
@@ -112,7 +117,7 @@ class Objective(Protocol):
     Notes
     -----
     See the module docstring for the optional members ``adaptive``,
-    ``gain_with_error``, ``confidence`` and ``copy``.
+    ``gain_with_error``, ``gain_with_error_vs``, ``confidence`` and ``copy``.
     """
 
     actions: tuple[str, ...]
@@ -424,8 +429,15 @@ class _Trace:
         self._step_evals: list = []
         self._step_errors: dict = {}
 
-    def evaluate(self, action: str) -> float:
-        if self._with_error:
+    def evaluate(self, action: str, against: float | None = None) -> float:
+        """One gain evaluation. ``against`` is the value it will be compared with, if any: an
+        objective with ``gain_with_error_vs(action, threshold)`` (adaptive Monte Carlo) may then
+        stop refining the estimate as soon as the comparison is settled."""
+        vs = getattr(self.objective, "gain_with_error_vs", None)
+        if against is not None and callable(vs):
+            value, err = vs(action, float(against))
+            self._step_errors[action] = float(err)
+        elif self._with_error:
             value, err = self.objective.gain_with_error(action)
             self._step_errors[action] = float(err)
         else:
@@ -552,9 +564,13 @@ def _run(objective, opts: _Options, use_lazy: bool, single_check: bool) -> _Trac
             remaining = []
             continue
         if not use_lazy or step == 1:
+            best_key = None
             for a in remaining:
-                bound[a] = trace.evaluate(a)
+                against = None if best_key is None else best_key * (costs[a] if costs is not None else 1.0)
+                bound[a] = trace.evaluate(a, against)
                 fresh[a] = step
+                if best_key is None or key(a, bound[a]) > best_key:
+                    best_key = key(a, bound[a])
             chosen = None
             for a in remaining:
                 if chosen is None or key(a, bound[a]) > key(chosen, bound[chosen]):
@@ -570,7 +586,9 @@ def _run(objective, opts: _Options, use_lazy: bool, single_check: bool) -> _Trac
                 if fresh[a] == step:
                     chosen = a
                     break
-                bound[a] = trace.evaluate(a)
+                # the decision this evaluation feeds: does it beat the next best bound?
+                against = -heap[0][0] * (costs[a] if costs is not None else 1.0) if heap else None
+                bound[a] = trace.evaluate(a, against)
                 fresh[a] = step
                 heapq.heappush(heap, (-key(a, bound[a]), i, a))
         known = {a: bound[a] for a in remaining}
