@@ -296,10 +296,15 @@ def test_serial_and_parallel_kernels_are_bit_identical():
     from mhdp.infogain import _prepare
 
     pi, em = random_instance(32, 300, 8, (25,), 1.0)
-    dr, _ = _prepare(pi, em, [130], 1003, 7)
-    g1, r1 = _ig_kernels.ig_terms(dr.x, dr.lt, dr.w, dr.own, dr.n_samples)
-    g2, r2 = _ig_kernels.ig_terms_serial(dr.x, dr.lt, dr.w, dr.own, dr.n_samples)
-    assert np.array_equal(g1, g2) and np.array_equal(r1, r2)
+    for k in (1003, 9001):  # 9001 rows: blocks larger than 64 (at most MAX_BLOCKS blocks)
+        dr, _ = _prepare(pi, em, [130], k, 7)
+        bsize = _ig_kernels.block_rows(k)
+        assert bsize % 4 == 0 and -(-k // bsize) <= _ig_kernels.MAX_BLOCKS
+        g1, r1 = _ig_kernels.ig_terms(dr.x, dr.lt, dr.w, dr.own, dr.n_samples, bsize)
+        g2, r2 = _ig_kernels.ig_terms_serial(dr.x, dr.lt, dr.w, dr.own, dr.n_samples, bsize)
+        assert np.array_equal(g1, g2) and np.array_equal(r1, r2)
+        ref = information_gain_numpy(pi, em, [130], n_samples=k, random_state=7)
+        assert information_gain(pi, em, [130], n_samples=k, random_state=7).value == pytest.approx(ref.value, rel=1e-9)
 
 
 def test_seeds():

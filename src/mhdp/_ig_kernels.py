@@ -18,14 +18,17 @@ Notes
 Precision: everything is float64. Count vectors are stored as float64 (they
 are small integers, hence exact).
 
-The exponential is a polynomial one (:func:`exp_nonpos`) because numba has no
-vectorised ``exp`` on this platform without Intel SVML; it is accurate to a
-few ulps (relative error below 1e-15) and lets LLVM vectorise the fused
+The exponential is a polynomial one (:func:`exp_nonpos`): numba vectorises
+``math.exp`` only through Intel SVML, which is usually not installed, and a
+scalar libm call per element would dominate the run time. It is accurate to a
+few ulps (relative error below 2e-15) and lets LLVM vectorise the fused
 exp-and-sum loop.
 
-Threads work on fixed blocks of ``BLOCK_ROWS`` rows. The column sums ``r_u``
-are accumulated per block (one partial row per block) and the caller adds the
-partial rows in block order, so thread scheduling never changes a result.
+Threads work on blocks of rows whose size depends only on K
+(:func:`block_rows`: 64 rows, more when K > 64 * ``MAX_BLOCKS``), never on
+the thread count. The column sums ``r_u`` are accumulated per block (one
+partial row per block, at most ``MAX_BLOCKS`` x U floats) and the partial rows
+are added in block order, so thread scheduling never changes a result.
 """
 
 from __future__ import annotations
@@ -37,6 +40,8 @@ from numba.extending import intrinsic
 
 __all__ = [
     "BLOCK_ROWS",
+    "MAX_BLOCKS",
+    "block_rows",
     "LOG_ZERO",
     "PARALLEL_MIN_WORK",
     "exp_nonpos",
@@ -47,9 +52,14 @@ __all__ = [
     "compute_terms",
 ]
 
-#: Rows of simulated observations handled as one unit of parallel work.
-#: Fixed (a multiple of 4), never derived from the thread count.
+#: Rows of simulated observations handled as one unit of parallel work
+#: (a multiple of 4), unless K is so large that there would be more than
+#: ``MAX_BLOCKS`` blocks. Never derived from the thread count.
 BLOCK_ROWS = 64
+
+#: Upper bound on the number of blocks, which bounds the memory of the
+#: per-block partial sums to ``MAX_BLOCKS * U`` floats.
+MAX_BLOCKS = 128
 
 #: Stand-in for ``log 0``. A zero probability is stored as this large but
 #: finite negative number instead of ``-inf`` so that ``0 * log 0`` is 0 (no
@@ -351,9 +361,9 @@ def _row_lse(row, w, mv):
 
 
 @njit(fastmath=_FM, cache=True, boundscheck=False)
-def _block(x, lt, w, own, n_rows, blk, buf, mv, g, rpart):
-    i0 = blk * BLOCK_ROWS
-    i1 = min(n_rows, i0 + BLOCK_ROWS)
+def _block(x, lt, w, own, n_rows, bsize, blk, buf, mv, g, rpart):
+    i0 = blk * bsize
+    i1 = min(n_rows, i0 + bsize)
     n_u = lt.shape[1]
     for iq in range(i0, i1, 4):
         _products4(x, iq, lt, buf)
@@ -388,7 +398,7 @@ def _block(x, lt, w, own, n_rows, blk, buf, mv, g, rpart):
 
 
 @njit(fastmath=_FM, cache=True, parallel=True)
-def ig_terms(x, lt, w, own, n_rows):
+def ig_terms(x, lt, w, own, n_rows, bsize):
     """Per-observation terms of the information-gain estimator.
 
     Parameters
@@ -405,6 +415,8 @@ def ig_terms(x, lt, w, own, n_rows):
         Distinct row that generated each observation.
     n_rows : int
         K, the number of observations.
+    bsize : int
+        Rows per block, a multiple of 4 (:func:`block_rows`).
 
     Returns
     -------
@@ -415,28 +427,35 @@ def ig_terms(x, lt, w, own, n_rows):
         order and dividing by K gives ``r_u``.
     """
     n_u = lt.shape[1]
-    n_blocks = (n_rows + BLOCK_ROWS - 1) // BLOCK_ROWS
+    n_blocks = (n_rows + bsize - 1) // bsize
     g = np.empty(n_rows)
     rpart = np.zeros((n_blocks, n_u))
     for blk in prange(n_blocks):
         buf = np.empty((4, n_u))
         mv = np.empty(8)
-        _block(x, lt, w, own, n_rows, blk, buf, mv, g, rpart[blk])
+        _block(x, lt, w, own, n_rows, bsize, blk, buf, mv, g, rpart[blk])
     return g, rpart
 
 
 @njit(fastmath=_FM, cache=True)
-def ig_terms_serial(x, lt, w, own, n_rows):
+def ig_terms_serial(x, lt, w, own, n_rows, bsize):
     """:func:`ig_terms` on one thread (same blocks, same bits)."""
     n_u = lt.shape[1]
-    n_blocks = (n_rows + BLOCK_ROWS - 1) // BLOCK_ROWS
+    n_blocks = (n_rows + bsize - 1) // bsize
     g = np.empty(n_rows)
     rpart = np.zeros((n_blocks, n_u))
     buf = np.empty((4, n_u))
     mv = np.empty(8)
     for blk in range(n_blocks):
-        _block(x, lt, w, own, n_rows, blk, buf, mv, g, rpart[blk])
+        _block(x, lt, w, own, n_rows, bsize, blk, buf, mv, g, rpart[blk])
     return g, rpart
+
+
+def block_rows(n_rows: int) -> int:
+    """Rows per block for K = ``n_rows``: 64, or more (a multiple of 4) so that
+    there are at most ``MAX_BLOCKS`` blocks. Depends on K only."""
+    per = -(-n_rows // MAX_BLOCKS)
+    return max(BLOCK_ROWS, -(-per // 4) * 4)
 
 
 def compute_terms(x, lt, w, own, n_rows):
@@ -445,5 +464,5 @@ def compute_terms(x, lt, w, own, n_rows):
     order and divided by K (independent of the thread count)."""
     work = n_rows * lt.shape[0] * lt.shape[1]
     kern = ig_terms if work >= PARALLEL_MIN_WORK else ig_terms_serial
-    g, rpart = kern(x, lt, w, own, n_rows)
+    g, rpart = kern(x, lt, w, own, n_rows, block_rows(n_rows))
     return g, rpart.sum(axis=0) / n_rows

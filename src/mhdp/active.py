@@ -170,14 +170,22 @@ class ActivePerception:
             mods.update(self.actions[a])
         return tuple(m for m in self.model.modalities_ if m in mods)
 
-    def set_gain(self, recognition, actions: Sequence[str], random_state=None, n_samples: int | None = None) -> IGEstimate:
+    def set_gain(self, recognition, actions: Sequence[str], random_state=None, n_samples: int | None = None,
+                 modalities: Sequence[str] | None = None) -> IGEstimate:
         """IG(z; X^A | observed) of the set of actions ``A`` from a recognition's posterior samples.
 
         The joint IG of every modality the actions yield (conditionally
         independent given the category distribution). With ``n_samples``
-        only the first ``n_samples / n_chains`` samples of every chain are used.
+        about ``n_samples`` evenly spaced samples are used. ``modalities``
+        adds modalities to those of the actions.
         """
         mods = self.modalities_of(actions)
+        if modalities:
+            extra = set(modalities)
+            for m in extra:
+                if m not in self.model.emissions_:
+                    raise InputError(f"unknown modality {m!r}; the model has {list(self.model.modalities_)}")
+            mods = tuple(m for m in self.model.modalities_ if m in extra or m in mods)
         if not mods:
             return IGEstimate(0.0, 0.0, 0, 0)
         rng = self.rng if random_state is None else check_random_state(random_state)
@@ -249,12 +257,16 @@ class AdaptiveObjective:
     mc : AdaptiveMC, optional
         Adaptive Monte Carlo: evaluations use only as many samples as needed
         (``samples_used`` counts them). Default: every evaluation uses all K.
+    combine : {"joint", "sum", "max"}, default="joint"
+        The value of an action that yields several modalities: their joint
+        IG (the right one), or, as baselines that treat the modalities as
+        separate actions, the sum or the max of their single IGs.
     """
 
     adaptive = True
 
     def __init__(self, ap: ActivePerception, observed: Mapping, reveal, candidates=None, random_state=None, recognize=None,
-                 prepared: bool = False, mc: AdaptiveMC | None = None):
+                 prepared: bool = False, mc: AdaptiveMC | None = None, combine: str = "joint"):
         self.ap = ap
         self.rng = check_random_state(random_state)
         self._prepared = bool(prepared)
@@ -267,6 +279,9 @@ class AdaptiveObjective:
         self._recognize = recognize
         self._rec = None
         self.mc = mc
+        if combine not in ("joint", "sum", "max"):
+            raise InputError(f"combine must be 'joint', 'sum' or 'max', got {combine!r}")
+        self.combine = combine
         self.samples_used = []  # K of every evaluation
         self.history = []  # actions committed
 
@@ -281,6 +296,8 @@ class AdaptiveObjective:
         return self._rec
 
     def gain_with_error(self, action: str):
+        if self.combine != "joint":
+            return self._separate_gain(action)
         if self.mc is not None:
             est = self.ap.adaptive_gain(self.recognition, [action], self.mc, random_state=self.rng)
         else:
@@ -288,9 +305,20 @@ class AdaptiveObjective:
         self.samples_used.append(est.n_samples)
         return est.value, est.stderr
 
+    def _separate_gain(self, action: str):
+        """The action's value as if its modalities were separate actions: the sum or the max of their own IGs."""
+        ests = [self.ap.set_gain(self.recognition, [], random_state=self.rng, modalities=[m]) for m in self.ap.actions[action]]
+        self.samples_used.extend(e.n_samples for e in ests)
+        vals = np.array([e.value for e in ests])
+        ses = np.array([e.stderr for e in ests])
+        if self.combine == "sum":
+            return float(vals.sum()), float(np.sqrt((ses**2).sum()))
+        i = int(np.argmax(vals))
+        return float(vals[i]), float(ses[i])
+
     def gain_with_error_vs(self, action: str, threshold: float):
         """An evaluation about to be compared with ``threshold``: adaptive MC stops once that is settled."""
-        if self.mc is None:
+        if self.mc is None or self.combine != "joint":
             return self.gain_with_error(action)
         est = self.ap.adaptive_gain(self.recognition, [action], self.mc, threshold=threshold, random_state=self.rng)
         self.samples_used.append(est.n_samples)
@@ -439,6 +467,8 @@ def evaluate(
     stop_gain_below=None,
     stop_confidence_above=None,
     caches=None,
+    mc: AdaptiveMC | None = None,
+    combine: str = "joint",
     progress: bool = False,
 ) -> dict:
     """The simulated active-perception protocol of sections 5 and 6 of the paper.
@@ -487,7 +517,7 @@ def evaluate(
     idx = list(range(test.n_objects)) if objects is None else list(objects)
     C = model.n_categories_
     out = {m: {"kl_per_seed": [], "acc_per_seed": [], "sequences": [], "ig_evaluations_per_object": [], "time_per_seed": [],
-               "gains": [], "posteriors": []} for m in methods}
+               "gains": [], "posteriors": [], "samples": []} for m in methods}
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -522,12 +552,14 @@ def evaluate(
             for meth in methods:
                 if meth in ("greedy", "lazy", "random"):
                     obj = AdaptiveObjective(ap, {m: cache.full[m] for m in initial}, cache.full, candidates=cand,
-                                            random_state=np.random.default_rng([seed_s, j, 17]), recognize=cache, prepared=True)
+                                            random_state=np.random.default_rng([seed_s, j, 17]), recognize=cache, prepared=True,
+                                            mc=mc, combine=combine)
                     res = _sel.select(obj, meth, None, costs=costs, time_budget=time_budget, stop_gain_below=stop_gain_below,
                                       stop_confidence_above=stop_confidence_above,
                                       random_state=np.random.default_rng([seed_s, j, 29]))
                     seq = list(res.sequence)
                     out[meth]["ig_evaluations_per_object"].append(res.n_evaluations)
+                    out[meth]["samples"].append(int(sum(obj.samples_used)))
                     out[meth]["sequences"].append(seq)
                     taken = []
                     spent = 0.0
@@ -585,6 +617,8 @@ def evaluate(
                                "per_object": ev.tolist()},
         }
         entry["accuracy_per_object"] = np.nanmean(acc, axis=0).tolist()
+        if out[m]["samples"]:
+            entry["ig_samples_per_object"] = float(np.mean(out[m]["samples"]))
         if costs and m in ("greedy", "lazy", "random"):
             tm = np.stack(out[m]["time_per_seed"])
             entry["time"] = np.nanmean(tm, axis=(0, 1)).tolist()
@@ -793,6 +827,8 @@ def add_cli_commands(sub, cmd_plan, cmd_evaluate):
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--actions", default=None, help="actions yielding several modalities: shake=as+h;hit=ah")
     _cost_options(e)
+    e.add_argument("--adaptive-mc", type=float, default=None, metavar="SE",
+                   help="adaptive Monte Carlo: refine each IG only to this standard error (nats) or until its comparison is settled")
     e.add_argument("--json", dest="json_out", default=None, metavar="OUT", help="write the results as JSON to OUT")
     e.add_argument("-q", "--quiet", action="store_true")
     e.set_defaults(func=cmd_evaluate)
@@ -895,7 +931,8 @@ def evaluate_cli(args) -> int:
     opts = _cost_args(args, acts)
     opts["costs"] = _full_costs(opts["costs"], [a for a, ms in acts.items() if not set(ms) <= set(initial)])
     res = evaluate(model, test, initial, methods, actions=actions, n_samples=_samples(args.samples),
-                   seeds=args.seeds, random_state=args.seed, progress=not args.quiet, **opts)
+                   seeds=args.seeds, random_state=args.seed, progress=not args.quiet,
+                   mc=None if args.adaptive_mc is None else AdaptiveMC(target_se=args.adaptive_mc), **opts)
     if args.json_out:
         from .util import atomic_write_text
 

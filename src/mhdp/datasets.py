@@ -99,3 +99,59 @@ def synthetic(
     ds.class_distributions = theta  # the planted truth, for tests and figures
     ds.n_pure = n_pure
     return ds
+
+
+def bundled_actions(
+    objects_per_class: int = 10,
+    n_bins: int = 10,
+    n_features: int = 50,
+    concentration: float = 0.2,
+    fine_concentration: float = 1.0,
+    random_state=None,
+) -> Dataset:
+    """Synthetic data whose actions each yield two modalities, built so that bundling matters.
+
+    Six classes in two groups (``class // 3``). Modalities:
+
+    * ``start``: the same distribution for every class (observed first; no information);
+    * ``coarse1``, ``coarse2``: depend only on the group (the two are redundant:
+      each alone tells the group, together they tell nothing more);
+    * ``fine``: a distribution of its own for every class, flatter
+      (``fine_concentration``): it tells the classes apart, but not surely;
+    * ``noise1``, ``noise2``, ``noise3``: the same for every class.
+
+    Actions: ``tap`` yields (coarse1, coarse2), ``squeeze`` yields (fine,
+    noise1), ``wave`` yields (noise2, noise3). Treated as separate actions,
+    the modalities of ``tap`` look worth about twice one bit (2 log 2 = 1.39
+    nats) while their joint value is one bit (log 2 = 0.69); ``squeeze`` is
+    worth somewhere between (it depends on the draw): the joint IG and the
+    sum of single IGs then rank the two actions differently.
+
+    Returns
+    -------
+    Dataset
+        With ``labels`` (the classes) and ``actions``.
+    """
+    rng = check_random_state(random_state)
+    labels = np.repeat(np.arange(6), objects_per_class)
+    group = labels // 3
+
+    def peaked(n):
+        return rng.dirichlet(np.full(n_bins, concentration), size=n)
+
+    flat = rng.dirichlet(np.full(n_bins, 50.0), size=4)
+    coarse = [peaked(2), peaked(2)]
+    fine = rng.dirichlet(np.full(n_bins, fine_concentration), size=6)
+    dists = {
+        "start": flat[np.zeros_like(labels)],
+        "coarse1": coarse[0][group],
+        "coarse2": coarse[1][group],
+        "fine": fine[labels],
+        "noise1": flat[np.full_like(labels, 1)],
+        "noise2": flat[np.full_like(labels, 2)],
+        "noise3": flat[np.full_like(labels, 3)],
+    }
+    counts = {m: rng.multinomial(n_features, p).astype(np.int64) for m, p in dists.items()}
+    actions = {"tap": ("coarse1", "coarse2"), "squeeze": ("fine", "noise1"), "wave": ("noise2", "noise3")}
+    ids = [f"object{j + 1:02d}" for j in range(labels.shape[0])]
+    return Dataset(tuple(dists), counts, ids, labels, {}, actions, source="synthetic-bundled")

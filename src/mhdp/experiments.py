@@ -22,7 +22,7 @@ from .active import ActivePerception, RecognitionCache, evaluate, kl_divergence
 from .errors import InputError
 from .util import atomic_write_text
 
-__all__ = ["exp1", "exp2", "run_demo", "PAPER_EXP1", "PAPER_EXP2"]
+__all__ = ["exp1", "exp2", "bundled", "run_demo", "PAPER_EXP1", "PAPER_EXP2"]
 
 #: The paper's reported numbers (Table 1 and section 6).
 PAPER_EXP1 = {
@@ -421,6 +421,63 @@ def _exp2_report(res) -> str:
 
 
 # ---------------------------------------------------------------------------
+# Beyond the paper: actions that yield several modalities
+# ---------------------------------------------------------------------------
+
+
+def bundled(out, seeds: int = 3, n_samples: int = 2000, n_iter: int = 200, progress: bool = True, random_state: int = 0,
+            figures: bool = True) -> dict:
+    """Actions that yield two modalities each: their joint IG against treating the modalities separately.
+
+    On :func:`mhdp.datasets.bundled_actions` data, greedy selection from the
+    uninformative ``start`` modality values every action by (a) the joint IG
+    of its modalities, (b) the sum of their single IGs and (c) the largest
+    single IG (the two ways of treating them as separate actions when they
+    can only be had together). Reports the KL curves, the accuracy and the
+    first action chosen.
+    """
+    from .datasets import bundled_actions
+    from .model import MHDP
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    rules = ("joint", "sum", "max")
+    per_seed = []
+    for s in range(seeds):
+        seed = random_state + s
+        data = bundled_actions(random_state=seed)
+        _say(f"[bundled] seed {seed}: fitting {data.n_objects} objects, actions {data.actions}", not progress)
+        model = MHDP(n_iter=n_iter, random_state=seed, progress=progress).fit(data)
+        rec = {"seed": seed, "n_categories": model.n_categories_}
+        for rule in rules:
+            ev = evaluate(model, data, ["start"], ["greedy"], actions=data.actions, n_samples=n_samples, random_state=seed,
+                          combine=rule, progress=progress)
+            g = ev["greedy"]
+            rec[rule] = {"kl": g["kl"], "accuracy": g["accuracy"],
+                         "first_action": {a: float(np.mean([q[0] == a for q in g["sequences"]])) for a in data.actions}}
+        per_seed.append(rec)
+    res = {"experiment": "bundled", "settings": {"seeds": seeds, "n_samples": n_samples, "n_iter": n_iter,
+                                                 "actions": {a: list(v) for a, v in data.actions.items()}},
+           "kl_curves": {r: np.mean([p[r]["kl"] for p in per_seed], axis=0).tolist() for r in rules},
+           "accuracy_curves": {r: np.mean([p[r]["accuracy"] for p in per_seed], axis=0).tolist() for r in rules},
+           "first_action": {r: {a: float(np.mean([p[r]["first_action"][a] for p in per_seed])) for a in data.actions} for r in rules},
+           "per_seed": per_seed}
+    if figures:
+        res["figures"] = {"kl": str(plots.kl_curves(res["kl_curves"], out / "bundled_kl_curves.png",
+                                                    title="Actions yielding two modalities: joint IG vs separate").name)}
+    lines = ["# Actions that yield several modalities", "",
+             f"Data: `mhdp.datasets.bundled_actions`, {seeds} seeds, K = {n_samples}, greedy from `start`. Actions: "
+             + ", ".join(f"{a} = {'+'.join(v)}" for a, v in data.actions.items()) + ".", "",
+             "| action value | KL after 1 action | KL after 2 | accuracy after 1 | first action chosen |", "|---|---|---|---|---|"]
+    for r in rules:
+        fa = ", ".join(f"{a} {100 * v:.0f}%" for a, v in res["first_action"][r].items() if v > 0)
+        lines.append(f"| {r} | {res['kl_curves'][r][1]:.3f} | {res['kl_curves'][r][2]:.3f} | {res['accuracy_curves'][r][1]:.2f} | {fa} |")
+    atomic_write_text(out / "results.json", json.dumps(res, indent=1) + "\n")
+    atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
+    return res
+
+
+# ---------------------------------------------------------------------------
 # Demo and CLI
 # ---------------------------------------------------------------------------
 
@@ -476,6 +533,13 @@ def add_reproduce_command(sub, func):
     e2.add_argument("--iterations", type=int, default=200)
     e2.add_argument("--seed", type=int, default=0)
     e2.add_argument("-q", "--quiet", action="store_true")
+    e3 = rs.add_parser("bundled", help="beyond the paper: actions that yield two modalities (joint IG vs separate)")
+    e3.add_argument("--out", required=True)
+    e3.add_argument("--seeds", type=int, default=3)
+    e3.add_argument("--samples", type=int, default=2000)
+    e3.add_argument("--iterations", type=int, default=200)
+    e3.add_argument("--seed", type=int, default=0)
+    e3.add_argument("-q", "--quiet", action="store_true")
     r.set_defaults(func=func)
 
 
@@ -488,8 +552,12 @@ def reproduce_cli(args) -> int:
         res = exp1(args.data, args.out, seeds=args.seeds, n_samples=args.samples, n_iter=args.iterations,
                    sd_repeats=args.sd_repeats, progress=not args.quiet, random_state=args.seed)
         print(_exp1_report(res))
-    else:
+    elif args.experiment == "exp2":
         res = exp2(args.out, seeds=args.seeds, n_samples=args.samples, n_iter=args.iterations, progress=not args.quiet,
                    random_state=args.seed)
         print(_exp2_report(res))
+    else:
+        bundled(args.out, seeds=args.seeds, n_samples=args.samples, n_iter=args.iterations, progress=not args.quiet,
+                random_state=args.seed)
+        print((Path(args.out) / "report.md").read_text())
     return 0

@@ -164,7 +164,8 @@ def _as_emissions(emissions, n_categories: int) -> list:
             raise InputError(f"emissions[{m}] must be a 2-D (C, d_m) array, got {arr.ndim} dimension(s)")
         if arr.shape[0] != n_categories:
             raise InputError(
-                f"emissions[{m}] has {arr.shape[0]} rows but pi has {n_categories} columns (categories); shapes must be (C, d_m) with C = {n_categories}"
+                f"emissions[{m}] has {arr.shape[0]} rows but pi has {n_categories} columns (categories); "
+                f"emission matrices must be (C, d_m) with C = {n_categories}"
             )
         if arr.shape[1] < 1:
             raise InputError(f"emissions[{m}] must have at least one column (feature bin)")
