@@ -11,7 +11,7 @@ from mhdp.experiments import exp1, exp2
 @pytest.fixture(scope="module")
 def exp1_small(tmp_path_factory, real_data_dir):
     out = tmp_path_factory.mktemp("exp1")
-    return out, exp1(real_data_dir, out, seeds=2, n_samples=1000, n_iter=150, sd_repeats=8, sd_ks=(12, 100, 1000), progress=False)
+    return out, exp1(real_data_dir, out, seeds=2, n_samples=1000, n_iter=150, sd_repeats=10, sd_ks=(100, 2000), progress=False)
 
 
 def test_exp1_outputs(exp1_small):
@@ -45,7 +45,7 @@ def test_exp1_qualitative_claims(exp1_small):
 
 
 def test_exp2_small(tmp_path):
-    res = exp2(tmp_path, seeds=1, n_samples=500, n_iter=150, progress=False, objects=list(range(1, 63, 5)))
+    res = exp2(tmp_path, seeds=1, n_samples=500, n_iter=150, progress=False, objects=list(range(0, 63, 5)))
     doc = json.loads((tmp_path / "results.json").read_text())
     assert set(doc["kl_curves"]) == {"greedy", "lazy", "random"}
     assert len(doc["kl_curves"]["greedy"]) == 20

@@ -191,7 +191,9 @@ class ActivePerception:
         rng = self.rng if random_state is None else check_random_state(random_state)
         em = [self.model.emissions_[m] for m in mods]
         counts = [self.model.n_features(m) for m in mods]
-        return information_gain(_chain_prefix(recognition, n_samples), em, counts, n_samples=None, random_state=rng)
+        # batch means over five batches per chain: long enough for the chains' autocorrelation
+        return information_gain(_chain_prefix(recognition, n_samples), em, counts, n_samples=None, random_state=rng,
+                                n_batches=5 * recognition.n_chains)
 
     def adaptive_gain(self, recognition, actions: Sequence[str], mc: AdaptiveMC, threshold: float | None = None,
                       random_state=None) -> IGEstimate:

@@ -276,14 +276,14 @@ def _prepare(pi, emissions, counts, n_samples, random_state):
     return _Draws(x, lt, w, own, k, int(n_u), chain), None
 
 
-def _stderr(phi: np.ndarray, chain: bool) -> float:
+def _stderr(phi: np.ndarray, chain: bool, n_batches: int | None = None) -> float:
     """Standard error of ``mean(phi)``: iid formula, or batch means for a chain."""
     k = phi.size
     if k < 2:
         return float("nan")
     if not chain:
         return float(np.std(phi, ddof=1) / math.sqrt(k))
-    n_batches = max(2, math.isqrt(k))
+    n_batches = max(2, math.isqrt(k) if n_batches is None else min(int(n_batches), k))
     bounds = np.linspace(0, k, n_batches + 1).round().astype(np.int64)
     sizes = np.diff(bounds)
     means = np.add.reduceat(phi, bounds[:-1]) / sizes
@@ -291,9 +291,9 @@ def _stderr(phi: np.ndarray, chain: bool) -> float:
     return float(math.sqrt(var / k))
 
 
-def _finish(dr: _Draws, g: np.ndarray, r: np.ndarray) -> IGEstimate:
+def _finish(dr: _Draws, g: np.ndarray, r: np.ndarray, n_batches: int | None = None) -> IGEstimate:
     phi = g - r[dr.own]
-    return IGEstimate(float(np.mean(g)), _stderr(phi, dr.chain), dr.n_samples, dr.n_distinct)
+    return IGEstimate(float(np.mean(g)), _stderr(phi, dr.chain, n_batches), dr.n_samples, dr.n_distinct)
 
 
 # ---------------------------------------------------------------------------
@@ -301,7 +301,7 @@ def _finish(dr: _Draws, g: np.ndarray, r: np.ndarray) -> IGEstimate:
 # ---------------------------------------------------------------------------
 
 
-def information_gain(pi, emissions, counts, n_samples=5000, random_state=None) -> IGEstimate:
+def information_gain(pi, emissions, counts, n_samples=5000, random_state=None, *, n_batches=None) -> IGEstimate:
     """Monte Carlo estimate of the information gain ``I(s; X^A)`` (nats).
 
     Parameters
@@ -321,6 +321,11 @@ def information_gain(pi, emissions, counts, n_samples=5000, random_state=None) -
         given order (K = S), for consecutive MCMC samples.
     random_state : None, int or numpy.random.Generator
         Source of randomness.
+    n_batches : int, optional
+        With ``n_samples=None``: the number of contiguous batches of the
+        batch-means standard error (default ``floor(sqrt(K))``). Fewer,
+        longer batches follow a longer autocorrelation; the model passes
+        batches aligned to its chains.
 
     Returns
     -------
@@ -345,8 +350,8 @@ def information_gain(pi, emissions, counts, n_samples=5000, random_state=None) -
     means with respect to the weight of row u. For iid draws (int
     ``n_samples``) ``stderr = sd(phi) / sqrt(K)``. For ``n_samples=None``
     the rows come in chain order and are autocorrelated, so ``stderr`` is
-    the batch-means standard error of ``mean(phi)`` over ``floor(sqrt(K))``
-    contiguous batches (at least 2), which reflects the chain's
+    the batch-means standard error of ``mean(phi)`` over ``n_batches``
+    (default ``floor(sqrt(K))``) contiguous batches (at least 2), which reflects the chain's
     autocorrelation (for batches longer than it). The standard error does
     not include the estimator's O(1/K) downward bias.
 
@@ -370,7 +375,7 @@ def information_gain(pi, emissions, counts, n_samples=5000, random_state=None) -
     if trivial is not None:
         return trivial
     g, r = _ig_kernels.compute_terms(dr.x, dr.lt, dr.w, dr.own, dr.n_samples)
-    return _finish(dr, g, r)
+    return _finish(dr, g, r, n_batches)
 
 
 def information_gain_numpy(pi, emissions, counts, n_samples=5000, random_state=None) -> IGEstimate:
