@@ -67,6 +67,9 @@ def kl_curves(curves: Mapping[str, Sequence[float]], path, title="KL divergence 
         if sd is not None and sd.get(name) is not None:
             s = np.asarray(sd[name], dtype=float)
             ax.fill_between(np.arange(len(y)), y - s, y + s, color=c, alpha=0.12)
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
     ax.set_xlabel(xlabel)
     ax.set_ylabel("KL(P(k|X^M) || P(k|X^observed)) [nats]")
     ax.set_title(title)
