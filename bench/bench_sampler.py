@@ -10,7 +10,7 @@ Throughput is *feature updates per second*: number of features x sweeps /
 seconds of the sweeps.
 
 * ``mhdp fit``: wall time of ``MHDP(n_iter=S).fit(dataset)`` -- what a user
-  pays, including building the token arrays, the per-sweep numpy log joint
+  pays, including building the token arrays, the per-sweep log joint
   and the final compaction. The first sweep is also the initialisation (the
   features are seated sequentially).
 * ``mhdp kernel``: only the calls of ``mhdp._gibbs.gibbs_sweep`` made by that
@@ -51,7 +51,7 @@ Usage::
     PYTHONPATH=src python bench/bench_sampler.py --sizes 6300 --profile 6300
 
 ``--profile N [N ...]`` adds a breakdown of mhdp's time at N objects: fraction of the
-fit in the kernel, in the numpy log joint and elsewhere; and, within the
+fit in the kernel, in the per-sweep log joint and elsewhere; and, within the
 kernel, token (table-of-feature) moves vs table (dish) moves, measured on the
 same chain by running, before every real sweep, the kernel on a copy of the
 state with ``do_tables=False``.
@@ -174,7 +174,8 @@ class _KernelTimer:
 
         def timed_sweep(*args):
             if timer.split_tokens:
-                cargs = [a.copy() if isinstance(a, timer._np.ndarray) else a for a in args]
+                # order="K": keep the Fortran-ordered dish arrays as they are
+                cargs = [a.copy(order="K") if isinstance(a, timer._np.ndarray) else a for a in args]
                 cargs[-1] = False
                 t0 = time.perf_counter()
                 timer.kernel(*cargs)
@@ -366,6 +367,8 @@ def summarise(n, runs_m, runs_t):
         "mhdp_tables": runs_m[0]["n_tables"],
         "tomotopy_tables": runs_t[0]["n_tables"],
     }
+    row["mhdp_bytes_per_feature"] = row["mhdp_peak_mb"] * 2**20 / f
+    row["tomotopy_bytes_per_feature"] = row["tomotopy_peak_mb"] * 2**20 / f
     row["ratio_fit"] = row["mhdp_fit_mups"] / row["tomotopy_mups"]
     row["ratio_kernel"] = row["mhdp_kernel_mups"] / row["tomotopy_mups"]
     return row
@@ -374,9 +377,9 @@ def summarise(n, runs_m, runs_t):
 def print_table(rows):
     hdr = (
         f"{'objects':>8} {'features':>11} {'sweeps':>6} {'mhdp fit':>9} {'mhdp kern':>9} {'tomotopy':>9} "
-        f"{'fit/tt':>6} {'kern/tt':>7} {'mhdp MB':>8} {'tt MB':>8} {'K mhdp':>6} {'K tt':>5}"
+        f"{'fit/tt':>6} {'kern/tt':>7} {'mhdp MB':>8} {'tt MB':>8} {'B/f mhdp':>8} {'B/f tt':>6} {'K mhdp':>6} {'K tt':>5}"
     )
-    print("throughput in million feature updates / s (median of repeats); MB = peak RSS over baseline")
+    print("throughput in million feature updates / s (median of repeats); MB = peak RSS over baseline, B/f = bytes per feature")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
@@ -384,6 +387,7 @@ def print_table(rows):
             f"{r['n_objects']:>8} {r['features']:>11,} {r['sweeps']:>6} {r['mhdp_fit_mups']:>9.2f} "
             f"{r['mhdp_kernel_mups']:>9.2f} {r['tomotopy_mups']:>9.2f} {r['ratio_fit']:>6.2f} "
             f"{r['ratio_kernel']:>7.2f} {r['mhdp_peak_mb']:>8.1f} {r['tomotopy_peak_mb']:>8.1f} "
+            f"{r['mhdp_bytes_per_feature']:>8.1f} {r['tomotopy_bytes_per_feature']:>6.1f} "
             f"{r['mhdp_topics']:>6} {r['tomotopy_topics']:>5}"
         )
 
@@ -440,7 +444,7 @@ def main(argv=None):
         print()
         print(f"mhdp profile at {prof['n_objects']} objects, {prof['sweeps']} sweeps, fit {prof['fit_s']:.2f} s:")
         print(
-            f"  kernel {prof['frac_kernel']:.1%}, numpy log joint {prof['frac_log_joint']:.1%}, "
+            f"  kernel {prof['frac_kernel']:.1%}, log joint {prof['frac_log_joint']:.1%}, "
             f"other {prof['frac_other']:.1%} (setup {prof['setup_s']:.2f} s, final state {prof['final_s']:.2f} s)"
         )
         print(

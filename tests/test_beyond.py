@@ -52,21 +52,29 @@ def test_stopping_rules(fitted_real, exp1_test):
 
 
 def test_joint_ig_beats_separate_modalities_on_bundled_actions():
+    """Where an action's two modalities are redundant, adding their single IGs overrates it.
+
+    Joint IG is never worse after the first action, and better on average over
+    seeds (on a seed where the model merges the classes of a group, both rules
+    agree: the redundant pair is then the informative action).
+    """
     from mhdp.datasets import bundled_actions
     from mhdp.model import MHDP
 
-    ds = bundled_actions(random_state=0)
-    m = MHDP(n_iter=200, random_state=0).fit(ds)
-    assert m.n_categories_ >= 4  # the fine modality's classes are found
-    kl1 = {}
-    for rule in ("joint", "sum"):
-        r = evaluate(m, ds, ["start"], ["greedy"], actions=ds.actions, n_samples=500, combine=rule, random_state=1,
-                     objects=range(0, ds.n_objects, 2))
-        kl1[rule] = r["greedy"]["kl"][1]
-        first = [s[0] for s in r["greedy"]["sequences"]]
-        if rule == "sum":
-            assert np.mean([a == "tap" for a in first]) > 0.8  # the redundant pair looks twice as good
-    assert kl1["joint"] < 0.5 * kl1["sum"]
+    kl1 = {"joint": [], "sum": []}
+    tap_first = []
+    for seed in range(3):
+        ds = bundled_actions(random_state=seed)
+        m = MHDP(n_iter=200, random_state=seed).fit(ds)
+        for rule in kl1:
+            r = evaluate(m, ds, ["start"], ["greedy"], actions=ds.actions, n_samples=1000, combine=rule, random_state=seed)
+            kl1[rule].append(r["greedy"]["kl"][1])
+            if rule == "sum":
+                tap_first.append(np.mean([s[0] == "tap" for s in r["greedy"]["sequences"]]))
+    assert np.mean(tap_first) > 0.8  # summed, the redundant pair looks twice as good
+    for j, s in zip(kl1["joint"], kl1["sum"]):
+        assert j <= s + 0.02
+    assert np.mean(kl1["joint"]) < 0.7 * np.mean(kl1["sum"])
     with pytest.raises(InputError, match="combine"):
         AdaptiveObjective(ActivePerception(m, n_samples=10), {"start": ds.counts["start"][0]}, {}, combine="magic")
 

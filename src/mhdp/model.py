@@ -22,7 +22,6 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
-from scipy.special import gammaln
 
 from . import _gibbs
 from ._random import check_random_state
@@ -237,25 +236,34 @@ class MHDP:
         wvec = np.array([weights[m] for m in mods], dtype=np.float64)
         avec = np.array([alpha0[m] for m in mods], dtype=np.float64)
 
-        allc = np.concatenate([counts[m] for m in mods], axis=1)  # (J, D)
-        J, D = allc.shape
-        tot = allc.sum(axis=1)
+        J, D = counts[mods[0]].shape[0], int(bin_offset[-1])
+        tot = np.zeros(J, dtype=np.int64)
+        n_w = np.zeros(J)  # weighted number of features per object
+        for m, w in zip(mods, wvec):
+            t_m = counts[m].sum(axis=1)
+            tot += t_m
+            n_w += w * t_m
         if np.any(tot == 0):
             j = int(np.flatnonzero(tot == 0)[0])
             raise InputError(f"object {dataset.object_ids[j]!r} has no features after resampling")
-        tok_bin = np.repeat(np.tile(np.arange(D), J), allc.ravel()).astype(np.int64)
         obj_start = np.concatenate([[0], np.cumsum(tot)]).astype(np.int64)
-        n_tok = tok_bin.shape[0]
-        # the order of a object's features is shuffled once (the sampler visits them in order)
-        for j in range(J):
-            seg = tok_bin[obj_start[j] : obj_start[j + 1]]
-            rng.shuffle(seg)
+        n_tok = int(obj_start[-1])
+        _TrainState.check_size(n_tok)
+        # the tokens (global bins), each object's in a random order, shuffled once (the sampler visits them in order)
+        tok_bin = np.empty(n_tok, dtype=np.int32)
+        fill = obj_start[:-1].copy()
+        c64 = [np.ascontiguousarray(counts[m], dtype=np.int64) for m in mods]
+        for j0 in range(0, J, 4096):  # blocks of objects, so their tokens stay in cache across modalities
+            j1 = min(J, j0 + 4096)
+            for mi in range(len(mods)):
+                _gibbs.fill_tokens(int(rng.integers(0, _U32)), c64[mi][j0:j1], int(bin_offset[mi]),
+                                   obj_start[j0 : j1 + 1], fill[j0:j1], tok_bin)
+        del c64
 
         st = _TrainState(n_tok, J, obj_start, len(mods), D, dims, avec)
         trace = np.empty(n_iter)
         lam_trace = np.empty(n_iter)
         gamma_trace = np.empty(n_iter)
-        n_w = np.array([np.dot(allc[j], wvec[bin_mod]) for j in range(J)])
 
         it = range(n_iter)
         bar = None
@@ -280,7 +288,7 @@ class MHDP:
                 start = stop
             if self.resample_hyper:
                 lam, gamma = _resample_concentrations(rng, lam, gamma, n_w, st.n_tables, int(st.n_dishes[0]), a_hyp, b_hyp)
-            trace[i] = st.log_joint(tok_bin, bin_mod, wvec, avec, dims, lam, gamma, obj_start)
+            trace[i] = st.log_joint(n_w, bin_mod, wvec, avec, dims, lam, gamma, obj_start)
             lam_trace[i] = lam
             gamma_trace[i] = gamma
             if bar is not None:
@@ -645,15 +653,32 @@ def _resample_concentrations(rng, lam, gamma, n_w, n_tables, n_dishes, a, b, n_r
 
 
 class _TrainState:
-    """The arrays of the training sampler's state (see :mod:`mhdp._gibbs`)."""
+    """The arrays of the training sampler's state (see :mod:`mhdp._gibbs`).
+
+    Per feature: ``tok_table``, ``table_ntok``, ``table_dish`` (int32) and
+    ``table_n`` (float64, the weighted table sizes) -- 20 bytes, plus the
+    caller's int32 ``tok_bin``. ``slot_perm`` / ``slot_pos`` are empty (the
+    kernel keeps each object's tables compact). The dish arrays are
+    Fortran-ordered so the kernel's loops over dishes are contiguous.
+    """
+
+    _MAX_TOK = 2**31 - 1
+
+    @classmethod
+    def check_size(cls, n_tok):
+        if n_tok > cls._MAX_TOK:
+            raise InputError(f"{n_tok} features in total; the sampler supports at most {cls._MAX_TOK}")
 
     def __init__(self, n_tok, J, obj_start, n_mod, D, dims, alpha0, kcap=32):
-        self.tok_table = np.full(n_tok, -1, dtype=np.int64)
-        self.table_n = np.zeros(n_tok)
-        self.table_ntok = np.zeros(n_tok, dtype=np.int64)
-        self.table_dish = np.zeros(n_tok, dtype=np.int64)
-        self.slot_perm = np.arange(n_tok, dtype=np.int64)
-        self.slot_pos = np.arange(n_tok, dtype=np.int64)
+        self.check_size(n_tok)
+        # written here (np.full, not calloc'd lazy zero pages): page faults taken inside the
+        # sampler's first sweep cost more than a sequential fill
+        self.tok_table = np.full(n_tok, -1, dtype=np.int32)
+        self.table_n = np.full(n_tok, 0.0)
+        self.table_ntok = np.full(n_tok, 0, dtype=np.int32)
+        self.table_dish = np.full(n_tok, 0, dtype=np.int32)
+        self.slot_perm = np.zeros(0, dtype=np.int32)
+        self.slot_pos = np.zeros(0, dtype=np.int32)
         self.n_tables = np.zeros(J, dtype=np.int64)
         self.total_tables = np.zeros(1, dtype=np.int64)
         self.n_mod, self.D = n_mod, D
@@ -663,9 +688,9 @@ class _TrainState:
         self._alloc(kcap)
 
     def _alloc(self, kcap, old=None):
-        dish_bin = np.zeros((kcap, self.D))
-        dish_mod = np.zeros((kcap, self.n_mod))
-        dish_inv = np.tile(1.0 / (self.dims * self.alpha0), (kcap, 1))
+        dish_bin = np.zeros((kcap, self.D), order="F")
+        dish_mod = np.zeros((kcap, self.n_mod), order="F")
+        dish_inv = np.asfortranarray(np.tile(1.0 / (self.dims * self.alpha0), (kcap, 1)))
         dish_tables = np.zeros(kcap, dtype=np.int64)
         dish_ntok = np.zeros(kcap, dtype=np.int64)
         dish_list = np.zeros(kcap, dtype=np.int64)
@@ -702,25 +727,7 @@ class _TrainState:
         while self.n_free[0] < int(self.n_dishes[0]) + 8:
             self.grow()
 
-    def log_joint(self, tok_bin, bin_mod, wvec, avec, dims, lam, gamma, obj_start):
-        act = self.dish_list[: self.n_dishes[0]]
-        # features given the dishes: Dirichlet-multinomial per dish and modality
-        w_bin = wvec[bin_mod]
-        nb = np.maximum(self.dish_bin[act] / w_bin, 0.0)  # unweighted counts
-        a_bin = (avec / wvec)[bin_mod]
-        ll = float(np.sum(gammaln(nb + a_bin) - gammaln(a_bin)))
-        nm = np.zeros((act.shape[0], dims.shape[0]))
-        for m in range(dims.shape[0]):
-            nm[:, m] = nb[:, bin_mod == m].sum(axis=1)
-        a_m = dims * avec / wvec
-        ll += float(np.sum(gammaln(a_m) - gammaln(nm + a_m)))
-        # tables given lambda (weighted counts)
-        slots = np.flatnonzero(self.table_ntok > 0)
-        ll += float(np.sum(gammaln(self.table_n[slots])))
-        n_j = np.add.reduceat(w_bin[tok_bin], obj_start[:-1]) if tok_bin.size else np.zeros(0)
-        ll += float(np.sum(self.n_tables * np.log(lam) + gammaln(lam) - gammaln(lam + n_j)))
-        # dishes given gamma
-        Mk = self.dish_tables[act].astype(np.float64)
-        T = Mk.sum()
-        ll += float(act.shape[0] * np.log(gamma) + np.sum(gammaln(Mk)) + gammaln(gamma) - gammaln(gamma + T))
-        return ll
+    def log_joint(self, n_w, bin_mod, wvec, avec, dims, lam, gamma, obj_start):
+        """Log joint of the features, the seating and the dishes; ``n_w`` = weighted features per object."""
+        return _gibbs.log_joint(self.dish_bin, self.dish_list, self.n_dishes, self.dish_tables, bin_mod, wvec, avec,
+                                dims, obj_start, self.n_tables, self.table_n, n_w, float(lam), float(gamma))
