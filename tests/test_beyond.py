@@ -116,3 +116,24 @@ def test_cli_costs_actions_and_stopping(tmp_path, real_data_dir, capsys):
     res = json.loads(out.read_text())
     assert "vs_time" in res["greedy"] and "stopping" in res["greedy"]
     assert "stopping rules replayed" in capsys.readouterr().out
+
+
+def test_actions_from_modalities_toml_reach_the_planner(tmp_path, capsys):
+    from mhdp.datasets import bundled_actions
+    from mhdp.model import MHDP
+
+    ds = bundled_actions(objects_per_class=4, random_state=0)
+    d = tmp_path / "data"
+    d.mkdir()
+    for m in ds.modalities:
+        np.savetxt(d / f"{m}.csv", ds.counts[m], fmt="%d", delimiter=",")
+    (d / "modalities.toml").write_text('[actions]\ntap = ["coarse1", "coarse2"]\nsqueeze = ["fine", "noise1"]\nwave = ["noise2", "noise3"]\n')
+    model = tmp_path / "m.npz"
+    assert main(["fit", str(d), "-o", str(model), "--iterations", "30", "--seed", "0", "-q"]) == 0
+    assert MHDP.load(model).actions_ == {"tap": ["coarse1", "coarse2"], "squeeze": ["fine", "noise1"], "wave": ["noise2", "noise3"]}
+    obj = tmp_path / "obj"
+    obj.mkdir()
+    np.savetxt(obj / "start.csv", ds.counts["start"][:1], fmt="%d", delimiter=",")
+    assert main(["plan", str(model), str(obj), "--observed", "start", "--samples", "200", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert set(doc["information_gain"]) == {"tap", "squeeze", "wave"}

@@ -70,6 +70,8 @@ def kl_divergence(p, q, floor: float = _KL_FLOOR) -> float:
 def _check_actions(actions, modalities) -> dict:
     if actions is None:
         return default_actions(modalities)
+    if isinstance(actions, Mapping) and not actions:
+        return default_actions(modalities)
     out = {}
     for name, mods in dict(actions).items():
         mods = (mods,) if isinstance(mods, str) else tuple(mods)
@@ -111,7 +113,9 @@ class ActivePerception:
     model : MHDP
         A fitted model.
     actions : dict, optional
-        Action name -> modalities it yields. Default: one action per modality.
+        Action name -> modalities it yields. Default: the model's
+        ``actions_`` (from the data's ``modalities.toml``), else one action
+        per modality.
     n_samples : int, default=5000
         K, the posterior samples used by the Monte Carlo estimator (the paper
         uses 5,000).
@@ -128,6 +132,8 @@ class ActivePerception:
     def __init__(self, model, actions=None, n_samples: int = 5000, burn_in: int = 100, n_chains: int = 4, random_state=None):
         model._check_fitted()
         self.model = model
+        if actions is None:
+            actions = getattr(model, "actions_", None)
         self.actions = _check_actions(actions, model.modalities_)
         if isinstance(n_samples, bool) or not isinstance(n_samples, (int, np.integer)) or n_samples < 2:
             raise InputError(f"n_samples must be an integer >= 2, got {n_samples!r}")
@@ -928,7 +934,7 @@ def evaluate_cli(args) -> int:
     initial = [m.strip() for m in args.initial.split(",") if m.strip()]
     if args.seeds < 1:
         raise InputError("--seeds must be at least 1")
-    actions = _actions_arg(args.actions, model)
+    actions = _actions_arg(args.actions, model) or model.actions_
     acts = _check_actions(actions, model.modalities_)
     opts = _cost_args(args, acts)
     opts["costs"] = _full_costs(opts["costs"], [a for a, ms in acts.items() if not set(ms) <= set(initial)])

@@ -15,9 +15,8 @@ estimator, its validation, recognition of new objects and model files.
 from __future__ import annotations
 
 import dataclasses
+import io as _stdio
 import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -27,6 +26,7 @@ from . import _gibbs
 from ._random import check_random_state
 from .errors import InputError, ModelFileError
 from .io import Dataset, resample_counts, validate_observation
+from .util import atomic_write_bytes
 
 __all__ = ["MHDP", "Recognition", "FORMAT_VERSION"]
 
@@ -136,6 +136,9 @@ class MHDP:
         Log joint probability of features, tables and dishes after each sweep
         (exact for unit weights).
     n_tables_ : int
+    actions_ : dict or None
+        Action name -> modalities, from the dataset's ``modalities.toml``
+        (used by :class:`mhdp.active.ActivePerception` when none are given).
     """
 
     def __init__(
@@ -328,6 +331,7 @@ class MHDP:
         self.gamma_trace_ = gamma_trace
         self.n_tables_ = int(st.total_tables[0])
         self.object_ids_ = list(dataset.object_ids)
+        self.actions_ = None if dataset.actions is None else {a: list(v) for a, v in dataset.actions.items()}
         self.training_counts_ = {m: counts[m].copy() for m in mods}
         self._finish()
         return self
@@ -545,6 +549,7 @@ class MHDP:
             "gamma": self.gamma_,
             "n_tables": self.n_tables_,
             "object_ids": self.object_ids_,
+            "actions": self.actions_,
         }
         arrays = {
             "meta": np.array(json.dumps(meta)),
@@ -560,19 +565,9 @@ class MHDP:
         parent = path.parent if str(path.parent) else Path(".")
         if not parent.is_dir():
             raise InputError(f"cannot write {path}: no such directory {parent}")
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                np.savez_compressed(fh, **arrays)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
-            raise
+        buf = _stdio.BytesIO()
+        np.savez_compressed(buf, **arrays)
+        atomic_write_bytes(path, buf.getvalue())
         return path
 
     @classmethod
@@ -607,6 +602,7 @@ class MHDP:
             model.gamma_ = float(meta["gamma"])
             model.n_tables_ = int(meta["n_tables"])
             model.object_ids_ = list(meta["object_ids"])
+            model.actions_ = meta.get("actions")
             model.category_counts_ = np.asarray(data["category_counts"], dtype=np.float64)
             model.category_tables_ = np.asarray(data["category_tables"], dtype=np.int64)
             model.category_posterior_ = np.asarray(data["category_posterior"], dtype=np.float64)
