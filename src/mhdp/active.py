@@ -663,7 +663,8 @@ def compare_adaptive_mc(model, test, initial, methods=("greedy", "lazy"), mc: Ad
 
         bar = tqdm(total=len(idx) * len(methods), desc="adaptive MC vs fixed K", leave=False, disable=None)
     for meth in methods:
-        agree_mc = agree_fixed = agree_chain = n_dec = 0
+        agree_mc = agree_fixed = agree_chain = within_mc = n_dec = 0
+        regret_fixed, regret_mc = [], []
         t_fixed = t_mc = t_rec = 0.0
         k_used = []
         for j in idx:
@@ -697,6 +698,13 @@ def compare_adaptive_mc(model, test, initial, methods=("greedy", "lazy"), mc: Ad
                 k_used.extend(used)
                 agree_fixed += again == ref
                 agree_mc += choice == ref
+                # near-ties: an independent K-sample evaluation of every candidate scores both choices
+                rrs = np.random.default_rng([seed, j, step, 6])
+                vals = {a: ap.set_gain(cache(key), [a], random_state=rrs) for a in remaining}
+                best = max(v.value for v in vals.values())
+                regret_fixed.append(best - vals[ref].value)
+                regret_mc.append(best - vals[choice].value)
+                within_mc += (best - vals[choice].value) <= 2 * vals[choice].stderr
                 n_dec += 1
                 remaining.remove(ref)
                 state.append(ref)
@@ -705,6 +713,9 @@ def compare_adaptive_mc(model, test, initial, methods=("greedy", "lazy"), mc: Ad
         out[meth] = {"decisions": n_dec, "share_same_as_fixed": agree_mc / max(n_dec, 1),
                      "share_fixed_rerun_same": agree_fixed / max(n_dec, 1),
                      "share_fixed_new_chain_same": agree_chain / max(n_dec, 1),
+                     "regret_fixed": float(np.mean(regret_fixed)) if regret_fixed else 0.0,
+                     "regret_adaptive": float(np.mean(regret_mc)) if regret_mc else 0.0,
+                     "share_adaptive_within_2se_of_best": within_mc / max(n_dec, 1),
                      "ig_seconds_fixed": t_fixed, "ig_seconds_adaptive": t_mc, "time_ratio": t_mc / max(t_fixed, 1e-12),
                      "recognition_seconds": t_rec, "mean_samples_per_evaluation": float(np.mean(k_used)) if k_used else 0.0}
     if bar is not None:
