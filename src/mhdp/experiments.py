@@ -140,6 +140,7 @@ def exp1(data_dir, out, seeds: int = 5, n_samples: int = 5000, n_iter: int = 200
         per_seed.append(rec)
         if first is None:
             first = dict(model=model, ap=ap, caches=caches, ig=ig, ig_se=ig_se, kl_v=kl_v, kl_after=kl_after, ev=ev)
+        rec["stopping"] = ev["greedy"]["stopping"]
 
     # ---- Figure 12: SD of the IG estimate against K (object 15, vision only)
     model, ap0 = first["model"], first["ap"]
@@ -186,6 +187,7 @@ def exp1(data_dir, out, seeds: int = 5, n_samples: int = 5000, n_iter: int = 200
         "kl_curves_sd": kl_sd,
         "accuracy_curves": {m: np.mean([r["accuracy_curves"][m] for r in per_seed], axis=0).tolist() for m in methods},
         "ig_evaluations": {m: _mean_sd([r["ig_evaluations"][m]["mean"] for r in per_seed]) for m in ("greedy", "lazy")},
+        "stopping": _mean_stopping([r["stopping"] for r in per_seed]),
         "n_categories": _mean_sd([r["n_categories"] for r in per_seed])["mean"],
         "n_categories_per_seed": [r["n_categories"] for r in per_seed],
         "ig_seconds_median": float(np.median(t_ig)),
@@ -253,6 +255,27 @@ def _exp1_figures(out, res, first, test):
     return {k: str(v.name) for k, v in f.items()}
 
 
+def _mean_stopping(runs):
+    """Average the stopping-rule replays of several seeds."""
+    out = {}
+    for rule in runs[0]:
+        if rule == "run_to_end":
+            out[rule] = {k: float(np.mean([r[rule][k] for r in runs])) for k in runs[0][rule]}
+        else:
+            out[rule] = {t: {k: float(np.mean([r[rule][t][k] for r in runs])) for k in runs[0][rule][t]} for t in runs[0][rule]}
+    return out
+
+
+def _stopping_lines(st, n_steps):
+    end = st["run_to_end"]
+    lines = ["| rule | actions saved (of %d) | KL to the final state | accuracy |" % n_steps, "|---|---|---|---|",
+             f"| run to the end | 0 | {end['kl']:.3f} | {end['accuracy']:.2f} |"]
+    for rule, name in (("gain_below", "best IG < {} nats"), ("confidence_above", "top category p > {}")):
+        for t, r in st[rule].items():
+            lines.append(f"| {name.format(t)} | {r['actions_saved']:.2f} | {r['kl']:.3f} | {r['accuracy']:.2f} |")
+    return lines
+
+
 def _fmt(ms):
     return f"{ms['mean']:.1f} ± {ms['sd']:.1f}"
 
@@ -305,6 +328,8 @@ def _exp1_report(res) -> str:
         lines.append(f"| {a} mean stderr | " + " | ".join(f"{v:.4f}" for v in sdk["mean_stderr"][a]) + " |")
         lines.append(f"| {a} SD, virtual obs. only | " + " | ".join(f"{v:.4f}" for v in sdk["sd_virtual_only"][a]) + " |")
     lines += ["", f"One IG evaluation (K = {st['n_samples']}, posterior samples given): median {1000 * res['ig_seconds_median']:.1f} ms (paper: under 1 s).", ""]
+    lines += ["## Stopping rules replayed on greedy's runs (beyond the paper; mean over seeds)", ""]
+    lines += _stopping_lines(res["stopping"], 3) + [""]
     if "figures" in res:
         lines += ["## Figures", ""] + [f"- {k}: `{v}`" for k, v in res["figures"].items()]
     return "\n".join(lines) + "\n"
@@ -342,6 +367,7 @@ def exp2(out, seeds: int = 1, n_samples: int = 5000, n_iter: int = 200, progress
             "seed": seed,
             "n_categories": int(len(set(model.training_argmax_.tolist()))),
             "ari_pure": float(ari),
+            "stopping": ev["greedy"]["stopping"] if "greedy" in ev else None,
             "kl_curves": {m: ev[m]["kl"] for m in methods},
             "accuracy_curves": {m: ev[m]["accuracy"] for m in methods},
             "ig_evaluations": {m: ev[m]["ig_evaluations"] for m in methods if m != "random"},
@@ -364,6 +390,7 @@ def exp2(out, seeds: int = 1, n_samples: int = 5000, n_iter: int = 200, progress
                                "sd": float(np.std(sum((r["ig_evaluations"][m]["per_object"] for r in per_seed), []), ddof=1))}
                            for m in methods if m != "random"},
         "kl_area": {m: float(np.sum(np.mean([r["kl_curves"][m] for r in per_seed], axis=0))) for m in methods},
+        "stopping": _mean_stopping([r["stopping"] for r in per_seed]) if "greedy" in methods else None,
         "first_seed": {"category_posterior": model.category_posterior_.tolist(),
                        "sequences": {m: ev[m]["sequences"] for m in methods}},
         "per_seed": per_seed,
@@ -415,6 +442,9 @@ def _exp2_report(res) -> str:
     ]
     for m, y in res["kl_curves"].items():
         lines.append(f"| {m} | {res['kl_area'][m]:.2f} | " + " | ".join(f"{v:.3f}" for v in y[::2]) + " |")
+    if res.get("stopping"):
+        lines += ["", "## Stopping rules replayed on greedy's runs (beyond the paper)", ""]
+        lines += _stopping_lines(res["stopping"], len(next(iter(res["kl_curves"].values()))) - 1)
     if "figures" in res:
         lines += ["", "## Figures", ""] + [f"- {k}: `{v}`" for k, v in res["figures"].items()]
     return "\n".join(lines) + "\n"
