@@ -250,18 +250,11 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("-q", "--quiet", action="store_true")
     d.set_defaults(func=cmd_demo)
 
-    try:
-        from .active import add_cli_commands
-    except ImportError:  # pragma: no cover - during development
-        add_cli_commands = None
-    if add_cli_commands is not None:
-        add_cli_commands(sub, cmd_plan, cmd_evaluate)
-    try:
-        from .experiments import add_reproduce_command
-    except ImportError:  # pragma: no cover
-        add_reproduce_command = None
-    if add_reproduce_command is not None:
-        add_reproduce_command(sub, cmd_reproduce)
+    from .active import add_cli_commands
+    from .experiments import add_reproduce_command
+
+    add_cli_commands(sub, cmd_plan, cmd_evaluate)
+    add_reproduce_command(sub, cmd_reproduce)
     return p
 
 
