@@ -922,7 +922,8 @@ def plan_cli(args) -> int:
     if args.json:
         print(json.dumps(doc, indent=2))
     else:
-        print(f"{name}: observed {','.join(observed)}; category {rec.argmax} (p = {rec.posterior.max():.3f})")
+        cat = "new (not yet seen)" if rec.argmax == model.n_categories_ else rec.argmax
+        print(f"{name}: observed {','.join(observed)}; category {cat} (p = {rec.posterior.max():.3f})")
         for a, e in sorted(single.items(), key=lambda kv: -kv[1].value):
             print(f"  IG({a}) = {e.value:.4f} ± {e.stderr:.4f} nats")
         print(f"next: {' -> '.join(res.sequence)}  ({args.method}, {res.n_evaluations} IG evaluations)")
