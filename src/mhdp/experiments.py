@@ -522,7 +522,8 @@ def run_demo(out="mhdp-demo", seed: int = 0, quick: bool = False, progress: bool
     from sklearn.metrics import adjusted_rand_score
 
     t0 = time.perf_counter()
-    objects = list(range(0, 63, 3)) if not quick else list(range(0, 63, 9))
+    # one object of each class (quick: of every third class), mixed object 51 (index 50) among them
+    objects = list(range(2, 63, 3)) if not quick else list(range(5, 63, 9))
     res = exp2(out, seeds=1, n_samples=1000, n_iter=150, progress=progress, random_state=seed, objects=objects)
     ige = res["ig_evaluations"]
     kl = res["kl_curves"]
