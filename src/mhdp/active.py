@@ -669,7 +669,6 @@ def compare_adaptive_mc(model, test, initial, methods=("greedy", "lazy"), mc: Ad
         k_used = []
         for j in idx:
             cache = RecognitionCache(ap, test.observation(j), seed=seed + j)
-            state = list(initial)
             remaining = list(cand)
             for step in range(len(cand) - 1):  # the last action is no decision
                 key = frozenset(initial) | frozenset(ap.modalities_of([a for a in cand if a not in remaining]))
@@ -707,7 +706,6 @@ def compare_adaptive_mc(model, test, initial, methods=("greedy", "lazy"), mc: Ad
                 within_mc += (best - vals[choice].value) <= 2 * vals[choice].stderr
                 n_dec += 1
                 remaining.remove(ref)
-                state.append(ref)
             if bar is not None:
                 bar.update(1)
         out[meth] = {"decisions": n_dec, "share_same_as_fixed": agree_mc / max(n_dec, 1),
