@@ -276,3 +276,39 @@ def test_real_data_categories_and_twins(real_data_dir):
         recs = m.recognize_batch([te.observation(j) for j in range(17)], 500, random_state=seed)
         hits.append(sum(r.argmax == m.training_argmax_[j] for j, r in enumerate(recs)))
     assert np.mean(hits) >= 16, hits
+
+
+def test_recognition_chain_matches_exact_enumeration():
+    """The recognition kernel (training state fixed) against the exact posterior mean of pi."""
+    theta = np.array([[0.7, 0.2, 0.1, 0.6, 0.4],      # category 0 (bins 0-2: modality 0, bins 3-4: modality 1)
+                      [0.1, 0.3, 0.6, 0.2, 0.8],      # category 1
+                      [1 / 3, 1 / 3, 1 / 3, 0.5, 0.5]])  # not-yet-seen: the prior predictive
+    prior = np.array([3.0, 2.0, 0.8])  # M_k and gamma
+    lam = 0.6
+    tokens = [0, 2, 3, 4, 1]
+    bin_mod = np.array([0, 0, 0, 1, 1], dtype=np.int64)
+    # exact: seating ~ CRP(lam); each table's category ~ prior / sum(prior); features ~ theta
+    mean = np.zeros(3)
+    z = 0.0
+    for part in set_partitions(range(len(tokens))):
+        lp_seat = log_crp([len(t) for t in part], lam)
+        for cats in itertools.product(range(3), repeat=len(part)):
+            lp = lp_seat
+            pi = np.zeros(3)
+            for t, k in zip(part, cats):
+                lp += math.log(prior[k] / prior.sum()) + sum(math.log(theta[k, tokens[i]]) for i in t)
+                pi[k] += len(t)
+            p = math.exp(lp)
+            z += p
+            mean += p * pi / len(tokens)
+    mean /= z
+    n_chains, per = 8, 5000
+    out = np.zeros((n_chains, per, 3))
+    tok = np.tile(np.array(tokens, dtype=np.int64), n_chains)
+    starts = np.arange(0, len(tokens) * (n_chains + 1), len(tokens), dtype=np.int64)
+    _gibbs.recognize_many(np.arange(1, n_chains + 1, dtype=np.int64), starts, tok, bin_mod, np.ones(2), theta, np.log(theta),
+                          prior, lam, 50, per, 1, out)
+    chain_means = out.mean(axis=1)  # (chains, 3): independent replicates
+    est = chain_means.mean(axis=0)
+    se = chain_means.std(axis=0, ddof=1) / math.sqrt(n_chains)
+    assert np.all(np.abs(est - mean) < 5 * se + 2e-3), (est, mean, se)
