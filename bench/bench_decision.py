@@ -31,7 +31,6 @@ except ImportError:  # running from a source checkout
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
 import numba
-import numpy as np
 
 from mhdp.infogain import information_gain, information_gain_numpy
 from mhdp.io import PAPER_RESAMPLE, load_dataset

@@ -8,7 +8,6 @@ import pytest
 from mhdp.active import ActivePerception, AdaptiveMC, AdaptiveObjective, compare_adaptive_mc, evaluate
 from mhdp.cli import main
 from mhdp.errors import InputError
-from mhdp.selection import select
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,6 @@
 
 import json
 
-import numpy as np
 import pytest
 
 from mhdp.experiments import exp1, exp2

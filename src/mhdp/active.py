@@ -23,8 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import sys
-from typing import Callable, Mapping, Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
 

@@ -9,7 +9,6 @@ beside ours.
 from __future__ import annotations
 
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -17,7 +16,6 @@ from pathlib import Path
 import numpy as np
 
 from . import plots
-from ._random import check_random_state
 from .active import ActivePerception, RecognitionCache, evaluate, kl_divergence
 from .errors import InputError
 from .util import atomic_write_text
@@ -519,15 +517,13 @@ def run_demo(out="mhdp-demo", seed: int = 0, quick: bool = False, progress: bool
     selection from modality 1 on one object of each of the 21 classes
     (``quick``: 7 objects) at K = 1,000.
     """
-    from sklearn.metrics import adjusted_rand_score
-
     t0 = time.perf_counter()
     # one object of each class (quick: of every third class), mixed object 51 (index 50) among them
     objects = list(range(2, 63, 3)) if not quick else list(range(5, 63, 9))
     res = exp2(out, seeds=1, n_samples=1000, n_iter=150, progress=progress, random_state=seed, objects=objects)
     ige = res["ig_evaluations"]
     kl = res["kl_curves"]
-    print(f"MHDP on the built-in synthetic data (paper, section 6): 63 objects of 21 classes, 20 modalities")
+    print("MHDP on the built-in synthetic data (paper, section 6): 63 objects of 21 classes, 20 modalities")
     print(f"  categories found: {res['n_categories_per_seed'][0]} (14 pure classes planted; paper found 14); "
           f"adjusted Rand index on pure objects: {res['ari_pure']['mean']:.3f}")
     print(f"  active perception from modality 1 on {len(objects)} objects, K = 1000 samples:")
