@@ -34,7 +34,7 @@ except ImportError:  # running from a source checkout
 
 from mhdp.active import AdaptiveMC, compare_adaptive_mc
 from mhdp.datasets import synthetic
-from mhdp.io import PAPER_RESAMPLE, load_dataset
+from mhdp.data import PAPER_RESAMPLE, load_dataset
 from mhdp.model import MHDP
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "active-perception-mhdp"

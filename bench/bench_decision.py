@@ -33,7 +33,7 @@ except ImportError:  # running from a source checkout
 import numba
 
 from mhdp.infogain import information_gain, information_gain_numpy
-from mhdp.io import PAPER_RESAMPLE, load_dataset
+from mhdp.data import PAPER_RESAMPLE, load_dataset
 from mhdp.model import MHDP
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "active-perception-mhdp"

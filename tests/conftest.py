@@ -30,7 +30,7 @@ def fitted_synthetic(synthetic_small):
 
 @pytest.fixture(scope="session")
 def fitted_real(real_data_dir):
-    from mhdp.io import PAPER_RESAMPLE, load_dataset
+    from mhdp.data import PAPER_RESAMPLE, load_dataset
     from mhdp.model import MHDP
 
     tr = load_dataset(real_data_dir)

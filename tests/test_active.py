@@ -82,7 +82,7 @@ def test_adaptive_objective_reveals_through_a_callback(fitted_synthetic, synthet
 
 
 def test_recognition_cache_resamples_once(fitted_real, real_data_dir):
-    from mhdp.io import load_dataset
+    from mhdp.data import load_dataset
 
     te = load_dataset(real_data_dir, split="test")
     ap = ActivePerception(fitted_real, n_samples=200, random_state=0)
@@ -93,7 +93,7 @@ def test_recognition_cache_resamples_once(fitted_real, real_data_dir):
 
 @pytest.fixture(scope="module")
 def exp1_eval(fitted_real, real_data_dir):
-    from mhdp.io import load_dataset
+    from mhdp.data import load_dataset
 
     te = load_dataset(real_data_dir, split="test")
     return evaluate(fitted_real, te, ["v"], ["greedy", "lazy", "random", "best", "worst", "average"], n_samples=1000, random_state=0)

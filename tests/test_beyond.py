@@ -12,7 +12,7 @@ from mhdp.errors import InputError
 
 @pytest.fixture(scope="module")
 def exp1_test(real_data_dir):
-    from mhdp.io import load_dataset
+    from mhdp.data import load_dataset
 
     return load_dataset(real_data_dir, split="test")
 

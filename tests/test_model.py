@@ -9,7 +9,7 @@ from sklearn.metrics import adjusted_rand_score
 
 from mhdp import _gibbs
 from mhdp.errors import InputError, ModelFileError
-from mhdp.io import PAPER_RESAMPLE, load_dataset
+from mhdp.data import PAPER_RESAMPLE, load_dataset
 from mhdp.model import MHDP, _TrainState
 
 

@@ -9,13 +9,13 @@ Main entry points:
 * :mod:`mhdp.selection` — greedy, lazy greedy, random and brute-force optimizers.
 """
 
-__version__ = "0.1.0"
+from ._version import __version__
 
 from .active import ActivePerception, AdaptiveMC, evaluate, plan  # noqa: E402
 from .datasets import synthetic  # noqa: E402
 from .errors import DataError, InputError, ModelFileError  # noqa: E402
 from .infogain import IGEstimate, exact_information_gain, information_gain  # noqa: E402
-from .io import Dataset, load_dataset  # noqa: E402
+from .data import Dataset, load_dataset  # noqa: E402
 from .model import MHDP, Recognition  # noqa: E402
 
 __all__ = [

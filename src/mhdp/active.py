@@ -28,7 +28,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from . import selection as _sel
-from ._random import check_random_state, spawn_seed
+from ._validation import check_random_state, spawn_seed
 from .errors import InputError
 from .infogain import IGEstimate, information_gain
 
@@ -883,7 +883,7 @@ def _full_costs(costs, candidates):
 
 
 def plan_cli(args) -> int:
-    from .io import load_object
+    from .data import load_object
     from .model import MHDP
 
     model = MHDP.load(args.model)
@@ -934,7 +934,7 @@ def _samples(k):
 
 
 def evaluate_cli(args) -> int:
-    from .io import load_dataset
+    from .data import load_dataset
     from .model import MHDP
 
     model = MHDP.load(args.model)

@@ -39,7 +39,7 @@ from sklearn.exceptions import ConvergenceWarning
 from sklearn.metrics import pairwise_distances_argmin
 from sklearn.utils.validation import check_is_fitted
 
-from mhdp._random import check_random_state, spawn_seed
+from mhdp._validation import check_random_state, spawn_seed
 from mhdp.errors import DataError, InputError, ModelFileError
 
 __all__ = ["PAPER_WORDS", "Codebook", "BagOfFeatures", "STATE_VERSION"]

@@ -40,7 +40,7 @@ def _resample_arg(text):
     if text is None:
         return None
     if text.strip().lower() == "paper":
-        from .io import PAPER_RESAMPLE
+        from .data import PAPER_RESAMPLE
 
         return dict(PAPER_RESAMPLE)
     return _kv_list(text, int, "--resample")
@@ -84,7 +84,7 @@ def _write_json(obj, out):
 
 
 def cmd_fit(args):
-    from .io import load_dataset
+    from .data import load_dataset
     from .model import MHDP
 
     weights = _kv_list(args.weights, float, "--weights") or None
@@ -119,7 +119,7 @@ def _posterior_lines(name, rec, top=3):
 
 
 def cmd_recognize(args):
-    from .io import load_objects
+    from .data import load_objects
 
     model = _load_model(args.model)
     objs = load_objects(args.objects, dims=model.dims_)
@@ -205,7 +205,7 @@ def cmd_reproduce(args):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from . import __version__
+    from ._version import __version__
 
     p = argparse.ArgumentParser(
         prog="mhdp",

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._random import check_random_state
+from ._validation import check_random_state
 from .errors import InputError
-from .io import Dataset
+from .data import Dataset
 
 __all__ = ["synthetic", "synthetic_alpha"]
 

@@ -66,7 +66,7 @@ def exp1(data_dir, out, seeds: int = 5, n_samples: int = 5000, n_iter: int = 200
     N^m, w^m = 1), then for each of the 17 test objects starts from vision
     only. Repeated for ``seeds`` model seeds; figures use the first.
     """
-    from .io import PAPER_RESAMPLE, load_dataset
+    from .data import PAPER_RESAMPLE, load_dataset
     from .model import MHDP
 
     out = Path(out)

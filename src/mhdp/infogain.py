@@ -47,7 +47,7 @@ import numpy as np
 from scipy.special import gammaln, logsumexp
 
 from . import _ig_kernels
-from ._random import check_random_state
+from ._validation import check_random_state
 from .errors import InputError
 
 __all__ = [

@@ -23,9 +23,10 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from . import _gibbs
-from ._random import check_random_state
+from ._validation import check_random_state
+from ._version import __version__
 from .errors import InputError, ModelFileError
-from .io import Dataset, resample_counts, validate_observation
+from .data import Dataset, resample_counts, validate_observation
 from .util import atomic_write_bytes
 
 __all__ = ["MHDP", "Recognition", "FORMAT_VERSION"]
@@ -211,14 +212,14 @@ class MHDP:
         Parameters
         ----------
         dataset : Dataset
-            Training objects (see :func:`mhdp.io.load_dataset`).
+            Training objects (see :func:`mhdp.data.load_dataset`).
 
         Returns
         -------
         self
         """
         if not isinstance(dataset, Dataset):
-            raise InputError(f"fit expects an mhdp.io.Dataset, got {type(dataset).__name__}")
+            raise InputError(f"fit expects an mhdp.data.Dataset, got {type(dataset).__name__}")
         n_iter = _check_int("n_iter", self.n_iter, minimum=1)
         lam = _check_positive("lam", self.lam)
         gamma = _check_positive("gamma", self.gamma)
@@ -625,8 +626,6 @@ class MHDP:
 
 
 def _version():
-    from . import __version__
-
     return __version__
 
 

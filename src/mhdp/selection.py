@@ -76,7 +76,7 @@ import numbers
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Iterator, Protocol, Sequence, runtime_checkable
 
-from mhdp._random import check_random_state
+from mhdp._validation import check_random_state
 from mhdp.errors import InputError
 
 __all__ = [

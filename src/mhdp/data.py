@@ -35,7 +35,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from ._random import check_random_state
+from ._validation import check_random_state
 from .errors import DataError
 
 try:  # Python >= 3.11

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from mhdp.errors import DataError
-from mhdp.io import Dataset, load_dataset, load_object, load_objects, read_count_matrix, resample_counts, validate_observation
+from mhdp.data import Dataset, load_dataset, load_object, load_objects, read_count_matrix, resample_counts, validate_observation
 
 
 def write(p, text):

@@ -1,0 +1,163 @@
+"""Every check shared by more than one module: numbers, random states, actions, object ids.
+
+Nothing here imports another module of the package but :mod:`mhdp.errors`, so any
+module can use it.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from typing import Iterable, Mapping, Sequence
+
+import numpy as np
+
+from .errors import InputError
+
+__all__ = [
+    "is_int",
+    "is_real",
+    "check_int",
+    "check_positive",
+    "check_real",
+    "check_random_state",
+    "spawn_seed",
+    "default_actions",
+    "normalize_actions",
+    "remaining_actions",
+    "object_id",
+    "default_object_ids",
+]
+
+
+def is_int(x) -> bool:
+    """True for Python and numpy integers, False for booleans."""
+    return isinstance(x, (numbers.Integral, np.integer)) and not isinstance(x, (bool, np.bool_))
+
+
+def is_real(x) -> bool:
+    """True for real numbers (ints and floats, numpy's too), False for booleans."""
+    return isinstance(x, (numbers.Real, np.floating, np.integer)) and not isinstance(x, (bool, np.bool_))
+
+
+def check_int(name: str, value, minimum: int | None = 0, maximum: int | None = None) -> int:
+    """``value`` as an int in ``[minimum, maximum]``, else :class:`InputError` naming ``name``."""
+    if not is_int(value):
+        raise InputError(f"{name} must be an integer, got {value!r}")
+    v = int(value)
+    if minimum is not None and v < minimum:
+        raise InputError(f"{name} must be an integer >= {minimum}, got {v}")
+    if maximum is not None and v > maximum:
+        raise InputError(f"{name} must be an integer <= {maximum}, got {v}")
+    return v
+
+
+def check_real(name: str, value, minimum: float | None = None, maximum: float | None = None) -> float:
+    """``value`` as a finite float in ``[minimum, maximum]``."""
+    if not is_real(value):
+        raise InputError(f"{name} must be a number, got {value!r}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise InputError(f"{name} must be a finite number, got {value!r}")
+    if minimum is not None and v < minimum:
+        raise InputError(f"{name} must be >= {minimum}, got {v!r}")
+    if maximum is not None and v > maximum:
+        raise InputError(f"{name} must be <= {maximum:g}, got {v!r}")
+    return v
+
+
+def check_positive(name: str, value, maximum: float | None = None) -> float:
+    """``value`` as a finite float > 0 (and <= ``maximum``)."""
+    if not is_real(value):
+        raise InputError(f"{name} must be a positive number, got {value!r}")
+    v = float(value)
+    if not math.isfinite(v) or v <= 0:
+        raise InputError(f"{name} must be a positive number, got {value!r}")
+    if maximum is not None and v > maximum:
+        raise InputError(f"{name} must be at most {maximum:g}, got {value!r}")
+    return v
+
+
+def check_random_state(random_state) -> np.random.Generator:
+    """Turn ``random_state`` into a :class:`numpy.random.Generator`.
+
+    Parameters
+    ----------
+    random_state : None, int or numpy.random.Generator
+        ``None`` gives fresh entropy, an int seeds a new PCG64 generator, and a
+        Generator is returned as is (so that successive calls advance it).
+    """
+    if random_state is None:
+        return np.random.default_rng()
+    if isinstance(random_state, np.random.Generator):
+        return random_state
+    if is_int(random_state):
+        if int(random_state) < 0:
+            raise InputError(f"random_state must be a non-negative integer, got {random_state}")
+        return np.random.default_rng(int(random_state))
+    raise InputError(
+        f"random_state must be None, an int or a numpy.random.Generator, got {type(random_state).__name__}"
+    )
+
+
+def spawn_seed(rng: np.random.Generator) -> int:
+    """Draw a 63-bit integer seed from ``rng`` (for child generators)."""
+    return int(rng.integers(0, 2**63 - 1, dtype=np.int64))
+
+
+# ---------------------------------------------------------------------------
+# Actions: names mapped to the modalities they yield
+# ---------------------------------------------------------------------------
+
+
+def default_actions(modalities: Sequence[str]) -> dict:
+    """One action per modality, named after it (the paper's setting)."""
+    return {m: (m,) for m in modalities}
+
+
+def normalize_actions(actions, modalities: Sequence[str], *, source=None, error=InputError) -> dict:
+    """Check an action map ``name -> modalities`` against the known modalities.
+
+    ``None`` or an empty mapping gives :func:`default_actions`. A single
+    modality may be given as a string. Returns ``{str: tuple of str}``; raises
+    ``error`` (with ``path=source`` for :class:`mhdp.errors.DataError`) for an
+    action that yields nothing or an unknown modality.
+    """
+    if actions is None or (isinstance(actions, Mapping) and not actions):
+        return default_actions(modalities)
+    if not isinstance(actions, Mapping):
+        raise error("actions must map action names to the modalities they yield")
+    kw = {"path": source} if source is not None else {}
+    out = {}
+    for name, mods in actions.items():
+        mods = (mods,) if isinstance(mods, str) else tuple(mods)
+        if not mods:
+            raise error(f"action {name!r} yields no modality", **kw)
+        for m in mods:
+            if m not in modalities:
+                raise error(f"action {name!r} yields unknown modality {m!r}; the modalities are {list(modalities)}", **kw)
+        if len(set(mods)) != len(mods):
+            raise error(f"action {name!r} names a modality twice: {list(mods)}", **kw)
+        out[str(name)] = tuple(str(m) for m in mods)
+    return out
+
+
+def remaining_actions(actions: Mapping[str, Sequence[str]], observed: Iterable[str]) -> list:
+    """The actions, in their order, that yield at least one modality not in ``observed``."""
+    seen = set(observed)
+    return [a for a, mods in actions.items() if not set(mods) <= seen]
+
+
+# ---------------------------------------------------------------------------
+# Object ids
+# ---------------------------------------------------------------------------
+
+
+def object_id(j: int) -> str:
+    """The default id of the object at 0-based index ``j``: ``object01``, ``object02``, ..."""
+    return f"object{j + 1:02d}"
+
+
+def default_object_ids(n: int) -> list:
+    """:func:`object_id` for ``0 .. n-1``."""
+    return [object_id(j) for j in range(n)]
