@@ -35,3 +35,18 @@ def fitted_real(real_data_dir):
 
     tr = load_dataset(real_data_dir)
     return MHDP(n_iter=200, resample=PAPER_RESAMPLE, random_state=0).fit(tr)
+
+
+@pytest.fixture(scope="session")
+def small_data():
+    """A small synthetic problem (the Experiment 2 recipe, 5 modalities): fast to fit, 4 actions after m1."""
+    from mhdp.datasets import synthetic
+
+    return synthetic(n_modalities=5, n_bins=8, n_features=30, random_state=3)
+
+
+@pytest.fixture(scope="session")
+def small_model(small_data):
+    from mhdp.model import MHDP
+
+    return MHDP(n_iter=100, random_state=0).fit(small_data)

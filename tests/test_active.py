@@ -1,14 +1,12 @@
-"""Active perception on a fitted model: IG of actions, planning, the simulated protocol, the CLI."""
-
-import json
+"""Active perception on a fitted model: IG of actions, the per-object recognition cache, planning, objectives."""
 
 import numpy as np
 import pytest
 
-from mhdp.active import ActivePerception, AdaptiveObjective, RecognitionCache, evaluate, kl_divergence, plan
-from mhdp.cli import main
+from mhdp.active import ActivePerception, RecognitionCache, kl_divergence, plan
 from mhdp.errors import InputError
 from mhdp.infogain import information_gain
+from mhdp.objectives import AdaptiveObjective
 
 
 def test_kl_divergence():
@@ -31,43 +29,89 @@ def test_informative_modalities_have_more_ig(fitted_synthetic, synthetic_small):
     assert wins == len(objs)
 
 
-def test_set_gain_is_the_estimator_on_recognition_samples(fitted_synthetic, synthetic_small):
-    ap = ActivePerception(fitted_synthetic, n_samples=400, random_state=0)
-    rec = ap.recognize(synthetic_small.observation(3, ["m1"]), random_state=1)
+def test_set_gain_is_the_estimator_on_recognition_samples(small_model, small_data):
+    # K = 600 over 4 chains: the model's batches (5 per chain = 20) differ from the estimator's default (isqrt(600) = 24)
+    ap = ActivePerception(small_model, n_samples=600, random_state=0)
+    rec = ap.recognize(small_data.observation(3, ["m1"]), random_state=1)
     a = ap.set_gain(rec, ["m2", "m3"], random_state=5)
-    m = fitted_synthetic
-    b = information_gain(rec.samples, [m.emissions_["m2"], m.emissions_["m3"]], [m.n_features("m2"), m.n_features("m3")],
-                         n_samples=None, random_state=5)
+    m = small_model
+    args = (rec.samples, [m.emissions_["m2"], m.emissions_["m3"]], [m.n_features("m2"), m.n_features("m3")])
+    b = information_gain(*args, n_samples=None, random_state=5, n_batches=5 * rec.n_chains)
     assert a.value == b.value and a.stderr == b.stderr
+    c = information_gain(*args, n_samples=None, random_state=5)
+    assert c.value == a.value and c.stderr != a.stderr  # the batches are the model's, not the default
 
 
-def test_joint_action_yields_several_modalities(fitted_synthetic, synthetic_small):
-    ap = ActivePerception(fitted_synthetic, actions={"pair": ("m2", "m3"), "m2": ("m2",), "m3": ("m3",)}, n_samples=1000, random_state=0)
-    rec = ap.recognize(synthetic_small.observation(10, ["m1"]), random_state=2)
+def test_joint_action_yields_several_modalities(small_model, small_data):
+    ap = ActivePerception(small_model, actions={"pair": ("m2", "m3"), "m2": ("m2",), "m3": ("m3",)}, n_samples=1000, random_state=0)
+    rec = ap.recognize(small_data.observation(10, ["m1"]), random_state=2)
     joint = ap.set_gain(rec, ["pair"], random_state=3)
     single = [ap.set_gain(rec, [a], random_state=3) for a in ("m2", "m3")]
     for s in single:  # IG is monotone: the pair is worth at least either modality
         assert joint.value > s.value - 3 * (joint.stderr + s.stderr)
     with pytest.raises(InputError, match="unknown modality"):
-        ActivePerception(fitted_synthetic, actions={"bad": ("zz",)})
+        ActivePerception(small_model, actions={"bad": ("zz",)})
 
 
-def test_plan_picks_the_best_single_action(fitted_synthetic, synthetic_small):
-    ap = ActivePerception(fitted_synthetic, n_samples=500, random_state=0)
-    obs = synthetic_small.observation(20, ["m1"])
+def test_plan_picks_the_best_single_action(small_model, small_data):
+    ap = ActivePerception(small_model, n_samples=500, random_state=0)
+    obs = small_data.observation(20, ["m1"])
     res, single, rec = plan(ap, obs, budget=3, method="greedy", random_state=4)
     assert len(res.sequence) == 3 and len(set(res.sequence)) == 3
     assert res.sequence[0] == max(single, key=lambda a: single[a].value)
     res_lazy, _, _ = plan(ap, obs, budget=3, method="lazy", random_state=4)
     assert res_lazy.sequence[0] == res.sequence[0]
     assert res_lazy.n_evaluations <= res.n_evaluations
+    with pytest.raises(InputError, match="nothing to plan"):
+        plan(ap, small_data.observation(20), budget=1)
 
 
-def test_adaptive_objective_reveals_through_a_callback(fitted_synthetic, synthetic_small):
+def test_recognition_cache_resamples_each_modality_once_and_order_free(small_model, small_data):
+    from mhdp.model import MHDP
+
+    m = MHDP(n_iter=20, resample={"m1": 12, "m2": 7}, random_state=0).fit(small_data)
+    ap = ActivePerception(m, n_samples=200, random_state=0)
+    full = small_data.observation(4)
+    a = ap.cache(11)
+    a.add(full)
+    b = ap.cache(11)
+    b.add({"m2": full["m2"]})
+    b.add({k: v for k, v in full.items() if k != "m2"})
+    assert a.observed["m1"].sum() == 12 and a.observed["m2"].sum() == 7 and a.observed["m3"].sum() == 30
+    for k in full:  # each modality's resample does not depend on when it arrives
+        np.testing.assert_array_equal(a.observed[k], b.observed[k])
+    key = frozenset(["m1", "m2"])
+    assert a(key) is a(key)  # kept
+    np.testing.assert_array_equal(a(key).samples, b(key).samples)  # seeded per set
+    assert not np.array_equal(a(frozenset(["m1"])).samples, a(key).samples[:, :])
+    with pytest.raises(InputError, match="observed already"):
+        a.add({"m1": full["m1"]})
+    with pytest.raises(InputError, match="not been observed"):
+        ap.cache(1)(frozenset(["m1"]))
+
+
+def test_resamples_are_pooled_and_widen_the_error(small_data):
+    """R resamples: the recognition pools R x K samples; the IG's batch-means error covers the resample spread."""
+    from mhdp.model import MHDP
+
+    m = MHDP(n_iter=30, resample={k: 5 for k in small_data.modalities}, random_state=0).fit(small_data)
+    one = ActivePerception(m, n_samples=400, random_state=0)
+    four = ActivePerception(m, n_samples=400, random_state=0, n_resamples=4)
+    obs = small_data.observation(0, ["m1"])
+    c1, c4 = one.cache(3), four.cache(3)
+    c1.add(obs)
+    c4.add(obs)
+    r1, r4 = c1(["m1"]), c4(["m1"])
+    assert r1.samples.shape[0] == 400 and r4.samples.shape[0] == 1600 and r4.n_chains == 16
+    np.testing.assert_array_equal(c4._resampled[0]["m1"], c1.observed["m1"])
+    assert len({tuple(s["m1"]) for s in c4._resampled}) > 1  # the resamples differ
+
+
+def test_adaptive_objective_reveals_through_a_callback(small_model, small_data):
     from mhdp.selection import select
 
-    ap = ActivePerception(fitted_synthetic, n_samples=200, random_state=0)
-    full = synthetic_small.observation(5)
+    ap = ActivePerception(small_model, n_samples=200, random_state=0)
+    full = small_data.observation(5)
     calls = []
 
     def robot(action, modalities):
@@ -79,65 +123,7 @@ def test_adaptive_objective_reveals_through_a_callback(fitted_synthetic, synthet
     assert calls == res.sequence and len(calls) == 2
     assert set(obj.observed) == {"m1", *calls}
     assert 0 < obj.confidence() <= 1
-
-
-def test_recognition_cache_resamples_once(fitted_real, real_data_dir):
-    from mhdp.data import load_dataset
-
-    te = load_dataset(real_data_dir, split="test")
-    ap = ActivePerception(fitted_real, n_samples=200, random_state=0)
-    c = RecognitionCache(ap, te.observation(7), seed=3)
-    assert c.full["v"].sum() == 100 and c.full["h"].sum() == 30
-    assert c(frozenset(["v"])) is c(frozenset(["v"]))
-
-
-@pytest.fixture(scope="module")
-def exp1_eval(fitted_real, real_data_dir):
-    from mhdp.data import load_dataset
-
-    te = load_dataset(real_data_dir, split="test")
-    return evaluate(fitted_real, te, ["v"], ["greedy", "lazy", "random", "best", "worst", "average"], n_samples=1000, random_state=0)
-
-
-def test_evaluate_protocol_invariants(exp1_eval):
-    r = exp1_eval
-    for m in r["methods"]:
-        e = r[m]
-        assert len(e["kl"]) == 4 and len(e["accuracy"]) == 4 and len(e["kl_per_object"]) == 17
-        assert set(e["ig_evaluations"]) == {"mean", "sd", "per_object"}
-        # everyone starts from the same vision-only state and ends in the full-information state
-        assert e["kl"][0] == pytest.approx(r["greedy"]["kl"][0])
-        assert e["kl"][-1] == pytest.approx(0.0, abs=1e-12)
-    for step in range(4):
-        assert r["best"]["kl"][step] <= r["average"]["kl"][step] + 1e-12 <= r["worst"]["kl"][step] + 2e-12
-        assert r["best"]["kl"][step] <= r["greedy"]["kl"][step] + 1e-12
-    assert r["greedy"]["ig_evaluations"]["mean"] == 6  # 3 + 2 + 1
-    assert r["lazy"]["ig_evaluations"]["mean"] < 6
-    for seq, gains in zip(r["greedy"]["sequences"], r["greedy"]["gains"]):
-        assert seq[0] == max(gains[0], key=gains[0].get)
-    json.dumps(r)  # JSON-ready
-
-
-def test_greedy_beats_random_and_worst(exp1_eval):
-    r = exp1_eval
-    area = {m: sum(r[m]["kl"]) for m in r["methods"]}
-    assert area["greedy"] < area["average"] < area["worst"]
-    assert area["lazy"] < area["worst"]
-
-
-def test_cli_plan_and_evaluate(tmp_path, real_data_dir, capsys):
-    model = tmp_path / "m.npz"
-    assert main(["fit", str(real_data_dir), "-o", str(model), "--iterations", "80", "--seed", "2", "--resample", "paper", "-q"]) == 0
-    files = sorted(str(p) for p in (real_data_dir / "test").glob("object08_*.csv"))
-    assert main(["plan", str(model), *files, "--observed", "v", "--budget", "2", "--samples", "400", "--json"]) == 0
-    doc = json.loads(capsys.readouterr().out)
-    assert len(doc["plan"]) == 2 and set(doc["information_gain"]) == {"as", "ah", "h"}
-    out = tmp_path / "ev.json"
-    assert main(["evaluate", str(model), str(real_data_dir / "test"), "--initial", "v", "--methods", "greedy,lazy,best",
-                 "--samples", "200", "--json", str(out), "-q"]) == 0
-    res = json.loads(out.read_text())
-    for m in ("greedy", "lazy", "best"):
-        assert {"kl", "kl_per_object", "accuracy", "sequences", "ig_evaluations"} <= set(res[m])
-    assert main(["plan", str(model), *files, "--observed", "zz"]) == 2
-    assert "unknown modality" in capsys.readouterr().err
-    assert main(["evaluate", str(model), str(real_data_dir / "test"), "--initial", "v", "--methods", "magic"]) == 2
+    with pytest.raises(InputError, match="lacks modality"):
+        AdaptiveObjective(ap, {"m1": full["m1"]}, lambda a, ms: {}, random_state=0).commit("m2")
+    with pytest.raises(InputError, match="combine"):
+        AdaptiveObjective(ap, {"m1": full["m1"]}, {}, combine="magic")

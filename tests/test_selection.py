@@ -11,12 +11,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from mhdp.errors import InputError
+from mhdp.objectives import Objective, SetFunctionObjective
 from mhdp.selection import (
     OPTIMIZERS,
     BruteForceResult,
-    Objective,
     SelectionResult,
-    SetFunctionObjective,
     all_orders,
     brute_force,
     greedy,

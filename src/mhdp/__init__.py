@@ -4,35 +4,55 @@ Main entry points:
 
 * :class:`MHDP` — the model (fit, recognize, save/load);
 * :func:`load_dataset` — read the generic or the authors' data layout;
+* :class:`Session` — the robot's ask/tell loop: suggest the next action, observe it;
 * :class:`ActivePerception` — information gain of actions on a fitted model;
+* :func:`evaluate` — the paper's simulated protocol on a labelled test set;
 * :func:`information_gain`, :func:`exact_information_gain` — the estimator itself;
 * :mod:`mhdp.selection` — greedy, lazy greedy, random and brute-force optimizers.
+
+The layout runs one way: data (:mod:`mhdp.data`) → model (:mod:`mhdp.model`) →
+information gain (:mod:`mhdp.infogain`) → objectives (:mod:`mhdp.objectives`) →
+optimizers (:mod:`mhdp.selection`) → active perception (:mod:`mhdp.active`,
+:mod:`mhdp.session`) → protocol (:mod:`mhdp.protocol`) → experiments
+(:mod:`mhdp.experiments`) → command line (:mod:`mhdp.cli`).
+
+Names are imported on first use, so ``import mhdp`` loads no compiled kernel.
 """
 
+from importlib import import_module
+
 from ._version import __version__
+from .errors import DataError, InputError, ModelFileError
 
-from .active import ActivePerception, AdaptiveMC, evaluate, plan  # noqa: E402
-from .datasets import synthetic  # noqa: E402
-from .errors import DataError, InputError, ModelFileError  # noqa: E402
-from .infogain import IGEstimate, exact_information_gain, information_gain  # noqa: E402
-from .data import Dataset, load_dataset  # noqa: E402
-from .model import MHDP, Recognition  # noqa: E402
+_EXPORTS = {
+    "MHDP": "model",
+    "Recognition": "model",
+    "Dataset": "data",
+    "load_dataset": "data",
+    "synthetic": "datasets",
+    "ActivePerception": "active",
+    "AdaptiveMC": "active",
+    "plan": "active",
+    "Session": "session",
+    "Suggestion": "session",
+    "evaluate": "protocol",
+    "EvaluationResult": "protocol",
+    "information_gain": "infogain",
+    "exact_information_gain": "infogain",
+    "IGEstimate": "infogain",
+}
 
-__all__ = [
-    "MHDP",
-    "Recognition",
-    "Dataset",
-    "load_dataset",
-    "synthetic",
-    "ActivePerception",
-    "AdaptiveMC",
-    "evaluate",
-    "plan",
-    "information_gain",
-    "exact_information_gain",
-    "IGEstimate",
-    "DataError",
-    "InputError",
-    "ModelFileError",
-    "__version__",
-]
+__all__ = sorted(_EXPORTS) + ["DataError", "InputError", "ModelFileError", "__version__"]
+
+
+def __getattr__(name):
+    mod = _EXPORTS.get(name)
+    if mod is None:
+        raise AttributeError(f"module 'mhdp' has no attribute {name!r}")
+    value = getattr(import_module(f".{mod}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return __all__

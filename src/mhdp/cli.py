@@ -1,7 +1,11 @@
-"""The ``mhdp`` command line.
+"""The ``mhdp`` command line: every parser and every print of the package.
 
-Every error about the user's input is printed as one line, ``mhdp: error:
-...``, with exit status 2 and no traceback.
+The commands are a thin face over the library (nothing below imports this
+module). Every error about the user's input is printed as one line,
+``mhdp: error: ...``, with exit status 2 and no traceback; checks that can be
+made before a long computation (output paths, option values) are made first.
+``--json [FILE]`` means the same everywhere: JSON to FILE, or to standard
+output when no file (or ``-``) is given. ``--seed`` defaults to 0 everywhere.
 """
 
 from __future__ import annotations
@@ -9,16 +13,27 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import unicodedata
 from pathlib import Path
 
 import numpy as np
 
+from ._version import __version__
 from .errors import InputError
 
 __all__ = ["main", "build_parser"]
 
 
-def _kv_list(text: str, cast, what: str) -> dict:
+# ------------------------------------------------------------------ helpers
+
+
+def _safe(text) -> str:
+    """``text`` with control characters (terminal escape sequences) shown as escapes, for printing ids."""
+    return "".join(c if unicodedata.category(c)[0] != "C" else c.encode("unicode_escape").decode("ascii") for c in str(text))
+
+
+def _kv_list(text, cast, what: str) -> dict:
+    """Parse ``a=1,b=2``; refuse repeated keys and bad values."""
     out = {}
     if text is None:
         return out
@@ -27,13 +42,60 @@ def _kv_list(text: str, cast, what: str) -> dict:
         if not item:
             continue
         if "=" not in item:
-            raise InputError(f"{what}: expected modality=value pairs like v=100,as=80, got {item!r}")
-        k, v = item.split("=", 1)
+            raise InputError(f"{what}: expected name=value pairs like v=100,as=80, got {item!r}")
+        k, v = (x.strip() for x in item.split("=", 1))
+        if not k:
+            raise InputError(f"{what}: a name is missing in {item!r}")
+        if k in out:
+            raise InputError(f"{what}: {k!r} is given twice")
         try:
-            out[k.strip()] = cast(v.strip())
+            out[k] = cast(v)
         except ValueError:
-            raise InputError(f"{what}: {v.strip()!r} is not a valid value for {k.strip()!r}") from None
+            raise InputError(f"{what}: {v!r} is not a valid value for {k!r}") from None
     return out
+
+
+def _number(what, positive=False, integer=False, maximum=None):
+    """An argparse type: a finite number (> 0 with ``positive``), at most ``maximum``."""
+
+    def parse(text):
+        try:
+            v = int(text) if integer else float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if integer else 'a number'}") from None
+        if not np.isfinite(v) or (positive and v <= 0):
+            raise argparse.ArgumentTypeError(f"{text!r}: {what} must be a {'positive ' if positive else ''}finite number")
+        if maximum is not None and v > maximum:
+            raise argparse.ArgumentTypeError(f"{text!r}: {what} must be at most {maximum:g}")
+        return v
+
+    return parse
+
+
+def _nonneg_int(text):
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
+    return v
+
+
+def _pos_int(text):
+    v = _nonneg_int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
+    return v
+
+
+def _names(text, what: str) -> list:
+    names = [m.strip() for m in (text or "").split(",") if m.strip()]
+    if not names:
+        raise InputError(f"{what}: name at least one, e.g. v or v,h")
+    if len(set(names)) != len(names):
+        raise InputError(f"{what}: a name is given twice in {text!r}")
+    return names
 
 
 def _resample_arg(text):
@@ -55,13 +117,22 @@ def _alpha_arg(text):
         return _kv_list(text, float, "--alpha0")
 
 
-def _modalities_arg(text):
-    if text is None:
+def _actions_arg(text):
+    """``shake=as+h;hit=ah`` -> {"shake": ("as", "h"), "hit": ("ah",)}."""
+    if not text:
         return None
-    mods = [m.strip() for m in text.split(",") if m.strip()]
-    if not mods:
-        raise InputError("--modalities: name at least one modality")
-    return mods
+    acts = {}
+    for part in text.split(";"):
+        part = part.strip()
+        if not part:
+            continue
+        if "=" not in part:
+            raise InputError(f"--actions: expected name=mod+mod;name=mod, got {part!r}")
+        name, mods = (x.strip() for x in part.split("=", 1))
+        if name in acts:
+            raise InputError(f"--actions: action {name!r} is given twice")
+        acts[name] = tuple(m.strip() for m in mods.split("+") if m.strip())
+    return acts
 
 
 def _load_model(path):
@@ -70,14 +141,45 @@ def _load_model(path):
     return MHDP.load(path)
 
 
-def _write_json(obj, out):
-    text = json.dumps(obj, indent=2)
-    if out in (None, "-"):
+def _json_target(arg):
+    """Check a ``--json`` target before any work; None = no JSON, '-' = stdout."""
+    if arg not in (None, "-"):
+        from .util import check_output_file
+
+        check_output_file(arg)
+    return arg
+
+
+def _emit_json(doc, target) -> None:
+    from .util import atomic_write_text, dumps_strict
+
+    text = dumps_strict(doc, indent=2)
+    if target == "-":
         print(text)
     else:
-        from .util import atomic_write_text
+        atomic_write_text(target, text + "\n")
 
-        atomic_write_text(Path(out), text + "\n")
+
+def _log(msg) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _load_new_objects(paths, dims):
+    """Objects for recognize / plan: histogram files, object folders, or a folder of several objects."""
+    from .data import load_dataset, load_objects
+
+    out, single = [], []
+    for p in map(Path, paths):
+        if p.is_dir() and any(q.is_dir() or "_" in q.stem for q in p.iterdir() if q.suffix == ".csv" or q.is_dir()):
+            ds = load_dataset(p, split="test")
+            for j, oid in enumerate(ds.object_ids):
+                obs = {m: ds.counts[m][j] for m in ds.modalities if ds.counts[m][j].sum() > 0}
+                out.append((oid, obs))
+        else:
+            single.append(p)
+    if single:
+        out.extend(load_objects(single, dims=dims))
+    return out
 
 
 # ---------------------------------------------------------------- commands
@@ -86,68 +188,63 @@ def _write_json(obj, out):
 def cmd_fit(args):
     from .data import load_dataset
     from .model import MHDP
+    from .util import check_output_file
 
+    check_output_file(args.output)
     weights = _kv_list(args.weights, float, "--weights") or None
-    resample = _resample_arg(args.resample)
-    alpha0 = _alpha_arg(args.alpha0) if args.alpha0 is not None else 2.0
-    ds = load_dataset(args.data, split=args.split)
-    model = MHDP(
-        n_iter=args.iterations,
-        lam=args.lam,
-        gamma=args.gamma,
-        alpha0=alpha0,
-        weights=weights,
-        resample=resample,
-        resample_hyper=args.resample_hyper,
-        random_state=args.seed,
-        progress=not args.quiet,
-    )
+    kwargs = {"layout": args.layout} if args.layout != "auto" else {}
+    ds = load_dataset(args.data, split=args.split, **kwargs)
+    alpha0 = _alpha_arg(args.alpha0)
+    model = MHDP(n_iter=args.iterations, lam=args.lam, gamma=args.gamma, weights=weights,
+                 resample=_resample_arg(args.resample), resample_hyper=args.resample_hyper, random_state=args.seed,
+                 progress=not args.quiet, **({} if alpha0 is None else {"alpha0": alpha0}))
     model.fit(ds)
     model.save(args.output)
     if not args.quiet:
-        print(f"fitted {ds.n_objects} objects, {len(ds.modalities)} modalities ({', '.join(ds.modalities)}): "
-              f"{model.n_categories_} categories, {model.n_tables_} tables; wrote {args.output}", file=sys.stderr)
+        _log(f"fitted {ds.n_objects} objects, {len(ds.modalities)} modalities ({', '.join(ds.modalities)}): "
+             f"{model.n_categories_} categories, {model.n_tables_} tables; wrote {args.output}")
     return 0
 
 
-def _posterior_lines(name, rec, top=3):
+def _posterior_line(name, rec, top=3):
     p = rec.posterior
     order = np.argsort(-p)[:top]
     C = p.shape[0] - 1
     parts = [f"{'new' if k == C else k}: {p[k]:.3f}" for k in order]
-    return f"{name}: category {rec.argmax if rec.argmax < C else 'new'}  ({', '.join(parts)})  from {','.join(rec.modalities)}"
+    return f"{_safe(name)}: category {rec.argmax if rec.argmax < C else 'new'}  ({', '.join(parts)})  from {','.join(rec.modalities)}"
+
+
+def _pick(model, name, obs, mods):
+    if mods is None:
+        return obs
+    unknown = [m for m in mods if m not in model.dims_]
+    if unknown:
+        raise InputError(f"--observed: unknown modality {unknown[0]!r}; the model has {list(model.modalities_)}")
+    missing = [m for m in mods if m not in obs or np.asarray(obs[m]).sum() == 0]
+    if missing:
+        raise InputError(f"object {_safe(name)!r} has no {missing[0]!r} histogram (it has {sorted(obs)})")
+    return {m: obs[m] for m in mods}
 
 
 def cmd_recognize(args):
-    from .data import load_objects
-
+    target = _json_target(args.json)
     model = _load_model(args.model)
-    objs = load_objects(args.objects, dims=model.dims_)
-    mods = _modalities_arg(args.modalities)
-    out = []
-    for name, obs in objs:
-        if mods is not None:
-            unknown = [m for m in mods if m not in model.dims_]
-            if unknown:
-                raise InputError(f"--modalities: unknown modality {unknown[0]!r}; the model has {list(model.modalities_)}")
-            missing = [m for m in mods if m not in obs]
-            if missing:
-                raise InputError(f"object {name!r} has no {missing[0]!r} histogram (it has {sorted(obs)})")
-            obs = {m: obs[m] for m in mods}
-        rec = model.recognize(obs, n_samples=args.samples, random_state=args.seed)
-        out.append((name, rec))
-    if args.json:
-        docs = [{"object": n, "posterior": r.posterior.tolist(), "argmax": r.argmax, "modalities": list(r.modalities)} for n, r in out]
-        _write_json(docs[0] if len(docs) == 1 else docs, None)
+    objs = _load_new_objects(args.objects, model.dims_)
+    mods = None if args.observed is None else _names(args.observed, "--observed")
+    out = [(name, model.recognize(_pick(model, name, obs, mods), n_samples=args.samples, random_state=args.seed))
+           for name, obs in objs]
+    if target is not None:
+        docs = [{"object": n, "posterior": r.posterior.tolist(), "argmax": r.argmax, "modalities": list(r.modalities)}
+                for n, r in out]
+        _emit_json(docs[0] if len(docs) == 1 else docs, target)
     else:
         for n, r in out:
-            print(_posterior_lines(n, r))
+            print(_posterior_line(n, r))
     return 0
 
 
-def cmd_info(args):
-    model = _load_model(args.model)
-    info = {
+def _info_doc(model) -> dict:
+    doc = {
         "n_categories": model.n_categories_,
         "training_argmax": model.training_argmax_.tolist(),
         "training_objects": model.object_ids_,
@@ -156,105 +253,325 @@ def cmd_info(args):
         "weights": model.weights_,
         "alpha0": model.alpha0_,
         "resample": model.resample_,
+        "actions": model.actions_,
         "lam": model.lam_,
         "gamma": model.gamma_,
         "n_tables": model.n_tables_,
         "category_tables": model.category_tables_.tolist(),
         "objects_per_category": np.bincount(model.training_argmax_, minlength=model.n_categories_).tolist(),
-        "final_log_likelihood": float(model.log_likelihood_[-1]),
-        "n_iter": len(model.log_likelihood_),
+        "seed": getattr(model, "seed_", None),
     }
-    if args.json:
-        _write_json(info, None)
-    else:
-        print(f"{model.n_categories_} categories over {len(model.object_ids_)} training objects; modalities "
-              + ", ".join(f"{m} ({model.dims_[m]} bins)" for m in model.modalities_))
-        print(f"lambda {model.lam_:.4g}, gamma {model.gamma_:.4g}, {model.n_tables_} tables, "
-              f"final log joint {info['final_log_likelihood']:.1f} after {info['n_iter']} sweeps")
-        for k in range(model.n_categories_):
-            members = [o for o, a in zip(model.object_ids_, model.training_argmax_) if a == k]
-            print(f"  category {k}: {len(members)} objects  {' '.join(members[:12])}{' ...' if len(members) > 12 else ''}")
+    trace = getattr(model, "log_joint_", None)
+    if trace is None:
+        trace = model.log_likelihood_
+    doc["final_log_joint"] = float(trace[-1]) if len(trace) else None
+    doc["n_iter"] = len(trace)
+    labels = getattr(model, "training_labels_", None)
+    if labels is not None:
+        from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
+
+        keep = np.asarray(labels) >= 0
+        doc["ari"] = float(adjusted_rand_score(np.asarray(labels)[keep], model.training_argmax_[keep]))
+        doc["nmi"] = float(normalized_mutual_info_score(np.asarray(labels)[keep], model.training_argmax_[keep]))
+    for key in ("chain_ari", "n_chains_"):
+        if hasattr(model, key):
+            doc[key.rstrip("_")] = getattr(model, key)
+    return doc
+
+
+def cmd_info(args):
+    target = _json_target(args.json)
+    model = _load_model(args.model)
+    doc = _info_doc(model)
+    if target is not None:
+        _emit_json(doc, target)
+        return 0
+    print(f"{model.n_categories_} categories over {len(model.object_ids_)} training objects")
+    print("modality  bins  weight  alpha0  N^m")
+    for m in model.modalities_:
+        n = model.resample_.get(m)
+        print(f"  {_safe(m):<8s}{model.dims_[m]:5d}  {model.weights_[m]:6.3g}  {model.alpha0_[m]:6.3g}  {'-' if n is None else n}")
+    if model.actions_:
+        print("actions: " + "; ".join(f"{_safe(a)} = {'+'.join(map(_safe, v))}" for a, v in model.actions_.items()))
+    tail = f", final log joint {doc['final_log_joint']:.1f} after {doc['n_iter']} sweeps" if doc["final_log_joint"] is not None else ""
+    print(f"lambda {model.lam_:.4g}, gamma {model.gamma_:.4g}, {model.n_tables_} tables{tail}; seed {doc['seed']}")
+    if "ari" in doc:
+        print(f"agreement with the training labels: ARI {doc['ari']:.3f}, NMI {doc['nmi']:.3f}")
+    for k in range(model.n_categories_):
+        members = [_safe(o) for o, a in zip(model.object_ids_, model.training_argmax_) if a == k]
+        print(f"  category {k}: {len(members)} objects  {' '.join(members[:12])}{' ...' if len(members) > 12 else ''}")
+    return 0
+
+
+def _cost_opts(args, actions, candidates) -> dict:
+    costs = _kv_list(args.costs, float, "--costs") or None
+    if costs is not None:
+        unknown = [a for a in costs if a not in actions]
+        if unknown:
+            raise InputError(f"--costs: unknown action {unknown[0]!r}; the actions are {list(actions)}")
+        bad = [a for a, c in costs.items() if not np.isfinite(c) or c <= 0]
+        if bad:
+            raise InputError(f"--costs: the cost of {bad[0]!r} must be a positive finite number")
+        missing = [a for a in candidates if a not in costs]
+        if missing:
+            raise InputError(f"--costs: no cost given for action {missing[0]!r}")
+        costs = {a: costs[a] for a in candidates}
+    if args.stop_confidence is not None and not 0 < args.stop_confidence <= 1:
+        raise InputError("--stop-confidence must be in (0, 1]")
+    return {"costs": costs, "time_budget": args.time_budget, "stop_gain_below": args.stop_gain,
+            "stop_confidence_above": args.stop_confidence}
+
+
+def cmd_plan(args):
+    from ._validation import normalize_actions, remaining_actions
+    from .active import ActivePerception, plan
+
+    target = _json_target(args.json)
+    model = _load_model(args.model)
+    objs = _load_new_objects(args.objects, model.dims_)
+    if len(objs) != 1:
+        raise InputError(f"plan takes one object; the files hold {len(objs)}: {[_safe(n) for n, _ in objs][:5]}")
+    name, obs = objs[0]
+    observed = _names(args.observed, "--observed")
+    obs = _pick(model, name, obs, observed)
+    actions = normalize_actions(_actions_arg(args.actions) or model.actions_, model.modalities_)
+    cand = remaining_actions(actions, observed)
+    if not cand:
+        raise InputError("every action's modalities are observed already: nothing to plan")
+    opts = _cost_opts(args, actions, cand)
+    if opts["stop_confidence_above"] is not None:
+        raise InputError("--stop-confidence needs observations revealed as actions are taken: use mhdp evaluate or mhdp serve")
+    ap = ActivePerception(model, actions, n_samples=args.samples, random_state=args.seed)
+    budget = None if opts["time_budget"] is not None else args.budget
+    res, single, rec = plan(ap, obs, budget=budget, method=args.method, random_state=args.seed, **opts)
+    stop = {"gain": "stop_gain", "time": "budget", "budget": None, "exhausted": None, None: None}.get(res.stopped_by)
+    doc = {"object": name, "observed": observed, "method": args.method, "plan": list(res.sequence),
+           "gains": [float(g) for g in res.chosen_gains],
+           "information_gain": {a: {"value": e.value, "stderr": e.stderr} for a, e in single.items()},
+           "ig_evaluations": res.n_evaluations, "stopped_by": res.stopped_by, "stop": stop,
+           "cost_spent": res.cost_spent, "posterior": rec.posterior.tolist()}
+    if target is not None:
+        _emit_json(doc, target)
+        return 0
+    cat = "new (not yet seen)" if rec.argmax == model.n_categories_ else rec.argmax
+    print(f"{_safe(name)}: observed {','.join(observed)}; category {cat} (p = {rec.posterior.max():.3f})")
+    for a, e in sorted(single.items(), key=lambda kv: -kv[1].value):
+        print(f"  IG({_safe(a)}) = {e.value:.4f} ± {e.stderr:.4f} nats")
+    if res.sequence:
+        print(f"next: {' -> '.join(map(_safe, res.sequence))}  ({args.method}, {res.n_evaluations} IG evaluations)")
+    if stop is not None:
+        print(f"stop: {stop}")
+    return 0
+
+
+def cmd_evaluate(args):
+    from ._validation import normalize_actions, remaining_actions
+    from .active import AdaptiveMC
+    from .data import load_dataset
+    from .protocol import evaluate
+
+    target = _json_target(args.json)
+    model = _load_model(args.model)
+    test = load_dataset(args.testdata, split="test")
+    methods = _names(args.methods, "--methods")
+    initial = _names(args.observed, "--observed")
+    actions = normalize_actions(_actions_arg(args.actions) or model.actions_, model.modalities_)
+    opts = _cost_opts(args, actions, remaining_actions(actions, initial))
+    mc = None if args.adaptive_mc is None else AdaptiveMC(target_se=args.adaptive_mc)
+    res = evaluate(model, test, initial, methods, actions=actions, n_samples=args.samples, seeds=args.seeds,
+                   random_state=args.seed, reference=args.reference, progress=not args.quiet, mc=mc, **opts)
+    if target is not None:
+        _emit_json(res.to_json(), target)
+    if target != "-":
+        print(res.to_text())
     return 0
 
 
 def cmd_demo(args):
-    from .experiments import run_demo
+    from .experiments import demo
 
-    return run_demo(out=args.out, seed=args.seed, quick=args.quick, progress=not args.quiet)
-
-
-def cmd_plan(args):
-    from .active import plan_cli
-
-    return plan_cli(args)
-
-
-def cmd_evaluate(args):
-    from .active import evaluate_cli
-
-    return evaluate_cli(args)
+    _, text = demo(out=args.out, seed=args.seed, quick=args.quick, progress=not args.quiet, log=None if args.quiet else _log)
+    print(text)
+    return 0
 
 
 def cmd_reproduce(args):
-    from .experiments import reproduce_cli
+    from . import experiments
 
-    return reproduce_cli(args)
+    if getattr(args, "experiment", None) is None:
+        raise InputError("say which experiment: mhdp reproduce exp1 --data DIR --out OUT, exp2 --out OUT or bundled --out OUT")
+    log = None if args.quiet else _log
+    if args.experiment == "exp1":
+        res = experiments.exp1(args.data, args.out, seeds=args.seeds, n_samples=args.samples, n_iter=args.iterations,
+                               sd_repeats=args.sd_repeats, progress=not args.quiet, random_state=args.seed, log=log)
+        print(experiments._exp1_report(res))
+    elif args.experiment == "exp2":
+        res = experiments.exp2(args.out, seeds=args.seeds, n_samples=args.samples, n_iter=args.iterations,
+                               progress=not args.quiet, random_state=args.seed, log=log)
+        print(experiments._exp2_report(res))
+    else:
+        res = experiments.bundled(args.out, seeds=args.seeds, n_samples=args.samples, n_iter=args.iterations,
+                                  progress=not args.quiet, random_state=args.seed, log=log)
+        print(res["report"])
+    return 0
+
+
+def cmd_serve(args):
+    try:
+        from .serve import serve
+    except ImportError:  # pragma: no cover - the server module is part of the package
+        raise InputError("this mhdp has no server") from None
+    model = _load_model(args.model)
+    defaults = {"n_samples": args.samples}
+    return serve(model, sys.stdin, sys.stdout, **defaults) or 0
 
 
 # ------------------------------------------------------------------ parser
 
 
-def build_parser() -> argparse.ArgumentParser:
-    from ._version import __version__
+def _add_json(p):
+    p.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE",
+                   help="write JSON to FILE (to standard output when FILE is omitted or '-')")
 
-    p = argparse.ArgumentParser(
-        prog="mhdp",
-        description="Multimodal Hierarchical Dirichlet Process: categorisation, recognition and active perception.",
-    )
-    p.add_argument("--version", action="version", version=f"mhdp {__version__}")
-    sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
-    f = sub.add_parser("fit", help="fit an MHDP to a dataset and save the model")
+def _add_seed(p):
+    p.add_argument("--seed", type=_nonneg_int, default=0, help="random seed (default 0)")
+
+
+def _add_samples(p, default):
+    p.add_argument("--samples", type=_pos_int, default=default, help=f"posterior samples K (default {default})")
+
+
+def _add_cost_options(p):
+    p.add_argument("--costs", default=None, help="cost (e.g. seconds) of each action: as=30,ah=30,h=40 (cost-benefit selection)")
+    p.add_argument("--time-budget", type=_number("--time-budget"), default=None, help="total cost available for the actions")
+    p.add_argument("--stop-gain", type=_number("--stop-gain"), default=None, help="stop when the best remaining IG is below this (nats)")
+    p.add_argument("--stop-confidence", type=_number("--stop-confidence", positive=True), default=None,
+                   help="stop when the top category's probability exceeds this")
+    p.add_argument("--actions", default=None, help="actions yielding several modalities: shake=as+h;hit=ah (default: the model's)")
+
+
+def _observed_option(p, required, aliases):
+    p.add_argument("--observed", *aliases, dest="observed", required=required, metavar="MODS",
+                   help="modalities observed (comma list: v or v,h)" + ("" if required else "; default: all the object has"))
+
+
+def _parser_fit(sub):
+    f = sub.add_parser("fit", help="fit an MHDP to a dataset and save the model", description="Fit an MHDP to a dataset and save the model (.npz).")
     f.add_argument("data", help="dataset directory (generic layout, or the authors' root / training folder)")
     f.add_argument("-o", "--output", required=True, help="model file to write (.npz)")
-    f.add_argument("--iterations", type=int, default=200, help="Gibbs sweeps (default 200)")
-    f.add_argument("--seed", type=int, default=None, help="random seed")
-    f.add_argument("--resample", default=None, help="resample histograms: v=100,as=80,... or 'paper'")
+    f.add_argument("--iterations", type=_pos_int, default=200, help="Gibbs sweeps (default 200)")
+    _add_seed(f)
+    f.add_argument("--resample", default=None, help="resample histograms to fixed totals: v=100,as=80,... or 'paper'")
     f.add_argument("--weights", default=None, help="modality weights w^m: v=1,h=2")
-    f.add_argument("--alpha0", default=None, help="Dirichlet alpha0: one number or v=2,h=1 (default 2)")
-    f.add_argument("--lam", type=float, default=0.1, help="table concentration lambda (default 0.1)")
-    f.add_argument("--gamma", type=float, default=1.0, help="category concentration gamma (default 1)")
+    f.add_argument("--alpha0", default=None, help="Dirichlet alpha0: one number or v=2,h=1 (default: modalities.toml, else 2)")
+    f.add_argument("--lam", type=_number("--lam", positive=True, maximum=1e6), default=0.1, help="table concentration lambda (default 0.1)")
+    f.add_argument("--gamma", type=_number("--gamma", positive=True, maximum=1e6), default=1.0, help="category concentration gamma (default 1)")
     f.add_argument("--resample-hyper", action="store_true", help="resample lambda and gamma during sampling")
     f.add_argument("--split", default="training", choices=["training", "test"], help="part of the authors' layout to read")
+    f.add_argument("--layout", default="auto", choices=["auto", "generic", "authors", "objects"],
+                   help="data layout (default: detected; ambiguous folders are refused)")
     f.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
     f.set_defaults(func=cmd_fit)
 
-    r = sub.add_parser("recognize", help="category posterior of new objects")
-    r.add_argument("model")
-    r.add_argument("objects", nargs="+", metavar="OBJECT", help="files <name>_<modality>.csv, or directories of <modality>.csv")
-    r.add_argument("--modalities", default=None, help="use only these modalities: v,ah")
-    r.add_argument("--samples", type=int, default=1000, help="posterior samples (default 1000)")
-    r.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    r.add_argument("--json", action="store_true", help="print JSON")
-    r.set_defaults(func=cmd_recognize)
 
-    i = sub.add_parser("info", help="describe a model file")
-    i.add_argument("model")
-    i.add_argument("--json", action="store_true", help="print JSON")
+def _parser_recognize_info(sub):
+    r = sub.add_parser("recognize", help="category posterior of new objects", description="Category posterior of new objects.")
+    r.add_argument("model", help="model file (.npz) written by mhdp fit")
+    r.add_argument("objects", nargs="+", metavar="OBJECT",
+                   help="files <name>_<modality>.csv, folders of <modality>.csv, or a folder of several objects")
+    _observed_option(r, False, ["--modalities"])
+    _add_samples(r, 1000)
+    _add_seed(r)
+    _add_json(r)
+    r.set_defaults(func=cmd_recognize)
+    i = sub.add_parser("info", help="describe a model file", description="Describe a model file.")
+    i.add_argument("model", help="model file (.npz)")
+    _add_json(i)
     i.set_defaults(func=cmd_info)
 
-    d = sub.add_parser("demo", help="a short Experiment 2 on built-in synthetic data")
+
+def _parser_plan_evaluate(sub):
+    from .protocol import EVAL_METHODS, REFERENCES
+    from .selection import OPTIMIZERS
+
+    p = sub.add_parser("plan", help="the next action(s) by information gain, from the observed modalities",
+                       description="The next action(s) by information gain, from the observed modalities only.")
+    p.add_argument("model", help="model file (.npz)")
+    p.add_argument("objects", nargs="+", metavar="OBJECT", help="histogram files <name>_<modality>.csv or a folder (one object)")
+    _observed_option(p, True, [])
+    p.add_argument("--budget", type=_pos_int, default=1, help="number of actions to plan (default 1)")
+    p.add_argument("--method", default="lazy", choices=sorted(OPTIMIZERS), help="optimizer (default lazy)")
+    _add_samples(p, 5000)
+    _add_seed(p)
+    _add_cost_options(p)
+    _add_json(p)
+    p.set_defaults(func=cmd_plan)
+
+    e = sub.add_parser("evaluate", help="the simulated active-perception protocol on a test set",
+                       description="The simulated active-perception protocol of the paper on a test set.")
+    e.add_argument("model", help="model file (.npz)")
+    e.add_argument("testdata", help="test dataset directory (e.g. the authors' test/ folder)")
+    _observed_option(e, True, ["--initial"])
+    e.add_argument("--methods", default="greedy,lazy,random", help=f"comma list of {','.join(EVAL_METHODS)} (default greedy,lazy,random)")
+    _add_samples(e, 5000)
+    e.add_argument("--seeds", type=_pos_int, default=1, help="repeat the protocol with this many seeds (default 1)")
+    _add_seed(e)
+    e.add_argument("--reference", default="auto", choices=REFERENCES,
+                   help="what counts as correct: labels (test label -> category holding most training objects of it), "
+                        "twins (training object of the same id), auto (labels when both sides have them, else twins)")
+    _add_cost_options(e)
+    e.add_argument("--adaptive-mc", type=_number("--adaptive-mc", positive=True), default=None, metavar="SE",
+                   help="adaptive Monte Carlo: refine each IG only to this standard error (nats) or until its comparison is settled")
+    _add_json(e)
+    e.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    e.set_defaults(func=cmd_evaluate)
+
+
+def _parser_reproduce(sub):
+    r = sub.add_parser("reproduce", help="reproduce the paper's experiments (tables, figures, report)",
+                       description="Reproduce the paper's experiments: results.json, report.md and figures in --out.")
+    rs = r.add_subparsers(dest="experiment", metavar="EXPERIMENT")
+    specs = [("exp1", "Experiment 1: the real robot data of 17 objects (vision first)", 5, 5000),
+             ("exp2", "Experiment 2: synthetic data, 63 objects, 20 modalities (modality 1 first)", 1, 5000),
+             ("bundled", "beyond the paper: actions that yield two modalities (joint IG vs separate)", 3, 2000)]
+    for name, helptext, seeds, samples in specs:
+        e = rs.add_parser(name, help=helptext, description=helptext)
+        if name == "exp1":
+            e.add_argument("--data", required=True, help="the authors' data folder (holding training/ and test/)")
+            e.add_argument("--sd-repeats", type=_number("--sd-repeats", integer=True, positive=True), default=100,
+                           help="repeats per K for figure 12 (default 100, at least 2)")
+        e.add_argument("--out", required=True, help="output folder (created if needed)")
+        e.add_argument("--seeds", type=_pos_int, default=seeds, help=f"model (and data) seeds (default {seeds})")
+        _add_samples(e, samples)
+        e.add_argument("--iterations", type=_pos_int, default=200, help="Gibbs sweeps (default 200)")
+        e.add_argument("--seed", type=_nonneg_int, default=0, help="first seed (default 0)")
+        e.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    r.set_defaults(func=cmd_reproduce)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mhdp", description="Multimodal Hierarchical Dirichlet Process: categorisation, "
+                                "recognition and active perception.")
+    p.add_argument("--version", action="version", version=f"mhdp {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+    _parser_fit(sub)
+    _parser_recognize_info(sub)
+    _parser_plan_evaluate(sub)
+    _parser_reproduce(sub)
+    d = sub.add_parser("demo", help="a short Experiment 2 on built-in synthetic data (no data needed)",
+                       description="A short Experiment 2 on built-in synthetic data, with figures.")
     d.add_argument("--out", default="mhdp-demo", help="folder for figures and results (default ./mhdp-demo)")
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--quick", action="store_true", help="an even shorter run")
-    d.add_argument("-q", "--quiet", action="store_true")
+    _add_seed(d)
+    d.add_argument("--quick", action="store_true", help="an even shorter run (7 objects)")
+    d.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     d.set_defaults(func=cmd_demo)
-
-    from .active import add_cli_commands
-    from .experiments import add_reproduce_command
-
-    add_cli_commands(sub, cmd_plan, cmd_evaluate)
-    add_reproduce_command(sub, cmd_reproduce)
+    s = sub.add_parser("serve", help="active-perception sessions over JSON lines on stdin/stdout",
+                       description="Active-perception sessions for a controller in any language: JSON lines on standard "
+                                   "input, one answer per request on standard output (see the README).")
+    s.add_argument("model", help="model file (.npz)")
+    _add_samples(s, 5000)
+    s.set_defaults(func=cmd_serve)
     return p
 
 
@@ -267,13 +584,16 @@ def main(argv=None) -> int:
     try:
         return int(args.func(args) or 0)
     except InputError as exc:
-        print(f"mhdp: error: {exc}", file=sys.stderr)
+        print(f"mhdp: error: {_safe(exc)}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        if isinstance(exc, BrokenPipeError):
+            return 0
+        print(f"mhdp: error: {_safe(exc)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("mhdp: interrupted", file=sys.stderr)
         return 130
-    except BrokenPipeError:
-        return 0
 
 
 if __name__ == "__main__":  # pragma: no cover

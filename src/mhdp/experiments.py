@@ -9,18 +9,19 @@ beside ours.
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 from . import plots
-from .active import ActivePerception, RecognitionCache, evaluate, kl_divergence
+from ._validation import check_int
+from .active import ActivePerception, kl_divergence
 from .errors import InputError
-from .util import atomic_write_text
+from .protocol import evaluate
+from .util import atomic_write_text, prepare_output_dir
 
-__all__ = ["exp1", "exp2", "bundled", "run_demo", "PAPER_EXP1", "PAPER_EXP2"]
+__all__ = ["exp1", "exp2", "bundled", "demo", "PAPER_EXP1", "PAPER_EXP2"]
 
 #: The paper's reported numbers (Table 1 and section 6).
 PAPER_EXP1 = {
@@ -37,9 +38,10 @@ PAPER_EXP2 = {
 _KEYS = ("v_only", "v_ig_min", "v_ig_mid", "v_ig_max", "full")
 
 
-def _say(msg, quiet=False):
-    if not quiet:
-        print(msg, file=sys.stderr, flush=True)
+def _say(log, msg):
+    """Report progress through the caller's ``log`` callable (the CLI prints it); silent without one."""
+    if log is not None:
+        log(msg)
 
 
 def _mean_sd(xs):
@@ -59,66 +61,96 @@ def _bar(total, desc, progress):
 
 
 def exp1(data_dir, out, seeds: int = 5, n_samples: int = 5000, n_iter: int = 200, sd_repeats: int = 100,
-         sd_ks=(10, 100, 1000, 5000), progress: bool = True, random_state: int = 0, figures: bool = True) -> dict:
+         sd_ks=(10, 100, 1000, 5000), progress: bool = True, random_state: int = 0, figures: bool = True,
+         log=None) -> dict:
     """Section 5: the real robot data of 17 objects, vision first.
 
     Trains on ``training/`` (all four modalities, resampled to the paper's
     N^m, w^m = 1), then for each of the 17 test objects starts from vision
     only. Repeated for ``seeds`` model seeds; figures use the first.
+    ``results.json`` and ``report.md`` are written before the figures.
+    ``log`` (a callable taking a string) receives progress messages.
     """
     from .data import PAPER_RESAMPLE, load_dataset
-    from .model import MHDP
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    seeds = check_int("seeds", seeds, minimum=1)
+    sd_repeats = check_int("sd_repeats", sd_repeats, minimum=2)
+    out = prepare_output_dir(out)
     train = load_dataset(data_dir, split="training")
     test = load_dataset(data_dir, split="test")
-    if train.modalities != ("v", "as", "ah", "h") or test.n_objects != train.n_objects:
+    if train.modalities != ("v", "as", "ah", "h") or sorted(test.object_ids) != sorted(train.object_ids):
         raise InputError(f"{data_dir}: expected the authors' layout (modalities v, as, ah, h; test twins of the training objects)")
-    quiet = not progress
-    J = test.n_objects
-    acts = ["as", "ah", "h"]
     per_seed = []
     first = None
     t_ig = []
     for s in range(seeds):
         seed = random_state + s
-        _say(f"[exp1] seed {seed}: fitting the MHDP on {train.n_objects} objects ({n_iter} sweeps)", quiet)
-        model = MHDP(n_iter=n_iter, resample=PAPER_RESAMPLE, random_state=seed, progress=progress).fit(train)
-        ref = model.training_argmax_
-        ap = ActivePerception(model, n_samples=n_samples, random_state=seed)
-        caches = [RecognitionCache(ap, test.observation(j), seed=1000 * seed + j) for j in range(J)]
-        rng = np.random.default_rng([seed, 1])
-        ig = np.zeros((J, 3))
-        ig_se = np.zeros((J, 3))
-        kl_v = np.zeros(J)
-        kl_after = np.zeros((J, 3))
-        hit = {k: np.zeros(J, bool) for k in _KEYS}
-        fixed = {a: np.zeros(J, bool) for a in acts}
-        bar = _bar(J, f"exp1 seed {seed}: first action", progress)
-        for j in range(J):
-            c = caches[j]
-            full = c(frozenset(["v", "as", "ah", "h"])).posterior
-            rv = c(frozenset(["v"]))
-            for i, a in enumerate(acts):
-                t0 = time.perf_counter()
-                est = ap.set_gain(rv, [a], random_state=rng)
-                t_ig.append(time.perf_counter() - t0)
-                ig[j, i], ig_se[j, i] = est.value, est.stderr
-                pa = c(frozenset(["v", a])).posterior
-                kl_after[j, i] = kl_divergence(full, pa)
-                fixed[a][j] = np.argmax(pa) == ref[j]
-            kl_v[j] = kl_divergence(full, rv.posterior)
-            order = np.argsort(ig[j], kind="stable")  # ascending IG: min, mid, max
-            hit["v_only"][j] = np.argmax(rv.posterior) == ref[j]
-            for key, i in zip(("v_ig_min", "v_ig_mid", "v_ig_max"), order):
-                hit[key][j] = np.argmax(c(frozenset(["v", acts[i]])).posterior) == ref[j]
-            hit["full"][j] = np.argmax(full) == ref[j]
-            bar.update(1)
-        bar.close()
-        _say(f"[exp1] seed {seed}: sequential selection (greedy, lazy, random, best, worst, average)", quiet)
-        ev = evaluate(model, test, ["v"], ["greedy", "lazy", "random", "best", "worst", "average"], n_samples=n_samples,
-                      random_state=seed, caches=caches, progress=progress)
+        rec, details = _exp1_seed(train, test, seed, n_samples, n_iter, PAPER_RESAMPLE, progress, log, t_ig)
+        per_seed.append(rec)
+        if first is None:
+            first = details
+    sd_vs_k = _exp1_sd_vs_k(first["model"], test, sd_ks, sd_repeats, random_state, progress)
+    results = _exp1_results(per_seed, first, sd_vs_k, test, seeds, n_samples, n_iter, PAPER_RESAMPLE, t_ig)
+    atomic_write_text(out / "results.json", json.dumps(results, indent=1, allow_nan=False) + "\n")
+    atomic_write_text(out / "report.md", _exp1_report(results))
+    if figures:
+        results["figures"] = _exp1_figures(out, results, first, test)
+        atomic_write_text(out / "results.json", json.dumps(results, indent=1, allow_nan=False) + "\n")
+        atomic_write_text(out / "report.md", _exp1_report(results))
+    return results
+
+
+_EXP1_ACTIONS = ["as", "ah", "h"]
+
+
+def _exp1_seed(train, test, seed, n_samples, n_iter, resample, progress, log, t_ig):
+    """One model seed of Experiment 1: the first action after vision (Table 1, figure 5) and the sequences (figure 9)."""
+    from .model import MHDP
+
+    acts = _EXP1_ACTIONS
+    J = test.n_objects
+    _say(log, f"[exp1] seed {seed}: fitting the MHDP on {train.n_objects} objects ({n_iter} sweeps)")
+    model = MHDP(n_iter=n_iter, resample=resample, random_state=seed, progress=progress).fit(train)
+    pos = {o: i for i, o in enumerate(model.object_ids_)}
+    ref = np.array([model.training_argmax_[pos[o]] for o in test.object_ids])
+    _say(log, f"[exp1] seed {seed}: sequential selection (greedy, lazy, random, best, worst, average)")
+    ev = evaluate(model, test, ["v"], ["greedy", "lazy", "random", "best", "worst", "average"], n_samples=n_samples,
+                  random_state=seed, reference="twins", progress=progress)
+    ap = ActivePerception(model, n_samples=n_samples, random_state=seed)
+    # the protocol's recognitions again (same object seeds, same posteriors) for the first-action analysis
+    caches = []
+    for j in range(J):
+        c = ap.cache(ev.object_seeds[0][j])
+        c.add(test.observation(j))
+        caches.append(c)
+    rng = np.random.default_rng([seed, 1])
+    ig = np.zeros((J, 3))
+    ig_se = np.zeros((J, 3))
+    kl_v = np.zeros(J)
+    kl_after = np.zeros((J, 3))
+    hit = {k: np.zeros(J, bool) for k in _KEYS}
+    fixed = {a: np.zeros(J, bool) for a in acts}
+    bar = _bar(J, f"exp1 seed {seed}: first action", progress)
+    for j in range(J):
+        c = caches[j]
+        full = c(frozenset(["v", "as", "ah", "h"])).posterior
+        rv = c(frozenset(["v"]))
+        for i, a in enumerate(acts):
+            t0 = time.perf_counter()
+            est = ap.set_gain(rv, [a], random_state=rng)
+            t_ig.append(time.perf_counter() - t0)
+            ig[j, i], ig_se[j, i] = est.value, est.stderr
+            pa = c(frozenset(["v", a])).posterior
+            kl_after[j, i] = kl_divergence(full, pa)
+            fixed[a][j] = np.argmax(pa) == ref[j]
+        kl_v[j] = kl_divergence(full, rv.posterior)
+        order = np.argsort(ig[j], kind="stable")  # ascending IG: min, mid, max
+        hit["v_only"][j] = np.argmax(rv.posterior) == ref[j]
+        for key, i in zip(("v_ig_min", "v_ig_mid", "v_ig_max"), order):
+            hit[key][j] = np.argmax(c(frozenset(["v", acts[i]])).posterior) == ref[j]
+        hit["full"][j] = np.argmax(full) == ref[j]
+        bar.update(1)
+    bar.close()
         rec = {
             "seed": seed,
             "n_categories": int(len(set(model.training_argmax_.tolist()))),
@@ -131,19 +163,20 @@ def exp1(data_dir, out, seeds: int = 5, n_samples: int = 5000, n_iter: int = 200
             "mean_kl_after": {"v_only": float(kl_v.mean()),
                               **{k: float(np.mean(kl_after[np.arange(J), np.argsort(ig, axis=1, kind="stable")[:, i]]))
                                  for i, k in enumerate(("v_ig_min", "v_ig_mid", "v_ig_max"))}},
-            "kl_curves": {m: ev[m]["kl"] for m in ev["methods"]},
-            "accuracy_curves": {m: ev[m]["accuracy"] for m in ev["methods"]},
-            "ig_evaluations": {m: ev[m]["ig_evaluations"] for m in ("greedy", "lazy")},
+            "kl_curves": {m: ev[m].kl for m in ev.methods},
+            "accuracy_curves": {m: ev[m].accuracy for m in ev.methods},
+            "ig_evaluations": {m: ev[m].ig_evaluations for m in ("greedy", "lazy")},
+            "stopping": ev["greedy"].stopping,
         }
-        per_seed.append(rec)
-        if first is None:
-            first = dict(model=model, ap=ap, caches=caches, ig=ig, ig_se=ig_se, kl_v=kl_v, kl_after=kl_after, ev=ev)
-        rec["stopping"] = ev["greedy"]["stopping"]
+    return rec, dict(model=model, ap=ap, caches=caches, ig=ig, ig_se=ig_se, kl_v=kl_v, kl_after=kl_after, ev=ev)
 
-    # ---- Figure 12: SD of the IG estimate against K (object 15, vision only)
-    model, ap0 = first["model"], first["ap"]
+
+def _exp1_sd_vs_k(model, test, sd_ks, sd_repeats, random_state, progress) -> dict:
+    """Figure 12: SD of the IG estimate against K (object 15, vision only), the chain rerun each time."""
+    acts = _EXP1_ACTIONS
     # the object's histogram is resampled once (as in the protocol); each repeat reruns the chain
     obj15 = model.prepare_observation(test.observation(14, ["v"]), np.random.default_rng([random_state, 15]))
+
     sd = {a: [] for a in acts}
     sd_virtual = {a: [] for a in acts}
     se_mean = {a: [] for a in acts}
@@ -166,14 +199,20 @@ def exp1(data_dir, out, seeds: int = 5, n_samples: int = 5000, n_iter: int = 200
             se_mean[a].append(float(np.mean(ses[a])))
             sd_virtual[a].append(float(np.std([apk.set_gain(rk, [a], random_state=rng).value for _ in range(min(sd_repeats, 30))], ddof=1)))
     bar.close()
+    return {"k": list(map(int, sd_ks)), "sd": sd, "sd_virtual_only": sd_virtual, "mean_stderr": se_mean,
+            "repeats": sd_repeats, "object": test.object_ids[14]}
 
+
+def _exp1_results(per_seed, first, sd_vs_k, test, seeds, n_samples, n_iter, resample, t_ig) -> dict:
+    acts = _EXP1_ACTIONS
+    model, ap0 = first["model"], first["ap"]
     recognized = {k: _mean_sd([r["recognized"][k] for r in per_seed]) for k in _KEYS}
     methods = per_seed[0]["kl_curves"].keys()
     kl_curves = {m: np.mean([r["kl_curves"][m] for r in per_seed], axis=0).tolist() for m in methods}
     kl_sd = {m: np.std([r["kl_curves"][m] for r in per_seed], axis=0, ddof=1).tolist() if seeds > 1 else None for m in methods}
     results = {
         "experiment": "exp1",
-        "settings": {"seeds": seeds, "n_samples": n_samples, "n_iter": n_iter, "resample": PAPER_RESAMPLE,
+        "settings": {"seeds": seeds, "n_samples": n_samples, "n_iter": n_iter, "resample": resample,
                      "lam": model.lam_, "gamma": model.gamma_, "alpha0": model.alpha0_, "weights": model.weights_,
                      "n_chains": ap0.n_chains, "burn_in": ap0.burn_in},
         "paper": PAPER_EXP1,
@@ -189,21 +228,16 @@ def exp1(data_dir, out, seeds: int = 5, n_samples: int = 5000, n_iter: int = 200
         "n_categories": _mean_sd([r["n_categories"] for r in per_seed])["mean"],
         "n_categories_per_seed": [r["n_categories"] for r in per_seed],
         "ig_seconds_median": float(np.median(t_ig)),
-        "ig_sd_vs_k": {"k": list(map(int, sd_ks)), "sd": sd, "sd_virtual_only": sd_virtual, "mean_stderr": se_mean,
-                       "repeats": sd_repeats, "object": test.object_ids[14]},
+        "ig_sd_vs_k": sd_vs_k,
         "first_seed": {
             "ig": first["ig"].tolist(), "ig_stderr": first["ig_se"].tolist(), "kl_v_only": first["kl_v"].tolist(),
             "kl_after": first["kl_after"].tolist(), "actions": acts,
             "category_posterior": model.category_posterior_.tolist(),
-            "greedy_sequences": first["ev"]["greedy"]["sequences"],
-            "lazy_sequences": first["ev"]["lazy"]["sequences"],
+            "greedy_sequences": first["ev"]["greedy"].sequences,
+            "lazy_sequences": first["ev"]["lazy"].sequences,
         },
         "per_seed": per_seed,
     }
-    if figures:
-        results["figures"] = _exp1_figures(out, results, first, test)
-    atomic_write_text(out / "results.json", json.dumps(results, indent=1) + "\n")
-    atomic_write_text(out / "report.md", _exp1_report(results))
     return results
 
 
@@ -339,33 +373,36 @@ def _exp1_report(res) -> str:
 
 
 def exp2(out, seeds: int = 1, n_samples: int = 5000, n_iter: int = 200, progress: bool = True, random_state: int = 0,
-         objects=None, figures: bool = True, methods=("greedy", "lazy", "random")) -> dict:
-    """Section 6: synthetic data (21 classes, 63 objects, 20 modalities), starting from modality 1."""
+         objects=None, figures: bool = True, methods=("greedy", "lazy", "random"), log=None) -> dict:
+    """Section 6: synthetic data (21 classes, 63 objects, 20 modalities), starting from modality 1.
+
+    ``results.json`` and ``report.md`` are written before the figures; ``log``
+    (a callable taking a string) receives progress messages.
+    """
     from sklearn.metrics import adjusted_rand_score
 
     from .datasets import synthetic
     from .model import MHDP
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    quiet = not progress
+    seeds = check_int("seeds", seeds, minimum=1)
+    out = prepare_output_dir(out)
     per_seed = []
     first = None
     for s in range(seeds):
         seed = random_state + s
         data = synthetic(random_state=seed)
-        _say(f"[exp2] seed {seed}: fitting the MHDP on {data.n_objects} synthetic objects, {len(data.modalities)} modalities", quiet)
+        _say(log, f"[exp2] seed {seed}: fitting the MHDP on {data.n_objects} synthetic objects, {len(data.modalities)} modalities")
         model = MHDP(n_iter=n_iter, random_state=seed, progress=progress).fit(data)
         pure = data.labels < data.n_pure
         ari = adjusted_rand_score(data.labels[pure], model.training_argmax_[pure])
-        _say(f"[exp2] seed {seed}: {len(set(model.training_argmax_.tolist()))} categories, ARI on pure objects {ari:.3f}; "
-             f"selecting actions for {data.n_objects if objects is None else len(objects)} objects", quiet)
+        _say(log, f"[exp2] seed {seed}: {len(set(model.training_argmax_.tolist()))} categories, ARI on pure objects {ari:.3f}; "
+             f"selecting actions for {data.n_objects if objects is None else len(objects)} objects")
         ev = evaluate(model, data, ["m1"], list(methods), n_samples=n_samples, random_state=seed, objects=objects, progress=progress)
         rec = {
             "seed": seed,
             "n_categories": int(len(set(model.training_argmax_.tolist()))),
             "ari_pure": float(ari),
-            "stopping": ev["greedy"]["stopping"] if "greedy" in ev else None,
+            "stopping": ev["greedy"].stopping if "greedy" in ev else None,
             "kl_curves": {m: ev[m]["kl"] for m in methods},
             "accuracy_curves": {m: ev[m]["accuracy"] for m in methods},
             "ig_evaluations": {m: ev[m]["ig_evaluations"] for m in methods if m != "random"},
@@ -377,7 +414,7 @@ def exp2(out, seeds: int = 1, n_samples: int = 5000, n_iter: int = 200, progress
     results = {
         "experiment": "exp2",
         "settings": {"seeds": seeds, "n_samples": n_samples, "n_iter": n_iter, "lam": model.lam_, "gamma": model.gamma_,
-                     "alpha0": model.alpha0_["m1"], "n_bins": int(model.dims_["m1"]), "objects": ev["objects"]},
+                     "alpha0": model.alpha0_["m1"], "n_bins": int(model.dims_["m1"]), "objects": ev.objects},
         "paper": PAPER_EXP2,
         "n_categories": _mean_sd([r["n_categories"] for r in per_seed])["mean"],
         "n_categories_per_seed": [r["n_categories"] for r in per_seed],
@@ -393,21 +430,23 @@ def exp2(out, seeds: int = 1, n_samples: int = 5000, n_iter: int = 200, progress
                        "sequences": {m: ev[m]["sequences"] for m in methods}},
         "per_seed": per_seed,
     }
+    atomic_write_text(out / "results.json", json.dumps(results, indent=1, allow_nan=False) + "\n")
+    atomic_write_text(out / "report.md", _exp2_report(results))
     if figures:
         f = {}
         f["fig13"] = str(plots.posterior_map(model.category_posterior_, out / "fig13_categorisation.png",
                                              title="Experiment 2: P(k | X_j) of the 63 objects").name)
         f["fig14"] = str(plots.kl_curves(results["kl_curves"], out / "fig14_kl_curves.png",
                                          title="Experiment 2: KL to the final state per step").name)
-        ids = ev["objects"]
+        ids = ev.objects
         if "object51" in ids:
             oi = ids.index("object51")
             rows = {m: np.asarray(ev[m]["posteriors"][oi]) for m in methods}
             f["fig15"] = str(plots.posterior_steps(rows, out / "fig15_object51_posteriors.png",
                                                    title="Object 51 (mixed): posterior per step").name)
         results["figures"] = f
-    atomic_write_text(out / "results.json", json.dumps(results, indent=1) + "\n")
-    atomic_write_text(out / "report.md", _exp2_report(results))
+        atomic_write_text(out / "results.json", json.dumps(results, indent=1, allow_nan=False) + "\n")
+        atomic_write_text(out / "report.md", _exp2_report(results))
     return results
 
 
@@ -454,7 +493,7 @@ def _exp2_report(res) -> str:
 
 
 def bundled(out, seeds: int = 3, n_samples: int = 2000, n_iter: int = 200, progress: bool = True, random_state: int = 0,
-            figures: bool = True) -> dict:
+            figures: bool = True, log=None) -> dict:
     """Actions that yield two modalities each: their joint IG against treating the modalities separately.
 
     On :func:`mhdp.datasets.bundled_actions` data, greedy selection from the
@@ -467,22 +506,22 @@ def bundled(out, seeds: int = 3, n_samples: int = 2000, n_iter: int = 200, progr
     from .datasets import bundled_actions
     from .model import MHDP
 
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    seeds = check_int("seeds", seeds, minimum=1)
+    out = prepare_output_dir(out)
     rules = ("joint", "sum", "max")
     per_seed = []
     for s in range(seeds):
         seed = random_state + s
         data = bundled_actions(random_state=seed)
-        _say(f"[bundled] seed {seed}: fitting {data.n_objects} objects, actions {data.actions}", not progress)
+        _say(log, f"[bundled] seed {seed}: fitting {data.n_objects} objects, actions {data.actions}")
         model = MHDP(n_iter=n_iter, random_state=seed, progress=progress).fit(data)
         rec = {"seed": seed, "n_categories": model.n_categories_}
         for rule in rules:
             ev = evaluate(model, data, ["start"], ["greedy"], actions=data.actions, n_samples=n_samples, random_state=seed,
                           combine=rule, progress=progress)
             g = ev["greedy"]
-            rec[rule] = {"kl": g["kl"], "accuracy": g["accuracy"],
-                         "first_action": {a: float(np.mean([q[0] == a for q in g["sequences"]])) for a in data.actions}}
+            rec[rule] = {"kl": g.kl, "accuracy": g.accuracy,
+                         "first_action": {a: float(np.mean([q[0] == a for q in g.sequences])) for a in data.actions}}
         per_seed.append(rec)
     res = {"experiment": "bundled", "settings": {"seeds": seeds, "n_samples": n_samples, "n_iter": n_iter,
                                                  "actions": {a: list(v) for a, v in data.actions.items()}},
@@ -490,9 +529,6 @@ def bundled(out, seeds: int = 3, n_samples: int = 2000, n_iter: int = 200, progr
            "accuracy_curves": {r: np.mean([p[r]["accuracy"] for p in per_seed], axis=0).tolist() for r in rules},
            "first_action": {r: {a: float(np.mean([p[r]["first_action"][a] for p in per_seed])) for a in data.actions} for r in rules},
            "per_seed": per_seed}
-    if figures:
-        res["figures"] = {"kl": str(plots.kl_curves(res["kl_curves"], out / "bundled_kl_curves.png",
-                                                    title="Actions yielding two modalities: joint IG vs separate").name)}
     lines = ["# Actions that yield several modalities", "",
              f"Data: `mhdp.datasets.bundled_actions`, {seeds} seeds, K = {n_samples}, greedy from `start`. Actions: "
              + ", ".join(f"{a} = {'+'.join(v)}" for a, v in data.actions.items()) + ".", "",
@@ -500,8 +536,13 @@ def bundled(out, seeds: int = 3, n_samples: int = 2000, n_iter: int = 200, progr
     for r in rules:
         fa = ", ".join(f"{a} {100 * v:.0f}%" for a, v in res["first_action"][r].items() if v > 0)
         lines.append(f"| {r} | {res['kl_curves'][r][1]:.3f} | {res['kl_curves'][r][2]:.3f} | {res['accuracy_curves'][r][1]:.2f} | {fa} |")
-    atomic_write_text(out / "results.json", json.dumps(res, indent=1) + "\n")
-    atomic_write_text(out / "report.md", "\n".join(lines) + "\n")
+    res["report"] = "\n".join(lines) + "\n"
+    atomic_write_text(out / "results.json", json.dumps(res, indent=1, allow_nan=False) + "\n")
+    atomic_write_text(out / "report.md", res["report"])
+    if figures:
+        res["figures"] = {"kl": str(plots.kl_curves(res["kl_curves"], out / "bundled_kl_curves.png",
+                                                    title="Actions yielding two modalities: joint IG vs separate").name)}
+        atomic_write_text(out / "results.json", json.dumps(res, indent=1, allow_nan=False) + "\n")
     return res
 
 
@@ -510,81 +551,36 @@ def bundled(out, seeds: int = 3, n_samples: int = 2000, n_iter: int = 200, progr
 # ---------------------------------------------------------------------------
 
 
-def run_demo(out="mhdp-demo", seed: int = 0, quick: bool = False, progress: bool = True) -> int:
+def demo(out="mhdp-demo", seed: int = 0, quick: bool = False, progress: bool = True, log=None) -> tuple:
     """``mhdp demo``: a short Experiment 2 on built-in synthetic data, with figures.
 
     Fits all 63 synthetic objects, then runs greedy, lazy greedy and random
     selection from modality 1 on one object of each of the 21 classes
     (``quick``: 7 objects) at K = 1,000.
+
+    Returns
+    -------
+    (dict, str)
+        The results (as :func:`exp2`) and a plain-text summary.
     """
     t0 = time.perf_counter()
     # one object of each class (quick: of every third class), mixed object 51 (index 50) among them
     objects = list(range(2, 63, 3)) if not quick else list(range(5, 63, 9))
-    res = exp2(out, seeds=1, n_samples=1000, n_iter=150, progress=progress, random_state=seed, objects=objects)
+    res = exp2(out, seeds=1, n_samples=1000, n_iter=150, progress=progress, random_state=seed, objects=objects, log=log)
     ige = res["ig_evaluations"]
     kl = res["kl_curves"]
-    print("MHDP on the built-in synthetic data (paper, section 6): 63 objects of 21 classes, 20 modalities")
-    print(f"  categories found: {res['n_categories_per_seed'][0]} (14 pure classes planted; paper found 14); "
-          f"adjusted Rand index on pure objects: {res['ari_pure']['mean']:.3f}")
-    print(f"  active perception from modality 1 on {len(objects)} objects, K = 1000 samples:")
-    print("  method   KL@0    KL@1    KL@3    KL@5    area   IG evaluations per object")
+    lines = ["MHDP on the built-in synthetic data (paper, section 6): 63 objects of 21 classes, 20 modalities",
+             f"  categories found: {res['n_categories_per_seed'][0]} (14 pure classes planted; paper found 14); "
+             f"adjusted Rand index on pure objects: {res['ari_pure']['mean']:.3f}",
+             f"  active perception from modality 1 on {len(objects)} objects, K = 1000 samples:",
+             "  method   KL@0    KL@1    KL@3    KL@5    area   IG evaluations per object"]
     for m in ("greedy", "lazy", "random"):
         y = kl[m]
         ev = f"{ige[m]['mean']:.1f} (sd {ige[m]['sd']:.1f})" if m in ige else "0"
-        print(f"  {m:<7s} {y[0]:6.3f}  {y[1]:6.3f}  {y[3]:6.3f}  {y[5]:6.3f}  {res['kl_area'][m]:6.2f}   {ev}")
+        lines.append(f"  {m:<7s} {y[0]:6.3f}  {y[1]:6.3f}  {y[3]:6.3f}  {y[5]:6.3f}  {res['kl_area'][m]:6.2f}   {ev}")
     if "lazy" in ige and "greedy" in ige:
         saved = 1 - ige["lazy"]["mean"] / ige["greedy"]["mean"]
-        print(f"  lazy greedy saved {100 * saved:.0f}% of greedy's IG evaluations (paper: 71.7 vs 190, 62%)")
-    print(f"  wrote {Path(out) / 'results.json'}, {Path(out) / 'report.md'} and figures "
-          f"{', '.join(res.get('figures', {}).values())} in {Path(out).resolve()}  ({time.perf_counter() - t0:.0f} s)")
-    return 0
-
-
-def add_reproduce_command(sub, func):
-    """Register ``mhdp reproduce exp1|exp2``."""
-    r = sub.add_parser("reproduce", help="reproduce the paper's experiments (tables, figures, report)")
-    rs = r.add_subparsers(dest="experiment", metavar="EXPERIMENT")
-    e1 = rs.add_parser("exp1", help="Experiment 1: the real robot data of 17 objects")
-    e1.add_argument("--data", required=True, help="the authors' data folder (holding training/ and test/)")
-    e1.add_argument("--out", required=True, help="output folder")
-    e1.add_argument("--seeds", type=int, default=5, help="model seeds (default 5)")
-    e1.add_argument("--samples", type=int, default=5000, help="Monte Carlo samples K (default 5000)")
-    e1.add_argument("--iterations", type=int, default=200)
-    e1.add_argument("--sd-repeats", type=int, default=100, help="repeats per K for figure 12 (default 100)")
-    e1.add_argument("--seed", type=int, default=0, help="first seed")
-    e1.add_argument("-q", "--quiet", action="store_true")
-    e2 = rs.add_parser("exp2", help="Experiment 2: synthetic data, 63 objects, 20 modalities")
-    e2.add_argument("--out", required=True)
-    e2.add_argument("--seeds", type=int, default=1)
-    e2.add_argument("--samples", type=int, default=5000)
-    e2.add_argument("--iterations", type=int, default=200)
-    e2.add_argument("--seed", type=int, default=0)
-    e2.add_argument("-q", "--quiet", action="store_true")
-    e3 = rs.add_parser("bundled", help="beyond the paper: actions that yield two modalities (joint IG vs separate)")
-    e3.add_argument("--out", required=True)
-    e3.add_argument("--seeds", type=int, default=3)
-    e3.add_argument("--samples", type=int, default=2000)
-    e3.add_argument("--iterations", type=int, default=200)
-    e3.add_argument("--seed", type=int, default=0)
-    e3.add_argument("-q", "--quiet", action="store_true")
-    r.set_defaults(func=func)
-
-
-def reproduce_cli(args) -> int:
-    if getattr(args, "experiment", None) is None:
-        raise InputError("say which experiment: mhdp reproduce exp1 --data DIR --out OUT, or mhdp reproduce exp2 --out OUT")
-    if args.seeds < 1:
-        raise InputError("--seeds must be at least 1")
-    if args.experiment == "exp1":
-        res = exp1(args.data, args.out, seeds=args.seeds, n_samples=args.samples, n_iter=args.iterations,
-                   sd_repeats=args.sd_repeats, progress=not args.quiet, random_state=args.seed)
-        print(_exp1_report(res))
-    elif args.experiment == "exp2":
-        res = exp2(args.out, seeds=args.seeds, n_samples=args.samples, n_iter=args.iterations, progress=not args.quiet,
-                   random_state=args.seed)
-        print(_exp2_report(res))
-    else:
-        bundled(args.out, seeds=args.seeds, n_samples=args.samples, n_iter=args.iterations, progress=not args.quiet,
-                random_state=args.seed)
-        print((Path(args.out) / "report.md").read_text())
-    return 0
+        lines.append(f"  lazy greedy saved {100 * saved:.0f}% of greedy's IG evaluations (paper: 71.7 vs 190, 62%)")
+    lines.append(f"  wrote results.json, report.md and figures {', '.join(res.get('figures', {}).values())} "
+                 f"in {Path(out).resolve()}  ({time.perf_counter() - t0:.0f} s)")
+    return res, "\n".join(lines)

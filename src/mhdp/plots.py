@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
+
+from .util import atomic_write_bytes
 
 __all__ = [
     "posterior_map",
@@ -28,13 +31,13 @@ def _plt():
 
 
 def _save(fig, path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    tmp.replace(path)
-    _plt().close(fig)
-    return path
+    """Render ``fig`` to PNG in memory, write it atomically (:func:`mhdp.util.atomic_write_bytes`), always close it."""
+    try:
+        buf = io.BytesIO()
+        fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+        return atomic_write_bytes(path, buf.getvalue())
+    finally:
+        _plt().close(fig)
 
 
 def posterior_map(post, path, title="Categorisation: P(k | X_j)", object_labels=None):

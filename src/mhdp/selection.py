@@ -7,44 +7,8 @@ function, seen only through its marginal gains -- apart from the *optimizers*
 that choose the actions, which are picked by name (``select(objective,
 "lazy")``), in the spirit of the apricot library.
 
-Objectives
-----------
-An objective is any object with the three members of :class:`Objective`:
-
-``actions``
-    The candidate action names, in a fixed order.  Ties between equal gains
-    are always broken in favour of the action that comes first in this order.
-``gain(action)``
-    The marginal gain of ``action`` given the actions committed so far.
-``commit(action)``
-    Take ``action``.  An *adaptive* objective (a robot) then reveals the real
-    observation of that action, and later gains are conditioned on it; a
-    *non-adaptive* objective (a plain set function :math:`F`) just adds it to
-    the committed set, and later gains are :math:`F(A \\cup a) - F(A)`.
-
-Optional members, used when present:
-
-``adaptive`` (bool)
-    ``False`` declares a non-adaptive objective.  An objective without this
-    attribute is treated as adaptive (the safe choice: it is never copied to
-    plan ahead).
-``gain_with_error(action) -> (value, stderr)``
-    Used instead of ``gain`` (Monte Carlo objectives); the standard errors are
-    kept in :attr:`SelectionResult.gain_errors`.
-``gain_with_error_vs(action, threshold) -> (value, stderr)``
-    Used, when present, for evaluations whose result is about to be compared
-    with a known value (the best gain so far in a greedy step, the next stale
-    bound in a lazy step): an adaptive Monte Carlo objective may stop refining
-    its estimate once the comparison is settled.
-``confidence() -> float``
-    The posterior probability of the most probable category, for the
-    ``stop_confidence_above`` stopping rule.
-``copy()``
-    An independent copy of a non-adaptive objective, used for the dry run of
-    the cost-aware optimizer (``copy.deepcopy`` otherwise).
-
-:class:`SetFunctionObjective` wraps any ``fn(frozenset) -> float`` as a
-non-adaptive objective.
+The objective protocol (``actions``, ``gain``, ``commit`` and the optional
+members) and the objectives themselves are in :mod:`mhdp.objectives`.
 
 Optimizers
 ----------
@@ -76,13 +40,14 @@ import numbers
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Iterator, Protocol, Sequence, runtime_checkable
 
-from mhdp._validation import check_random_state
-from mhdp.errors import InputError
+from ._validation import check_random_state, is_real
+from .errors import InputError
+from .objectives import Objective, SetFunctionObjective, check_action_names
 
 __all__ = [
-    "Objective",
-    "SetFunctionObjective",
     "SelectionResult",
+    "Decision",
+    "Engine",
     "BruteForceResult",
     "greedy",
     "lazy",
@@ -97,152 +62,6 @@ __all__ = [
 # Relative margin by which the best single action must beat the cost-benefit
 # plan before it replaces it (so that exact ties keep the plan).
 _SINGLE_MARGIN = 1e-12
-
-
-# ---------------------------------------------------------------------------
-# Objectives
-# ---------------------------------------------------------------------------
-
-
-@runtime_checkable
-class Objective(Protocol):
-    """What an optimizer sees of an objective.
-
-    Attributes
-    ----------
-    actions : tuple of str
-        All candidate action names, in a fixed order; ties between equal gains
-        are broken in favour of the earlier action.
-
-    Notes
-    -----
-    See the module docstring for the optional members ``adaptive``,
-    ``gain_with_error``, ``gain_with_error_vs``, ``confidence`` and ``copy``.
-    """
-
-    actions: tuple[str, ...]
-
-    def gain(self, action: str) -> float:
-        """Marginal gain of ``action`` given the actions committed so far."""
-        ...
-
-    def commit(self, action: str) -> None:
-        """Take ``action`` (and reveal its observation if adaptive)."""
-        ...
-
-
-class SetFunctionObjective:
-    """A non-adaptive objective made from a set function.
-
-    Parameters
-    ----------
-    actions : sequence of str
-        The candidate actions, in tie-breaking order; names must be unique.
-    fn : callable
-        ``fn(frozenset_of_actions) -> float``, the set function :math:`F`.
-        Each distinct set is evaluated once (values are cached, and the
-        cache is shared with copies made by :meth:`copy`).
-
-    Attributes
-    ----------
-    actions : tuple of str
-    committed : tuple of str
-        The actions committed so far, in order.
-    adaptive : bool
-        Always ``False``.
-    n_calls : int
-        Number of calls made to ``fn`` (cache misses), shared with copies.
-
-    Notes
-    -----
-    ``gain(a)`` is :math:`F(A \\cup \\{a\\}) - F(A)`, where :math:`A` is the
-    committed set.
-    """
-
-    adaptive = False
-
-    def __init__(self, actions: Sequence[str], fn: Callable[[frozenset], float]):
-        self.actions = _check_actions(actions)
-        if not callable(fn):
-            raise InputError("fn must be callable: fn(frozenset) -> float")
-        self._fn = fn
-        self._cache: dict[frozenset, float] = {}
-        self._calls = [0]
-        self._known = frozenset(self.actions)
-        self.committed: tuple[str, ...] = ()
-        self._set: frozenset = frozenset()
-
-    @property
-    def n_calls(self) -> int:
-        return self._calls[0]
-
-    def _value(self, subset: frozenset) -> float:
-        try:
-            return self._cache[subset]
-        except KeyError:
-            pass
-        self._calls[0] += 1
-        value = float(self._fn(subset))
-        self._cache[subset] = value
-        return value
-
-    def _check(self, action: str) -> None:
-        if action not in self._known:
-            raise InputError(f"unknown action {action!r}; known actions: {list(self.actions)}")
-        if action in self._set:
-            raise InputError(f"action {action!r} has already been committed")
-
-    def value(self, subset: Iterable[str] | None = None) -> float:
-        """Return :math:`F` of ``subset`` (default: of the committed set)."""
-        if subset is None:
-            return self._value(self._set)
-        subset = frozenset(subset)
-        unknown = subset - self._known
-        if unknown:
-            raise InputError(f"unknown action(s) {sorted(unknown)}")
-        return self._value(subset)
-
-    def gain(self, action: str) -> float:
-        """Return :math:`F(A \\cup \\{a\\}) - F(A)` for the committed set :math:`A`."""
-        self._check(action)
-        return self._value(self._set | {action}) - self._value(self._set)
-
-    def commit(self, action: str) -> None:
-        """Add ``action`` to the committed set."""
-        self._check(action)
-        self._set = self._set | {action}
-        self.committed = self.committed + (action,)
-
-    def copy(self) -> "SetFunctionObjective":
-        """Return an independent copy (same committed set, shared cache)."""
-        new = object.__new__(SetFunctionObjective)
-        new.actions = self.actions
-        new._fn = self._fn
-        new._cache = self._cache
-        new._calls = self._calls
-        new._known = self._known
-        new.committed = self.committed
-        new._set = self._set
-        return new
-
-    def __repr__(self) -> str:
-        return f"SetFunctionObjective(actions={list(self.actions)}, committed={list(self.committed)})"
-
-
-def _check_actions(actions) -> tuple[str, ...]:
-    if isinstance(actions, str):
-        raise InputError("actions must be a sequence of action names, not a single string")
-    try:
-        actions = tuple(actions)
-    except TypeError:
-        raise InputError("actions must be a sequence of action names") from None
-    for a in actions:
-        if not isinstance(a, str):
-            raise InputError(f"action names must be strings, got {a!r}")
-    if len(set(actions)) != len(actions):
-        dup = sorted({a for a in actions if actions.count(a) > 1})
-        raise InputError(f"action names must be unique; repeated: {dup}")
-    return actions
 
 
 # ---------------------------------------------------------------------------
@@ -356,22 +175,18 @@ class _Options:
         return self.costs is not None
 
 
-def _is_real(x) -> bool:
-    return isinstance(x, numbers.Real) and not isinstance(x, bool)
-
-
 def _validate(objective, budget, costs, time_budget, stop_gain_below, stop_confidence_above,
               evaluate_last) -> _Options:
     for member in ("actions", "gain", "commit"):
         if not hasattr(objective, member):
             raise InputError(f"objective has no {member!r}; it must provide actions, gain() and commit()")
-    actions = _check_actions(objective.actions)
+    actions = check_action_names(objective.actions)
     if budget is not None:
         if not isinstance(budget, numbers.Integral) or isinstance(budget, bool) or budget < 0:
             raise InputError(f"budget must be a non-negative integer or None, got {budget!r}")
         budget = int(budget)
     if time_budget is not None:
-        if not _is_real(time_budget) or math.isnan(time_budget) or time_budget < 0:
+        if not is_real(time_budget) or math.isnan(time_budget) or time_budget < 0:
             raise InputError(f"time_budget must be a non-negative number, got {time_budget!r}")
         time_budget = float(time_budget)
     if costs is not None:
@@ -385,7 +200,7 @@ def _validate(objective, budget, costs, time_budget, stop_gain_below, stop_confi
         if missing:
             raise InputError(f"costs missing for action(s) {missing}")
         for a, c in costs.items():
-            if not _is_real(c) or not math.isfinite(c) or c <= 0:
+            if not is_real(c) or not math.isfinite(c) or c <= 0:
                 raise InputError(f"cost of action {a!r} must be a finite number > 0, got {c!r}")
         costs = {a: float(costs[a]) for a in actions}
     elif time_budget is not None:
@@ -393,11 +208,11 @@ def _validate(objective, budget, costs, time_budget, stop_gain_below, stop_confi
     if costs is not None and time_budget is None:
         time_budget = math.inf
     if stop_gain_below is not None:
-        if not _is_real(stop_gain_below) or math.isnan(stop_gain_below):
+        if not is_real(stop_gain_below) or math.isnan(stop_gain_below):
             raise InputError(f"stop_gain_below must be a number, got {stop_gain_below!r}")
         stop_gain_below = float(stop_gain_below)
     if stop_confidence_above is not None:
-        if not _is_real(stop_confidence_above) or math.isnan(stop_confidence_above):
+        if not is_real(stop_confidence_above) or math.isnan(stop_confidence_above):
             raise InputError(f"stop_confidence_above must be a number, got {stop_confidence_above!r}")
         if not callable(getattr(objective, "confidence", None)):
             raise InputError("stop_confidence_above needs an objective with a confidence() method")
@@ -527,15 +342,49 @@ def _best_single(opts: _Options, values: dict, candidates: Iterable[str]) -> str
     return best
 
 
-def _run(objective, opts: _Options, use_lazy: bool, single_check: bool) -> _Trace:
-    """Greedy or lazy greedy, maximising gain (or gain per cost in cost mode).
+@dataclass(frozen=True)
+class Decision:
+    """One step's choice of the step-by-step engine (:class:`Engine`).
+
+    Attributes
+    ----------
+    action : str
+        The action the optimizer would take now.
+    gain : float
+        Its gain at this step (NaN when taken without evaluation).
+    known : dict
+        Action -> latest known gain of every remaining action (fresh or, for
+        lazy greedy, a stale upper bound).
+    errors : dict
+        Action -> standard error of the values evaluated at this step.
+    final : bool
+        True when the optimizer stops after this action whatever happens (the
+        best single affordable action preferred to a cost-benefit plan).
+    """
+
+    action: str
+    gain: float
+    known: dict
+    errors: dict
+    final: bool = False
+
+
+def _steps(trace: "_Trace", opts: _Options, use_lazy: bool, single_check: bool):
+    """Greedy or lazy greedy as a generator, maximising gain (or gain per cost in cost mode).
+
+    Protocol (see :class:`Engine`, which drives it): the generator first yields
+    ``None`` (ready). At a ``None`` it accepts ``send(action)`` -- an action
+    taken outside the optimizer's choice, committed at once -- or
+    ``send(None)``, which computes the next step and yields a
+    :class:`Decision`. At a Decision it expects ``send(action_taken)`` (the
+    decision's action, or any other remaining one), commits it and yields
+    ``None`` again. It returns its :class:`_Trace` when selection ends.
 
     ``single_check`` (adaptive objectives in cost mode): at the first step,
     take the best single affordable action instead of the cost-benefit choice
     if its gain exceeds the predicted gain of the whole cost-benefit plan,
     and stop there.
     """
-    trace = _Trace(objective)
     actions = opts.actions
     index = {a: i for i, a in enumerate(actions)}
     costs = opts.costs
@@ -543,10 +392,33 @@ def _run(objective, opts: _Options, use_lazy: bool, single_check: bool) -> _Trac
     def key(a: str, g: float) -> float:
         return g / costs[a] if costs is not None else g
 
+    def cost(a: str) -> float:
+        return costs[a] if costs is not None else 1.0
+
     remaining = list(actions)  # kept in action order
     bound: dict = {}  # latest known gain of each remaining action
     fresh: dict = {}  # step at which that gain was evaluated
     heap: list = []  # lazy: (-key, index, action)
+
+    def take(a: str, chosen: str | None, gain: float) -> None:
+        nonlocal remaining
+        _check_can_take(trace, opts, a)
+        if a != chosen and chosen is not None and use_lazy and chosen in bound:
+            # the choice was not taken: it goes back among the candidates, with its fresh bound
+            heapq.heappush(heap, (-key(chosen, bound[chosen]), index[chosen], chosen))
+        trace.take(a, gain if a == chosen else bound.get(a, math.nan), cost(a))
+        remaining = [b for b in remaining if b != a]
+        bound.pop(a, None)
+
+    def outside():
+        """Accept actions taken outside a decision until asked for the next step."""
+        x = yield None
+        while x is not None:
+            trace.end_step({})
+            take(x, None, math.nan)
+            x = yield None
+
+    yield from outside()
     skip_last = use_lazy and not opts.evaluate_last and opts.stop_gain_below is None and not opts.cost_mode
     step = 0
     while True:
@@ -555,18 +427,20 @@ def _run(objective, opts: _Options, use_lazy: bool, single_check: bool) -> _Trac
             break
         step += 1
         alive = set(remaining)
+        final = False
         if skip_last and len(remaining) == 1:
             # Lazy greedy takes the last remaining action without evaluating
             # it: whatever its gain, it is the only choice left.
             a = remaining[0]
             trace.end_step({a: bound[a]} if a in bound else {})
-            trace.take(a, math.nan, costs[a] if costs is not None else 1.0)
-            remaining = []
+            taken = yield Decision(a, math.nan, {a: bound[a]} if a in bound else {}, {})
+            take(a if taken is None else taken, a, math.nan)
+            yield from outside()
             continue
         if not use_lazy or step == 1:
             best_key = None
             for a in remaining:
-                against = None if best_key is None else best_key * (costs[a] if costs is not None else 1.0)
+                against = None if best_key is None else best_key * cost(a)
                 bound[a] = trace.evaluate(a, against)
                 fresh[a] = step
                 if best_key is None or key(a, bound[a]) > best_key:
@@ -581,13 +455,13 @@ def _run(objective, opts: _Options, use_lazy: bool, single_check: bool) -> _Trac
         else:
             while True:
                 _, i, a = heapq.heappop(heap)
-                if a not in alive:  # no longer affordable: dropped for good
+                if a not in alive:  # taken, or no longer affordable: dropped for good
                     continue
                 if fresh[a] == step:
                     chosen = a
                     break
                 # the decision this evaluation feeds: does it beat the next best bound?
-                against = -heap[0][0] * (costs[a] if costs is not None else 1.0) if heap else None
+                against = -heap[0][0] * cost(a) if heap else None
                 bound[a] = trace.evaluate(a, against)
                 fresh[a] = step
                 heapq.heappush(heap, (-key(a, bound[a]), i, a))
@@ -598,20 +472,148 @@ def _run(objective, opts: _Options, use_lazy: bool, single_check: bool) -> _Trac
             trace.alternatives = {"cost_benefit": plan, "best_single": bound[single]}
             if bound[single] > plan + _SINGLE_MARGIN * max(1.0, abs(plan)):
                 chosen = single  # (if its gain is below stop_gain_below, so is every other)
-                if opts.stop_gain_below is None or bound[chosen] >= opts.stop_gain_below:
-                    trace.end_step(known)
-                    trace.take(chosen, bound[chosen], costs[chosen])
-                    trace.stopped_by = "time"
-                    return trace
-        if opts.stop_gain_below is not None and bound[chosen] < opts.stop_gain_below:
+                final = opts.stop_gain_below is None or bound[chosen] >= opts.stop_gain_below
+        if not final and opts.stop_gain_below is not None and bound[chosen] < opts.stop_gain_below:
             trace.end_step(known)
             trace.stopped_by = "gain"
             break
+        errors = dict(trace._step_errors)
         trace.end_step(known)
-        trace.take(chosen, bound[chosen], costs[chosen] if costs is not None else 1.0)
-        remaining = [a for a in remaining if a != chosen]
-        del bound[chosen]
+        taken = yield Decision(chosen, bound[chosen], dict(known), errors, final)
+        take(chosen if taken is None else taken, chosen, bound[chosen])
+        if final:
+            trace.stopped_by = "time"
+            yield None
+            return trace
+        yield from outside()
     return trace
+
+
+def _check_can_take(trace: "_Trace", opts: _Options, a) -> None:
+    if a not in opts.actions or a in trace.sequence:
+        raise InputError(f"action {a!r} cannot be taken: the actions left are "
+                         f"{[b for b in opts.actions if b not in trace.sequence]}")
+
+
+def _random_steps(trace: "_Trace", opts: _Options, rng):
+    """The random baseline with the protocol of :func:`_steps`: each step a uniform draw among the affordable actions."""
+    remaining = list(opts.actions)
+
+    def outside():
+        nonlocal remaining
+        x = yield None
+        while x is not None:
+            _check_can_take(trace, opts, x)
+            trace.end_step({})
+            trace.take(x, math.nan, opts.costs[x] if opts.cost_mode else 1.0)
+            remaining = [b for b in remaining if b != x]
+            x = yield None
+
+    yield from outside()
+    while True:
+        stop, remaining = _end_reason(opts, trace, remaining)
+        if stop:
+            break
+        a = remaining[int(rng.integers(len(remaining)))]
+        trace.end_step({})
+        taken = yield Decision(a, math.nan, {}, {})
+        taken = a if taken is None else taken
+        _check_can_take(trace, opts, taken)
+        trace.take(taken, math.nan, opts.costs[taken] if opts.cost_mode else 1.0)
+        remaining = [b for b in remaining if b != taken]
+        yield from outside()
+    return trace
+
+
+def _drive(gen):
+    """Run a step generator to the end, taking every decision; return its trace."""
+    next(gen)
+    try:
+        while True:
+            d = gen.send(None)
+            gen.send(d.action)
+            if d.final:
+                gen.send(None)
+    except StopIteration as stop:
+        return stop.value
+
+
+class Engine:
+    """An optimizer run step by step, for a controller that owns its loop (ask / tell).
+
+    ``greedy`` and ``lazy`` (with costs, time budget and stopping rules) are
+    the same code whether they run to the end inside :func:`select` or one
+    decision at a time here: :meth:`next_decision` computes the next choice
+    (lazy greedy keeps its stale bounds between steps), :meth:`take` commits
+    the action actually taken -- the suggestion or another remaining action --
+    through ``objective.commit``.
+
+    Parameters
+    ----------
+    objective : Objective
+    method : {"greedy", "lazy", "random"}
+    budget, costs, time_budget, stop_gain_below, stop_confidence_above, random_state, evaluate_last
+        As for :func:`greedy` and :func:`random_selection`. In cost mode the
+        objective is treated as adaptive (step by step; see :func:`greedy`).
+    """
+
+    def __init__(self, objective, method: str = "greedy", budget=None, *, costs=None, time_budget=None,
+                 stop_gain_below=None, stop_confidence_above=None, random_state=None, evaluate_last=False):
+        if method not in OPTIMIZERS:
+            raise InputError(f"unknown selection method {method!r}; choose one of {sorted(OPTIMIZERS)}")
+        if method == "random":
+            stop_gain_below = None  # no gain is evaluated
+        opts = _validate(objective, budget, costs, time_budget, stop_gain_below, stop_confidence_above, evaluate_last)
+        self.method = method
+        self._cost_mode = opts.cost_mode
+        self._run = _Trace(objective)
+        if method == "random":
+            self._gen = _random_steps(self._run, opts, check_random_state(random_state))
+        else:
+            self._gen = _steps(self._run, opts, use_lazy=method == "lazy", single_check=opts.cost_mode)
+        next(self._gen)
+        self._pending: Decision | None = None
+        self._trace = None
+
+    @property
+    def done(self) -> bool:
+        """True once the optimizer has stopped (see :attr:`stopped_by`)."""
+        return self._trace is not None
+
+    @property
+    def stopped_by(self):
+        """Why selection ended (as :attr:`SelectionResult.stopped_by`); None while it goes on."""
+        return None if self._trace is None else self._trace.stopped_by
+
+    def next_decision(self) -> Decision | None:
+        """The next choice (computed once, then returned again until :meth:`take`); None when stopped."""
+        if self._trace is None and self._pending is None:
+            try:
+                self._pending = self._gen.send(None)
+            except StopIteration as stop:
+                self._trace = stop.value
+        return self._pending
+
+    def take(self, action: str) -> None:
+        """Commit ``action`` (the pending decision's or any remaining action)."""
+        if self._trace is not None:
+            raise InputError(f"selection has ended ({self.stopped_by}); no action is expected")
+        try:
+            self._gen.send(action)
+            if self._pending is not None and self._pending.final:
+                self._gen.send(None)
+        except StopIteration as stop:
+            self._trace = stop.value
+        self._pending = None
+
+    def result(self) -> "SelectionResult":
+        """The run so far as a :class:`SelectionResult`."""
+        return self._run.result(self.method, self._cost_mode)
+
+
+def _run(objective, opts: _Options, use_lazy: bool, single_check: bool) -> _Trace:
+    """Greedy or lazy greedy to the end (:func:`_steps`, every decision taken)."""
+    return _drive(_steps(_Trace(objective), opts, use_lazy, single_check))
 
 
 def _cost_aware(objective, opts: _Options, use_lazy: bool, method: str) -> SelectionResult:
@@ -774,17 +776,7 @@ def random_selection(objective, budget=None, *, costs=None, time_budget=None, st
     ``n_evaluations`` is 0.
     """
     opts = _validate(objective, budget, costs, time_budget, None, stop_confidence_above, evaluate_last)
-    rng = check_random_state(random_state)
-    trace = _Trace(objective)
-    remaining = list(opts.actions)
-    while True:
-        stop, remaining = _end_reason(opts, trace, remaining)
-        if stop:
-            break
-        a = remaining[int(rng.integers(len(remaining)))]
-        trace.end_step({})
-        trace.take(a, math.nan, opts.costs[a] if opts.cost_mode else 1.0)
-        remaining = [b for b in remaining if b != a]
+    trace = _drive(_random_steps(_Trace(objective), opts, check_random_state(random_state)))
     return trace.result("random", opts.cost_mode)
 
 
@@ -863,7 +855,7 @@ def brute_force(score: Callable[[frozenset], float], actions: Sequence[str], max
     BruteForceResult
         ``best[L]``, ``worst[L]``, ``average[L]`` and the reaching subsets.
     """
-    actions = _check_actions(actions)
+    actions = check_action_names(actions)
     top = _max_size(actions, max_size)
     sign = 1.0 if lower_is_better else -1.0
     best, worst, average, best_sets, worst_sets = [], [], [], [], []
@@ -890,7 +882,7 @@ def brute_force(score: Callable[[frozenset], float], actions: Sequence[str], max
 
 def all_orders(actions: Sequence[str]) -> Iterator[tuple[str, ...]]:
     """Iterate over every order (permutation) of ``actions``."""
-    return itertools.permutations(_check_actions(actions))
+    return itertools.permutations(check_action_names(actions))
 
 
 def mean_over_orders(score: Callable[[frozenset], float], actions: Sequence[str],
@@ -908,7 +900,7 @@ def mean_over_orders(score: Callable[[frozenset], float], actions: Sequence[str]
     list of float
         One mean per ``L = 0..max_size``.
     """
-    actions = _check_actions(actions)
+    actions = check_action_names(actions)
     top = _max_size(actions, max_size)
     cache: dict = {}
     sums = [0.0] * (top + 1)

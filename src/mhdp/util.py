@@ -1,31 +1,102 @@
-"""Small shared helpers: atomic file writes."""
+"""Writing files: atomic writes that keep the umask, checked output paths, strict JSON.
+
+Every file the package writes (models, results, reports, figures) goes through
+:func:`atomic_write_bytes`: a temporary file in the target's folder, flushed and
+renamed over the target, so a reader never sees half a file and a failure
+leaves the old file in place. Targets are checked first (:func:`check_output_file`,
+:func:`prepare_output_dir`) so that a long computation is not lost to a path
+that cannot be written.
+"""
 
 from __future__ import annotations
 
+import json
+import math
 import os
+import stat
 import tempfile
+import threading
 from pathlib import Path
 
-__all__ = ["atomic_write_text", "atomic_write_bytes"]
+from .errors import InputError
+
+__all__ = ["atomic_write_text", "atomic_write_bytes", "check_output_file", "prepare_output_dir", "dumps_strict"]
+
+_UMASK_LOCK = threading.Lock()
+
+
+def _umask() -> int:
+    with _UMASK_LOCK:  # os.umask can only be read by setting it
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return mask
+
+
+def check_output_file(path) -> Path:
+    """Check that ``path`` can take a new regular file; raise :class:`InputError` if not.
+
+    Refused: a symlink, a directory, a device, a FIFO or any other non-regular
+    file at ``path``, a missing or non-directory parent, or a parent that is
+    not writable. Nothing is written.
+    """
+    path = Path(path)
+    if path.is_symlink():
+        raise InputError(f"{path}: is a symbolic link; name a regular file to write")
+    if path.exists():
+        mode = path.stat().st_mode
+        if stat.S_ISDIR(mode):
+            raise InputError(f"{path}: is a directory; name a file to write")
+        if not stat.S_ISREG(mode):
+            raise InputError(f"{path}: is not a regular file (a device, FIFO or socket); refusing to replace it")
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.is_dir():
+        raise InputError(f"cannot write {path}: no such directory {parent}")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"cannot write {path}: the directory {parent} is not writable")
+    return path
+
+
+def prepare_output_dir(path) -> Path:
+    """Create the output folder ``path`` if needed and check it is a writable directory."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{path}: exists and is not a directory; name an output folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise InputError(f"cannot create the output folder {path}: {exc.strerror}") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise InputError(f"the output folder {path} is not writable")
+    return path
 
 
 def atomic_write_bytes(path, data: bytes) -> Path:
-    """Write ``data`` to ``path`` through a temporary file and a rename, so no half file is left."""
-    path = Path(path)
+    """Write ``data`` to ``path`` through a temporary file and a rename, so no half file is left.
+
+    The file gets the mode of the file it replaces, or ``0o666`` less the
+    umask for a new file. The target is checked with :func:`check_output_file`.
+    """
+    path = check_output_file(path)
     parent = path.parent if str(path.parent) else Path(".")
-    parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
+    mode = path.stat().st_mode & 0o7777 if path.exists() else 0o666 & ~_umask()
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent)
+    except OSError as exc:
+        raise InputError(f"cannot write {path}: {exc.strerror}") from None
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
+        os.chmod(tmp, mode)
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except OSError:
             pass
+        if isinstance(exc, OSError):
+            raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
         raise
     return path
 
@@ -33,3 +104,18 @@ def atomic_write_bytes(path, data: bytes) -> Path:
 def atomic_write_text(path, text: str) -> Path:
     """Text version of :func:`atomic_write_bytes` (UTF-8)."""
     return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def _finite(x):
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_finite(v) for v in x]
+    return x
+
+
+def dumps_strict(obj, **kwargs) -> str:
+    """``json.dumps`` of strict JSON: NaN and infinities become ``null`` (never the invalid ``NaN``)."""
+    return json.dumps(_finite(obj), allow_nan=False, **kwargs)

@@ -1,0 +1,366 @@
+"""Objectives: what the optimizers of :mod:`mhdp.selection` maximise.
+
+An *objective* is a set function over actions seen only through marginal gains
+(the protocol :class:`Objective`); the optimizers never look further. Kept here,
+beside each other, in the spirit of apricot's split between objectives and
+optimizers:
+
+* :class:`SetFunctionObjective` wraps any ``fn(frozenset) -> float`` (a plain,
+  non-adaptive set function; tests and exact baselines use it);
+* :class:`PlanObjective` -- planning from the observed modalities only:
+  F(A) = IG(z; X^A | observed), every set estimated from the same posterior samples;
+* :class:`AdaptiveObjective` -- the robot's objective: after an action is
+  committed its real observation is revealed (from stored data or a callback),
+  the posterior is updated and later gains are conditioned on it.
+
+The protocol
+------------
+``actions``
+    The candidate action names, in a fixed order.  Ties between equal gains
+    are always broken in favour of the action that comes first in this order.
+``gain(action)``
+    The marginal gain of ``action`` given the actions committed so far.
+``commit(action)``
+    Take ``action``.  An *adaptive* objective then reveals the real
+    observation of that action, and later gains are conditioned on it; a
+    *non-adaptive* objective just adds it to the committed set, and later
+    gains are :math:`F(A \\cup a) - F(A)`.
+
+Optional members, used when present:
+
+``adaptive`` (bool)
+    ``False`` declares a non-adaptive objective.  An objective without this
+    attribute is treated as adaptive (it is never copied to plan ahead).
+``gain_with_error(action) -> (value, stderr)``
+    Used instead of ``gain`` (Monte Carlo objectives); the standard errors are
+    kept in :attr:`mhdp.selection.SelectionResult.gain_errors`.
+``gain_with_error_vs(action, threshold) -> (value, stderr)``
+    Used for evaluations whose result is about to be compared with a known
+    value (the best gain so far in a greedy step, the next stale bound in a
+    lazy step): an adaptive Monte Carlo objective may stop refining its
+    estimate once the comparison is settled.
+``confidence() -> float``
+    The probability of the most probable category, for the
+    ``stop_confidence_above`` stopping rule.
+``copy()``
+    An independent copy of a non-adaptive objective, used for the dry run of
+    the cost-aware optimizer (``copy.deepcopy`` otherwise).
+
+The perception objectives take an :class:`mhdp.active.ActivePerception` (the
+model joined to the estimator) but do not import it: they only call its
+``set_gain``, ``adaptive_gain``, ``recognize``, ``prepare`` and ``actions``.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Callable, Iterable, Mapping, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+from ._validation import check_random_state, remaining_actions, spawn_seed
+from .errors import InputError
+
+if TYPE_CHECKING:  # annotations only: objectives do not import the active-perception layer
+    from .active import ActivePerception, AdaptiveMC
+
+__all__ = ["Objective", "SetFunctionObjective", "PlanObjective", "AdaptiveObjective", "check_action_names"]
+
+@runtime_checkable
+class Objective(Protocol):
+    """What an optimizer sees of an objective.
+
+    Attributes
+    ----------
+    actions : tuple of str
+        All candidate action names, in a fixed order; ties between equal gains
+        are broken in favour of the earlier action.
+
+    Notes
+    -----
+    See the module docstring for the optional members ``adaptive``,
+    ``gain_with_error``, ``gain_with_error_vs``, ``confidence`` and ``copy``.
+    """
+
+    actions: tuple[str, ...]
+
+    def gain(self, action: str) -> float:
+        """Marginal gain of ``action`` given the actions committed so far."""
+        ...
+
+    def commit(self, action: str) -> None:
+        """Take ``action`` (and reveal its observation if adaptive)."""
+        ...
+
+
+class SetFunctionObjective:
+    """A non-adaptive objective made from a set function.
+
+    Parameters
+    ----------
+    actions : sequence of str
+        The candidate actions, in tie-breaking order; names must be unique.
+    fn : callable
+        ``fn(frozenset_of_actions) -> float``, the set function :math:`F`.
+        Each distinct set is evaluated once (values are cached, and the
+        cache is shared with copies made by :meth:`copy`).
+
+    Attributes
+    ----------
+    actions : tuple of str
+    committed : tuple of str
+        The actions committed so far, in order.
+    adaptive : bool
+        Always ``False``.
+    n_calls : int
+        Number of calls made to ``fn`` (cache misses), shared with copies.
+
+    Notes
+    -----
+    ``gain(a)`` is :math:`F(A \\cup \\{a\\}) - F(A)`, where :math:`A` is the
+    committed set.
+    """
+
+    adaptive = False
+
+    def __init__(self, actions: Sequence[str], fn: Callable[[frozenset], float]):
+        self.actions = check_action_names(actions)
+        if not callable(fn):
+            raise InputError("fn must be callable: fn(frozenset) -> float")
+        self._fn = fn
+        self._cache: dict[frozenset, float] = {}
+        self._calls = [0]
+        self._known = frozenset(self.actions)
+        self.committed: tuple[str, ...] = ()
+        self._set: frozenset = frozenset()
+
+    @property
+    def n_calls(self) -> int:
+        return self._calls[0]
+
+    def _value(self, subset: frozenset) -> float:
+        try:
+            return self._cache[subset]
+        except KeyError:
+            pass
+        self._calls[0] += 1
+        value = float(self._fn(subset))
+        self._cache[subset] = value
+        return value
+
+    def _check(self, action: str) -> None:
+        if action not in self._known:
+            raise InputError(f"unknown action {action!r}; known actions: {list(self.actions)}")
+        if action in self._set:
+            raise InputError(f"action {action!r} has already been committed")
+
+    def value(self, subset: Iterable[str] | None = None) -> float:
+        """Return :math:`F` of ``subset`` (default: of the committed set)."""
+        if subset is None:
+            return self._value(self._set)
+        subset = frozenset(subset)
+        unknown = subset - self._known
+        if unknown:
+            raise InputError(f"unknown action(s) {sorted(unknown)}")
+        return self._value(subset)
+
+    def gain(self, action: str) -> float:
+        """Return :math:`F(A \\cup \\{a\\}) - F(A)` for the committed set :math:`A`."""
+        self._check(action)
+        return self._value(self._set | {action}) - self._value(self._set)
+
+    def commit(self, action: str) -> None:
+        """Add ``action`` to the committed set."""
+        self._check(action)
+        self._set = self._set | {action}
+        self.committed = self.committed + (action,)
+
+    def copy(self) -> "SetFunctionObjective":
+        """Return an independent copy (same committed set, shared cache)."""
+        new = object.__new__(SetFunctionObjective)
+        new.actions = self.actions
+        new._fn = self._fn
+        new._cache = self._cache
+        new._calls = self._calls
+        new._known = self._known
+        new.committed = self.committed
+        new._set = self._set
+        return new
+
+    def __repr__(self) -> str:
+        return f"SetFunctionObjective(actions={list(self.actions)}, committed={list(self.committed)})"
+
+
+def check_action_names(actions) -> tuple[str, ...]:
+    if isinstance(actions, str):
+        raise InputError("actions must be a sequence of action names, not a single string")
+    try:
+        actions = tuple(actions)
+    except TypeError:
+        raise InputError("actions must be a sequence of action names") from None
+    for a in actions:
+        if not isinstance(a, str):
+            raise InputError(f"action names must be strings, got {a!r}")
+    if len(set(actions)) != len(actions):
+        dup = sorted({a for a in actions if actions.count(a) > 1})
+        raise InputError(f"action names must be unique; repeated: {dup}")
+    return actions
+
+
+
+class AdaptiveObjective:
+    """The robot's objective for :mod:`mhdp.selection`: gains given all that has been revealed.
+
+    Parameters
+    ----------
+    ap : ActivePerception
+    observed : mapping or iterable of str
+        Modality -> counts already observed (validated and resampled once, now);
+        with ``cache``, the names of the modalities of the cache observed so far.
+    reveal : mapping, callable or None
+        Where the observation of a committed action comes from: a mapping
+        modality -> counts (stored data, a simulation), a callable
+        ``reveal(action_name, modalities) -> mapping`` (a robot controller),
+        or None when ``cache`` already holds every modality (the simulated
+        protocol). Observations are validated and resampled once, on arrival.
+    candidates : sequence of str, optional
+        The actions to choose from (default: those yielding an unobserved modality).
+    random_state : None, int or numpy.random.Generator
+        The virtual observations of the IG estimates (and, without ``cache``,
+        the seed of the cache of recognitions).
+    mc : AdaptiveMC, optional
+        Adaptive Monte Carlo: evaluations use only as many samples as needed
+        (``samples_used`` counts them). Default: every evaluation uses all K.
+    combine : {"joint", "sum", "max"}, default="joint"
+        The value of an action that yields several modalities: their joint
+        IG (the right one), or, as baselines that treat the modalities as
+        separate actions, the sum or the max of their single IGs.
+    cache : RecognitionCache, optional
+        The object's observations and its recognitions per set of modalities
+        (:class:`mhdp.active.RecognitionCache`), shared between methods so
+        that the same set gives the same posterior whichever method reaches it.
+    """
+
+    adaptive = True
+
+    def __init__(self, ap: "ActivePerception", observed, reveal, candidates=None, random_state=None,
+                 mc: "AdaptiveMC | None" = None, combine: str = "joint", cache=None):
+        if combine not in ("joint", "sum", "max"):
+            raise InputError(f"combine must be 'joint', 'sum' or 'max', got {combine!r}")
+        self.ap = ap
+        self.rng = check_random_state(random_state)
+        if cache is None:
+            cache = ap.cache(spawn_seed(self.rng))
+            cache.add(observed)
+            observed = cache.observed
+        self.cache = cache
+        self.modalities = frozenset(observed)
+        unknown = self.modalities - set(cache.observed)
+        if unknown:
+            raise InputError(f"modalities {sorted(unknown)} are not in the object's observations")
+        self._reveal = reveal
+        if candidates is None:
+            candidates = remaining_actions(ap.actions, self.modalities)
+        self.actions = tuple(candidates)
+        self._rec = None
+        self.mc = mc
+        self.combine = combine
+        self.samples_used = []  # K of every evaluation
+        self.estimates = {}  # action -> its latest IGEstimate (joint rule)
+        self.history = []  # actions committed
+
+    @property
+    def observed(self) -> dict:
+        """Modality -> the (resampled) counts observed so far."""
+        return {m: self.cache.observed[m] for m in self.ap.model.modalities_ if m in self.modalities}
+
+    @property
+    def recognition(self):
+        """The recognition given everything observed so far (computed on demand, shared through the cache)."""
+        if self._rec is None:
+            self._rec = self.cache(self.modalities)
+        return self._rec
+
+    def gain_with_error(self, action: str):
+        if self.combine != "joint":
+            return self._separate_gain(action)
+        if self.mc is not None:
+            est = self.ap.adaptive_gain(self.recognition, [action], self.mc, random_state=self.rng)
+        else:
+            est = self.ap.set_gain(self.recognition, [action], random_state=self.rng)
+        self.samples_used.append(est.n_samples)
+        self.estimates[action] = est
+        return est.value, est.stderr
+
+    def _separate_gain(self, action: str):
+        """The action's value as if its modalities were separate actions: the sum or the max of their own IGs."""
+        ests = [self.ap.set_gain(self.recognition, [], random_state=self.rng, modalities=[m]) for m in self.ap.actions[action]]
+        self.samples_used.extend(e.n_samples for e in ests)
+        vals = np.array([e.value for e in ests])
+        ses = np.array([e.stderr for e in ests])
+        if self.combine == "sum":
+            return float(vals.sum()), float(np.sqrt((ses**2).sum()))
+        i = int(np.argmax(vals))
+        return float(vals[i]), float(ses[i])
+
+    def gain_with_error_vs(self, action: str, threshold: float):
+        """An evaluation about to be compared with ``threshold``: adaptive MC stops once that is settled."""
+        if self.mc is None or self.combine != "joint":
+            return self.gain_with_error(action)
+        est = self.ap.adaptive_gain(self.recognition, [action], self.mc, threshold=threshold, random_state=self.rng)
+        self.samples_used.append(est.n_samples)
+        self.estimates[action] = est
+        return est.value, est.stderr
+
+    def gain(self, action: str) -> float:
+        return self.gain_with_error(action)[0]
+
+    def confidence(self) -> float:
+        """Probability of the posterior's top category."""
+        return float(np.max(self.recognition.posterior))
+
+    def commit(self, action: str) -> None:
+        """Take ``action``: its modalities are revealed (unless the cache holds them) and join the observed set."""
+        if action not in self.ap.actions:
+            raise InputError(f"unknown action {action!r}; the actions are {list(self.ap.actions)}")
+        mods = self.ap.actions[action]
+        missing = [m for m in mods if m not in self.cache.observed]
+        if missing:
+            if self._reveal is None:
+                raise InputError(f"no observation of modality {missing[0]!r} for action {action!r}")
+            got = self._reveal(action, mods) if callable(self._reveal) else {m: self._reveal[m] for m in mods if m in self._reveal}
+            if not isinstance(got, Mapping):
+                raise InputError(f"the observation of action {action!r} must map modalities to counts")
+            for m in missing:
+                if m not in got:
+                    raise InputError(f"the observation of action {action!r} lacks modality {m!r}")
+            self.cache.add({m: got[m] for m in missing})
+        self.modalities = self.modalities | frozenset(mods)
+        self._rec = None
+        self.history.append(action)
+
+
+class PlanObjective(SetFunctionObjective):
+    """Non-adaptive planning from the observed modalities only: F(A) = IG(z; X^A | observed).
+
+    Every set's IG is estimated jointly from the same posterior samples.
+    """
+
+    adaptive = False
+
+    def __init__(self, ap: "ActivePerception", recognition, candidates: Sequence[str], random_state=None):
+        rng = check_random_state(random_state)
+        self.ap = ap
+        self.recognition = recognition
+        self.errors = {}
+        seed = spawn_seed(rng)
+
+        def fn(subset: frozenset) -> float:
+            if not subset:
+                return 0.0
+            # the same virtual-observation stream for every set: common random numbers
+            est = ap.set_gain(recognition, sorted(subset), random_state=seed)
+            self.errors[subset] = est.stderr
+            return est.value
+
+        super().__init__(tuple(candidates), fn)
+

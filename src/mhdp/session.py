@@ -1,0 +1,323 @@
+"""The robot's loop: an ask/tell session of active perception on one object.
+
+A controller owns its loop; the library fits into it::
+
+    s = Session(model, {"v": counts_v}, method="lazy", random_state=0)
+    while True:
+        sug = s.suggest()                 # the next action by information gain
+        if sug.action is None:            # a stopping rule fired, or nothing is left
+            break
+        counts = robot.do(sug.action)     # {modality: histogram} the action yields
+        s.observe(sug.action, counts)
+    s.posterior, s.category               # the belief, last entry = a not-yet-seen category
+
+Each observation is validated and resampled once, when it arrives; the
+recognition of every observed set is kept, so :meth:`Session.suggest` reuses
+it. The optimizer is the library's own (:class:`mhdp.selection.Engine`: greedy,
+lazy greedy with its stale bounds kept between steps, or random), so a session
+fed the same observations with the same seed makes the same choices as the
+simulated protocol (:func:`mhdp.protocol.evaluate`, whose adaptive runs *are*
+sessions). Costs, time budgets, stopping rules, actions yielding several
+modalities and adaptive Monte Carlo all work as there.
+
+Separate sessions may run in separate threads on one model: the compiled
+parallel kernels are entered one call at a time (a lock in
+:mod:`mhdp.active`), so threads interleave between kernel calls.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from typing import Mapping
+
+import numpy as np
+
+from ._validation import check_random_state, is_int, spawn_seed
+from .active import ActivePerception, AdaptiveMC
+from .errors import InputError
+from .infogain import IGEstimate
+from .objectives import AdaptiveObjective
+from .selection import Engine
+
+__all__ = ["Session", "Suggestion", "STOP_REASONS"]
+
+#: What :attr:`Suggestion.reason` may say when the session should stop.
+STOP_REASONS = ("stop_gain", "stop_confidence", "budget", "no_actions")
+
+_REASON = {"gain": "stop_gain", "confidence": "stop_confidence", "budget": "budget", "time": "budget",
+           "exhausted": "no_actions", None: "no_actions"}
+_SESSION_FORMAT = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class Suggestion:
+    """The next action a :class:`Session` suggests.
+
+    Attributes
+    ----------
+    action : str or None
+        The action to take next, or None when the session should stop.
+    gain : float or None
+        Its information gain (nats) at this step; None when not evaluated
+        (``method="random"``, lazy greedy's last action, or a stop).
+    stderr : float or None
+        The standard error of ``gain``.
+    gains : dict
+        Action -> :class:`~mhdp.infogain.IGEstimate`, the latest estimate of
+        every remaining action known at this step (for lazy greedy, actions not
+        re-evaluated at this step carry their earlier estimate, an upper bound).
+    reason : str or None
+        None, or why the session should stop: ``"stop_gain"`` (the best
+        remaining gain is below ``stop_gain``), ``"stop_confidence"`` (the top
+        category passed ``stop_confidence``), ``"budget"`` (the number of
+        actions or the time budget is used up) or ``"no_actions"``.
+    """
+
+    action: str | None
+    gain: float | None
+    stderr: float | None
+    gains: dict
+    reason: str | None = None
+
+    def to_dict(self) -> dict:
+        """JSON-ready (no NaN: None where there is no value)."""
+        return {"action": self.action, "gain": self.gain, "stderr": self.stderr, "reason": self.reason,
+                "gains": {a: {"value": e.value, "stderr": e.stderr} for a, e in self.gains.items()}}
+
+
+def _finite_or_none(x):
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
+class Session:
+    """Active perception of one object, step by step, driven by the caller (ask / tell).
+
+    Parameters
+    ----------
+    model : MHDP
+        A fitted model.
+    observed : mapping
+        Modality -> (d_m,) counts observed before the session starts (at
+        least one modality).
+    method : {"greedy", "lazy", "random"}, default="greedy"
+    actions : dict, optional
+        Action name -> modalities it yields (default: the model's actions,
+        else one per modality).
+    costs : dict, optional
+        Action -> cost (e.g. seconds); cost-benefit selection (see
+        :func:`mhdp.selection.greedy`).
+    time_budget : float, optional
+        The total cost is never exceeded.
+    budget : int, optional
+        At most this many actions.
+    stop_gain : float, optional
+        Stop when the best remaining information gain is below this (nats).
+    stop_confidence : float, optional
+        Stop when the top category's probability exceeds this.
+    n_samples : int, default=5000
+        K posterior samples per recognition.
+    n_chains : int, default=4
+    burn_in : int, default=100
+    n_resamples : int, default=1
+        Independent resamples of each observation pooled in every
+        recognition (see :class:`mhdp.active.ActivePerception`).
+    mc : AdaptiveMC, optional
+        Adaptive Monte Carlo for the IG evaluations.
+    combine : {"joint", "sum", "max"}, default="joint"
+        The value of an action yielding several modalities.
+    random_state : None, int or numpy.random.Generator, default=0
+        An int is the session's seed (:attr:`seed`); a Generator or None
+        draws one.
+    cache : RecognitionCache, optional
+        Share an object's recognitions with other sessions (the simulated
+        protocol does); ``observed`` then names modalities the cache holds.
+    """
+
+    def __init__(self, model, observed: Mapping, *, method: str = "greedy", actions=None, costs=None, time_budget=None,
+                 budget=None, stop_gain=None, stop_confidence=None, n_samples: int = 5000, n_chains: int = 4,
+                 burn_in: int = 100, n_resamples: int = 1, mc: AdaptiveMC | None = None, combine: str = "joint",
+                 random_state=0, cache=None):
+        if is_int(random_state) and int(random_state) >= 0:
+            seed = int(random_state)
+        else:
+            seed = spawn_seed(check_random_state(random_state))
+        self.seed = seed
+        self.model = model
+        self._ap = ActivePerception(model, actions, n_samples=n_samples, burn_in=burn_in, n_chains=n_chains,
+                                    n_resamples=n_resamples)
+        self._params = {"method": method, "actions": {a: list(v) for a, v in self._ap.actions.items()}, "costs": costs,
+                        "time_budget": time_budget, "budget": budget, "stop_gain": stop_gain,
+                        "stop_confidence": stop_confidence, "n_samples": n_samples, "n_chains": n_chains,
+                        "burn_in": burn_in, "n_resamples": n_resamples, "combine": combine,
+                        "mc": None if mc is None else dataclasses.asdict(mc)}
+        self._log: list = []  # what happened, for to_json: ["observe", action|None, counts] and ["suggest"]
+        if cache is None:
+            cache = self._ap.cache(seed)
+            if not isinstance(observed, Mapping):
+                raise InputError("observed must map modality names to count vectors")
+            added = cache.add(observed)
+            if not added:
+                raise InputError("a session starts from at least one observed modality with counts")
+            self._log.append(["observe", None, {m: np.asarray(c).tolist() for m, c in observed.items()}])
+            initial = list(added)
+        else:
+            initial = list(observed)
+        self._cache = cache
+        self._pending_obs: Mapping | None = None
+        self._objective = AdaptiveObjective(self._ap, initial, self._reveal, random_state=np.random.default_rng([seed, 17]),
+                                            mc=mc, combine=combine, cache=cache)
+        costs_in = None if costs is None else {a: costs[a] for a in self._objective.actions if a in costs}
+        if costs is not None:
+            unknown = [a for a in costs if a not in self._ap.actions]
+            if unknown:
+                raise InputError(f"costs name unknown action {unknown[0]!r}; the actions are {list(self._ap.actions)}")
+        self._engine = Engine(self._objective, method, budget, costs=costs_in, time_budget=time_budget,
+                              stop_gain_below=stop_gain, stop_confidence_above=stop_confidence,
+                              random_state=np.random.default_rng([seed, 29]))
+        self.history: list = []
+        self.spent = 0.0
+        self._costs = costs_in
+
+    # ------------------------------------------------------------------ state
+    @property
+    def actions(self) -> dict:
+        """Action name -> the modalities it yields."""
+        return dict(self._ap.actions)
+
+    @property
+    def observed_modalities(self) -> tuple:
+        """The modalities observed so far, in model order."""
+        return tuple(m for m in self.model.modalities_ if m in self._objective.modalities)
+
+    @property
+    def remaining(self) -> list:
+        """Actions not yet taken that yield an unobserved modality."""
+        return [a for a in self._objective.actions if a not in self.history
+                and not set(self._ap.actions[a]) <= set(self._objective.modalities)]
+
+    @property
+    def recognition(self):
+        """The current :class:`~mhdp.model.Recognition` (posterior samples)."""
+        return self._objective.recognition
+
+    @property
+    def posterior(self) -> np.ndarray:
+        """P(k | everything observed), (C+1,); the last entry is a not-yet-seen category."""
+        return self.recognition.posterior.copy()
+
+    @property
+    def category(self) -> int:
+        """The most probable category (``C`` = not yet seen)."""
+        return int(np.argmax(self.recognition.posterior))
+
+    @property
+    def n_evaluations(self) -> int:
+        """IG evaluations made so far."""
+        return self._engine.result().n_evaluations
+
+    def result(self):
+        """The optimizer's record so far (:class:`mhdp.selection.SelectionResult`)."""
+        return self._engine.result()
+
+    # --------------------------------------------------------------- ask/tell
+    def suggest(self) -> Suggestion:
+        """The next action, or ``action=None`` with the reason to stop. Computed once per step."""
+        if not self._log or self._log[-1] != ["suggest"]:
+            self._log.append(["suggest"])
+        d = self._engine.next_decision()
+        if d is None:
+            return Suggestion(None, None, None, self._known_estimates({}), _REASON.get(self._engine.stopped_by, "no_actions"))
+        err = d.errors.get(d.action)
+        return Suggestion(d.action, _finite_or_none(d.gain), _finite_or_none(err), self._known_estimates(d.known))
+
+    def _known_estimates(self, known: dict) -> dict:
+        est = self._objective.estimates
+        out = {}
+        for a, v in known.items():
+            e = est.get(a)
+            out[a] = e if e is not None and e.value == v else IGEstimate(float(v), float("nan"), 0, 0)
+        return out
+
+    def _reveal(self, action, modalities):
+        if self._pending_obs is None:
+            raise InputError(f"no observation given for action {action!r}")
+        return self._pending_obs
+
+    def observe(self, action: str, counts: Mapping | None = None) -> None:
+        """Record that ``action`` was taken and what it yielded (``{modality: counts}``).
+
+        ``counts`` may be omitted when the session's cache already holds those
+        modalities (the simulated protocol). The action may differ from the
+        suggestion; the optimizer goes on from what was really done.
+        """
+        if action not in self._ap.actions:
+            raise InputError(f"unknown action {action!r}; the actions are {list(self._ap.actions)}")
+        if action in self.history:
+            raise InputError(f"action {action!r} has been taken already")
+        if counts is not None and not isinstance(counts, Mapping):
+            raise InputError("counts must map modality names to count vectors")
+        if counts is not None:
+            extra = [m for m in counts if m not in self._ap.actions[action]]
+            if extra:
+                raise InputError(f"action {action!r} yields {list(self._ap.actions[action])}, not {extra[0]!r}")
+        self._pending_obs = counts
+        try:
+            if self._engine.done or action not in self._objective.actions:
+                self._objective.commit(action)  # outside the optimizer's choice set: the belief still updates
+            else:
+                self._engine.take(action)
+        finally:
+            self._pending_obs = None
+        self._log.append(["observe", action, None if counts is None else {m: np.asarray(c).tolist() for m, c in counts.items()}])
+        self.history.append(action)
+        self.spent += self._costs.get(action, 0.0) if self._costs is not None else 1.0
+
+    # ------------------------------------------------------------ persistence
+    def _fingerprint(self) -> str:
+        m = self.model
+        h = hashlib.sha256()
+        h.update(json.dumps([list(m.modalities_), m.dims_], sort_keys=True).encode())
+        h.update(np.ascontiguousarray(m.category_counts_, dtype=np.float64).tobytes())
+        return h.hexdigest()[:16]
+
+    def to_json(self) -> str:
+        """The session as JSON text: its parameters, seed and what happened; :meth:`from_json` replays it."""
+        if self._params["costs"] is not None:
+            self._params["costs"] = {a: float(c) for a, c in self._params["costs"].items()}
+        doc = {"format": "mhdp-session", "format_version": _SESSION_FORMAT, "model": self._fingerprint(),
+               "seed": self.seed, "params": self._params, "log": self._log}
+        return json.dumps(doc, allow_nan=False)
+
+    @classmethod
+    def from_json(cls, model, text: str) -> "Session":
+        """Resume a session written by :meth:`to_json` on the same model (same posterior, same history)."""
+        try:
+            doc = json.loads(text)
+            if not isinstance(doc, dict) or doc.get("format") != "mhdp-session":
+                raise ValueError("not a session")
+            if doc.get("format_version") != _SESSION_FORMAT:
+                raise ValueError(f"session format {doc.get('format_version')!r} is not supported")
+            params, log, seed = dict(doc["params"]), list(doc["log"]), int(doc["seed"])
+            first = log[0]
+            if first[0] != "observe" or first[1] is not None:
+                raise ValueError("the log does not start with the initial observation")
+        except (ValueError, KeyError, TypeError, IndexError) as exc:
+            raise InputError(f"not an mhdp session: {exc}") from None
+        mc = params.pop("mc", None)
+        s = cls(model, first[2], mc=None if mc is None else AdaptiveMC(**mc), random_state=seed, **params)
+        if s._fingerprint() != doc["model"]:
+            raise InputError("this session was made with another model")
+        for entry in log[1:]:
+            if entry[0] == "suggest":
+                s.suggest()
+            elif entry[0] == "observe":
+                s.observe(entry[1], entry[2])
+            else:
+                raise InputError(f"not an mhdp session: unknown entry {entry[0]!r}")
+        return s
+
+    def __repr__(self) -> str:
+        return (f"Session(method={self._params['method']!r}, observed={list(self.observed_modalities)}, "
+                f"history={self.history}, category={self.category})")

@@ -1,0 +1,191 @@
+"""The simulated protocol on synthetic data (no ../shared needed): invariants, costs, stopping, adaptive MC, references."""
+
+import json
+
+import numpy as np
+import pytest
+
+from mhdp.active import ActivePerception, AdaptiveMC
+from mhdp.data import Dataset
+from mhdp.errors import InputError
+from mhdp.protocol import compare_adaptive_mc, evaluate, reference_categories
+
+OBJECTS = list(range(0, 63, 7))  # pure and mixed objects
+
+
+@pytest.fixture(scope="module")
+def all_methods(small_model, small_data):
+    return evaluate(small_model, small_data, ["m1"], ["greedy", "lazy", "random", "best", "worst", "average"],
+                    n_samples=400, objects=OBJECTS, random_state=0)
+
+
+def test_protocol_invariants(all_methods):
+    r = all_methods
+    assert r.candidates == ["m2", "m3", "m4", "m5"] and r.reference_rule == "twins"
+    for m in r.methods:
+        e = r[m]
+        assert len(e.kl) == 5 and len(e.accuracy) == 5 and len(e.kl_per_object) == len(OBJECTS)
+        assert set(e.ig_evaluations) == {"mean", "sd", "per_object"}
+        # everyone starts from the same m1-only state and ends in the full-information state
+        assert e.kl[0] == pytest.approx(r["greedy"].kl[0])
+        assert e.kl[-1] == pytest.approx(0.0, abs=1e-12)
+    for step in range(5):
+        assert r["best"].kl[step] <= r["average"].kl[step] + 1e-12 <= r["worst"].kl[step] + 2e-12
+        assert r["best"].kl[step] <= r["greedy"].kl[step] + 1e-12
+    assert r["greedy"].ig_evaluations["mean"] == 10  # 4 + 3 + 2 + 1
+    assert r["lazy"].ig_evaluations["mean"] < 10
+    assert r["random"].ig_evaluations["mean"] == 0
+    for seq, gains in zip(r["greedy"].sequences, r["greedy"].gains):
+        assert seq[0] == max(gains[0], key=gains[0].get)
+    doc = r.to_json()
+    json.dumps(doc, allow_nan=False)  # strict JSON
+    assert set(doc) >= {"greedy", "lazy", "best", "methods", "objects", "object_seeds", "wall"}
+    assert "IG evals" in r.to_text()
+
+
+def test_greedy_beats_random_and_worst(all_methods):
+    area = {m: sum(all_methods[m].kl) for m in all_methods.methods}
+    assert area["greedy"] < area["average"] < area["worst"]
+    assert area["lazy"] < area["worst"]
+    assert area["greedy"] < area["random"]
+
+
+def test_same_seed_same_result(small_model, small_data):
+    a = evaluate(small_model, small_data, ["m1"], ["lazy"], n_samples=200, objects=[1, 2], random_state=3).to_json()
+    b = evaluate(small_model, small_data, ["m1"], ["lazy"], n_samples=200, objects=[1, 2], random_state=3).to_json()
+    a.pop("wall"), b.pop("wall")
+    assert a == b
+
+
+def test_time_budget_is_never_exceeded(small_model, small_data):
+    costs = {"m2": 30.0, "m3": 30.0, "m4": 40.0, "m5": 20.0}
+    r = evaluate(small_model, small_data, ["m1"], ["greedy", "lazy", "random"], n_samples=300, costs=costs, time_budget=60.0,
+                 objects=OBJECTS[:5], random_state=0)
+    for m in ("greedy", "lazy", "random"):
+        for seq in r[m].sequences:
+            assert sum(costs[a] for a in seq) <= 60.0
+        assert r[m].time[-1] <= 60.0
+        vt = r[m].vs_time
+        assert vt["time"][0] == 0.0 and len(vt["kl"]) == len(vt["time"])
+
+
+def test_costs_reorder_by_gain_per_cost(small_model, small_data):
+    """An action made very expensive waits until the cheap ones have (almost) nothing left to give."""
+    costs = {"m2": 1000.0, "m3": 1.0, "m4": 1.0, "m5": 1.0}
+    r = evaluate(small_model, small_data, ["m1"], ["greedy"], n_samples=300, costs=costs, objects=OBJECTS[:4], random_state=0)
+    plain = evaluate(small_model, small_data, ["m1"], ["greedy"], n_samples=300, objects=OBJECTS[:4], random_state=0)
+    assert any(s[0] == "m2" for s in plain["greedy"].sequences)  # without costs it is often the best first action
+    for seq, gains in zip(r["greedy"].sequences, r["greedy"].gains):
+        assert "m2" not in seq[:2]
+        step = seq.index("m2")  # when taken, no cheap action was worth more per cost
+        assert all(g / costs[a] <= gains[step]["m2"] / 1000.0 for a, g in gains[step].items())
+
+
+def test_stopping_rules(small_model, small_data):
+    r = evaluate(small_model, small_data, ["m1"], ["greedy"], n_samples=300, objects=OBJECTS, random_state=0)
+    st = r["greedy"].stopping
+    saved = [st["gain_below"][k]["actions_saved"] for k in sorted(st["gain_below"], key=float)]
+    assert saved == sorted(saved)  # a higher threshold stops earlier
+    assert st["run_to_end"]["actions_saved"] == 0.0
+    conf = [st["confidence_above"][k]["actions_saved"] for k in sorted(st["confidence_above"], key=float)]
+    assert conf == sorted(conf, reverse=True)  # a stricter confidence stops later
+    # the rules applied for real
+    r2 = evaluate(small_model, small_data, ["m1"], ["greedy", "lazy"], n_samples=300, objects=[0, 4], stop_gain_below=100.0,
+                  random_state=0)
+    assert all(len(s) == 0 for m in ("greedy", "lazy") for s in r2[m].sequences)
+    r3 = evaluate(small_model, small_data, ["m1"], ["random"], n_samples=300, objects=[0, 4], stop_confidence_above=1e-9,
+                  random_state=0)
+    assert all(len(s) == 0 for s in r3["random"].sequences)
+
+
+def test_joint_ig_beats_separate_modalities_on_bundled_actions():
+    """Where an action's two modalities are redundant, adding their single IGs overrates it."""
+    from mhdp.datasets import bundled_actions
+    from mhdp.model import MHDP
+
+    kl1 = {"joint": [], "sum": []}
+    tap_first = []
+    for seed in range(3):
+        ds = bundled_actions(random_state=seed)
+        m = MHDP(n_iter=150, random_state=seed).fit(ds)
+        for rule in kl1:
+            r = evaluate(m, ds, ["start"], ["greedy"], actions=ds.actions, n_samples=400, combine=rule, random_state=seed)
+            kl1[rule].append(r["greedy"].kl[1])
+            if rule == "sum":
+                tap_first.append(np.mean([s[0] == "tap" for s in r["greedy"].sequences]))
+    assert np.mean(tap_first) > 0.8  # summed, the redundant pair looks twice as good
+    for j, s in zip(kl1["joint"], kl1["sum"]):
+        assert j <= s + 0.02
+    assert np.mean(kl1["joint"]) < 0.7 * np.mean(kl1["sum"])
+
+
+def test_adaptive_mc_agrees_and_uses_fewer_samples(small_model, small_data):
+    r = compare_adaptive_mc(small_model, small_data, ["m1"], methods=("lazy",), mc=AdaptiveMC(target_se=0.02, k_min=200),
+                            n_samples=1600, objects=OBJECTS[:5], random_state=0)
+    e = r["lazy"]
+    assert e["decisions"] == 15
+    assert e["share_same_as_fixed"] >= 0.6
+    assert e["mean_samples_per_evaluation"] < 1600
+    ev = evaluate(small_model, small_data, ["m1"], ["greedy"], n_samples=800, objects=[0, 1], mc=AdaptiveMC(0.05, k_min=100),
+                  random_state=0)
+    assert ev["greedy"].ig_samples_per_object < 10 * 800
+
+
+def test_adaptive_mc_reaches_the_target_or_uses_everything(small_model, small_data):
+    ap = ActivePerception(small_model, n_samples=2000, random_state=0)
+    rec = ap.recognize(ap.prepare(small_data.observation(14, ["m1"]), 0), prepared=True)
+    est = ap.adaptive_gain(rec, ["m3"], AdaptiveMC(target_se=0.05, k_min=200))
+    assert est.stderr <= 0.05 or est.n_samples == 2000
+    settled = ap.adaptive_gain(rec, ["m3"], AdaptiveMC(target_se=1e-9, k_min=200), threshold=est.value + 10.0)
+    assert settled.n_samples < 2000  # far from the threshold: settled at once
+
+
+def _test_set(data, idx, ids=None, labels=True, drop=None):
+    counts = {m: data.counts[m][idx].copy() for m in data.modalities}
+    if drop is not None:
+        j, m = drop
+        counts[m][j] = 0
+    return Dataset(data.modalities, counts, ids or [data.object_ids[j] for j in idx],
+                   data.labels[idx] if labels else None, source="test")
+
+
+def test_reference_categories_never_by_position(small_model, small_data):
+    idx = [5, 3, 1]
+    shuffled = _test_set(small_data, idx, labels=False)
+    ref, rule = reference_categories(small_model, shuffled, "auto")
+    assert rule == "twins" and ref.tolist() == small_model.training_argmax_[idx].tolist()
+    renamed = _test_set(small_data, idx, ids=["a", "b", "c"], labels=False)
+    with pytest.raises(InputError, match="no reference"):
+        reference_categories(small_model, renamed, "auto")
+    with pytest.raises(InputError, match="twins"):
+        reference_categories(small_model, renamed, "twins")
+    with pytest.raises(InputError, match="labels"):
+        reference_categories(small_model, renamed, "labels")
+
+
+def test_missing_modality_is_never_revealed(small_model, small_data):
+    """An object lacking a modality: its final state is what it has (KL 0 at the end), the others unchanged."""
+    test = _test_set(small_data, [0, 1, 2], drop=(1, "m3"))
+    r = evaluate(small_model, test, ["m1"], ["greedy", "best"], n_samples=300, random_state=0)
+    assert "m3" not in r["greedy"].sequences[1] and len(r["greedy"].sequences[1]) == 3
+    assert r["greedy"].kl_per_object[1][-1] == pytest.approx(0.0, abs=1e-12)
+    assert r["best"].kl_per_object[1][-1] == pytest.approx(0.0, abs=1e-12)
+    missing_start = _test_set(small_data, [0, 1], drop=(0, "m1"))
+    with pytest.raises(InputError, match="object01.*no 'm1'"):
+        evaluate(small_model, missing_start, ["m1"], ["greedy"], n_samples=100)
+
+
+@pytest.mark.parametrize("kwargs, needle", [
+    (dict(initial=["m1"], methods=[]), "at least one method"),
+    (dict(initial=["m1"], methods=["magic"]), "unknown method"),
+    (dict(initial=["m1"], methods=["greedy", "greedy"]), "twice"),
+    (dict(initial=[], methods=["greedy"]), "at least one initial"),
+    (dict(initial=["zz"], methods=["greedy"]), "unknown initial modality"),
+    (dict(initial=["m1", "m2", "m3", "m4", "m5"], methods=["greedy"]), "nothing to choose"),
+    (dict(initial=["m1"], methods=["greedy"], costs={"m2": 1.0}), "no cost given"),
+    (dict(initial=["m1"], methods=["greedy"], costs={"zz": 1.0}), "unknown action"),
+    (dict(initial=["m1"], methods=["greedy"], seeds=0), "seeds"),
+])
+def test_bad_protocol_arguments(small_model, small_data, kwargs, needle):
+    with pytest.raises(InputError, match=needle):
+        evaluate(small_model, small_data, n_samples=100, objects=[0], **kwargs)
