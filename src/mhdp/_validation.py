@@ -27,6 +27,10 @@ __all__ = [
     "remaining_actions",
     "object_id",
     "default_object_ids",
+    "UNSAFE_CATEGORIES",
+    "unsafe_char",
+    "printable",
+    "check_name",
 ]
 
 
@@ -161,3 +165,69 @@ def object_id(j: int) -> str:
 def default_object_ids(n: int) -> list:
     """:func:`object_id` for ``0 .. n-1``."""
     return [object_id(j) for j in range(n)]
+
+
+# ---------------------------------------------------------------------------
+# Text shown to users: ids and names that may come from files
+# ---------------------------------------------------------------------------
+
+import unicodedata as _unicodedata  # noqa: E402
+
+#: Unicode categories refused in ids and names and escaped by :func:`printable`:
+#: control characters (``Cc``: ESC starts terminal escape sequences), format
+#: characters (``Cf``: bidirectional overrides, zero-width characters, BOM),
+#: surrogates (``Cs``) and line/paragraph separators (``Zl``, ``Zp``).
+UNSAFE_CATEGORIES = frozenset({"Cc", "Cf", "Cs", "Zl", "Zp"})
+
+
+def _escape_char(ch: str) -> str:
+    o = ord(ch)
+    if o < 0x100:
+        return f"\\x{o:02x}"
+    if o < 0x10000:
+        return f"\\u{o:04x}"
+    return f"\\U{o:08x}"
+
+
+def unsafe_char(text: str):
+    """The first character of ``text`` in :data:`UNSAFE_CATEGORIES`, or None."""
+    for ch in text:
+        if _unicodedata.category(ch) in UNSAFE_CATEGORIES:
+            return ch
+    return None
+
+
+def printable(text) -> str:
+    """``text`` (converted with ``str``) with every unsafe character escaped.
+
+    Control, format and separator characters (see :data:`UNSAFE_CATEGORIES`)
+    become ``\\xNN``, ``\\uNNNN`` or ``\\UNNNNNNNN``, so that an id or a file
+    name can be written to a terminal without it running an escape sequence.
+    Use it for display only: other characters, backslashes included, are kept.
+    """
+    s = text if isinstance(text, str) else str(text)
+    if unsafe_char(s) is None:
+        return s
+    return "".join(_escape_char(c) if _unicodedata.category(c) in UNSAFE_CATEGORIES else c for c in s)
+
+
+def check_name(what: str, text, *, error=InputError, **kw) -> str:
+    """``text`` as an id or name: a non-empty ``str`` without unsafe characters.
+
+    ``what`` (e.g. ``"object id"``) is named in the message; ``error`` is the
+    exception class, called with ``**kw`` (e.g. ``path=``, ``row=``).
+    """
+    if is_int(text):
+        text = str(int(text))
+    if not isinstance(text, str):
+        raise error(f"{what} must be a string, got {type(text).__name__}", **kw)
+    if not text.strip():
+        raise error(f"{what} is empty", **kw)
+    ch = unsafe_char(text)
+    if ch is not None:
+        raise error(
+            f"{what} '{printable(text)}' contains the control or format character U+{ord(ch):04X} "
+            "(refused: such characters can hide text or run terminal escape sequences)",
+            **kw,
+        )
+    return text
