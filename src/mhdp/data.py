@@ -284,11 +284,12 @@ def _check_ids(ids, n: int, source, rows_from=None) -> list:
     """Object ids: ``n`` distinct names (``None`` gives the defaults). ``rows_from`` names a file's rows."""
     if ids is None:
         return default_object_ids(n)
-    if isinstance(ids, str) or not isinstance(ids, Sequence):
-        raise _error("object ids must be a list of strings", path=source)
-    ids = list(ids)
-    if len(ids) != n:
-        raise _error(f"{len(ids)} object ids for {n} objects", path=source)
+    try:
+        if isinstance(ids, (str, bytes, Mapping)):
+            raise TypeError
+        ids = list(ids)
+    except TypeError:
+        raise _error("object ids must be a list of strings", path=source) from None
     out = []
     seen = {}
     for j, o in enumerate(ids):
@@ -298,6 +299,8 @@ def _check_ids(ids, n: int, source, rows_from=None) -> list:
             raise _error(f"object id {o!r} is given twice, on rows {seen[o]} and {rows}", path=source, row=rows)
         seen[o] = rows
         out.append(o)
+    if len(out) != n:
+        raise _error(f"{len(out)} object ids for {n} objects", path=source)
     return out
 
 
@@ -707,8 +710,8 @@ def _classify(entries) -> dict:
     """Entries by the layout their names fit: training (``<m>data.csv``), objects, generic csv, side files, other."""
     out = {"training": [], "objects": [], "csv": [], "side": [], "other": []}
     for n, _, k in entries:
-        if k == "dir":
-            out["other"].append(n + "/")
+        if k == "dir" and n not in _SIDE_FILES and not n.endswith((".csv", ".txt")):
+            out["other"].append(n + "/")  # a directory named like a data file is named by its reader
         elif n in _SIDE_FILES:
             out["side"].append(n)
         elif _AUTHORS_TRAIN.match(n):
@@ -779,16 +782,15 @@ def _authors_kind(root: Path, entries) -> str:
             )
         return "root"
     c = _classify(entries)
-    if c["training"] and not (c["objects"] or c["csv"] or c["side"] or c["other"]):
+    # the readers refuse every other file, naming it
+    if c["training"] and not c["objects"]:
         return "training"
-    if c["objects"] and not (c["training"] or c["csv"] or c["side"] or c["other"]):
+    if c["objects"] and not c["training"]:
         return "test"
-    if c["other"] and not (c["training"] or c["objects"]):
-        raise _error(f"not the authors' layout: unexpected {_names(c['other'] + c['csv'] + c['side'])}", path=root)
     raise _error(
         "not the authors' layout: a folder holds either training files <m>data.csv or test files "
         f"<object>_<m>.csv ({_IGNORED_HELP}), this one holds "
-        + _names(c["training"] + c["objects"] + c["csv"] + c["side"] + c["other"]),
+        + (_names(c["training"] + c["objects"] + c["csv"] + c["side"] + c["other"]) or "nothing"),
         path=root,
     )
 
@@ -854,9 +856,9 @@ def _load_generic(root: Path, entries, dims) -> tuple:
     if "objects.txt" in c["side"]:
         op = root / "objects.txt"
         raw, rows = _read_object_ids(op)
-        if len(raw) != n:
-            raise _error(f"names {len(raw)} objects, the data has {n}", path=op)
-        ids = _check_ids(raw, n, op, rows_from=rows)
+        ids = _check_ids(raw, len(raw), op, rows_from=rows)
+        if len(ids) != n:
+            raise _error(f"names {len(ids)} objects, the data has {n}", path=op)
     filled = _fill_absent(counts, n, dims, ids)
     settings, actions = {}, None
     if "modalities.toml" in c["side"]:
