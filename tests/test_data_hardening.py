@@ -158,6 +158,14 @@ def test_unknown_files_are_refused(tmp_path, make, layout, needles):
     raises(lambda: load_dataset(d, split=split, layout=layout), str(d), *needles)
 
 
+def test_auto_object_files_with_several_rows_suggest_generic(tmp_path):
+    d = tmp_path / "data"
+    write(d / "sound_shake.csv", "1,2\n3,4\n")
+    write(d / "sound_hit.csv", "1,2\n3,4\n")
+    raises(lambda: load_dataset(d), str(d / "sound_hit.csv"), "holds 2 histograms", "layout='generic'", "--layout")
+    assert load_dataset(d, layout="generic").modalities == ("sound_hit", "sound_shake")
+
+
 @pytest.mark.parametrize(
     "kwargs, needle",
     [

@@ -1043,7 +1043,17 @@ def load_dataset(path, split: str | None = None, layout: str = "auto", *, dims: 
     elif kind == "test":
         ds, filled = _load_objects(root, entries, dims, "authors")
     elif kind == "objects":
-        ds, filled = _load_objects(root, entries, dims, "objects")
+        try:
+            ds, filled = _load_objects(root, entries, dims, "objects")
+        except DataError as exc:
+            if layout != "auto" or "an object file holds one" not in str(exc):
+                raise
+            hint = DataError(
+                f"{exc}; read as object files <object>_<modality>.csv from their names: if the folder is in the "
+                "generic layout (rows = objects), pass layout='generic' (CLI: --layout)"
+            )
+            hint.path, hint.row, hint.modality = exc.path, exc.row, exc.modality
+            raise hint from None
     else:
         ds, filled = _load_generic(root, entries, dims)
     if filled:
