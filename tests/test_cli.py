@@ -1,4 +1,4 @@
-"""The command line: commands, JSON output, and one-line errors with a non-zero exit."""
+"""The command line on synthetic data (no ../shared needed): commands, JSON output, one-line errors."""
 
 import json
 import subprocess
@@ -11,47 +11,116 @@ from mhdp.cli import main
 
 
 @pytest.fixture(scope="module")
-def model_file(tmp_path_factory, real_data_dir):
-    p = tmp_path_factory.mktemp("cli") / "exp1.npz"
-    assert main(["fit", str(real_data_dir), "-o", str(p), "--iterations", "100", "--seed", "0", "--resample", "paper", "-q"]) == 0
+def data_dir(tmp_path_factory, small_data):
+    d = tmp_path_factory.mktemp("data")
+    for m in small_data.modalities:
+        np.savetxt(d / f"{m}.csv", small_data.counts[m], fmt="%d", delimiter=",")
+    np.savetxt(d / "labels.csv", small_data.labels, fmt="%d")
+    (d / "modalities.toml").write_text("[m1]\nalpha0 = 2.0\n")
+    return d
+
+
+@pytest.fixture(scope="module")
+def model_file(tmp_path_factory, data_dir):
+    p = tmp_path_factory.mktemp("model") / "m.npz"
+    assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "60", "-q"]) == 0
     return p
 
 
-def test_fit_info_recognize(model_file, real_data_dir, capsys):
+@pytest.fixture(scope="module")
+def object_dir(tmp_path_factory, small_data):
+    d = tmp_path_factory.mktemp("obj") / "thing"
+    d.mkdir()
+    for m in small_data.modalities:
+        np.savetxt(d / f"{m}.csv", small_data.counts[m][7:8], fmt="%d", delimiter=",")
+    return d
+
+
+def test_fit_info_recognize(model_file, data_dir, object_dir, capsys):
+    capsys.readouterr()
     assert main(["info", str(model_file), "--json"]) == 0
     info = json.loads(capsys.readouterr().out)
-    assert info["n_categories"] >= 5 and len(info["training_argmax"]) == 17
-    files = sorted(str(p) for p in (real_data_dir / "test").glob("object08_*.csv"))
-    assert main(["recognize", str(model_file), *files, "--json", "--samples", "200"]) == 0
+    assert info["n_categories"] >= 5 and len(info["training_argmax"]) == 63 and info["seed"] == 0
+    assert main(["info", str(model_file)]) == 0
+    text = capsys.readouterr().out
+    assert "alpha0" in text and "N^m" in text and "m1" in text
+    assert main(["recognize", str(model_file), str(object_dir), "--json", "--samples", "200"]) == 0
     doc = json.loads(capsys.readouterr().out)
-    assert set(doc) >= {"posterior", "argmax"}
-    assert doc["argmax"] == info["training_argmax"][7]
-    assert abs(sum(doc["posterior"]) - 1) < 1e-9
-    assert main(["recognize", str(model_file), *files, "--modalities", "v", "--samples", "200"]) == 0
-    assert "from v" in capsys.readouterr().out
+    assert doc["object"] == "thing" and abs(sum(doc["posterior"]) - 1) < 1e-9
+    assert main(["recognize", str(model_file), str(object_dir), "--observed", "m1", "--samples", "200"]) == 0
+    assert "from m1" in capsys.readouterr().out
+    assert main(["recognize", str(model_file), str(object_dir), "--modalities", "m1", "--samples", "200"]) == 0  # old name
+    # a folder of several objects: each row of the generic layout
+    assert main(["recognize", str(model_file), str(data_dir), "--samples", "100", "--json"]) == 0
+    docs = json.loads(capsys.readouterr().out)
+    assert len(docs) == 63
 
 
-def test_fit_generic_layout_with_weights(tmp_path, capsys):
-    from mhdp.datasets import synthetic
+def test_same_seed_same_model(data_dir, tmp_path):
+    a, b = tmp_path / "a.npz", tmp_path / "b.npz"
+    for p in (a, b):
+        assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "5", "-q"]) == 0
+    from mhdp.model import MHDP
 
-    ds = synthetic(random_state=0)
+    np.testing.assert_array_equal(MHDP.load(a).category_counts_, MHDP.load(b).category_counts_)
+
+
+def test_plan_and_evaluate(model_file, data_dir, object_dir, tmp_path, capsys):
+    capsys.readouterr()
+    assert main(["plan", str(model_file), str(object_dir), "--observed", "m1", "--budget", "2", "--samples", "400", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert len(doc["plan"]) == 2 and set(doc["information_gain"]) == {"m2", "m3", "m4", "m5"}
+    assert main(["plan", str(model_file), str(object_dir), "--observed", "m1", "--method", "random", "--budget", "3",
+                 "--samples", "200", "--json"]) == 0
+    json.loads(capsys.readouterr().out, parse_constant=lambda c: pytest.fail(f"invalid JSON constant {c}"))
+    assert main(["plan", str(model_file), str(object_dir), "--observed", "m1", "--stop-gain", "100", "--samples", "200"]) == 0
+    assert "stop: stop_gain" in capsys.readouterr().out
+    out = tmp_path / "ev.json"
+    assert main(["evaluate", str(model_file), str(data_dir), "--observed", "m1", "--methods", "greedy,lazy,best",
+                 "--samples", "200", "--json", str(out), "-q"]) == 0
+    res = json.loads(out.read_text())
+    for m in ("greedy", "lazy", "best"):
+        assert {"kl", "kl_per_object", "accuracy", "sequences", "ig_evaluations"} <= set(res[m])
+    assert "KL@0" in capsys.readouterr().out
+    assert main(["evaluate", str(model_file), str(data_dir), "--initial", "m1", "--methods", "greedy", "--samples", "100",
+                 "--costs", "m2=30,m3=30,m4=40,m5=10", "--time-budget", "60", "--adaptive-mc", "0.05", "--json", "-q"]) == 0
+    res = json.loads(capsys.readouterr().out)  # --json alone: stdout, nothing else
+    assert "vs_time" in res["greedy"] and "stopping" in res["greedy"]
+    assert main(["plan", str(model_file), str(object_dir), "--observed", "m1", "--actions", "a=m2+m3;b=m4",
+                 "--samples", "200", "--json"]) == 0
+    assert set(json.loads(capsys.readouterr().out)["information_gain"]) == {"a", "b"}
+
+
+def test_actions_from_modalities_toml_reach_the_planner(tmp_path, capsys):
+    from mhdp.datasets import bundled_actions
+    from mhdp.model import MHDP
+
+    ds = bundled_actions(objects_per_class=4, random_state=0)
     d = tmp_path / "data"
     d.mkdir()
-    for m in ds.modalities[:4]:
+    for m in ds.modalities:
         np.savetxt(d / f"{m}.csv", ds.counts[m], fmt="%d", delimiter=",")
-    np.savetxt(d / "labels.csv", ds.labels, fmt="%d")
-    out = tmp_path / "m.npz"
-    assert main(["fit", str(d), "-o", str(out), "--iterations", "20", "--seed", "1", "--weights", "m1=0.5", "-q"]) == 0
-    assert main(["info", str(out)]) == 0
-    assert "categories over 63 training objects" in capsys.readouterr().out
+    (d / "modalities.toml").write_text('[actions]\ntap = ["coarse1", "coarse2"]\nsqueeze = ["fine", "noise1"]\nwave = ["noise2", "noise3"]\n')
+    model = tmp_path / "m.npz"
+    assert main(["fit", str(d), "-o", str(model), "--iterations", "30", "-q"]) == 0
+    assert MHDP.load(model).actions_ == {"tap": ["coarse1", "coarse2"], "squeeze": ["fine", "noise1"], "wave": ["noise2", "noise3"]}
+    obj = tmp_path / "obj"
+    obj.mkdir()
+    np.savetxt(obj / "start.csv", ds.counts["start"][:1], fmt="%d", delimiter=",")
+    capsys.readouterr()
+    assert main(["plan", str(model), str(obj), "--observed", "start", "--samples", "200", "--json"]) == 0
+    assert set(json.loads(capsys.readouterr().out)["information_gain"]) == {"tap", "squeeze", "wave"}
 
 
 @pytest.mark.parametrize(
     "argv, needle",
     [
         (["info", "/no/such/model.npz"], "no such model file"),
-        (["fit", "/no/such/dir", "-o", "x.npz"], "no such directory"),
+        (["fit", "/no/such/dir", "-o", "x.npz"], "no such"),
         (["fit", ".", "-o", "x.npz", "--resample", "v=abc"], "--resample"),
+        (["fit", ".", "-o", "x.npz", "--weights", "m1=1,m1=2"], "given twice"),
+        (["fit", ".", "-o", "/dev/null"], "not a regular file"),
+        (["fit", ".", "-o", "/no/such/dir/x.npz"], "no such directory"),
     ],
 )
 def test_errors_are_one_line(argv, needle, capsys):
@@ -60,9 +129,46 @@ def test_errors_are_one_line(argv, needle, capsys):
     assert err.startswith("mhdp: error:") and needle in err and "Traceback" not in err
 
 
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        (["--observed", "zz"], "unknown modality"),
+        (["--observed", ""], "name at least one"),
+        (["--observed", "m1", "--costs", "zz=3"], "unknown action"),
+        (["--observed", "m1", "--costs", "m2=1,m2=2"], "given twice"),
+        (["--observed", "m1", "--stop-confidence", "0.5"], "use mhdp evaluate"),
+        (["--observed", "m1,m2,m3,m4,m5"], "nothing to plan"),
+    ],
+)
+def test_plan_errors(model_file, object_dir, extra, needle, capsys):
+    assert main(["plan", str(model_file), str(object_dir), "--samples", "100", *extra]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("mhdp: error:") and needle in err
+
+
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        (["--observed", "m1", "--methods", "magic"], "unknown method"),
+        (["--observed", "m1", "--methods", ""], "name at least one"),
+        (["--observed", "m1,m2,m3,m4,m5"], "nothing to choose"),
+        (["--observed", ""], "name at least one"),
+    ],
+)
+def test_evaluate_errors(model_file, data_dir, extra, needle, capsys):
+    assert main(["evaluate", str(model_file), str(data_dir), "--samples", "100", "-q", *extra]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("mhdp: error:") and needle in err
+
+
+def test_evaluate_refuses_a_bad_json_target_before_running(model_file, data_dir, tmp_path, capsys):
+    assert main(["evaluate", str(model_file), str(data_dir), "--observed", "m1", "--json", str(tmp_path), "-q"]) == 2
+    assert "is a directory" in capsys.readouterr().err
+
+
 def test_bad_object_file_exit_code(model_file, tmp_path):
-    bad = tmp_path / "thing_v.csv"
-    bad.write_text("1,2,-3\n")
+    bad = tmp_path / "thing_m1.csv"
+    bad.write_text("1,2,-3,0,0,0,0,0\n")
     r = subprocess.run([sys.executable, "-m", "mhdp.cli", "recognize", str(model_file), str(bad)], capture_output=True, text=True)
     assert r.returncode == 2
     assert "negative" in r.stderr and str(bad) in r.stderr and "Traceback" not in r.stderr
@@ -70,3 +176,34 @@ def test_bad_object_file_exit_code(model_file, tmp_path):
     wrong.write_text("1,2\n")
     r = subprocess.run([sys.executable, "-m", "mhdp.cli", "recognize", str(model_file), str(wrong)], capture_output=True, text=True)
     assert r.returncode == 2 and "unknown modality" in r.stderr and "'zz'" in r.stderr
+
+
+def test_every_argument_has_help():
+    from mhdp.cli import build_parser
+
+    def walk(p):
+        for a in p._actions:
+            if a.dest in ("help", "version"):
+                continue
+            if a.__class__.__name__ == "_SubParsersAction":
+                for name, sp in a.choices.items():
+                    assert sp.description, f"subcommand {name} has no description"
+                    walk(sp)
+            else:
+                assert a.help, f"argument {a.option_strings or a.dest} of {p.prog} has no help"
+
+    walk(build_parser())
+
+
+def test_cli_on_the_authors_data(tmp_path, real_data_dir, capsys):
+    model = tmp_path / "m.npz"
+    assert main(["fit", str(real_data_dir), "-o", str(model), "--iterations", "80", "--seed", "2", "--resample", "paper", "-q"]) == 0
+    files = sorted(str(p) for p in (real_data_dir / "test").glob("object08_*.csv"))
+    capsys.readouterr()
+    assert main(["plan", str(model), *files, "--observed", "v", "--budget", "2", "--samples", "400", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert len(doc["plan"]) == 2 and set(doc["information_gain"]) == {"as", "ah", "h"}
+    assert main(["evaluate", str(model), str(real_data_dir / "test"), "--observed", "v", "--methods", "greedy",
+                 "--samples", "200", "--json", "-q"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["reference_rule"] == "twins" and len(res["objects"]) == 17

@@ -1,10 +1,11 @@
-"""Both reproductions at a reduced size: files, JSON interface, and the paper's qualitative claims."""
+"""The reproductions at a reduced size: files, JSON interface, and the paper's qualitative claims."""
 
 import json
 
 import pytest
 
-from mhdp.experiments import exp1, exp2
+from mhdp.errors import InputError
+from mhdp.experiments import bundled, demo, exp1, exp2
 
 
 @pytest.fixture(scope="module")
@@ -37,14 +38,13 @@ def test_exp1_qualitative_claims(exp1_small):
     area = {m: sum(v) for m, v in res["kl_curves"].items()}
     assert area["greedy"] < area["random"] and area["lazy"] < area["random"]
     assert res["ig_evaluations"]["lazy"]["mean"] < res["ig_evaluations"]["greedy"]["mean"]
-    # the Monte Carlo error falls with K
-    sd = res["ig_sd_vs_k"]["sd"]
+    sd = res["ig_sd_vs_k"]["sd"]  # the Monte Carlo error falls with K
     for a in sd:
         assert sd[a][-1] < sd[a][0]
 
 
 def test_exp2_small(tmp_path):
-    res = exp2(tmp_path, seeds=1, n_samples=500, n_iter=150, progress=False, objects=list(range(0, 63, 5)))
+    res = exp2(tmp_path, seeds=1, n_samples=400, n_iter=150, progress=False, objects=list(range(0, 63, 5)))
     doc = json.loads((tmp_path / "results.json").read_text())
     assert set(doc["kl_curves"]) == {"greedy", "lazy", "random"}
     assert len(doc["kl_curves"]["greedy"]) == 20
@@ -54,3 +54,23 @@ def test_exp2_small(tmp_path):
     ev = res["ig_evaluations"]
     assert ev["greedy"]["mean"] == 190 and ev["lazy"]["mean"] < 0.7 * 190
     assert "fig15" in res["figures"]  # object 51 is among the evaluated objects
+    assert set(doc["figures"]) == {"fig13", "fig14", "fig15"}
+
+
+def test_bundled_and_demo_write_their_files(tmp_path):
+    res = bundled(tmp_path / "b", seeds=1, n_samples=200, n_iter=40, progress=False)
+    assert (tmp_path / "b" / "report.md").read_text() == res["report"]
+    assert set(res["kl_curves"]) == {"joint", "sum", "max"}
+
+
+@pytest.mark.parametrize("kwargs, needle", [(dict(seeds=0), "seeds"), (dict(sd_repeats=1), "sd_repeats")])
+def test_exp1_refuses_bad_settings_before_running(tmp_path, kwargs, needle):
+    with pytest.raises(InputError, match=needle):
+        exp1(tmp_path / "nodata", tmp_path / "out", progress=False, **kwargs)
+
+
+def test_output_folder_that_is_a_file(tmp_path):
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(InputError, match="not a directory"):
+        demo(out=f, quick=True, progress=False)

@@ -548,3 +548,60 @@ def test_lazy_equals_greedy_on_exact_information_gain(n_categories, n_samples, d
     lz = lazy(factory(), evaluate_last=True)
     assert lz.n_evaluations <= g.n_evaluations
     assert _first_divergence_is_a_near_tie(factory, lz.sequence, g.sequence)
+
+
+# ---------------------------------------------------------------------------
+# The step-by-step engine (ask / tell)
+# ---------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("method", ["greedy", "lazy", "random"])
+@given(instance=coverage_instances(), data=st.data())
+@FAST
+def test_engine_taking_every_decision_is_select(method, instance, data):
+    from mhdp.selection import Engine
+
+    sets, weights = instance
+    budget = data.draw(st.one_of(st.none(), st.integers(0, len(sets))))
+    a = select(coverage(sets, weights), method, budget, random_state=3)
+    eng = Engine(coverage(sets, weights), method, budget, random_state=3)
+    while (d := eng.next_decision()) is not None:
+        assert eng.next_decision() is d  # computed once
+        eng.take(d.action)
+    b = eng.result()
+    assert (a.sequence, a.gains, a.n_evaluations, a.stopped_by) == (b.sequence, b.gains, b.n_evaluations, b.stopped_by)
+
+
+@pytest.mark.parametrize("method", ["greedy", "lazy"])
+@given(instance=coverage_instances(), data=st.data())
+@FAST
+def test_engine_goes_on_from_what_was_really_done(method, instance, data):
+    """Whatever the caller takes instead of a decision, each later decision is greedy's choice given what was taken."""
+    from mhdp.selection import Engine
+
+    sets, weights = instance
+    fn = coverage_fn(sets, weights)
+    eng = Engine(coverage(sets, weights), method)
+    taken = []
+    while (d := eng.next_decision()) is not None:
+        left = [a for a in sets if a not in taken]
+        best = max(fn(frozenset(taken) | {a}) - fn(frozenset(taken)) for a in left)
+        assert fn(frozenset(taken) | {d.action}) - fn(frozenset(taken)) == best
+        pick = data.draw(st.sampled_from(left))
+        eng.take(pick)
+        taken.append(pick)
+    assert sorted(taken) == sorted(sets) and eng.result().sequence == taken
+
+
+def test_engine_refuses_impossible_actions():
+    from mhdp.selection import Engine
+
+    eng = Engine(modular({"a": 1.0, "b": 2.0}), "lazy")
+    eng.take("a")  # before any decision
+    assert eng.next_decision().action == "b"
+    with pytest.raises(InputError, match="cannot be taken"):
+        eng.take("a")
+    eng.take("b")
+    assert eng.next_decision() is None and eng.done
+    with pytest.raises(InputError, match="has ended"):
+        eng.take("b")

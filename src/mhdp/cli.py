@@ -13,11 +13,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import unicodedata
+import warnings
 from pathlib import Path
 
 import numpy as np
 
+from ._validation import printable as _safe
 from ._version import __version__
 from .errors import InputError
 
@@ -25,11 +26,6 @@ __all__ = ["main", "build_parser"]
 
 
 # ------------------------------------------------------------------ helpers
-
-
-def _safe(text) -> str:
-    """``text`` with control characters (terminal escape sequences) shown as escapes, for printing ids."""
-    return "".join(c if unicodedata.category(c)[0] != "C" else c.encode("unicode_escape").decode("ascii") for c in str(text))
 
 
 def _kv_list(text, cast, what: str) -> dict:
@@ -164,17 +160,27 @@ def _log(msg) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
+def _one_object_folder(p: Path) -> bool:
+    """A folder holding one object: only ``<modality>.csv`` files of one row each."""
+    files = [q for q in p.iterdir() if not q.name.startswith(".")]
+    if not files or any(q.suffix != ".csv" or "_" in q.stem or not q.is_file() for q in files):
+        return False
+    try:
+        return all(sum(1 for ln in q.read_text(encoding="utf-8-sig").splitlines() if ln.strip(" ,\t")) == 1 for q in files)
+    except (OSError, UnicodeDecodeError):
+        return True  # let the loader name the file
+
+
 def _load_new_objects(paths, dims):
-    """Objects for recognize / plan: histogram files, object folders, or a folder of several objects."""
+    """Objects for recognize / plan: histogram files, one-object folders, or a folder (dataset) of several objects."""
     from .data import load_dataset, load_objects
 
     out, single = [], []
     for p in map(Path, paths):
-        if p.is_dir() and any(q.is_dir() or "_" in q.stem for q in p.iterdir() if q.suffix == ".csv" or q.is_dir()):
-            ds = load_dataset(p, split="test")
+        if p.is_dir() and not _one_object_folder(p):
+            ds = load_dataset(p, split="test", dims=dims)
             for j, oid in enumerate(ds.object_ids):
-                obs = {m: ds.counts[m][j] for m in ds.modalities if ds.counts[m][j].sum() > 0}
-                out.append((oid, obs))
+                out.append((oid, {m: ds.counts[m][j] for m in ds.observed_modalities(j)}))
         else:
             single.append(p)
     if single:
@@ -192,11 +198,11 @@ def cmd_fit(args):
 
     check_output_file(args.output)
     weights = _kv_list(args.weights, float, "--weights") or None
-    kwargs = {"layout": args.layout} if args.layout != "auto" else {}
-    ds = load_dataset(args.data, split=args.split, **kwargs)
+    resample = _resample_arg(args.resample)
     alpha0 = _alpha_arg(args.alpha0)
+    ds = load_dataset(args.data, split=args.split, layout=args.layout)
     model = MHDP(n_iter=args.iterations, lam=args.lam, gamma=args.gamma, weights=weights,
-                 resample=_resample_arg(args.resample), resample_hyper=args.resample_hyper, random_state=args.seed,
+                 resample=resample, resample_hyper=args.resample_hyper, random_state=args.seed,
                  progress=not args.quiet, **({} if alpha0 is None else {"alpha0": alpha0}))
     model.fit(ds)
     model.save(args.output)
@@ -372,7 +378,7 @@ def cmd_evaluate(args):
 
     target = _json_target(args.json)
     model = _load_model(args.model)
-    test = load_dataset(args.testdata, split="test")
+    test = load_dataset(args.testdata, split="test", dims=model.dims_)
     methods = _names(args.methods, "--methods")
     initial = _names(args.observed, "--observed")
     actions = normalize_actions(_actions_arg(args.actions) or model.actions_, model.modalities_)
@@ -468,7 +474,7 @@ def _parser_fit(sub):
     f.add_argument("--lam", type=_number("--lam", positive=True, maximum=1e6), default=0.1, help="table concentration lambda (default 0.1)")
     f.add_argument("--gamma", type=_number("--gamma", positive=True, maximum=1e6), default=1.0, help="category concentration gamma (default 1)")
     f.add_argument("--resample-hyper", action="store_true", help="resample lambda and gamma during sampling")
-    f.add_argument("--split", default="training", choices=["training", "test"], help="part of the authors' layout to read")
+    f.add_argument("--split", default=None, choices=["training", "test"], help="part of the authors' layout to read (default training)")
     f.add_argument("--layout", default="auto", choices=["auto", "generic", "authors", "objects"],
                    help="data layout (default: detected; ambiguous folders are refused)")
     f.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
@@ -575,6 +581,14 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _show_warnings(caught) -> None:
+    from .data import MissingModalityWarning
+
+    for w in caught:
+        if issubclass(w.category, (MissingModalityWarning, UserWarning)) and not issubclass(w.category, DeprecationWarning):
+            print(f"mhdp: warning: {_safe(w.message)}", file=sys.stderr)
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -582,7 +596,11 @@ def main(argv=None) -> int:
         parser.print_help(sys.stderr)
         return 2
     try:
-        return int(args.func(args) or 0)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            code = int(args.func(args) or 0)
+        _show_warnings(caught)
+        return code
     except InputError as exc:
         print(f"mhdp: error: {_safe(exc)}", file=sys.stderr)
         return 2

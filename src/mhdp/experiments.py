@@ -151,23 +151,23 @@ def _exp1_seed(train, test, seed, n_samples, n_iter, resample, progress, log, t_
         hit["full"][j] = np.argmax(full) == ref[j]
         bar.update(1)
     bar.close()
-        rec = {
-            "seed": seed,
-            "n_categories": int(len(set(model.training_argmax_.tolist()))),
-            "n_categories_with_tables": model.n_categories_,
-            "training_argmax": model.training_argmax_.tolist(),
-            "recognized": {k: int(v.sum()) for k, v in hit.items()},
-            "recognized_objects": {k: [test.object_ids[j] for j in np.flatnonzero(v)] for k, v in hit.items()},
-            "fixed_action": {a: int(v.sum()) for a, v in fixed.items()},
-            "ig_max_is_best_action": float(np.mean(np.argmax(ig, axis=1) == np.argmin(kl_after, axis=1))),
-            "mean_kl_after": {"v_only": float(kl_v.mean()),
-                              **{k: float(np.mean(kl_after[np.arange(J), np.argsort(ig, axis=1, kind="stable")[:, i]]))
-                                 for i, k in enumerate(("v_ig_min", "v_ig_mid", "v_ig_max"))}},
-            "kl_curves": {m: ev[m].kl for m in ev.methods},
-            "accuracy_curves": {m: ev[m].accuracy for m in ev.methods},
-            "ig_evaluations": {m: ev[m].ig_evaluations for m in ("greedy", "lazy")},
-            "stopping": ev["greedy"].stopping,
-        }
+    rec = {
+        "seed": seed,
+        "n_categories": int(len(set(model.training_argmax_.tolist()))),
+        "n_categories_with_tables": model.n_categories_,
+        "training_argmax": model.training_argmax_.tolist(),
+        "recognized": {k: int(v.sum()) for k, v in hit.items()},
+        "recognized_objects": {k: [test.object_ids[j] for j in np.flatnonzero(v)] for k, v in hit.items()},
+        "fixed_action": {a: int(v.sum()) for a, v in fixed.items()},
+        "ig_max_is_best_action": float(np.mean(np.argmax(ig, axis=1) == np.argmin(kl_after, axis=1))),
+        "mean_kl_after": {"v_only": float(kl_v.mean()),
+                          **{k: float(np.mean(kl_after[np.arange(J), np.argsort(ig, axis=1, kind="stable")[:, i]]))
+                             for i, k in enumerate(("v_ig_min", "v_ig_mid", "v_ig_max"))}},
+        "kl_curves": {m: ev[m].kl for m in ev.methods},
+        "accuracy_curves": {m: ev[m].accuracy for m in ev.methods},
+        "ig_evaluations": {m: ev[m].ig_evaluations for m in ("greedy", "lazy")},
+        "stopping": ev["greedy"].stopping,
+    }
     return rec, dict(model=model, ap=ap, caches=caches, ig=ig, ig_se=ig_se, kl_v=kl_v, kl_after=kl_after, ev=ev)
 
 

@@ -565,6 +565,7 @@ class Engine:
             stop_gain_below = None  # no gain is evaluated
         opts = _validate(objective, budget, costs, time_budget, stop_gain_below, stop_confidence_above, evaluate_last)
         self.method = method
+        self._opts = opts
         self._cost_mode = opts.cost_mode
         self._run = _Trace(objective)
         if method == "random":
@@ -598,6 +599,7 @@ class Engine:
         """Commit ``action`` (the pending decision's or any remaining action)."""
         if self._trace is not None:
             raise InputError(f"selection has ended ({self.stopped_by}); no action is expected")
+        _check_can_take(self._run, self._opts, action)  # before the generator: an error inside it would end it
         try:
             self._gen.send(action)
             if self._pending is not None and self._pending.final:

@@ -258,10 +258,17 @@ class Session:
             raise InputError(f"action {action!r} has been taken already")
         if counts is not None and not isinstance(counts, Mapping):
             raise InputError("counts must map modality names to count vectors")
+        # every check before the optimizer commits: an error inside it would end it
         if counts is not None:
             extra = [m for m in counts if m not in self._ap.actions[action]]
             if extra:
                 raise InputError(f"action {action!r} yields {list(self._ap.actions[action])}, not {extra[0]!r}")
+        missing = [m for m in self._ap.actions[action] if m not in self._cache.observed
+                   and (counts is None or m not in counts or np.asarray(counts[m]).sum() == 0)]
+        if missing:
+            raise InputError(f"the observation of action {action!r} lacks modality {missing[0]!r}")
+        if counts:
+            self.model.prepare_observation({m: counts[m] for m in counts if m not in self._cache.observed}, resample=False)
         self._pending_obs = counts
         try:
             if self._engine.done or action not in self._objective.actions:
