@@ -103,8 +103,8 @@ def test_resamples_are_pooled_and_widen_the_error(small_data):
     c4.add(obs)
     r1, r4 = c1(["m1"]), c4(["m1"])
     assert r1.samples.shape[0] == 400 and r4.samples.shape[0] == 1600 and r4.n_chains == 16
-    np.testing.assert_array_equal(c4._resampled[0]["m1"], c1.observed["m1"])
-    assert len({tuple(s["m1"]) for s in c4._resampled}) > 1  # the resamples differ
+    np.testing.assert_array_equal(c4.resamples[0]["m1"], c1.observed["m1"])
+    assert len({tuple(s["m1"]) for s in c4.resamples}) > 1  # the resamples differ
 
 
 def test_adaptive_objective_reveals_through_a_callback(small_model, small_data):

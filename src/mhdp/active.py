@@ -316,6 +316,11 @@ class RecognitionCache:
             self.observed[m] = self._resampled[0][m]
         return {m: self.observed[m] for m in obs}
 
+    @property
+    def resamples(self) -> list:
+        """The R resampled versions of the observations (modality -> counts each); the first is :attr:`observed`."""
+        return [dict(s) for s in self._resampled]
+
     def rechain(self, seed: int) -> "RecognitionCache":
         """A cache holding the same (already resampled) observations whose recognitions use new chains (``seed``)."""
         new = RecognitionCache(self.ap, seed)

@@ -267,8 +267,9 @@ class Session:
                    and (counts is None or m not in counts or np.asarray(counts[m]).sum() == 0)]
         if missing:
             raise InputError(f"the observation of action {action!r} lacks modality {missing[0]!r}")
-        if counts:
-            self.model.prepare_observation({m: counts[m] for m in counts if m not in self._cache.observed}, resample=False)
+        new = {m: counts[m] for m in counts or {} if m not in self._cache.observed}
+        if new:
+            self.model.prepare_observation(new, resample=False)
         self._pending_obs = counts
         try:
             if self._engine.done or action not in self._objective.actions:
