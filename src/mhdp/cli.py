@@ -435,6 +435,16 @@ def cmd_serve(args):
 # ------------------------------------------------------------------ parser
 
 
+class _UsageError(InputError):
+    """A command line argparse refuses: shown as one ``mhdp: error:`` line like every other refusal."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse prints the usage and exits; one line and status 2 instead
+        cmd = self.prog.split(" ", 1)[1] if " " in self.prog else ""
+        raise _UsageError(f"{cmd + ': ' if cmd else ''}{message} (see mhdp {cmd + ' ' if cmd else ''}--help)")
+
+
 def _add_json(p):
     p.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE",
                    help="write JSON to FILE (to standard output when FILE is omitted or '-')")
@@ -557,7 +567,7 @@ def _parser_reproduce(sub):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="mhdp", description="Multimodal Hierarchical Dirichlet Process: categorisation, "
+    p = _Parser(prog="mhdp", description="Multimodal Hierarchical Dirichlet Process: categorisation, "
                                 "recognition and active perception.")
     p.add_argument("--version", action="version", version=f"mhdp {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
@@ -591,7 +601,11 @@ def _show_warnings(caught) -> None:
 
 def main(argv=None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except _UsageError as exc:
+        print(f"mhdp: error: {_safe(exc)}", file=sys.stderr)
+        return 2
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
         return 2

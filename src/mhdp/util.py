@@ -53,6 +53,12 @@ def check_output_file(path) -> Path:
         raise InputError(f"cannot write {path}: no such directory {parent}")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise InputError(f"cannot write {path}: the directory {parent} is not writable")
+    try:  # the real test (read-only file systems, ACLs): create and remove a file there
+        fd, probe = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".probe", dir=parent)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise InputError(f"cannot write {path}: {exc.strerror}") from None
     return path
 
 
