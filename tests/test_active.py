@@ -91,7 +91,7 @@ def test_recognition_cache_resamples_each_modality_once_and_order_free(small_mod
 
 
 def test_resamples_are_pooled_and_widen_the_error(small_data):
-    """R resamples: the recognition pools R x K samples; the IG's batch-means error covers the resample spread."""
+    """R resamples: the recognition pools K / R samples of each; the plan says how often its choice wins per resample."""
     from mhdp.model import MHDP
 
     m = MHDP(n_iter=30, resample={k: 5 for k in small_data.modalities}, random_state=0).fit(small_data)
@@ -102,9 +102,20 @@ def test_resamples_are_pooled_and_widen_the_error(small_data):
     c1.add(obs)
     c4.add(obs)
     r1, r4 = c1(["m1"]), c4(["m1"])
-    assert r1.samples.shape[0] == 400 and r4.samples.shape[0] == 1600 and r4.n_chains == 16
+    assert r1.samples.shape[0] == 400 and r4.samples.shape[0] == 400 and r4.n_chains == 16
     np.testing.assert_array_equal(c4.resamples[0]["m1"], c1.observed["m1"])
     assert len({tuple(s["m1"]) for s in c4.resamples}) > 1  # the resamples differ
+    parts = c4.per_resample(["m1"])
+    assert len(parts) == 4 and all(p.samples.shape[0] == 100 for p in parts)
+    np.testing.assert_allclose(np.mean([p.posterior for p in parts], axis=0), r4.posterior)
+    from mhdp.active import plan, resample_agreement
+
+    res, single, rec = plan(four, obs, budget=1, cache=c4, random_state=0)
+    share = resample_agreement(four, c4, res.sequence[0], list(single), random_state=0)
+    assert share in (0.0, 0.25, 0.5, 0.75, 1.0)
+    assert resample_agreement(one, c1, res.sequence[0], list(single)) == 1.0
+    with pytest.raises(InputError, match="multiple of n_resamples"):
+        ActivePerception(m, n_samples=402, n_resamples=4)
 
 
 def test_adaptive_objective_reveals_through_a_callback(small_model, small_data):

@@ -41,6 +41,7 @@ __all__ = [
     "RecognitionCache",
     "kl_divergence",
     "plan",
+    "resample_agreement",
     "set_code",
 ]
 
@@ -111,10 +112,11 @@ class ActivePerception:
     n_resamples : int, default=1
         R: where the model resamples histograms to N^m, a
         :class:`RecognitionCache` keeps R independent resamples of every
-        observation and pools the recognitions of all R (K samples each), so
-        that a decision does not hang on one random resample; the IG's
-        standard error (batch means over the chains) then includes the spread
-        between resamples.
+        observation and pools their recognitions (K / R samples each, so a
+        recognition still has K samples and an IG evaluation costs the same):
+        a decision does not hang on one random resample, and the IG's
+        standard error (batch means over the chains of all resamples)
+        includes the spread between resamples. K must be a multiple of R.
     random_state : None, int or numpy.random.Generator
     """
 
@@ -132,8 +134,10 @@ class ActivePerception:
         self.burn_in = check_int("burn_in", burn_in, minimum=0)
         n_chains = check_int("n_chains", n_chains, minimum=1)
         self.n_resamples = check_int("n_resamples", n_resamples, minimum=1, maximum=64)
-        # the samples are split evenly: the largest chain count <= n_chains that divides K
-        self.n_chains = math.gcd(self.n_samples, n_chains)
+        if self.n_samples % self.n_resamples:
+            raise InputError(f"n_samples ({self.n_samples}) must be a multiple of n_resamples ({self.n_resamples})")
+        # the samples are split evenly: the largest chain count <= n_chains that divides K (per resample)
+        self.n_chains = math.gcd(self.n_samples // self.n_resamples, n_chains)
         self.rng = check_random_state(random_state)
 
     def _rng(self, random_state) -> np.random.Generator:
@@ -161,12 +165,14 @@ class ActivePerception:
             return self.model.recognize(obs, self.n_samples, burn_in=self.burn_in, n_chains=self.n_chains, random_state=rng,
                                         resample=not prepared)
 
-    def recognize_many(self, observations: Sequence[Mapping], random_state=None, prepared: bool = False):
-        """:meth:`recognize` for several observations at once (chains in parallel)."""
+    def recognize_many(self, observations: Sequence[Mapping], random_state=None, prepared: bool = False,
+                       n_samples: int | None = None):
+        """:meth:`recognize` for several observations at once (chains in parallel), ``n_samples`` (default K) each."""
         rng = self._rng(random_state)
         with _KERNEL_LOCK:
-            return self.model.recognize_batch(list(observations), self.n_samples, burn_in=self.burn_in,
-                                              n_chains=self.n_chains, random_state=rng, resample=not prepared)
+            return self.model.recognize_batch(list(observations), self.n_samples if n_samples is None else n_samples,
+                                              burn_in=self.burn_in, n_chains=self.n_chains, random_state=rng,
+                                              resample=not prepared)
 
     def modalities_of(self, actions: Sequence[str]) -> tuple:
         """The union of the modalities the given actions yield, in model order."""
@@ -288,6 +294,7 @@ class RecognitionCache:
         self.observed: dict = {}  # modality -> counts (the first resample)
         self._resampled: list = [dict() for _ in range(ap.n_resamples)]
         self.recs: dict = {}
+        self.split: dict = {}  # set -> the recognitions of the R resamples
 
     def add(self, observation: Mapping) -> dict:
         """Validate and resample newly observed modalities; all-zero histograms (not observed) are skipped.
@@ -342,24 +349,36 @@ class RecognitionCache:
             subs = [{m: store[m] for m in modalities if m in key} for store in self._resampled]
             if len(subs) == 1:
                 self.recs[key] = self.ap.recognize(subs[0], random_state=rng, prepared=True)
+                self.split[key] = [self.recs[key]]
             else:
-                recs = self.ap.recognize_many(subs, random_state=rng, prepared=True)
+                recs = self.ap.recognize_many(subs, random_state=rng, prepared=True,
+                                              n_samples=self.ap.n_samples // len(subs))
                 smp = np.concatenate([r.samples for r in recs])
                 self.recs[key] = Recognition(posterior=smp.mean(axis=0), samples=smp, modalities=recs[0].modalities,
                                              n_chains=sum(r.n_chains for r in recs))
+                self.split[key] = recs
         return self.recs[key]
 
+    def per_resample(self, mods) -> list:
+        """The recognitions of each resample (K / R samples each) pooled in ``self(mods)``."""
+        self(mods)
+        return self.split[frozenset(mods)]
 
-def plan(ap: ActivePerception, observation: Mapping, budget: int = 1, method: str = "lazy", random_state=None, **options):
+
+def plan(ap: ActivePerception, observation: Mapping, budget: int = 1, method: str = "lazy", random_state=None, *,
+         cache: RecognitionCache | None = None, **options):
     """Choose the next ``budget`` actions from the observed modalities only (no observation revealed).
 
     Returns the :class:`~mhdp.selection.SelectionResult`, the IG of every
     candidate action on its own (an :class:`~mhdp.infogain.IGEstimate` each)
-    and the recognition the plan was made from.
+    and the recognition the plan was made from. With ``cache`` (a
+    :class:`RecognitionCache` holding the observation) the plan is made from
+    its recognition and ``observation`` is not used.
     """
     rng = check_random_state(random_state)
-    cache = ap.cache(spawn_seed(rng))
-    cache.add(observation)
+    if cache is None:
+        cache = ap.cache(spawn_seed(rng))
+        cache.add(observation)
     rec = cache(cache.observed)
     candidates = remaining_actions(ap.actions, cache.observed)
     if not candidates:
@@ -371,4 +390,18 @@ def plan(ap: ActivePerception, observation: Mapping, budget: int = 1, method: st
         single[a] = IGEstimate(value, obj.errors[frozenset([a])], ap.n_samples, 0)
     res = _sel.select(obj, method, budget, random_state=rng, **options)
     return res, single, rec
+
+
+def resample_agreement(ap: ActivePerception, cache: RecognitionCache, action: str, candidates: Sequence[str],
+                       random_state=None) -> float:
+    """Share of the cache's R resamples on which ``action`` has the highest IG among ``candidates`` (1.0 when R = 1)."""
+    rng = check_random_state(random_state)
+    parts = cache.per_resample(cache.observed)
+    if len(parts) == 1:
+        return 1.0
+    wins = 0
+    for rec in parts:
+        vals = {a: ap.set_gain(rec, [a], random_state=rng).value for a in candidates}
+        wins += max(vals, key=vals.get) == action
+    return wins / len(parts)
 

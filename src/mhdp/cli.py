@@ -330,7 +330,7 @@ def _cost_opts(args, actions, candidates) -> dict:
 
 def cmd_plan(args):
     from ._validation import normalize_actions, remaining_actions
-    from .active import ActivePerception, plan
+    from .active import ActivePerception, plan, resample_agreement
 
     target = _json_target(args.json)
     model = _load_model(args.model)
@@ -347,15 +347,19 @@ def cmd_plan(args):
     opts = _cost_opts(args, actions, cand)
     if opts["stop_confidence_above"] is not None:
         raise InputError("--stop-confidence needs observations revealed as actions are taken: use mhdp evaluate or mhdp serve")
-    ap = ActivePerception(model, actions, n_samples=args.samples, random_state=args.seed)
+    ap = ActivePerception(model, actions, n_samples=args.samples, random_state=args.seed, n_resamples=args.resamples)
     budget = None if opts["time_budget"] is not None else args.budget
-    res, single, rec = plan(ap, obs, budget=budget, method=args.method, random_state=args.seed, **opts)
+    cache = ap.cache(args.seed)
+    cache.add(obs)
+    res, single, rec = plan(ap, obs, budget=budget, method=args.method, random_state=args.seed, cache=cache, **opts)
+    agree = resample_agreement(ap, cache, res.sequence[0], cand, random_state=args.seed) if res.sequence else None
     stop = {"gain": "stop_gain", "time": "budget", "budget": None, "exhausted": None, None: None}.get(res.stopped_by)
     doc = {"object": name, "observed": observed, "method": args.method, "plan": list(res.sequence),
            "gains": [float(g) for g in res.chosen_gains],
            "information_gain": {a: {"value": e.value, "stderr": e.stderr} for a, e in single.items()},
            "ig_evaluations": res.n_evaluations, "stopped_by": res.stopped_by, "stop": stop,
-           "cost_spent": res.cost_spent, "posterior": rec.posterior.tolist()}
+           "cost_spent": res.cost_spent, "posterior": rec.posterior.tolist(), "resamples": args.resamples,
+           "first_action_best_in_resamples": agree}
     if target is not None:
         _emit_json(doc, target)
         return 0
@@ -365,6 +369,8 @@ def cmd_plan(args):
         print(f"  IG({_safe(a)}) = {e.value:.4f} ± {e.stderr:.4f} nats")
     if res.sequence:
         print(f"next: {' -> '.join(map(_safe, res.sequence))}  ({args.method}, {res.n_evaluations} IG evaluations)")
+        if args.resamples > 1:
+            print(f"  {_safe(res.sequence[0])} has the highest IG in {agree:.0%} of {args.resamples} resamples of the object")
     if stop is not None:
         print(f"stop: {stop}")
     return 0
@@ -385,7 +391,8 @@ def cmd_evaluate(args):
     opts = _cost_opts(args, actions, remaining_actions(actions, initial))
     mc = None if args.adaptive_mc is None else AdaptiveMC(target_se=args.adaptive_mc)
     res = evaluate(model, test, initial, methods, actions=actions, n_samples=args.samples, seeds=args.seeds,
-                   random_state=args.seed, reference=args.reference, progress=not args.quiet, mc=mc, **opts)
+                   random_state=args.seed, reference=args.reference, progress=not args.quiet, mc=mc,
+                   n_resamples=args.resamples, **opts)
     if target is not None:
         _emit_json(res.to_json(), target)
     if target != "-":
@@ -458,6 +465,12 @@ def _add_samples(p, default):
     p.add_argument("--samples", type=_pos_int, default=default, help=f"posterior samples K (default {default})")
 
 
+def _add_resamples(p):
+    p.add_argument("--resamples", type=_pos_int, default=1, metavar="R",
+                   help="pool R independent resamples of each observation (when the model resamples to N^m), "
+                        "K/R samples each, so a decision does not hang on one resample (default 1)")
+
+
 def _add_cost_options(p):
     p.add_argument("--costs", default=None, help="cost (e.g. seconds) of each action: as=30,ah=30,h=40 (cost-benefit selection)")
     p.add_argument("--time-budget", type=_number("--time-budget"), default=None, help="total cost available for the actions")
@@ -519,6 +532,7 @@ def _parser_plan_evaluate(sub):
     p.add_argument("--budget", type=_pos_int, default=1, help="number of actions to plan (default 1)")
     p.add_argument("--method", default="lazy", choices=sorted(OPTIMIZERS), help="optimizer (default lazy)")
     _add_samples(p, 5000)
+    _add_resamples(p)
     _add_seed(p)
     _add_cost_options(p)
     _add_json(p)
@@ -531,6 +545,7 @@ def _parser_plan_evaluate(sub):
     _observed_option(e, True, ["--initial"])
     e.add_argument("--methods", default="greedy,lazy,random", help=f"comma list of {','.join(EVAL_METHODS)} (default greedy,lazy,random)")
     _add_samples(e, 5000)
+    _add_resamples(e)
     e.add_argument("--seeds", type=_pos_int, default=1, help="repeat the protocol with this many seeds (default 1)")
     _add_seed(e)
     e.add_argument("--reference", default="auto", choices=REFERENCES,
