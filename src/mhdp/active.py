@@ -251,17 +251,6 @@ def _chain_prefix(recognition, n_samples):
     stride = max(1, smp.shape[0] // max(int(n_samples), 1))
     return smp[::stride]
 
-def _chain_prefix(recognition, n_samples):
-    """About ``n_samples`` of the posterior samples, evenly spaced along every chain (in chain order).
-
-    Spacing them out (rather than taking the first ones) keeps a subset as
-    close to the whole set as the chains' autocorrelation allows.
-    """
-    smp = recognition.samples
-    if n_samples is None or n_samples >= smp.shape[0]:
-        return smp
-    stride = max(1, smp.shape[0] // max(int(n_samples), 1))
-    return smp[::stride]
 
 
 
