@@ -13,9 +13,10 @@ seconds of the sweeps.
   pays, including building the token arrays, the per-sweep log joint
   and the final compaction. The first sweep is also the initialisation (the
   features are seated sequentially).
-* ``mhdp kernel``: only the calls of ``mhdp._gibbs.gibbs_sweep`` made by that
-  same fit (the module attribute is wrapped with a timer in the worker
-  process, so it is the real fit's state, not a re-creation of it).
+* ``mhdp kernel``: only the sweeps of that same fit, i.e. the calls of the
+  sampler driver ``mhdp._gibbs.TrainState.sweep`` (the method is wrapped with
+  a timer in the worker process, so it is the real fit's state, not a
+  re-creation of it).
 * ``tomotopy``: ``HDPModel.train(S, workers=1)`` after ``train(0)`` (which
   initialises; its time is in the JSON as ``init_s``). Hyperparameter
   optimisation is switched off (``optim_interval = 0``) because mhdp does not
@@ -49,12 +50,18 @@ Usage::
     PYTHONPATH=src python bench/bench_sampler.py --quick
     PYTHONPATH=src python bench/bench_sampler.py --json bench/sampler.json
     PYTHONPATH=src python bench/bench_sampler.py --sizes 6300 --profile 6300
+    PYTHONPATH=src python bench/bench_sampler.py --sizes 630 6300 --baseline-src ../old/src
 
 ``--profile N [N ...]`` adds a breakdown of mhdp's time at N objects: fraction of the
 fit in the kernel, in the per-sweep log joint and elsewhere; and, within the
 kernel, token (table-of-feature) moves vs table (dish) moves, measured on the
-same chain by running, before every real sweep, the kernel on a copy of the
-state with ``do_tables=False``.
+same chain by running, before every real sweep, ``TrainState.sweep`` on a copy
+of the state (and of the generator) with ``do_tables=False``.
+
+``--baseline-src DIR`` also times the ``mhdp`` package found in ``DIR`` (e.g.
+``src/`` of an older checkout), its runs interleaved with this tree's, and
+prints the ratio of the medians: how a change moved the throughput. tomotopy
+is skipped (with a note) when it is not installed.
 """
 
 from __future__ import annotations
@@ -150,65 +157,87 @@ def _warmup():
 
 
 class _KernelTimer:
-    """Wrap mhdp._gibbs.gibbs_sweep (and _TrainState.log_joint) with timers."""
+    """Time the sampler driver ``mhdp._gibbs.TrainState.sweep`` (and ``TrainState.log_joint``).
+
+    The two methods are wrapped by name for the duration of a fit, so the
+    timings are those of the real fit's state. ``split_tokens=True`` also runs,
+    before every real sweep, the token moves alone (``do_tables=False``) on a
+    copy of the state with a copy of the generator, to split the kernel's time
+    into token and table moves.
+
+    A tree from before the ``TrainState`` driver (``--src`` of an old
+    checkout, for comparisons) has no such methods: there every call of
+    ``mhdp._gibbs.gibbs_sweep`` is timed as a whole (``legacy``), which gives
+    the kernel total but no per-sweep split.
+    """
 
     def __init__(self, split_tokens=False):
-        import numpy as np
+        from mhdp import _gibbs
 
-        from mhdp import _gibbs, model
-
-        self._np = np
         self._gibbs = _gibbs
-        self._model = model
-        self.kernel = _gibbs.gibbs_sweep
-        self.log_joint = model._TrainState.log_joint
+        self.state_cls = getattr(_gibbs, "TrainState", None)
+        self.legacy = self.state_cls is None or not hasattr(self.state_cls, "sweep")
+        if self.legacy and split_tokens:
+            raise RuntimeError("--profile needs a tree with mhdp._gibbs.TrainState.sweep")
         self.split_tokens = split_tokens
-        self.sweep_s = []  # kernel seconds per sweep (restarts after a grow are added)
+        self.sweep_s = []  # kernel seconds per sweep (restarts after a grow included)
         self.tok_only_s = []  # token-moves-only seconds per sweep (split_tokens)
         self.lj_s = 0.0
-        self.first_call = None  # perf_counter of the first kernel call (end of fit's setup)
-        self.last_lj_end = None  # perf_counter at the end of the last log joint (start of the final state)
+        self.first_call = None  # perf_counter of the first sweep (end of fit's setup)
+        self.last_end = None  # perf_counter at the end of the last sweep / log joint (start of the final state)
 
     def __enter__(self):
         timer = self
+        if self.legacy:
+            self._orig = ("gibbs_sweep", self._gibbs, self._gibbs.gibbs_sweep)
+            kernel = self._gibbs.gibbs_sweep
 
-        def timed_sweep(*args):
-            if timer.split_tokens:
-                # order="K": keep the Fortran-ordered dish arrays as they are
-                cargs = [a.copy(order="K") if isinstance(a, timer._np.ndarray) else a for a in args]
-                cargs[-1] = False
+            def timed_kernel(*args):
                 t0 = time.perf_counter()
-                timer.kernel(*cargs)
-                dt = time.perf_counter() - t0
-                if args[1] == 0:
-                    timer.tok_only_s.append(dt)
-                else:
-                    timer.tok_only_s[-1] += dt
+                if timer.first_call is None:
+                    timer.first_call = t0
+                r = kernel(*args)
+                timer.last_end = time.perf_counter()
+                timer.sweep_s.append(timer.last_end - t0)
+                return r
+
+            self._gibbs.gibbs_sweep = timed_kernel
+            return self
+        import copy
+
+        cls = self.state_cls
+        sweep, log_joint = cls.sweep, cls.log_joint
+        self._orig_methods = (sweep, log_joint)
+
+        def timed_sweep(st, rng, lam, gamma, **kw):
+            if timer.split_tokens:
+                shadow, rng2 = st.copy(), copy.deepcopy(rng)
+                t0 = time.perf_counter()
+                sweep(shadow, rng2, lam, gamma, do_tables=False)
+                timer.tok_only_s.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
             if timer.first_call is None:
                 timer.first_call = t0
-            r = timer.kernel(*args)
-            dt = time.perf_counter() - t0
-            if args[1] == 0:  # start_token 0: a new sweep
-                timer.sweep_s.append(dt)
-            else:
-                timer.sweep_s[-1] += dt
+            r = sweep(st, rng, lam, gamma, **kw)
+            timer.last_end = time.perf_counter()
+            timer.sweep_s.append(timer.last_end - t0)
             return r
 
         def timed_lj(st, *a, **k):
             t0 = time.perf_counter()
-            r = timer.log_joint(st, *a, **k)
-            timer.last_lj_end = time.perf_counter()
-            timer.lj_s += timer.last_lj_end - t0
+            r = log_joint(st, *a, **k)
+            timer.last_end = time.perf_counter()
+            timer.lj_s += timer.last_end - t0
             return r
 
-        self._gibbs.gibbs_sweep = timed_sweep
-        self._model._TrainState.log_joint = timed_lj
+        cls.sweep, cls.log_joint = timed_sweep, timed_lj
         return self
 
     def __exit__(self, *exc):
-        self._gibbs.gibbs_sweep = self.kernel
-        self._model._TrainState.log_joint = self.log_joint
+        if self.legacy:
+            self._gibbs.gibbs_sweep = self._orig[2]
+        else:
+            self.state_cls.sweep, self.state_cls.log_joint = self._orig_methods
 
 
 def work_mhdp(n, sweeps):
@@ -233,7 +262,8 @@ def work_mhdp(n, sweeps):
         "kernel_sweep_s": kt.sweep_s,
         "log_joint_s": kt.lj_s,
         "setup_s": kt.first_call - t0,
-        "final_s": t1 - kt.last_lj_end,
+        "final_s": t1 - kt.last_end,
+        "legacy_timer": kt.legacy,
         "n_topics": int(est.n_categories_),
         "n_tables": int(est.n_tables_),
     }
@@ -310,7 +340,7 @@ def work_profile(n, sweeps):
         "log_joint_s": kt.lj_s,
         "other_s": wall - kern - kt.lj_s,
         "setup_s": kt.first_call - t0,
-        "final_s": t1 - kt.last_lj_end,
+        "final_s": t1 - kt.last_end,
         "frac_kernel": kern / wall,
         "frac_log_joint": kt.lj_s / wall,
         "frac_other": (wall - kern - kt.lj_s) / wall,
@@ -325,33 +355,41 @@ def work_profile(n, sweeps):
 
 
 # ----------------------------------------------------------------- parent side
-def _child_env():
+_HERE_SRC = Path(__file__).resolve().parents[1] / "src"
+
+
+def _child_env(src=None):
     env = dict(os.environ)
-    src = str(Path(__file__).resolve().parents[1] / "src")
+    src = str(src or _HERE_SRC)
     env["PYTHONPATH"] = src + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     for k in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         env[k] = "1"
     return env
 
 
-def run_child(kind, n=0, sweeps=0):
+def run_child(kind, n=0, sweeps=0, src=None):
     cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", kind, "--n", str(n), "--sweeps", str(sweeps)]
-    p = subprocess.run(cmd, env=_child_env(), capture_output=True, text=True)
+    p = subprocess.run(cmd, env=_child_env(src), capture_output=True, text=True)
     if p.returncode != 0:
         sys.stderr.write(p.stderr)
         raise RuntimeError(f"worker {kind} n={n} failed with code {p.returncode}")
     return json.loads(p.stdout.strip().splitlines()[-1])
 
 
+def _have_tomotopy():
+    p = subprocess.run([sys.executable, "-c", "import tomotopy"], capture_output=True)
+    return p.returncode == 0
+
+
 def _mups(features, sweeps, seconds):
     return features * sweeps / seconds / 1e6
 
 
-def summarise(n, runs_m, runs_t):
+def summarise(n, runs_m, runs_t, runs_b=()):
+    """One row of medians; ``runs_t`` (tomotopy) and ``runs_b`` (baseline tree) may be empty."""
     med = statistics.median
     f = runs_m[0]["features"]
     s = runs_m[0]["sweeps"]
-    assert runs_t[0]["features"] == f, (runs_t[0]["features"], f)
     row = {
         "n_objects": n,
         "features": f,
@@ -359,37 +397,83 @@ def summarise(n, runs_m, runs_t):
         "repeats": len(runs_m),
         "mhdp_fit_mups": med(_mups(f, s, r["fit_s"]) for r in runs_m),
         "mhdp_kernel_mups": med(_mups(f, s, r["kernel_s"]) for r in runs_m),
-        "tomotopy_mups": med(_mups(f, s, r["train_s"]) for r in runs_t),
         "mhdp_peak_mb": med(r["peak_mb"] for r in runs_m),
-        "tomotopy_peak_mb": med(r["peak_mb"] for r in runs_t),
         "mhdp_topics": runs_m[0]["n_topics"],
-        "tomotopy_topics": runs_t[0]["n_topics"],
         "mhdp_tables": runs_m[0]["n_tables"],
-        "tomotopy_tables": runs_t[0]["n_tables"],
     }
     row["mhdp_bytes_per_feature"] = row["mhdp_peak_mb"] * 2**20 / f
-    row["tomotopy_bytes_per_feature"] = row["tomotopy_peak_mb"] * 2**20 / f
-    row["ratio_fit"] = row["mhdp_fit_mups"] / row["tomotopy_mups"]
-    row["ratio_kernel"] = row["mhdp_kernel_mups"] / row["tomotopy_mups"]
+    if runs_t:
+        assert runs_t[0]["features"] == f, (runs_t[0]["features"], f)
+        row.update({
+            "tomotopy_mups": med(_mups(f, s, r["train_s"]) for r in runs_t),
+            "tomotopy_peak_mb": med(r["peak_mb"] for r in runs_t),
+            "tomotopy_topics": runs_t[0]["n_topics"],
+            "tomotopy_tables": runs_t[0]["n_tables"],
+        })
+        row["tomotopy_bytes_per_feature"] = row["tomotopy_peak_mb"] * 2**20 / f
+        row["ratio_fit"] = row["mhdp_fit_mups"] / row["tomotopy_mups"]
+        row["ratio_kernel"] = row["mhdp_kernel_mups"] / row["tomotopy_mups"]
+    if runs_b:
+        row["baseline_fit_mups"] = med(_mups(f, s, r["fit_s"]) for r in runs_b)
+        row["baseline_kernel_mups"] = med(_mups(f, s, r["kernel_s"]) for r in runs_b)
+        row["baseline_topics"] = runs_b[0]["n_topics"]
+        row["vs_baseline_fit"] = row["mhdp_fit_mups"] / row["baseline_fit_mups"]
+        row["vs_baseline_kernel"] = row["mhdp_kernel_mups"] / row["baseline_kernel_mups"]
     return row
 
 
 def print_table(rows):
-    hdr = (
-        f"{'objects':>8} {'features':>11} {'sweeps':>6} {'mhdp fit':>9} {'mhdp kern':>9} {'tomotopy':>9} "
-        f"{'fit/tt':>6} {'kern/tt':>7} {'mhdp MB':>8} {'tt MB':>8} {'B/f mhdp':>8} {'B/f tt':>6} {'K mhdp':>6} {'K tt':>5}"
-    )
     print("throughput in million feature updates / s (median of repeats); MB = peak RSS over baseline, B/f = bytes per feature")
-    print(hdr)
-    print("-" * len(hdr))
-    for r in rows:
-        print(
-            f"{r['n_objects']:>8} {r['features']:>11,} {r['sweeps']:>6} {r['mhdp_fit_mups']:>9.2f} "
-            f"{r['mhdp_kernel_mups']:>9.2f} {r['tomotopy_mups']:>9.2f} {r['ratio_fit']:>6.2f} "
-            f"{r['ratio_kernel']:>7.2f} {r['mhdp_peak_mb']:>8.1f} {r['tomotopy_peak_mb']:>8.1f} "
-            f"{r['mhdp_bytes_per_feature']:>8.1f} {r['tomotopy_bytes_per_feature']:>6.1f} "
-            f"{r['mhdp_topics']:>6} {r['tomotopy_topics']:>5}"
+    if rows and "tomotopy_mups" in rows[0]:
+        hdr = (
+            f"{'objects':>8} {'features':>11} {'sweeps':>6} {'mhdp fit':>9} {'mhdp kern':>9} {'tomotopy':>9} "
+            f"{'fit/tt':>6} {'kern/tt':>7} {'mhdp MB':>8} {'tt MB':>8} {'B/f mhdp':>8} {'B/f tt':>6} {'K mhdp':>6} {'K tt':>5}"
         )
+        print(hdr)
+        print("-" * len(hdr))
+        for r in rows:
+            print(
+                f"{r['n_objects']:>8} {r['features']:>11,} {r['sweeps']:>6} {r['mhdp_fit_mups']:>9.2f} "
+                f"{r['mhdp_kernel_mups']:>9.2f} {r['tomotopy_mups']:>9.2f} {r['ratio_fit']:>6.2f} "
+                f"{r['ratio_kernel']:>7.2f} {r['mhdp_peak_mb']:>8.1f} {r['tomotopy_peak_mb']:>8.1f} "
+                f"{r['mhdp_bytes_per_feature']:>8.1f} {r['tomotopy_bytes_per_feature']:>6.1f} "
+                f"{r['mhdp_topics']:>6} {r['tomotopy_topics']:>5}"
+            )
+    else:
+        hdr = f"{'objects':>8} {'features':>11} {'sweeps':>6} {'mhdp fit':>9} {'mhdp kern':>9} {'mhdp MB':>8} {'B/f mhdp':>8} {'K mhdp':>6}"
+        print(hdr + "   (tomotopy not installed: not run)")
+        print("-" * len(hdr))
+        for r in rows:
+            print(
+                f"{r['n_objects']:>8} {r['features']:>11,} {r['sweeps']:>6} {r['mhdp_fit_mups']:>9.2f} "
+                f"{r['mhdp_kernel_mups']:>9.2f} {r['mhdp_peak_mb']:>8.1f} {r['mhdp_bytes_per_feature']:>8.1f} "
+                f"{r['mhdp_topics']:>6}"
+            )
+    if rows and "baseline_fit_mups" in rows[0]:
+        print()
+        print("against the baseline tree (--baseline-src), same runs interleaved; ratio = this tree / baseline")
+        hdr = f"{'objects':>8} {'fit base':>9} {'fit this':>9} {'ratio':>6} {'kern base':>9} {'kern this':>9} {'ratio':>6} {'K base':>6} {'K this':>6}"
+        print(hdr)
+        print("-" * len(hdr))
+        for r in rows:
+            print(
+                f"{r['n_objects']:>8} {r['baseline_fit_mups']:>9.3f} {r['mhdp_fit_mups']:>9.3f} {r['vs_baseline_fit']:>6.3f} "
+                f"{r['baseline_kernel_mups']:>9.3f} {r['mhdp_kernel_mups']:>9.3f} {r['vs_baseline_kernel']:>6.3f} "
+                f"{r['baseline_topics']:>6} {r['mhdp_topics']:>6}"
+            )
+
+
+def _print_profile(prof):
+    print()
+    print(f"mhdp profile at {prof['n_objects']} objects, {prof['sweeps']} sweeps, fit {prof['fit_s']:.2f} s:")
+    print(
+        f"  kernel {prof['frac_kernel']:.1%}, log joint {prof['frac_log_joint']:.1%}, "
+        f"other {prof['frac_other']:.1%} (setup {prof['setup_s']:.2f} s, final state {prof['final_s']:.2f} s)"
+    )
+    print(
+        f"  within the kernel (sweeps 2..{prof['sweeps']}): token moves {prof['frac_kernel_token_moves']:.1%}, "
+        f"table moves {prof['frac_kernel_table_moves']:.1%}"
+    )
 
 
 def main(argv=None):
@@ -400,6 +484,9 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=0, help="repeats per size (default: 3, 1 above 6,300 objects)")
     ap.add_argument("--json", type=Path, help="write the results here")
     ap.add_argument("--profile", type=int, nargs="+", metavar="N", help="also profile mhdp's fit at N objects")
+    ap.add_argument("--baseline-src", type=Path, metavar="DIR",
+                    help="also time the mhdp package in DIR (an older tree's src/), interleaved with this one")
+    ap.add_argument("--no-tomotopy", action="store_true", help="do not run tomotopy (skipped anyway when not installed)")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     ap.add_argument("--n", type=int, default=0, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
@@ -415,25 +502,34 @@ def main(argv=None):
         return 0
 
     sizes = a.sizes if a.sizes is not None else (QUICK_SIZES if a.quick else ALL_SIZES)
+    with_tt = not a.no_tomotopy and _have_tomotopy()
+    if not with_tt and not a.no_tomotopy:
+        print("tomotopy is not installed: timing mhdp only", file=sys.stderr)
+    base = a.baseline_src.resolve() if a.baseline_src else None
     t_start = time.perf_counter()
     run_child("warmup")  # compile and cache numba's kernels once
+    if base is not None:
+        run_child("warmup", src=base)
     rows, raw = [], []
     for n in sizes:
         s = a.sweeps or default_sweeps(n)
         reps = a.repeats or default_repeats(n)
-        rm, rt = [], []
+        rm, rt, rb = [], [], []
         for _ in range(reps):  # interleaved, each in a fresh process
+            if base is not None:
+                rb.append(dict(run_child("mhdp", n, s, src=base), tree=str(base)))
             rm.append(run_child("mhdp", n, s))
-            rt.append(run_child("tomotopy", n, s))
-        raw += rm + rt
-        row = summarise(n, rm, rt)
+            if with_tt:
+                rt.append(run_child("tomotopy", n, s))
+        raw += rm + rt + rb
+        row = summarise(n, rm, rt, rb)
         rows.append(row)
-        print(
-            f"  [{n} objects: mhdp {row['mhdp_fit_mups']:.2f} Mupd/s, tomotopy {row['tomotopy_mups']:.2f} Mupd/s, "
-            f"{time.perf_counter() - t_start:.0f} s elapsed]",
-            file=sys.stderr,
-            flush=True,
-        )
+        msg = f"  [{n} objects: mhdp {row['mhdp_fit_mups']:.2f} Mupd/s"
+        if with_tt:
+            msg += f", tomotopy {row['tomotopy_mups']:.2f} Mupd/s"
+        if base is not None:
+            msg += f", baseline tree {row['baseline_fit_mups']:.2f} Mupd/s"
+        print(msg + f", {time.perf_counter() - t_start:.0f} s elapsed]", file=sys.stderr, flush=True)
     profs = [run_child("profile", n, a.sweeps or default_sweeps(n)) for n in (a.profile or ())]
     if rows:
         print()
@@ -441,16 +537,7 @@ def main(argv=None):
     print()
     print("single-threaded: NUMBA_NUM_THREADS=1 for mhdp, train(workers=1) for tomotopy; fresh process per run")
     for prof in profs:
-        print()
-        print(f"mhdp profile at {prof['n_objects']} objects, {prof['sweeps']} sweeps, fit {prof['fit_s']:.2f} s:")
-        print(
-            f"  kernel {prof['frac_kernel']:.1%}, log joint {prof['frac_log_joint']:.1%}, "
-            f"other {prof['frac_other']:.1%} (setup {prof['setup_s']:.2f} s, final state {prof['final_s']:.2f} s)"
-        )
-        print(
-            f"  within the kernel (sweeps 2..{prof['sweeps']}): token moves {prof['frac_kernel_token_moves']:.1%}, "
-            f"table moves {prof['frac_kernel_table_moves']:.1%}"
-        )
+        _print_profile(prof)
     total = time.perf_counter() - t_start
     print(f"\ntotal bench time {total:.0f} s")
     if a.json:
@@ -464,10 +551,11 @@ def main(argv=None):
             "hyperparameters": {"lam_alpha": LAM, "gamma": GAMMA, "alpha0_eta": ALPHA0},
             "data_seed": DATA_SEED,
             "chain_seed": CHAIN_SEED,
+            "baseline_src": None if base is None else str(base),
             "memory": "peak_mb = VmHWM after the run (reset by clear_refs at the baseline) - VmRSS at the baseline "
             "(after imports, numba warm-up and generating the data set)",
-            "throughput": "features x sweeps / seconds; mhdp fit = wall of MHDP.fit, kernel = gibbs_sweep calls only; "
-            "tomotopy = train(sweeps, workers=1) after train(0)",
+            "throughput": "features x sweeps / seconds; mhdp fit = wall of MHDP.fit, kernel = TrainState.sweep calls "
+            "only; tomotopy = train(sweeps, workers=1) after train(0)",
             "total_seconds": total,
         }
         a.json.parent.mkdir(parents=True, exist_ok=True)

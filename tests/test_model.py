@@ -1,16 +1,22 @@
-"""The MHDP sampler against exact enumeration, planted structure, reproducibility and model files."""
+"""The MHDP sampler against exact enumeration and exact conditionals, planted structure, reproducibility,
+the estimator's conventions and model files."""
 
+import dataclasses
 import itertools
 import math
+import warnings
 
 import numpy as np
 import pytest
+import sklearn.base
+from scipy import integrate, special
 from sklearn.metrics import adjusted_rand_score
 
-from mhdp import _gibbs
+from mhdp import _recognize
+from mhdp._gibbs import TrainState, resample_concentrations
 from mhdp.errors import InputError, ModelFileError
 from mhdp.data import PAPER_RESAMPLE, load_dataset
-from mhdp.model import MHDP, _TrainState
+from mhdp.model import MHDP
 
 
 # ---------------------------------------------------------------- exact CRF posterior
@@ -31,8 +37,17 @@ def log_crp(sizes, conc):
     return len(sizes) * math.log(conc) + sum(math.lgamma(s) for s in sizes) + math.lgamma(conc) - math.lgamma(conc + n)
 
 
-def exact_posterior(objects, bin_mod, dims, alpha0, lam, gamma):
-    """Distribution of (number of categories, whether token 0 of objects 0 and 1 share a category)."""
+def exact_posterior(objects, bin_mod, dims, alpha0, lam, gamma, w_seat=1.0, w_emit=1.0):
+    """Distribution of (number of categories, whether token 0 of objects 0 and 1 share a category).
+
+    With one weight w for every modality the model is a proper joint: the seating a CRP of
+    customers of weight w, i.e. an unweighted CRP(lam / w), and the emissions Dirichlet-multinomial
+    with pseudo-count alpha0 / w (see the docstring of :mod:`mhdp.model`). ``w_seat`` and
+    ``w_emit`` are that w in the seating and in the emissions (separate, to check that a sampler
+    ignoring either would be caught).
+    """
+    lam = lam / w_seat
+    alpha0 = [a / w_emit for a in alpha0]
     probs = {}
     per_obj = [list(set_partitions(range(len(toks)))) for toks in objects]
     for seating in itertools.product(*per_obj):
@@ -64,35 +79,27 @@ def exact_posterior(objects, bin_mod, dims, alpha0, lam, gamma):
     return {k: v / z for k, v in probs.items()}
 
 
-def run_chain(objects, bin_mod, dims, alpha0, lam, gamma, n_sweeps, seed):
+def make_state(objects, dims, weights, alpha0):
     tok_bin = np.array([b for toks in objects for b in toks], dtype=np.int64)
-    lens = [len(t) for t in objects]
-    obj_start = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
-    dims = np.asarray(dims, dtype=np.int64)
-    avec = np.asarray(alpha0, dtype=np.float64)
-    w = np.ones(len(dims))
-    st = _TrainState(tok_bin.shape[0], len(objects), obj_start, len(dims), len(bin_mod), dims, avec)
+    obj_start = np.concatenate([[0], np.cumsum([len(t) for t in objects])]).astype(np.int64)
+    return TrainState(obj_start, tok_bin, dims, weights, alpha0)
+
+
+def run_chain(objects, dims, alpha0, weights, lam, gamma, n_sweeps, seed):
+    st = make_state(objects, dims, weights, alpha0)
     rng = np.random.default_rng(seed)
+    o0, o1 = st.obj_start[0], st.obj_start[1]
+    n_tok = st.tok_bin.shape[0]
     keys = []
     for s in range(n_sweeps):
-        start = 0
-        while True:
-            st.ensure_capacity()
-            stop = _gibbs.gibbs_sweep(
-                int(rng.integers(0, 2**32 - 1)), start, obj_start, tok_bin, st.tok_table, bin_mod, w, avec, dims, lam, gamma,
-                st.table_n, st.table_ntok, st.table_dish, st.slot_perm, st.slot_pos, st.n_tables,
-                st.dish_bin, st.dish_mod, st.dish_inv, st.dish_tables, st.dish_ntok, st.dish_list,
-                st.dish_pos, st.n_dishes, st.dish_free, st.n_free, st.total_tables, True)
-            if stop < 0:
-                break
-            st.grow()
-            start = stop
-        d0 = st.table_dish[st.tok_table[obj_start[0]]]
-        d1 = st.table_dish[st.tok_table[obj_start[1]]]
-        keys.append((int(st.n_dishes[0]), bool(d0 == d1)))
+        st.sweep(rng, lam, gamma)
+        d0 = st.table_dish[st.tok_table[o0]]
+        d1 = st.table_dish[st.tok_table[o1]]
+        keys.append((st.n_categories, bool(d0 == d1)))
         # invariants of the state
         assert st.total_tables[0] == st.n_tables.sum()
-        assert np.isclose(st.dish_bin[st.dish_list[: st.n_dishes[0]]].sum(), tok_bin.shape[0])
+        assert np.isclose(st.dish_bin[st.dish_list[: st.n_dishes[0]]].sum(), st.n_w.sum())
+    assert st.tok_bin.shape[0] == n_tok
     return keys[100:]
 
 
@@ -103,26 +110,195 @@ def batch_se(x, n_batches=50):
     return means.std(ddof=1) / math.sqrt(n_batches)
 
 
-def test_sampler_matches_exact_enumeration():
-    bin_mod = np.array([0, 0, 1, 1], dtype=np.int64)
-    dims = [2, 2]
-    alpha0 = [0.5, 1.0]
-    objects = [[0, 1, 0], [1, 3], [2]]
-    exact = exact_posterior(objects, bin_mod, dims, alpha0, lam=0.7, gamma=1.3)
-    keys = run_chain(objects, bin_mod, dims, alpha0, 0.7, 1.3, n_sweeps=40_000, seed=0)
+def _mismatches(keys, exact):
+    """The (key, estimate, exact, se) whose estimate is more than 5 batch-means standard errors off."""
+    bad = []
     for key, p in exact.items():
         if p < 0.01:
             continue
         ind = np.array([k == key for k in keys], dtype=np.float64)
         se = batch_se(ind)
-        assert abs(ind.mean() - p) < 5 * se + 1e-3, (key, ind.mean(), p, se)
+        if abs(ind.mean() - p) >= 5 * se + 1e-3:
+            bad.append((key, ind.mean(), p, se))
     # marginal number of categories
     for K in {k for k, _ in exact}:
         p = sum(v for (kk, _), v in exact.items() if kk == K)
         if p < 0.01:
             continue
         ind = np.array([k == K for k, _ in keys], dtype=np.float64)
-        assert abs(ind.mean() - p) < 5 * batch_se(ind) + 1e-3
+        se = batch_se(ind)
+        if abs(ind.mean() - p) >= 5 * se + 1e-3:
+            bad.append((K, ind.mean(), p, se))
+    return bad
+
+
+EXACT_PROBLEM = dict(objects=[[0, 1, 0], [1, 3], [2]], bin_mod=np.array([0, 0, 1, 1]), dims=[2, 2], alpha0=[0.5, 1.0],
+                     lam=0.7, gamma=1.3)
+
+
+@pytest.mark.parametrize("w", [1.0, 2.5])
+def test_sampler_matches_exact_enumeration(w):
+    """The chain's (number of categories, shared category) against the exact posterior, weights w."""
+    P = EXACT_PROBLEM
+    exact = exact_posterior(P["objects"], P["bin_mod"], P["dims"], P["alpha0"], P["lam"], P["gamma"], w, w)
+    keys = run_chain(P["objects"], P["dims"], P["alpha0"], [w, w], P["lam"], P["gamma"], n_sweeps=20_000, seed=0)
+    assert not _mismatches(keys, exact)
+    if w != 1.0:
+        # the test can fail: a sampler ignoring the weight in the seating or in the emissions
+        # would have one of these posteriors, and the same comparison rejects both
+        for w_seat, w_emit in [(1.0, w), (w, 1.0)]:
+            wrong = exact_posterior(P["objects"], P["bin_mod"], P["dims"], P["alpha0"], P["lam"], P["gamma"],
+                                    w_seat, w_emit)
+            assert _mismatches(keys, wrong), (w_seat, w_emit)
+
+
+# ---------------------------------------------------------------- one token move, modality-specific weights
+def _token_move_outcomes(st, i, lam, gamma, weights):
+    """Exact conditional of token i's new seat given the others, from the state's assignments.
+
+    Keys: ("table", other tokens at the table) or ("new", tokens of the dish, or None for a new dish).
+    The formula: existing table t of i's object: W_t^-i * f_k(x_i); new table with dish k:
+    lam M_k^-i f_k(x_i) / (M^-i + gamma); new table, new dish: lam gamma / d_m / (M^-i + gamma),
+    f_k(x) = (n_kx^-i + alpha0_m) / (n_km^-i + d_m alpha0_m) in weighted counts (W and n weighted
+    with ``weights``).
+    """
+    n = st.tok_bin.shape[0]
+    weights = np.asarray(weights, dtype=np.float64)
+    w_tok = weights[st.bin_mod[st.tok_bin]]
+    tab = st.tok_table.astype(np.int64)
+    dish = st.table_dish[tab].astype(np.int64)
+    j_i = int(np.searchsorted(st.obj_start, i, side="right") - 1)
+    b = int(st.tok_bin[i])
+    m = int(st.bin_mod[b])
+    a0 = st.alpha0[m]
+    dA = st.dims[m] * a0
+    others = [q for q in range(n) if q != i]
+    tables = {}  # table id -> tokens (without i)
+    for q in others:
+        tables.setdefault(tab[q], []).append(q)
+    tab_dish = {t: dish[qs[0]] for t, qs in tables.items()}
+    dishes = sorted(set(tab_dish.values()))
+
+    def f(k):
+        toks = [q for q in others if dish[q] == k]
+        nb = sum(w_tok[q] for q in toks if st.tok_bin[q] == b)
+        nm = sum(w_tok[q] for q in toks if st.bin_mod[st.tok_bin[q]] == m)
+        return (nb + a0) / (nm + dA)
+
+    M = {k: sum(1 for t in tab_dish if tab_dish[t] == k) for k in dishes}
+    Mtot = sum(M.values())
+    out = {}
+    for t, qs in tables.items():
+        if st.obj_start[j_i] <= qs[0] < st.obj_start[j_i + 1]:
+            out[("table", frozenset(qs))] = sum(w_tok[q] for q in qs) * f(tab_dish[t])
+    for k in dishes:
+        out[("new", frozenset(q for q in others if dish[q] == k))] = lam * M[k] * f(k) / (Mtot + gamma)
+    out[("new", None)] = lam * gamma / st.dims[m] / (Mtot + gamma)
+    z = sum(out.values())
+    return {k: v / z for k, v in out.items()}
+
+
+def _seat_of(st, i):
+    tab = st.tok_table.astype(np.int64)
+    mates = frozenset(int(q) for q in np.flatnonzero(tab == tab[i]) if q != i)
+    if mates:
+        return ("table", mates)
+    k = st.table_dish[tab[i]]
+    dish_toks = frozenset(int(q) for q in np.flatnonzero(st.table_dish[tab] == k) if q != i)
+    return ("new", dish_toks or None)
+
+
+@pytest.mark.parametrize("last_object", [[3, 3, 0, 4, 1, 2], [3, 2, 4, 2, 3, 0]], ids=["modality1", "modality0"])
+def test_token_move_matches_its_conditional_with_modality_weights(last_object):
+    """With weights differing by modality there is no joint to enumerate (see mhdp.model's docstring):
+    check one token's move against the formula of its conditional, the rest of the state fixed.
+
+    The moving token is the last one (``first_token`` = it, so no other token moves, and no
+    table moves); the state before it comes from a few full sweeps.
+    """
+    lam, gamma = 0.9, 1.4
+    dims, weights, alpha0 = [2, 3], [0.4, 2.5], [0.7, 0.3]  # bins 0-1: modality 0, bins 2-4: modality 1
+    objects = [[0, 2, 3, 4, 1, 2, 0], last_object]
+    st0 = make_state(objects, dims, weights, alpha0)
+    rng = np.random.default_rng(3)
+    for _ in range(30):
+        st0.sweep(rng, lam, gamma)
+    i = st0.tok_bin.shape[0] - 1
+    exact = _token_move_outcomes(st0, i, lam, gamma, weights)
+    assert len(exact) >= 4
+    counts = {}
+    N = 20_000
+    rng = np.random.default_rng(17)
+    for _ in range(N):
+        st = st0.copy()
+        st.sweep(rng, lam, gamma, do_tables=False, first_token=i)
+        key = _seat_of(st, i)
+        counts[key] = counts.get(key, 0) + 1
+    assert set(counts) <= set(exact), set(counts) - set(exact)
+
+    def off(probs):
+        return [(k, counts.get(k, 0) / N, p) for k, p in probs.items()
+                if abs(counts.get(k, 0) / N - p) >= 5 * math.sqrt(p * (1 - p) / N) + 1e-3]
+
+    assert not off(exact)
+    # the test can fail: the same formula with unit weights (a sampler ignoring them) is rejected
+    assert off(_token_move_outcomes(st0, i, lam, gamma, [1.0, 1.0]))
+
+
+# ---------------------------------------------------------------- hyperparameter resampling
+def _exact_moments(log_density, lo, hi, qs):
+    """Mean and quantiles of a density on (0, inf) given by its log, integrated numerically in log x."""
+    u = np.linspace(np.log(lo), np.log(hi), 200_001)
+    x = np.exp(u)
+    ld = log_density(x) + u  # dx = x du
+    d = np.exp(ld - ld.max())
+    cdf = integrate.cumulative_trapezoid(d, u, initial=0.0)
+    z = cdf[-1]
+    mean = integrate.trapezoid(d * x, u) / z
+    return mean, [float(np.interp(q, cdf / z, x)) for q in qs]
+
+
+def test_hyperparameter_resampling_matches_exact_conditionals():
+    """The auxiliary-variable updates of gamma and lambda, with tables and dishes fixed, against
+    p(gamma | K, T) ~ Gamma(a, b) gamma^K G(gamma)/G(gamma+T) and
+    p(lam | T, n) ~ Gamma(a, b) lam^T prod_j G(lam)/G(lam+n_j) (weighted sizes n_j)."""
+    a, b = 1.5, 0.8
+    n_w = np.array([3.5, 7.25, 2.0, 12.5])
+    n_tables = np.array([2, 3, 1, 4])
+    T, K = int(n_tables.sum()), 4
+    rng = np.random.default_rng(11)
+    lam, gamma = 1.0, 1.0
+    N = 30_000
+    draws = np.empty((N, 2))
+    for r in range(N):
+        lam, gamma = resample_concentrations(rng, lam, gamma, n_w, n_tables, K, a, b, n_rounds=1)
+        draws[r] = lam, gamma
+
+    def log_p_gamma(g, K=K, T=T):
+        return (a - 1) * np.log(g) - b * g + K * np.log(g) + special.gammaln(g) - special.gammaln(g + T)
+
+    def log_p_lam(x, T=T):
+        return ((a - 1) * np.log(x) - b * x + T * np.log(x)
+                + sum(special.gammaln(x) - special.gammaln(x + nj) for nj in n_w))
+
+    qs = (0.1, 0.5, 0.9)
+
+    def mismatches(samples, log_density):
+        mean, quant = _exact_moments(log_density, 1e-8, 1e4, qs)
+        bad = []
+        if abs(samples.mean() - mean) >= 5 * batch_se(samples):
+            bad.append(("mean", samples.mean(), mean))
+        for q, xq in zip(qs, quant):
+            ind = (samples <= xq).astype(np.float64)
+            if abs(ind.mean() - q) >= 5 * batch_se(ind):
+                bad.append((q, ind.mean(), q))
+        return bad
+
+    assert not mismatches(draws[:, 1], log_p_gamma)
+    assert not mismatches(draws[:, 0], log_p_lam)
+    # the test can fail: one dish or one table fewer in the target is rejected
+    assert mismatches(draws[:, 1], lambda g: log_p_gamma(g, K=K - 1))
+    assert mismatches(draws[:, 0], lambda x: log_p_lam(x, T=T - 1))
 
 
 # ---------------------------------------------------------------- planted structure
@@ -141,7 +317,7 @@ def test_posterior_rows_and_emissions(fitted_synthetic):
     for mod, e in m.emissions_.items():
         assert e.shape == (m.n_categories_ + 1, m.dims_[mod])
         np.testing.assert_allclose(e.sum(axis=1), 1.0)
-    assert np.all(np.isfinite(m.log_likelihood_)) and m.log_likelihood_.shape == (150,)
+    assert np.all(np.isfinite(m.log_joint_)) and m.log_joint_.shape == (150,)
 
 
 def test_same_seed_same_result(synthetic_small):
@@ -149,8 +325,8 @@ def test_same_seed_same_result(synthetic_small):
     b = MHDP(n_iter=20, random_state=5).fit(synthetic_small)
     c = MHDP(n_iter=20, random_state=6).fit(synthetic_small)
     np.testing.assert_array_equal(a.category_counts_, b.category_counts_)
-    np.testing.assert_array_equal(a.log_likelihood_, b.log_likelihood_)
-    assert not np.array_equal(a.log_likelihood_, c.log_likelihood_)
+    np.testing.assert_array_equal(a.log_joint_, b.log_joint_)
+    assert not np.array_equal(a.log_joint_, c.log_joint_)
 
 
 def test_recognition_seeded_and_thread_independent(fitted_synthetic, synthetic_small):
@@ -239,6 +415,14 @@ def test_bad_parameters(synthetic_small):
         MHDP(n_iter=2, random_state="x").fit(synthetic_small)
     with pytest.raises(InputError, match="not fitted"):
         MHDP().recognize({"m1": np.ones(10)})
+    for kw in (dict(gamma=1e308), dict(lam=2e6), dict(weights={"m1": 1e300}), dict(alpha0=float("inf")),
+               dict(alpha0={"m2": 0.0}), dict(hyper_prior=(1.0,))):
+        with pytest.raises(InputError):
+            MHDP(n_iter=2, **kw).fit(synthetic_small)
+    with pytest.raises(InputError, match="at most 1e"):
+        MHDP(n_iter=2, gamma=1e308).fit(synthetic_small)
+    with pytest.raises(InputError, match="at most 1e"):
+        MHDP(n_iter=2).fit(_with_settings(synthetic_small, {"m1": {"weight": 1e300}}))
 
 
 def test_recognize_bad_observation(fitted_synthetic):
@@ -252,16 +436,101 @@ def test_recognize_bad_observation(fitted_synthetic):
         fitted_synthetic.recognize({"m1": np.zeros(10)})
 
 
-def test_hyperparameter_resampling_moves(synthetic_small):
-    m = MHDP(n_iter=30, lam=5.0, gamma=5.0, resample_hyper=True, random_state=0).fit(synthetic_small)
-    assert m.lam_ != 5.0 and m.gamma_ != 5.0
-    assert np.all(m.lam_trace_ > 0) and np.all(m.gamma_trace_ > 0)
+def test_hyperparameter_resampling_in_fit(synthetic_small):
+    """fit with resample_hyper records the concentrations it used (checked exactly above)."""
+    m = MHDP(n_iter=10, lam=5.0, gamma=5.0, resample_hyper=True, random_state=0).fit(synthetic_small)
+    assert m.lam_trace_.shape == (10,) and np.all(m.lam_trace_ > 0) and np.all(m.gamma_trace_ > 0)
+    assert (m.lam_, m.gamma_) == (m.lam_trace_[-1], m.gamma_trace_[-1])
+    assert len(set(m.lam_trace_)) == 10
 
 
-def test_weights_change_the_fit(synthetic_small):
-    a = MHDP(n_iter=10, random_state=0).fit(synthetic_small)
-    b = MHDP(n_iter=10, random_state=0, weights={"m1": 3.0}).fit(synthetic_small)
-    assert not np.array_equal(a.category_counts_, b.category_counts_)
+# ---------------------------------------------------------------- estimator conventions
+def test_sklearn_clone_and_params():
+    m = MHDP(n_iter=7, alpha0={"m1": 0.5}, weights=2.0, random_state=3)
+    c = sklearn.base.clone(m)
+    assert c is not m and c.get_params(deep=True) == m.get_params(deep=True)
+    assert c.get_params()["alpha0"] == {"m1": 0.5}
+    assert c.set_params(lam=0.3, n_iter=2) is c and c.lam == 0.3 and c.n_iter == 2
+    with pytest.raises(ValueError):
+        c.set_params(nonsense=1)
+    # the constructor only stores: nothing is validated before fit
+    bad = MHDP(lam=-1, alpha0="x")
+    assert bad.lam == -1 and sklearn.base.clone(bad).alpha0 == "x"
+    assert set(MHDP().get_params()) == {"n_iter", "lam", "gamma", "alpha0", "weights", "resample", "resample_hyper",
+                                        "hyper_prior", "random_state", "progress"}
+
+
+@pytest.mark.parametrize("make_rs", [lambda: None, lambda: np.random.default_rng(42)], ids=["None", "Generator"])
+def test_seed_is_recorded_and_refits(synthetic_small, make_rs, tmp_path):
+    a = MHDP(n_iter=5, random_state=make_rs()).fit(synthetic_small)
+    assert isinstance(a.seed_, int)
+    b = MHDP(n_iter=5, random_state=a.seed_).fit(synthetic_small)
+    np.testing.assert_array_equal(a.category_counts_, b.category_counts_)
+    np.testing.assert_array_equal(a.log_joint_, b.log_joint_)
+    assert MHDP.load(a.save(tmp_path / "m.npz")).seed_ == a.seed_
+
+
+def test_int_seed_is_the_seed(synthetic_small):
+    a = MHDP(n_iter=3, random_state=9).fit(synthetic_small)
+    assert a.seed_ == 9
+    # a Generator draws the seed: the same Generator state gives the same fit
+    g1 = MHDP(n_iter=3, random_state=np.random.default_rng(5)).fit(synthetic_small)
+    g2 = MHDP(n_iter=3, random_state=np.random.default_rng(5)).fit(synthetic_small)
+    assert g1.seed_ == g2.seed_
+    np.testing.assert_array_equal(g1.category_counts_, g2.category_counts_)
+
+
+def _with_settings(ds, settings):
+    return dataclasses.replace(ds, settings=settings)
+
+
+@pytest.mark.parametrize(
+    "key, attr, file_value, caller_number, default",
+    [("alpha0", "alpha0_", 0.5, 3.0, 2.0), ("weight", "weights_", 1.5, 0.75, 1.0), ("resample", "resample_", 50, 40, None)],
+)
+def test_modality_settings_caller_then_file_then_default(synthetic_small, key, attr, file_value, caller_number, default):
+    """weight, alpha0 and resample are read the same way: the caller's value, else modalities.toml, else the default."""
+    param = {"alpha0": "alpha0", "weight": "weights", "resample": "resample"}[key]
+    ds = _with_settings(synthetic_small, {"m1": {key: file_value}, "m2": {key: file_value}})
+    from_file = MHDP(n_iter=2, random_state=0).fit(ds)
+    got = getattr(from_file, attr)
+    assert got["m1"] == got["m2"] == file_value and all(got[m] == default for m in ds.modalities[2:])
+    # the file's value is what the sampler used: same fit as passing it explicitly
+    explicit = MHDP(n_iter=2, random_state=0, **{param: {"m1": file_value, "m2": file_value}}).fit(synthetic_small)
+    np.testing.assert_array_equal(from_file.category_counts_, explicit.category_counts_)
+    np.testing.assert_array_equal(from_file.log_joint_, explicit.log_joint_)
+    # a dict overrides the modalities it names only; a number overrides every modality
+    part = getattr(MHDP(n_iter=2, random_state=0, **{param: {"m1": caller_number}}).fit(ds), attr)
+    assert part["m1"] == caller_number and part["m2"] == file_value and part["m3"] == default
+    every = getattr(MHDP(n_iter=2, random_state=0, **{param: caller_number}).fit(ds), attr)
+    assert set(every.values()) == {caller_number}
+
+
+def test_log_likelihood_is_a_deprecated_alias(fitted_synthetic):
+    with pytest.warns(DeprecationWarning, match="log_joint_"):
+        ll = fitted_synthetic.log_likelihood_
+    assert ll is fitted_synthetic.log_joint_
+    with pytest.raises(AttributeError), warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        MHDP().log_likelihood_
+
+
+def test_reads_format_1_model_files(fitted_synthetic, tmp_path):
+    """Files from before seed_ / log_joint (format 1, key log_likelihood) still load."""
+    import json
+
+    p = fitted_synthetic.save(tmp_path / "new.npz")
+    with np.load(p, allow_pickle=False) as z:
+        data = {k: z[k] for k in z.files}
+    meta = json.loads(str(data["meta"]))
+    meta["format_version"] = 1
+    del meta["seed"]
+    data["meta"] = np.array(json.dumps(meta))
+    data["log_likelihood"] = data.pop("log_joint")
+    np.savez(tmp_path / "old.npz", **data)
+    old = MHDP.load(tmp_path / "old.npz")
+    np.testing.assert_array_equal(old.log_joint_, fitted_synthetic.log_joint_)
+    assert old.seed_ == fitted_synthetic.random_state == 1
 
 
 # ---------------------------------------------------------------- the real data
@@ -306,7 +575,7 @@ def test_recognition_chain_matches_exact_enumeration():
     out = np.zeros((n_chains, per, 3))
     tok = np.tile(np.array(tokens, dtype=np.int64), n_chains)
     starts = np.arange(0, len(tokens) * (n_chains + 1), len(tokens), dtype=np.int64)
-    _gibbs.recognize_many(np.arange(1, n_chains + 1, dtype=np.int64), starts, tok, bin_mod, np.ones(2), theta, np.log(theta),
+    _recognize.recognize_many(np.arange(1, n_chains + 1, dtype=np.int64), starts, tok, bin_mod, np.ones(2), theta, np.log(theta),
                           prior, lam, 50, per, 1, out)
     chain_means = out.mean(axis=1)  # (chains, 3): independent replicates
     est = chain_means.mean(axis=0)

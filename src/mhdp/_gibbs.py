@@ -1,14 +1,16 @@
-"""Compiled kernels of the MHDP collapsed Gibbs sampler (Chinese restaurant franchise).
+"""The MHDP collapsed Gibbs sampler (Chinese restaurant franchise): its state, its driver and its kernels.
 
-Private module: :class:`mhdp.model.MHDP` owns the state arrays and calls these
-workers. Every kernel is single-threaded per chain and seeds its generator at
-entry, so a seed gives the same chain bit for bit: the training kernels use a
-xoshiro256+ generator of their own (``_rand``, several times cheaper per draw
-than numba's ``np.random``); the parallel recognition kernel draws from
-numba's generator, seeded per object's chain.
+Private module. :class:`TrainState` owns the state arrays and
+:meth:`TrainState.sweep` is the one driver of the compiled sweep
+:func:`gibbs_sweep`, used by :meth:`mhdp.model.MHDP.fit`, by the tests and by
+``bench/bench_sampler.py``. Every kernel is single-threaded and seeds its
+generator at entry, so a seed gives the same chain bit for bit: the kernels
+use a xoshiro256+ generator of their own (``_rand``, several times cheaper per
+draw than numba's ``np.random``). Recognition of new objects is in
+:mod:`mhdp._recognize`.
 
-State layout (training)
------------------------
+State layout
+------------
 Tokens (features) are stored per object, contiguously: object ``j`` owns
 tokens ``obj_start[j]:obj_start[j+1]``. ``tok_bin`` is the global bin index
 (``bin_offset[m] + x``), ``bin_mod`` maps a global bin to its modality.
@@ -16,18 +18,16 @@ Each object owns as many table *slots* as it has tokens, and its active tables
 are kept compact: they are slots ``obj_start[j] : obj_start[j] + n_tables[j]``
 (when a table empties, the object's last table moves into its slot and its
 tokens are relabelled). Slots past ``n_tables[j]`` have ``table_n == 0`` and
-``table_ntok == 0``. ``tok_table`` holds global slot ids. (``slot_perm`` and
-``slot_pos`` are not used any more; they stay in the signature.)
+``table_ntok == 0``. ``tok_table`` holds global slot ids.
 Dishes (categories) live in rows of ``dish_bin`` (weighted counts per global
-bin) with ``dish_mod`` (weighted totals per modality), ``dish_inv`` (the
-reciprocal of ``dish_mod + d_m alpha0_m``, refreshed when the kernel returns)
-and ``dish_tables`` (M_k); ``dish_list[:n_dishes[0]]`` lists the active ones,
-``dish_free`` the free rows (a stack, popped from ``n_free[0] - 1``), whose
-counts are all zero. The kernel renumbers the active dishes to rows
-``0 .. n_dishes-1`` at the start of each phase (a relabelling, which leaves the
-chain's law unchanged), so loops over "all dishes" run over a short prefix of
-rows. ``dish_bin`` and ``dish_mod`` should be Fortran-ordered (rows contiguous
-per bin), which makes those loops contiguous; any layout is correct.
+bin) with ``dish_mod`` (weighted totals per modality) and ``dish_tables``
+(M_k); ``dish_list[:n_dishes[0]]`` lists the active ones, ``dish_free`` the
+free rows (a stack, popped from ``n_free[0] - 1``), whose counts are all zero.
+The kernel renumbers the active dishes to rows ``0 .. n_dishes-1`` at the
+start of each phase (a relabelling, which leaves the chain's law unchanged),
+so loops over "all dishes" run over a short prefix of rows. ``dish_bin`` and
+``dish_mod`` should be Fortran-ordered (rows contiguous per bin), which makes
+those loops contiguous; any layout is correct.
 
 Token moves
 -----------
@@ -58,6 +58,10 @@ exponent kept aside, ``L`` chosen so that no product can leave the normal
 range in between. The new dish (zero counts) takes sums of logarithms from
 per-modality tables. The dish is drawn from M_k * likelihood (gamma for a new
 dish), scaled by the largest binary exponent.
+
+The per-token and per-table steps are ``inline="always"`` helpers, so the
+compiled loops are the same as one long function's (a helper called per
+token that takes arrays would pay reference counting per call).
 """
 
 from __future__ import annotations
@@ -65,7 +69,10 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from numba import njit
+
+from ._validation import check_random_state
+from .errors import InputError
 
 # renormalisation of positive normal doubles: mantissa bits, exponent of 1.0
 _MANT = (1 << 52) - 1
@@ -143,23 +150,15 @@ def _new_dish(dish_list, dish_pos, n_dishes, dish_free, n_free):
 
 
 @njit(cache=True)
-def _reset_dish(k, dish_bin, dish_mod, dish_ntok):
+def _reset_dish(k, dish_bin, dish_mod):
     for b in range(dish_bin.shape[1]):
         dish_bin[k, b] = 0.0
     for m in range(dish_mod.shape[1]):
         dish_mod[k, m] = 0.0
-    dish_ntok[k] = 0
 
 
 @njit(cache=True)
-def _refresh_inv(dish_mod, dish_inv, dA):
-    for m in range(dish_mod.shape[1]):
-        for k in range(dish_mod.shape[0]):
-            dish_inv[k, m] = 1.0 / (dish_mod[k, m] + dA[m])
-
-
-@njit(cache=True)
-def _compact_dishes(obj_start, table_dish, n_tables, dish_bin, dish_mod, dish_tables, dish_ntok,
+def _compact_dishes(obj_start, table_dish, n_tables, dish_bin, dish_mod, dish_tables,
                     dish_list, dish_pos, n_dishes, dish_free, n_free):
     """Renumber the active dishes to rows 0..nd-1 (in their row order); free rows above."""
     nd = n_dishes[0]
@@ -184,9 +183,8 @@ def _compact_dishes(obj_start, table_dish, n_tables, dish_bin, dish_mod, dish_ta
                 for m in range(dish_mod.shape[1]):
                     dish_mod[q, m] = dish_mod[k, m]
                 dish_tables[q] = dish_tables[k]
-                dish_ntok[q] = dish_ntok[k]
                 dish_tables[k] = 0
-                _reset_dish(k, dish_bin, dish_mod, dish_ntok)
+                _reset_dish(k, dish_bin, dish_mod)
         for j in range(obj_start.shape[0] - 1):
             base = obj_start[j]
             for s in range(base, base + n_tables[j]):
@@ -274,58 +272,32 @@ def _categorical(weights, n, u):
     return n - 1
 
 
+# ---------------------------------------------------------------------------
+# One sweep: token (table) moves, then table (dish) moves
+# ---------------------------------------------------------------------------
+
 
 @njit(cache=True)
-def gibbs_sweep(
-    seed,
-    start_token,
-    obj_start,
-    tok_bin,
-    tok_table,
-    bin_mod,
-    mod_weight,
-    alpha0,
-    dims,
-    lam,
-    gamma,
-    table_n,
-    table_ntok,
-    table_dish,
-    slot_perm,
-    slot_pos,
-    n_tables,
-    dish_bin,
-    dish_mod,
-    dish_inv,
-    dish_tables,
-    dish_ntok,
-    dish_list,
-    dish_pos,
-    n_dishes,
-    dish_free,
-    n_free,
-    total_tables,
-    do_tables,
-):
+def gibbs_sweep(seed, start_token, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0, dims, lam, gamma,
+                table_n, table_ntok, table_dish, n_tables, dish_bin, dish_mod, dish_tables, dish_list, dish_pos,
+                n_dishes, dish_free, n_free, total_tables, do_tables):
     """One sweep of token (table) moves from ``start_token`` on, then table (dish) moves.
 
     Returns the token index at which it stopped for lack of a free dish row
     (the caller grows the dish arrays and calls again from there), or -1 when
     the sweep is complete. Unassigned tokens (``tok_table == -1``) are seated
-    sequentially, which is the initialisation. ``slot_perm`` and ``slot_pos``
-    are not used (the tables are kept compact per object).
+    sequentially, which is the initialisation. Called by
+    :meth:`TrainState.sweep` only (which owns the arrays).
     """
     rs = _rng_seed(seed)
     n_obj = obj_start.shape[0] - 1
-    n_bins = dish_bin.shape[1]
     n_mod = dims.shape[0]
     kcap = dish_bin.shape[0]
     dA = np.empty(n_mod)
     for m in range(n_mod):
         dA[m] = dims[m] * alpha0[m]
-    _compact_dishes(obj_start, table_dish, n_tables, dish_bin, dish_mod, dish_tables, dish_ntok,
+    _compact_dishes(obj_start, table_dish, n_tables, dish_bin, dish_mod, dish_tables,
                     dish_list, dish_pos, n_dishes, dish_free, n_free)
-    hw = n_dishes[0]  # rows >= hw are free and zero
     mk = np.zeros(kcap)  # M_k as floats
     for k in range(kcap):
         mk[k] = dish_tables[k]
@@ -334,21 +306,102 @@ def gibbs_sweep(
         nt = obj_start[jj + 1] - obj_start[jj]
         if nt > maxtok:
             maxtok = nt
+    stop = _token_moves(rs, start_token, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0, dA, dims,
+                        lam, gamma, table_n, table_ntok, table_dish, n_tables, dish_bin, dish_mod, dish_tables,
+                        mk, dish_list, dish_pos, n_dishes, dish_free, n_free, total_tables, maxtok)
+    if stop >= 0 or not do_tables:
+        return stop
+    _table_moves(rs, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0, dA, gamma, table_ntok,
+                 table_dish, n_tables, dish_bin, dish_mod, dish_tables, mk, dish_list, dish_pos, n_dishes,
+                 dish_free, n_free, total_tables, maxtok)
+    return -1
+
+
+# ---- token moves ----------------------------------------------------------
+
+
+@njit(inline="always")
+def _unseat_lone(i, t, b, m, w, j, base, end, tok_table, table_n, table_ntok, table_dish, n_tables, dish_bin,
+                 dish_mod, dish_tables, mk, dish_list, dish_pos, n_dishes, dish_free, n_free, total_tables):
+    """Remove token ``i``, alone at its table ``t``, with the table (the object's last table takes its
+    slot) and the dish if that was its last table."""
+    k = table_dish[t]
+    dish_bin[k, b] -= w
+    dish_mod[k, m] -= w
+    last = base + n_tables[j] - 1
+    if t != last:
+        table_n[t] = table_n[last]
+        table_ntok[t] = table_ntok[last]
+        table_dish[t] = table_dish[last]
+        for ii in range(base, end):
+            if tok_table[ii] == last:
+                tok_table[ii] = t
+    table_n[last] = 0.0
+    table_ntok[last] = 0
+    table_dish[last] = 0
+    n_tables[j] -= 1
+    dish_tables[k] -= 1
+    mk[k] -= 1.0
+    total_tables[0] -= 1
+    if dish_tables[k] == 0:
+        _remove_dish(k, dish_list, dish_pos, n_dishes, dish_free, n_free)
+        _reset_dish(k, dish_bin, dish_mod)
+    tok_table[i] = -1
+
+
+@njit(inline="always")
+def _existing_weights(base, nt, t, kt, b, m, w, a0, da, table_n, table_dish, dish_bin, dish_mod, cum):
+    """Cumulative weights ``cum[:nt]`` of the object's tables (table_n x predictive, token ``i`` taken
+    off its table ``t`` / dish ``kt``); returns their sum S."""
+    S = 0.0
+    for q in range(nt):
+        s = base + q
+        kq = table_dish[s]
+        sub = w if kq == kt else 0.0
+        tn = table_n[s] - (w if s == t else 0.0)
+        S += tn * ((dish_bin[kq, b] + a0 - sub) / (dish_mod[kq, m] + da - sub))
+        cum[q] = S
+    return S
+
+
+@njit(inline="always")
+def _dish_mixture(hw, kt, b, m, w, a0, da, dish_bin, dish_mod, mk, dcum):
+    """Cumulative ``dcum[:hw]`` of M_k x predictive over the dish rows; returns the sum."""
+    mix = 0.0
+    for k in range(hw):
+        sub = w if k == kt else 0.0
+        f = (dish_bin[k, b] + a0 - sub) / (dish_mod[k, m] + da - sub)
+        mix += mk[k] * f
+        dcum[k] = mix
+    return mix
+
+
+@njit(cache=True)
+def _token_moves(rs, start_token, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0, dA, dims, lam,
+                 gamma, table_n, table_ntok, table_dish, n_tables, dish_bin, dish_mod, dish_tables, mk, dish_list,
+                 dish_pos, n_dishes, dish_free, n_free, total_tables, maxtok):
+    """The table moves of the tokens from ``start_token`` on (see the module docstring).
+
+    Returns the token at which it stopped for lack of a free dish row, else -1.
+    """
+    n_obj = obj_start.shape[0] - 1
+    n_mod = dims.shape[0]
+    kcap = dish_bin.shape[0]
+    hw = n_dishes[0]  # rows >= hw are free and zero
     cum = np.empty(maxtok + 1)
     p_hi_m = np.empty(n_mod)
     t_cached = -1
-    fk = np.empty(kcap)
     dcum = np.empty(kcap)
     j0 = 0
     while obj_start[j0 + 1] <= start_token:
         j0 += 1
-    # ---- token (table) moves ------------------------------------------------
     for j in range(j0, n_obj):
         base = obj_start[j]
+        end = obj_start[j + 1]
         i_lo = base
         if start_token > i_lo:
             i_lo = start_token
-        for i in range(i_lo, obj_start[j + 1]):
+        for i in range(i_lo, end):
             b = tok_bin[i]
             m = bin_mod[b]
             w = mod_weight[m]
@@ -356,31 +409,9 @@ def gibbs_sweep(
             da = dA[m]
             t = tok_table[i]
             if t >= 0 and table_ntok[t] == 1:
-                # the token is alone at its table: remove it, and the table (the object's last
-                # table takes its slot), and the dish if that was its last table
-                k = table_dish[t]
-                dish_bin[k, b] -= w
-                dish_mod[k, m] -= w
-                dish_ntok[k] -= 1
-                last = base + n_tables[j] - 1
-                if t != last:
-                    table_n[t] = table_n[last]
-                    table_ntok[t] = table_ntok[last]
-                    table_dish[t] = table_dish[last]
-                    for ii in range(base, obj_start[j + 1]):
-                        if tok_table[ii] == last:
-                            tok_table[ii] = t
-                table_n[last] = 0.0
-                table_ntok[last] = 0
-                table_dish[last] = 0
-                n_tables[j] -= 1
-                dish_tables[k] -= 1
-                mk[k] -= 1.0
-                total_tables[0] -= 1
-                if dish_tables[k] == 0:
-                    _remove_dish(k, dish_list, dish_pos, n_dishes, dish_free, n_free)
-                    _reset_dish(k, dish_bin, dish_mod, dish_ntok)
-                tok_table[i] = -1
+                _unseat_lone(i, t, b, m, w, j, base, end, tok_table, table_n, table_ntok, table_dish, n_tables,
+                             dish_bin, dish_mod, dish_tables, mk, dish_list, dish_pos, n_dishes, dish_free, n_free,
+                             total_tables)
                 t = -1
             # Otherwise the token stays seated while its table is drawn, and the weights are
             # computed as if it were removed (its table's size and its dish's counts minus w):
@@ -388,40 +419,25 @@ def gibbs_sweep(
             kt = -1
             if t >= 0:
                 kt = table_dish[t]
-            # weights of the object's tables: table_n * predictive of the feature under its dish
             nt = n_tables[j]
-            S = 0.0
-            for q in range(nt):
-                s = base + q
-                kq = table_dish[s]
-                sub = w if kq == kt else 0.0
-                tn = table_n[s] - (w if s == t else 0.0)
-                S += tn * ((dish_bin[kq, b] + a0 - sub) / (dish_mod[kq, m] + da - sub))
-                cum[q] = S
+            S = _existing_weights(base, nt, t, kt, b, m, w, a0, da, table_n, table_dish, dish_bin, dish_mod, cum)
             if total_tables[0] != t_cached:
                 # bounds of the new-table weight, which depend on T only
                 t_cached = total_tables[0]
                 T = float(t_cached)
                 for mm in range(n_mod):
                     p_hi_m[mm] = _P_HI_SLACK * lam * (T + gamma / dims[mm]) / (T + gamma)
-            p_hi = p_hi_m[m]
             mix = 0.0
             fnew = 0.0
             u = _rand(rs)
-            target = u * (S + p_hi)
+            target = u * (S + p_hi_m[m])
             if target < S:
                 # an existing table, certainly (p_new <= p_hi); given that, target is uniform on [0, S)
                 existing = True
             else:
                 # the exact weight of a new table
                 fnew = 1.0 / dims[m]
-                mix = 0.0
-                for k in range(hw):
-                    sub = w if k == kt else 0.0
-                    f = (dish_bin[k, b] + a0 - sub) / (dish_mod[k, m] + da - sub)
-                    fk[k] = f
-                    mix += mk[k] * f
-                    dcum[k] = mix
+                mix = _dish_mixture(hw, kt, b, m, w, a0, da, dish_bin, dish_mod, mk, dcum)
                 p_new = lam * (mix + gamma * fnew) / (float(total_tables[0]) + gamma)
                 existing = u * (S + p_new) < S
                 if existing:
@@ -442,7 +458,6 @@ def gibbs_sweep(
                 table_ntok[t] -= 1
                 dish_bin[kt, b] -= w
                 dish_mod[kt, m] -= w
-                dish_ntok[kt] -= 1
                 tok_table[i] = -1
             if not existing:
                 # a new table: choose its dish
@@ -453,7 +468,6 @@ def gibbs_sweep(
                 if k == hw:
                     k = _new_dish(dish_list, dish_pos, n_dishes, dish_free, n_free)
                     if k < 0:
-                        _refresh_inv(dish_mod, dish_inv, dA)
                         return i
                     if k >= hw:
                         hw = k + 1
@@ -470,18 +484,16 @@ def gibbs_sweep(
             table_ntok[s] += 1
             dish_bin[k, b] += w
             dish_mod[k, m] += w
-            dish_ntok[k] += 1
+    return -1
 
-    if not do_tables:
-        _refresh_inv(dish_mod, dish_inv, dA)
-        return -1
-    # ---- table (dish) moves -------------------------------------------------
-    _compact_dishes(obj_start, table_dish, n_tables, dish_bin, dish_mod, dish_tables, dish_ntok,
-                    dish_list, dish_pos, n_dishes, dish_free, n_free)
-    hw = n_dishes[0]
-    for k in range(kcap):
-        mk[k] = dish_tables[k]
-    # L factors (each in [lmin, cmax]) keep a product started in [1, 2) normal
+
+# ---- table (dish) moves ---------------------------------------------------
+
+
+@njit(cache=True)
+def _renorm_period(dish_mod, hw, alpha0, dA):
+    """L: how many factors (each in [lmin, cmax]) keep a product started in [1, 2) normal."""
+    n_mod = dA.shape[0]
     wtot = 0.0
     for m in range(n_mod):
         for k in range(hw):
@@ -505,6 +517,167 @@ def gibbs_sweep(
     L = int(1000.0 / span)
     if L < 1:
         L = 1
+    return L
+
+
+@njit(inline="always")
+def _sort_by_table(base, ntok, ntab, tok_table, order, cnt):
+    """Counting sort of an object's tokens by (local) table: table r's run ends at ``cnt[r]``."""
+    if ntab == 1:
+        for q in range(ntok):
+            order[q] = base + q
+        cnt[0] = ntok
+    else:
+        for q in range(ntab + 1):
+            cnt[q] = 0
+        for i in range(base, base + ntok):
+            cnt[tok_table[i] - base + 1] += 1
+        for q in range(ntab):
+            cnt[q + 1] += cnt[q]
+        for i in range(base, base + ntok):
+            r = tok_table[i] - base
+            order[cnt[r]] = i
+            cnt[r] += 1
+
+
+@njit(inline="always")
+def _group_table(beg, end, order, tok_bin, bin_mod, bcnt, mcnt, gbin, gbc, gmod, gmc):
+    """Group a table's features by bin (``gbin``/``gbc``) and modality (``gmod``/``gmc``), branch-free.
+
+    Returns the numbers of distinct bins and modalities.
+    """
+    ng = 0
+    for p in range(beg, end):
+        bb = tok_bin[order[p]]
+        c = bcnt[bb]
+        gbin[ng] = bb
+        ng += c == 0
+        bcnt[bb] = c + 1
+    nmg = 0
+    for g in range(ng):
+        bb = gbin[g]
+        c = bcnt[bb]
+        bcnt[bb] = 0
+        gbc[g] = c
+        mm = bin_mod[bb]
+        x = mcnt[mm]
+        gmod[nmg] = mm
+        nmg += x == 0
+        mcnt[mm] = x + c
+    for g in range(nmg):
+        mm = gmod[g]
+        gmc[g] = mcnt[mm]
+        mcnt[mm] = 0
+    return ng, nmg
+
+
+@njit(inline="always")
+def _move_table_counts(k, sign, ng, nmg, gbin, gbc, gmod, gmc, bin_mod, mod_weight, dish_bin, dish_mod):
+    """Add (``sign`` 1) or remove (-1) a grouped table's weighted counts to / from dish row ``k``."""
+    for g in range(ng):
+        bb = gbin[g]
+        dish_bin[k, bb] += sign * (gbc[g] * mod_weight[bin_mod[bb]])
+    for g in range(nmg):
+        mm = gmod[g]
+        dish_mod[k, mm] += sign * (gmc[g] * mod_weight[mm])
+
+
+@njit(inline="always")
+def _table_likelihoods(hwp, ng, nmg, gbin, gbc, gmod, gmc, bin_mod, mod_weight, alpha0, dA, dish_bin, dish_mod,
+                       L, PN, PD, PNi, PDi, EN, ED):
+    """Rising-factorial products (PN, EN) / (PD, ED) of a grouped table under every dish row < hwp."""
+    for k in range(hwp):
+        PN[k] = 1.0
+        PD[k] = 1.0
+        EN[k] = 0
+        ED[k] = 0
+    cn = 0
+    for g in range(ng):
+        bb = gbin[g]
+        mm = bin_mod[bb]
+        cn = _rising(PN, dish_bin, bb, gbc[g], alpha0[mm], mod_weight[mm], hwp, cn, L, PNi, EN)
+    _renorm(PN, PNi, EN, hwp)
+    cd = 0
+    for g in range(nmg):
+        mm = gmod[g]
+        cd = _rising(PD, dish_mod, mm, gmc[g], dA[mm], mod_weight[mm], hwp, cd, L, PDi, ED)
+    _renorm(PD, PDi, ED, hwp)
+
+
+@njit(inline="always")
+def _log_lik_new_dish(ng, nmg, gbin, gbc, gmod, gmc, bin_mod, mod_weight, alpha0, dA, lnum, lden, fnum, fden):
+    """Log likelihood of a grouped table under a new dish: sums of log rising factorials,
+    tabulated per modality on demand (``lnum``/``lden`` filled up to ``fnum``/``fden``)."""
+    ncol = lnum.shape[1]
+    lnew = 0.0
+    for g in range(ng):
+        mm = bin_mod[gbin[g]]
+        c = gbc[g]
+        if c < ncol:
+            f0 = fnum[mm]
+            if c >= f0:
+                acc = lnum[mm, f0 - 1]
+                for r0 in range(f0 - 1, c):
+                    acc += math.log(alpha0[mm] + r0 * mod_weight[mm])
+                    lnum[mm, r0 + 1] = acc
+                fnum[mm] = c + 1
+            lnew += lnum[mm, c]
+        else:
+            lnew += _log_rising_big(c, alpha0[mm], mod_weight[mm])
+    for g in range(nmg):
+        mm = gmod[g]
+        c = gmc[g]
+        if c < ncol:
+            f0 = fden[mm]
+            if c >= f0:
+                acc = lden[mm, f0 - 1]
+                for r0 in range(f0 - 1, c):
+                    acc += math.log(dA[mm] + r0 * mod_weight[mm])
+                    lden[mm, r0 + 1] = acc
+                fden[mm] = c + 1
+            lnew -= lden[mm, c]
+        else:
+            lnew -= _log_rising_big(c, dA[mm], mod_weight[mm])
+    return lnew
+
+
+@njit(inline="always")
+def _draw_dish(rs, hwp, lnew, gamma, mk, PN, PD, EN, ED, wts):
+    """Index of the drawn dish row (``hwp`` for a new dish) from M_k PN/PD 2^(EN-ED) and gamma exp(lnew),
+    scaled by the largest binary exponent."""
+    l2 = lnew / _LN2
+    e_new = int(math.floor(l2))
+    f_new = math.exp((l2 - e_new) * _LN2)
+    emax = e_new
+    for k in range(hwp):
+        if mk[k] > 0.0:
+            e = EN[k] - ED[k]
+            if e > emax:
+                emax = e
+    for k in range(hwp):
+        if mk[k] > 0.0:
+            wts[k] = math.ldexp(mk[k] * (PN[k] / PD[k]), EN[k] - ED[k] - emax)
+        else:
+            wts[k] = 0.0
+    wts[hwp] = math.ldexp(gamma * f_new, e_new - emax)
+    return _categorical(wts, hwp + 1, _rand(rs))
+
+
+@njit(cache=True)
+def _table_moves(rs, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0, dA, gamma, table_ntok,
+                 table_dish, n_tables, dish_bin, dish_mod, dish_tables, mk, dish_list, dish_pos, n_dishes,
+                 dish_free, n_free, total_tables, maxtok):
+    """The dish move of every table (see the module docstring)."""
+    n_obj = obj_start.shape[0] - 1
+    n_bins = dish_bin.shape[1]
+    n_mod = dA.shape[0]
+    kcap = dish_bin.shape[0]
+    _compact_dishes(obj_start, table_dish, n_tables, dish_bin, dish_mod, dish_tables,
+                    dish_list, dish_pos, n_dishes, dish_free, n_free)
+    hw = n_dishes[0]
+    for k in range(kcap):
+        mk[k] = dish_tables[k]
+    L = _renorm_period(dish_mod, hw, alpha0, dA)
     PN = np.empty(kcap)
     PD = np.empty(kcap)
     PNi = PN.view(np.int64)
@@ -536,131 +709,32 @@ def gibbs_sweep(
         ntab = n_tables[j]
         if ntab == 0:
             continue
-        if ntab == 1:
-            for q in range(ntok):
-                order[q] = base + q
-            cnt[0] = ntok
-        else:
-            # counting sort of the object's tokens by table (local index)
-            for q in range(ntab + 1):
-                cnt[q] = 0
-            for i in range(base, base + ntok):
-                cnt[tok_table[i] - base + 1] += 1
-            for q in range(ntab):
-                cnt[q + 1] += cnt[q]
-            for i in range(base, base + ntok):
-                r = tok_table[i] - base
-                order[cnt[r]] = i
-                cnt[r] += 1
-        # cnt[r] is now the end of table r's run; its start is cnt[r] - table_ntok
+        _sort_by_table(base, ntok, ntab, tok_table, order, cnt)
         for r in range(ntab):
             s = base + r
             end = cnt[r]
-            beg = end - table_ntok[s]
             k_old = table_dish[s]
-            # group the table's features by bin and by modality (branch-free)
-            ng = 0
-            for p in range(beg, end):
-                bb = tok_bin[order[p]]
-                c = bcnt[bb]
-                gbin[ng] = bb
-                ng += c == 0
-                bcnt[bb] = c + 1
-            nmg = 0
-            for g in range(ng):
-                bb = gbin[g]
-                c = bcnt[bb]
-                bcnt[bb] = 0
-                gbc[g] = c
-                mm = bin_mod[bb]
-                x = mcnt[mm]
-                gmod[nmg] = mm
-                nmg += x == 0
-                mcnt[mm] = x + c
-                # remove the table from its dish
-                dish_bin[k_old, bb] -= c * mod_weight[mm]
-            for g in range(nmg):
-                mm = gmod[g]
-                gmc[g] = mcnt[mm]
-                mcnt[mm] = 0
-                dish_mod[k_old, mm] -= gmc[g] * mod_weight[mm]
-            dish_ntok[k_old] -= table_ntok[s]
+            ng, nmg = _group_table(end - table_ntok[s], end, order, tok_bin, bin_mod, bcnt, mcnt, gbin, gbc,
+                                   gmod, gmc)
+            # remove the table from its dish
+            _move_table_counts(k_old, -1.0, ng, nmg, gbin, gbc, gmod, gmc, bin_mod, mod_weight, dish_bin, dish_mod)
             dish_tables[k_old] -= 1
             mk[k_old] -= 1.0
             total_tables[0] -= 1
             dead = dish_tables[k_old] == 0
             if dead:
                 _remove_dish(k_old, dish_list, dish_pos, n_dishes, dish_free, n_free)
-                _reset_dish(k_old, dish_bin, dish_mod, dish_ntok)
+                _reset_dish(k_old, dish_bin, dish_mod)
             # likelihood of the table's features under every dish row < hwp (rows >= hw are
             # zero and unused) and under a new dish
             hwp = (hw + 3) // 4 * 4
             if hwp > kcap:
                 hwp = kcap
-            for k in range(hwp):
-                PN[k] = 1.0
-                PD[k] = 1.0
-                EN[k] = 0
-                ED[k] = 0
-            cn = 0
-            for g in range(ng):
-                bb = gbin[g]
-                mm = bin_mod[bb]
-                cn = _rising(PN, dish_bin, bb, gbc[g], alpha0[mm], mod_weight[mm], hwp, cn, L, PNi, EN)
-            _renorm(PN, PNi, EN, hwp)
-            cd = 0
-            for g in range(nmg):
-                mm = gmod[g]
-                cd = _rising(PD, dish_mod, mm, gmc[g], dA[mm], mod_weight[mm], hwp, cd, L, PDi, ED)
-            _renorm(PD, PDi, ED, hwp)
-            # the new dish: sums of log rising factorials, tabulated per modality
-            # (written out here: a helper taking the arrays costs reference counting per call)
-            lnew = 0.0
-            for g in range(ng):
-                mm = bin_mod[gbin[g]]
-                c = gbc[g]
-                if c < ncol:
-                    f0 = fnum[mm]
-                    if c >= f0:
-                        acc = lnum[mm, f0 - 1]
-                        for r0 in range(f0 - 1, c):
-                            acc += math.log(alpha0[mm] + r0 * mod_weight[mm])
-                            lnum[mm, r0 + 1] = acc
-                        fnum[mm] = c + 1
-                    lnew += lnum[mm, c]
-                else:
-                    lnew += _log_rising_big(c, alpha0[mm], mod_weight[mm])
-            for g in range(nmg):
-                mm = gmod[g]
-                c = gmc[g]
-                if c < ncol:
-                    f0 = fden[mm]
-                    if c >= f0:
-                        acc = lden[mm, f0 - 1]
-                        for r0 in range(f0 - 1, c):
-                            acc += math.log(dA[mm] + r0 * mod_weight[mm])
-                            lden[mm, r0 + 1] = acc
-                        fden[mm] = c + 1
-                    lnew -= lden[mm, c]
-                else:
-                    lnew -= _log_rising_big(c, dA[mm], mod_weight[mm])
-            # weights M_k * PN/PD * 2^(EN-ED) and gamma * exp(lnew), relative to the largest exponent
-            l2 = lnew / _LN2
-            e_new = int(math.floor(l2))
-            f_new = math.exp((l2 - e_new) * _LN2)
-            emax = e_new
-            for k in range(hwp):
-                if mk[k] > 0.0:
-                    e = EN[k] - ED[k]
-                    if e > emax:
-                        emax = e
-            for k in range(hwp):
-                if mk[k] > 0.0:
-                    wts[k] = math.ldexp(mk[k] * (PN[k] / PD[k]), EN[k] - ED[k] - emax)
-                else:
-                    wts[k] = 0.0
-            wts[hwp] = math.ldexp(gamma * f_new, e_new - emax)
-            dq = _categorical(wts, hwp + 1, _rand(rs))
+            _table_likelihoods(hwp, ng, nmg, gbin, gbc, gmod, gmc, bin_mod, mod_weight, alpha0, dA, dish_bin,
+                               dish_mod, L, PN, PD, PNi, PDi, EN, ED)
+            lnew = _log_lik_new_dish(ng, nmg, gbin, gbc, gmod, gmc, bin_mod, mod_weight, alpha0, dA, lnum, lden,
+                                     fnum, fden)
+            dq = _draw_dish(rs, hwp, lnew, gamma, mk, PN, PD, EN, ED, wts)
             if dq < hwp:
                 k_new = dq
             else:
@@ -674,18 +748,10 @@ def gibbs_sweep(
                 if k_new >= hw:
                     hw = k_new + 1
             table_dish[s] = k_new
-            for g in range(ng):
-                bb = gbin[g]
-                dish_bin[k_new, bb] += gbc[g] * mod_weight[bin_mod[bb]]
-            for g in range(nmg):
-                mm = gmod[g]
-                dish_mod[k_new, mm] += gmc[g] * mod_weight[mm]
-            dish_ntok[k_new] += table_ntok[s]
+            _move_table_counts(k_new, 1.0, ng, nmg, gbin, gbc, gmod, gmc, bin_mod, mod_weight, dish_bin, dish_mod)
             dish_tables[k_new] += 1
             mk[k_new] += 1.0
             total_tables[0] += 1
-    _refresh_inv(dish_mod, dish_inv, dA)
-    return -1
 
 
 @njit(cache=True)
@@ -768,179 +834,264 @@ def log_joint(dish_bin, dish_list, n_dishes, dish_tables, bin_mod, mod_weight, a
 
 
 # ---------------------------------------------------------------------------
-# Recognition of new objects with the training state fixed
+# The training state and its driver
 # ---------------------------------------------------------------------------
 
+_U32 = 2**32 - 1
 
-@njit(cache=True)
-def _recognize_chain(
-    seed,
-    tok_bin,
-    bin_mod,
-    mod_weight,
-    theta,
-    log_theta,
-    prior,
-    lam,
-    burn_in,
-    n_samples,
-    thin,
-    out,
-):
-    """Run one recognition chain for one object; write ``n_samples`` rows of pi into ``out``.
 
-    ``theta`` is (C+1, n_bins): the fixed training emissions, the last row the
-    prior predictive of a not-yet-seen category. ``prior`` is (C+1,): the
-    training table counts M_k and gamma last. A table's dish is drawn from the
-    likelihood of all of its features under the fixed emissions.
+class TrainState:
+    """The training sampler's state: the tokens, their tables and the tables' dishes.
+
+    Every array the kernels read or write is an attribute of this object, and
+    :meth:`sweep` is the one driver of :func:`gibbs_sweep` (used by
+    :meth:`mhdp.model.MHDP.fit`, the tests and ``bench/bench_sampler.py``).
+
+    Parameters
+    ----------
+    obj_start : array of int, shape (J+1,)
+        Object ``j`` owns tokens ``obj_start[j]:obj_start[j+1]`` (each object at least one).
+    tok_bin : array of int, shape (n_tokens,)
+        Global bin of each token (``bin_offset[m] + x``), in the order the sampler visits them.
+    dims : array of int, shape (M,)
+        Bins per modality; global bins ``0 .. sum(dims)-1`` are laid out modality after modality.
+    weights, alpha0 : array of float, shape (M,)
+        The modality weights w^m and Dirichlet parameters alpha0^m.
+    kcap : int, default=32
+        Initial number of dish rows (grown by doubling as needed).
+
+    Attributes
+    ----------
+    tok_table : int32 (n_tokens,)
+        Global table slot of each token (-1 before the first sweep).
+    table_n, table_ntok, table_dish : (n_tokens,)
+        Per slot: weighted size, number of tokens, dish row. Object ``j``'s
+        tables are slots ``obj_start[j] : obj_start[j] + n_tables[j]``.
+    n_tables : int64 (J,)
+    dish_bin, dish_mod : float64 (kcap, D) / (kcap, M), Fortran-ordered
+        Weighted counts per dish row and global bin / modality.
+    dish_tables : int64 (kcap,)
+        M_k, the tables per dish row.
+    dish_list, dish_pos, n_dishes, dish_free, n_free
+        The active dish rows ``dish_list[:n_dishes[0]]`` and the free-row stack.
+    total_tables : int64 (1,)
+    n_w : float64 (J,)
+        Weighted number of features per object.
     """
-    np.random.seed(seed)
-    n = tok_bin.shape[0]
-    nk = theta.shape[0]
-    n_bins = theta.shape[1]
-    prior_total = 0.0
-    for k in range(nk):
-        prior_total += prior[k]
-    # predictive of a feature at a new table, fixed because the emissions are fixed
-    newtab = np.empty(n_bins)
-    for b in range(n_bins):
-        acc = 0.0
-        for k in range(nk):
-            acc += prior[k] * theta[k, b]
-        newtab[b] = lam * acc / prior_total
-    table_n = np.zeros(n + 1)
-    table_ntok = np.zeros(n + 1, dtype=np.int64)
-    table_dish = np.zeros(n + 1, dtype=np.int64)
-    active = np.empty(n + 1, dtype=np.int64)  # active table ids
-    pos = np.full(n + 1, -1, dtype=np.int64)
-    free = np.empty(n + 1, dtype=np.int64)
-    for q in range(n + 1):
-        free[q] = n - q
-    n_free = n + 1
-    n_act = 0
-    tok_table = np.full(n, -1, dtype=np.int64)
-    wts = np.empty(n + 2)
-    dw = np.empty(nk)
-    logp = np.empty(nk)
-    total_w = 0.0
-    for i in range(n):
-        total_w += mod_weight[bin_mod[tok_bin[i]]]
-    n_sweeps = burn_in + n_samples * thin
-    row = 0
-    cnt = np.zeros(n + 2, dtype=np.int64)
-    order = np.empty(n, dtype=np.int64)
-    for sweep in range(n_sweeps):
-        for i in range(n):
-            b = tok_bin[i]
-            w = mod_weight[bin_mod[b]]
-            t = tok_table[i]
-            if t >= 0:
-                table_n[t] -= w
-                table_ntok[t] -= 1
-                if table_ntok[t] == 0:
-                    table_n[t] = 0.0
-                    p = pos[t]
-                    last = active[n_act - 1]
-                    active[p] = last
-                    pos[last] = p
-                    pos[t] = -1
-                    n_act -= 1
-                    free[n_free] = t
-                    n_free += 1
-            for q in range(n_act):
-                s = active[q]
-                wts[q] = table_n[s] * theta[table_dish[s], b]
-            wts[n_act] = newtab[b]
-            c = _categorical(wts, n_act + 1, np.random.random())
-            if c < n_act:
-                s = active[c]
-            else:
-                for k in range(nk):
-                    dw[k] = prior[k] * theta[k, b]
-                kk = _categorical(dw, nk, np.random.random())
-                n_free -= 1
-                s = free[n_free]
-                active[n_act] = s
-                pos[s] = n_act
-                n_act += 1
-                table_dish[s] = kk
-                table_n[s] = 0.0
-                table_ntok[s] = 0
-            tok_table[i] = s
-            table_n[s] += w
-            table_ntok[s] += 1
-        # table moves: counting sort of tokens by table id
-        for q in range(n + 2):
-            cnt[q] = 0
-        for i in range(n):
-            cnt[tok_table[i] + 1] += 1
-        for q in range(n + 1):
-            cnt[q + 1] += cnt[q]
-        for i in range(n):
-            r = tok_table[i]
-            order[cnt[r]] = i
-            cnt[r] += 1
-        for q in range(n_act):
-            s = active[q]
-            end = cnt[s]
-            beg = end - table_ntok[s]
-            best = -np.inf
-            for k in range(nk):
-                lp = np.log(prior[k])
-                for p in range(beg, end):
-                    lp += log_theta[k, tok_bin[order[p]]]
-                logp[k] = lp
-                if lp > best:
-                    best = lp
-            for k in range(nk):
-                dw[k] = np.exp(logp[k] - best)
-            table_dish[s] = _categorical(dw, nk, np.random.random())
-        if sweep >= burn_in and (sweep - burn_in) % thin == thin - 1:
-            for k in range(nk):
-                out[row, k] = 0.0
-            for q in range(n_act):
-                s = active[q]
-                out[row, table_dish[s]] += table_n[s]
-            for k in range(nk):
-                out[row, k] /= total_w
-            row += 1
+
+    #: Most tokens the kernels address (int32 slot ids).
+    MAX_TOKENS = 2**31 - 1
+
+    @classmethod
+    def check_size(cls, n_tok):
+        """Refuse more tokens than the kernels can address."""
+        if n_tok > cls.MAX_TOKENS:
+            raise InputError(f"{n_tok} features in total; the sampler supports at most {cls.MAX_TOKENS}")
+
+    def __init__(self, obj_start, tok_bin, dims, weights, alpha0, kcap=32):
+        self.obj_start = np.ascontiguousarray(obj_start, dtype=np.int64)
+        n_tok = int(self.obj_start[-1])
+        self.check_size(n_tok)
+        self.tok_bin = np.ascontiguousarray(tok_bin, dtype=np.int32)
+        self.dims = np.ascontiguousarray(dims, dtype=np.int64)
+        self.weights = np.ascontiguousarray(weights, dtype=np.float64)
+        self.alpha0 = np.ascontiguousarray(alpha0, dtype=np.float64)
+        self.bin_mod = np.repeat(np.arange(self.dims.shape[0]), self.dims).astype(np.int64)
+        J = self.obj_start.shape[0] - 1
+        self.n_mod, self.D = int(self.dims.shape[0]), int(self.dims.sum())
+        # weighted features per object, summed modality after modality (as the counts would be)
+        per_mod = np.zeros((J, self.n_mod), dtype=np.int64)
+        tok_obj = np.repeat(np.arange(J), np.diff(self.obj_start))
+        np.add.at(per_mod, (tok_obj, self.bin_mod[self.tok_bin]), 1)
+        self.n_w = np.zeros(J)
+        for m in range(self.n_mod):
+            self.n_w += self.weights[m] * per_mod[:, m]
+        # written here (np.full, not calloc'd lazy zero pages): page faults taken inside the
+        # sampler's first sweep cost more than a sequential fill
+        self.tok_table = np.full(n_tok, -1, dtype=np.int32)
+        self.table_n = np.full(n_tok, 0.0)
+        self.table_ntok = np.full(n_tok, 0, dtype=np.int32)
+        self.table_dish = np.full(n_tok, 0, dtype=np.int32)
+        self.n_tables = np.zeros(J, dtype=np.int64)
+        self.total_tables = np.zeros(1, dtype=np.int64)
+        self.n_dishes = np.zeros(1, dtype=np.int64)
+        self.n_free = np.zeros(1, dtype=np.int64)
+        self._alloc(kcap)
+
+    @classmethod
+    def from_counts(cls, counts, weights, alpha0, rng, kcap=32):
+        """The state of histograms ``counts`` (one (J, d_m) int array per modality), unseated.
+
+        Each object's tokens are put in a uniformly random order (seeds drawn
+        from ``rng``: one per block of 4096 objects and modality); every
+        object must have at least one feature.
+        """
+        counts = [np.ascontiguousarray(c, dtype=np.int64) for c in counts]
+        dims = np.array([c.shape[1] for c in counts], dtype=np.int64)
+        bin_offset = np.concatenate([[0], np.cumsum(dims)]).astype(np.int64)
+        J = counts[0].shape[0]
+        tot = np.zeros(J, dtype=np.int64)
+        for c in counts:
+            tot += c.sum(axis=1)
+        obj_start = np.concatenate([[0], np.cumsum(tot)]).astype(np.int64)
+        cls.check_size(int(obj_start[-1]))
+        tok_bin = np.empty(int(obj_start[-1]), dtype=np.int32)
+        fill = obj_start[:-1].copy()
+        for j0 in range(0, J, 4096):  # blocks of objects, so their tokens stay in cache across modalities
+            j1 = min(J, j0 + 4096)
+            for mi, c in enumerate(counts):
+                fill_tokens(int(rng.integers(0, _U32)), c[j0:j1], int(bin_offset[mi]),
+                            obj_start[j0 : j1 + 1], fill[j0:j1], tok_bin)
+        return cls(obj_start, tok_bin, dims, weights, alpha0, kcap=kcap)
+
+    _DISH_ARRAYS = ("dish_bin", "dish_mod", "dish_tables", "dish_list", "dish_pos", "dish_free")
+
+    def _alloc(self, kcap, old=None):
+        dish_bin = np.zeros((kcap, self.D), order="F")
+        dish_mod = np.zeros((kcap, self.n_mod), order="F")
+        dish_tables = np.zeros(kcap, dtype=np.int64)
+        dish_list = np.zeros(kcap, dtype=np.int64)
+        dish_pos = np.full(kcap, -1, dtype=np.int64)
+        if old is None:
+            dish_free = np.arange(kcap - 1, -1, -1, dtype=np.int64)
+            self.n_free[0] = kcap
+        else:
+            k0 = old["dish_bin"].shape[0]
+            dish_bin[:k0] = old["dish_bin"]
+            dish_mod[:k0] = old["dish_mod"]
+            dish_tables[:k0] = old["dish_tables"]
+            dish_list[:k0] = old["dish_list"]
+            dish_pos[:k0] = old["dish_pos"]
+            nf = int(self.n_free[0])
+            newfree = np.arange(kcap - 1, k0 - 1, -1, dtype=np.int64)
+            dish_free = np.concatenate([newfree, old["dish_free"][:nf]])
+            dish_free = np.concatenate([dish_free, np.zeros(kcap - dish_free.shape[0], dtype=np.int64)])
+            self.n_free[0] = nf + newfree.shape[0]
+        self.dish_bin, self.dish_mod, self.dish_tables = dish_bin, dish_mod, dish_tables
+        self.dish_list, self.dish_pos, self.dish_free = dish_list, dish_pos, dish_free
+
+    def grow(self):
+        """Double the dish rows."""
+        self._alloc(2 * self.dish_bin.shape[0], {k: getattr(self, k) for k in self._DISH_ARRAYS})
+
+    def ensure_capacity(self):
+        """Keep free dish rows for the table moves (which cannot grow the arrays)."""
+        while self.n_free[0] < int(self.n_dishes[0]) + 8:
+            self.grow()
+
+    def copy(self) -> "TrainState":
+        """An independent copy (arrays copied in their memory order)."""
+        new = object.__new__(TrainState)
+        for k, v in self.__dict__.items():
+            new.__dict__[k] = v.copy(order="K") if isinstance(v, np.ndarray) else v
+        return new
+
+    # ------------------------------------------------------------ the driver
+    def sweep(self, random_state, lam, gamma, *, do_tables=True, first_token=0) -> int:
+        """One Gibbs sweep: every token's table, then every table's dish.
+
+        Parameters
+        ----------
+        random_state : None, int or numpy.random.Generator
+            A kernel seed is drawn from it (``integers(0, 2**32 - 1)``) for
+            every kernel call; a Generator is advanced.
+        lam, gamma : float
+            The concentrations.
+        do_tables : bool, default=True
+            Also move the tables' dishes (False: token moves only, for profiling).
+        first_token : int, default=0
+            Move the tokens from this one on only (the ones before keep their
+            tables); for tests of single moves.
+
+        Returns
+        -------
+        int
+            Number of kernel calls (1, plus one per growth of the dish rows).
+        """
+        rng = check_random_state(random_state)
+        start = int(first_token)
+        calls = 0
+        while True:
+            self.ensure_capacity()
+            seed = int(rng.integers(0, _U32))
+            calls += 1
+            stop = gibbs_sweep(
+                seed, start, self.obj_start, self.tok_bin, self.tok_table, self.bin_mod, self.weights,
+                self.alpha0, self.dims, float(lam), float(gamma), self.table_n, self.table_ntok, self.table_dish,
+                self.n_tables, self.dish_bin, self.dish_mod, self.dish_tables, self.dish_list, self.dish_pos,
+                self.n_dishes, self.dish_free, self.n_free, self.total_tables, bool(do_tables),
+            )
+            if stop < 0:
+                return calls
+            self.grow()
+            start = stop
+
+    def log_joint(self, lam, gamma) -> float:
+        """Log joint of the features, the seating and the dishes (see ``MHDP.log_joint_``)."""
+        return log_joint(self.dish_bin, self.dish_list, self.n_dishes, self.dish_tables, self.bin_mod,
+                         self.weights, self.alpha0, self.dims, self.obj_start, self.n_tables, self.table_n,
+                         self.n_w, float(lam), float(gamma))
+
+    def resample_concentrations(self, rng, lam, gamma, a, b, n_rounds=5):
+        """:func:`resample_concentrations` given this state's tables and dishes."""
+        return resample_concentrations(rng, lam, gamma, self.n_w, self.n_tables, int(self.n_dishes[0]), a, b,
+                                       n_rounds=n_rounds)
+
+    # --------------------------------------------------------------- reading
+    @property
+    def n_categories(self) -> int:
+        """Number of active dishes."""
+        return int(self.n_dishes[0])
+
+    def token_dish(self) -> np.ndarray:
+        """Dish row of every token."""
+        return self.table_dish[self.tok_table]
+
+    def categories(self):
+        """The final state, categories compacted and ordered.
+
+        Returns ``(counts, tables, posterior)``: the (C, D) weighted counts, the
+        M_k and the (J, C) P(k | X_j), the categories ordered by the first
+        object for which each is the argmax.
+        """
+        obj_start, J = self.obj_start, self.obj_start.shape[0] - 1
+        active = np.sort(self.dish_list[: self.n_dishes[0]])
+        slots = np.flatnonzero(self.table_ntok > 0)
+        slot_obj = np.searchsorted(obj_start, slots, side="right") - 1
+        post = np.zeros((J, self.dish_bin.shape[0]))
+        np.add.at(post, (slot_obj, self.table_dish[slots]), self.table_n[slots])
+        post = post[:, active] / self.n_w[:, None]
+        am = np.argmax(post, axis=1)
+        first = np.full(active.shape[0], J + np.arange(active.shape[0]))
+        for j in range(J - 1, -1, -1):
+            first[am[j]] = j
+        order = np.argsort(first, kind="stable")
+        active = active[order]
+        return self.dish_bin[active].copy(), self.dish_tables[active].astype(np.int64), post[:, order]
 
 
-@njit(cache=True, parallel=True)
-def recognize_many(
-    seeds,
-    obj_start,
-    tok_bin,
-    bin_mod,
-    mod_weight,
-    theta,
-    log_theta,
-    prior,
-    lam,
-    burn_in,
-    n_samples,
-    thin,
-    out,
-):
-    """Recognition chains for many objects (or chains) in parallel.
+def resample_concentrations(rng, lam, gamma, n_w, n_tables, n_dishes, a, b, n_rounds=5):
+    """Auxiliary-variable updates of lambda and gamma (Escobar & West 1995; Teh et al. 2006).
 
-    Chain ``c`` uses tokens ``obj_start[c]:obj_start[c+1]`` and writes
-    ``out[c]`` of shape (n_samples, C+1). Each chain seeds its own generator,
-    so the result does not depend on the number of threads.
+    ``n_rounds`` alternating updates given the seating: gamma from the
+    top-level process with T = ``n_tables.sum()`` tables and K = ``n_dishes``
+    dishes, whose conditional is proportional to
+    Gamma(gamma; a, b) gamma^K Gamma(gamma) / Gamma(gamma + T); lambda from the
+    J restaurant processes with weighted sizes ``n_w`` and ``n_tables``
+    tables, proportional to Gamma(lam; a, b) lam^T prod_j Gamma(lam) / Gamma(lam + n_j).
+    Each round leaves these conditionals invariant. Values are floored at 1e-6.
     """
-    n_chain = obj_start.shape[0] - 1
-    for c in prange(n_chain):
-        _recognize_chain(
-            seeds[c],
-            tok_bin[obj_start[c] : obj_start[c + 1]],
-            bin_mod,
-            mod_weight,
-            theta,
-            log_theta,
-            prior,
-            lam,
-            burn_in,
-            n_samples,
-            thin,
-            out[c],
-        )
+    T = float(n_tables.sum())
+    K = float(n_dishes)
+    for _ in range(n_rounds):
+        # gamma: the top-level DP with T "customers" (tables) and K dishes
+        eta = rng.beta(gamma + 1.0, T)
+        rate = b - np.log(eta)
+        odds = (a + K - 1.0) / (T * rate)
+        shape = a + K if rng.random() < odds / (1.0 + odds) else a + K - 1.0
+        gamma = rng.gamma(shape, 1.0 / rate)
+        # lambda: J restaurant processes sharing one concentration
+        w = rng.beta(lam + 1.0, n_w)
+        s = rng.random(n_w.shape[0]) < (n_w / (n_w + lam))
+        lam = rng.gamma(a + T - s.sum(), 1.0 / (b - np.log(w).sum()))
+    return float(max(lam, 1e-6)), float(max(gamma, 1e-6))

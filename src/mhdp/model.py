@@ -8,8 +8,40 @@ which its features count at a table. Learning is collapsed Gibbs sampling of
 the table of every feature and the dish (category) of every table; the number
 of categories is inferred.
 
-The compiled workers live in :mod:`mhdp._gibbs`; this module holds the
-estimator, its validation, recognition of new objects and model files.
+Weights and the joint distribution
+----------------------------------
+A feature of modality m joins a table in proportion to the table's weighted
+size (the sum of the weights of its features) times its predictive, and opens
+a new one in proportion to lambda; the emission counts are weighted too.
+
+* With one weight w for every modality these are the Gibbs conditionals of a
+  proper joint distribution: the seating is a Chinese restaurant process of
+  customers of weight w (exchangeable; the same law as an unweighted CRP
+  with concentration lambda / w), and the emissions are Dirichlet-multinomial
+  with pseudo-count alpha0 / w. The sampler then samples that posterior
+  exactly (``tests/test_model.py`` checks it by enumeration at w = 2.5), and
+  :attr:`MHDP.log_joint_` is its log joint.
+* With different weights per modality the seating conditionals are not those
+  of any joint distribution. Take one object, a table S of other features
+  and two features i, j of weights w_i, w_j, and let every modality have one
+  bin (so every predictive is 1 and only the seating matters). If a law g
+  over seatings had these conditionals, moving i and then j, or j and then
+  i, from {S}, {i}, {j} (shorthand: the rest of the seating fixed) to
+  {S + i + j} would give
+
+      g(S+i+j) / g(S, i, j) = [(W_S + w_j) / lambda] [W_S / lambda]   (i joins j, then S)
+                            = [(W_S + w_i) / lambda] [W_S / lambda]   (j joins i, then S)
+
+  (W_S the weighted size of S; each factor the ratio of the conditional
+  weights of joining a table and of opening one), which needs w_i = w_j.
+  The sampler is then a heuristic reweighting, as in the paper; the log joint
+  reported is the one of the unit-weight model evaluated in weighted counts.
+  ``tests/test_model.py`` checks the single token move against its formula
+  for modality-specific weights.
+
+The compiled sampler lives in :mod:`mhdp._gibbs` (state, driver and kernels)
+and recognition in :mod:`mhdp._recognize`; this module holds the estimator,
+its validation, recognition results and model files.
 """
 
 from __future__ import annotations
@@ -17,23 +49,30 @@ from __future__ import annotations
 import dataclasses
 import io as _stdio
 import json
+import warnings
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
+from sklearn.base import BaseEstimator
 
-from . import _gibbs
-from ._validation import check_random_state
+from . import _recognize
+from ._gibbs import TrainState
+from ._validation import check_int, check_positive, check_random_state, is_int, is_real, spawn_seed
 from ._version import __version__
 from .errors import InputError, ModelFileError
 from .data import Dataset, resample_counts, validate_observation
 from .util import atomic_write_bytes
 
-__all__ = ["MHDP", "Recognition", "FORMAT_VERSION"]
+__all__ = ["MHDP", "Recognition", "FORMAT_VERSION", "MAX_PARAMETER"]
 
-#: Version of the model file format written by :meth:`MHDP.save`.
-FORMAT_VERSION = 1
+#: Version of the model file format written by :meth:`MHDP.save` (1: before ``seed`` and ``log_joint``).
+FORMAT_VERSION = 2
+#: Largest accepted lam, gamma, alpha0 and weight (larger values overflow the sampler's products).
+MAX_PARAMETER = 1e6
 _U32 = 2**32 - 1
+#: Built-in per-modality defaults, used when neither the caller nor ``modalities.toml`` sets them.
+_MODALITY_DEFAULTS = {"weight": 1.0, "alpha0": 2.0, "resample": None}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -65,24 +104,49 @@ class Recognition:
         return int(np.argmax(self.posterior))
 
 
-def _check_positive(name, value):
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        raise InputError(f"{name} must be a positive number, got {value!r}") from None
-    if not np.isfinite(v) or v <= 0:
-        raise InputError(f"{name} must be a positive number, got {value!r}")
-    return v
+def _per_modality(name, value, mods, settings, key):
+    """One setting per modality: the caller's ``value`` (a number for all modalities or a dict per
+    modality) where given, else the dataset's ``modalities.toml`` (``settings[m][key]``), else
+    :data:`_MODALITY_DEFAULTS`. Validated: weights and alpha0 positive and at most
+    :data:`MAX_PARAMETER`, resample an integer >= 1 or None."""
+    if isinstance(value, Mapping):
+        unknown = set(value) - set(mods)
+        if unknown:
+            raise InputError(f"{name} names unknown modalities {sorted(map(str, unknown))}; the data has {list(mods)}")
+    out = {}
+    for m in mods:
+        if isinstance(value, Mapping) and m in value:
+            v = value[m]
+        elif value is not None and not isinstance(value, Mapping):
+            v = value
+        else:
+            v = (settings.get(m) or {}).get(key, _MODALITY_DEFAULTS[key])
+        if key == "resample":
+            out[m] = None if v is None else check_int(f"{name}[{m!r}]", v, minimum=1)
+        else:
+            out[m] = check_positive(f"{name}[{m!r}]", v, maximum=MAX_PARAMETER)
+    return out
 
 
-def _check_int(name, value, minimum=0):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
-        raise InputError(f"{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
+@dataclasses.dataclass(frozen=True)
+class _FitConfig:
+    """The validated parameters of one fit."""
+
+    n_iter: int
+    lam: float
+    gamma: float
+    hyper: tuple
+    weights: dict
+    alpha0: dict
+    resample: dict
 
 
-class MHDP:
+class MHDP(BaseEstimator):
     """Multimodal Hierarchical Dirichlet Process with a collapsed Gibbs sampler.
+
+    A scikit-learn estimator: the constructor only stores its parameters
+    (``sklearn.base.clone``, ``get_params(deep=True)`` and ``set_params``
+    work); they are validated by :meth:`fit`.
 
     Parameters
     ----------
@@ -95,16 +159,18 @@ class MHDP:
         synthetic recipe of Experiment 2 (README, "Defaults").
     gamma : float, default=1.0
         Concentration gamma of the dish (category) process.
-    alpha0 : float or dict, default=2.0
-        Symmetric Dirichlet prior of the emissions, one value or one per
-        modality. Overrides the dataset's ``modalities.toml``.
-    weights : dict, optional
-        Modality weight w^m (default 1, or the dataset's ``modalities.toml``).
-    resample : dict, optional
+    alpha0 : float or dict, optional
+        Symmetric Dirichlet prior of the emissions: one value for all
+        modalities or a dict modality -> value. Modalities it does not set
+        take the dataset's ``modalities.toml`` value, else 2.0.
+    weights : float or dict, optional
+        Modality weight w^m, read the same way (default: ``modalities.toml``,
+        else 1). See the module docstring on what weights mean.
+    resample : int or dict, optional
         Modality -> N^m: resample every histogram to N^m features before
         fitting and recognition, as the paper does (Experiment 1: v=100,
-        as=80, ah=130, h=30). Default: the dataset's ``modalities.toml``,
-        else no resampling.
+        as=80, ah=130, h=30). Read the same way (default:
+        ``modalities.toml``, else no resampling).
     resample_hyper : bool, default=False
         Resample lambda and gamma after each sweep with the auxiliary-variable
         updates of Escobar & West (1995) and Teh et al. (2006), under
@@ -112,16 +178,28 @@ class MHDP:
     hyper_prior : tuple of float, default=(1.0, 1.0)
         Shape and rate of the Gamma priors on lambda and gamma.
     random_state : None, int or numpy.random.Generator
+        An int seeds the fit. With None or a Generator an int seed is drawn
+        from it first (:func:`mhdp._validation.spawn_seed`); either way the
+        seed used is ``seed_`` and is written to the model file.
     progress : bool, default=False
         Show a progress bar while fitting.
 
+    lam, gamma, alpha0 and weights must be finite, positive and at most
+    :data:`MAX_PARAMETER` (1e6).
+
     Attributes
     ----------
+    seed_ : int
+        The seed the fit used: ``MHDP(random_state=seed_)`` refits it bit for bit.
     modalities_ : tuple of str
     dims_ : dict
         Modality -> number of bins.
+    weights_, alpha0_, resample_ : dict
+        The per-modality settings the fit used.
     n_categories_ : int
         Number of categories C in the final state.
+    category_counts_ : ndarray of shape (C, sum of dims)
+        Weighted feature counts per category and bin.
     category_posterior_ : ndarray of shape (J, C)
         P(k | X_j) of equation (3) for the training objects, final state.
     training_argmax_ : ndarray of shape (J,)
@@ -133,10 +211,15 @@ class MHDP:
     lam_, gamma_ : float
         The concentrations at the end (differ from the parameters with
         ``resample_hyper``).
-    log_likelihood_ : ndarray of shape (n_iter,)
+    log_joint_ : ndarray of shape (n_iter,)
         Log joint probability of features, tables and dishes after each sweep
-        (exact for unit weights).
+        (the exact log joint for one common weight; see the module docstring).
+        Was called ``log_likelihood_`` (still readable, deprecated).
+    lam_trace_, gamma_trace_ : ndarray of shape (n_iter,)
     n_tables_ : int
+    object_ids_ : list of str
+    training_counts_ : dict
+        Modality -> (J, d_m) counts the fit saw (after resampling).
     actions_ : dict or None
         Action name -> modalities, from the dataset's ``modalities.toml``
         (used by :class:`mhdp.active.ActivePerception` when none are given).
@@ -147,9 +230,9 @@ class MHDP:
         n_iter: int = 200,
         lam: float = 0.1,
         gamma: float = 1.0,
-        alpha0=2.0,
-        weights: Mapping[str, float] | None = None,
-        resample: Mapping[str, int] | None = None,
+        alpha0=None,
+        weights=None,
+        resample=None,
         resample_hyper: bool = False,
         hyper_prior: tuple = (1.0, 1.0),
         random_state=None,
@@ -166,46 +249,63 @@ class MHDP:
         self.random_state = random_state
         self.progress = progress
 
-    # ------------------------------------------------------------------ params
-    def get_params(self) -> dict:
-        """Constructor parameters (JSON-serialisable except ``random_state`` generators)."""
-        return {
-            "n_iter": self.n_iter,
-            "lam": self.lam,
-            "gamma": self.gamma,
-            "alpha0": self.alpha0,
-            "weights": None if self.weights is None else dict(self.weights),
-            "resample": None if self.resample is None else dict(self.resample),
-            "resample_hyper": self.resample_hyper,
-            "hyper_prior": list(self.hyper_prior),
-            "random_state": self.random_state if isinstance(self.random_state, (int, type(None))) else None,
-            "progress": self.progress,
-        }
+    @property
+    def log_likelihood_(self):
+        """Deprecated name of :attr:`log_joint_` (it always held the log joint)."""
+        warnings.warn("MHDP.log_likelihood_ is deprecated: it is the log joint, use log_joint_",
+                      DeprecationWarning, stacklevel=2)
+        try:
+            return self.log_joint_
+        except AttributeError:
+            raise AttributeError("log_likelihood_") from None
 
-    def _per_modality(self, name, value, mods, settings, key, default, positive=True, integer=False):
-        out = {}
-        for m in mods:
-            v = default
-            if m in settings and key in settings[m]:
-                v = settings[m][key]
-            if isinstance(value, Mapping):
-                if m in value:
-                    v = value[m]
-            elif value is not None:
-                v = value
-            if v is not None:
-                if integer:
-                    v = _check_int(f"{name}[{m!r}]", v, minimum=1)
-                else:
-                    v = _check_positive(f"{name}[{m!r}]", v)
-            out[m] = v
-        if isinstance(value, Mapping):
-            unknown = set(value) - set(mods)
-            if unknown:
-                raise InputError(f"{name} names unknown modalities {sorted(unknown)}; the data has {list(mods)}")
+    def _json_params(self) -> dict:
+        """The constructor parameters as JSON values (a Generator ``random_state`` becomes None: see ``seed_``)."""
+        def plain(v):
+            if isinstance(v, Mapping):
+                return {str(k): plain(x) for k, x in v.items()}
+            if is_int(v):
+                return int(v)
+            if is_real(v):
+                return float(v)
+            return v
+
+        p = self.get_params(deep=False)
+        out = {k: plain(v) for k, v in p.items()}
+        out["hyper_prior"] = [plain(x) for x in p["hyper_prior"]]
+        out["random_state"] = int(p["random_state"]) if is_int(p["random_state"]) else None
+        out["resample_hyper"] = bool(p["resample_hyper"])
+        out["progress"] = bool(p["progress"])
         return out
 
     # --------------------------------------------------------------------- fit
+    def _check_params(self, dataset) -> _FitConfig:
+        if not isinstance(dataset, Dataset):
+            raise InputError(f"fit expects an mhdp.data.Dataset, got {type(dataset).__name__}")
+        hp = self.hyper_prior
+        if isinstance(hp, (str, bytes)) or not isinstance(hp, Sequence) or len(hp) != 2:
+            raise InputError(f"hyper_prior must be a pair (shape, rate), got {hp!r}")
+        mods = dataset.modalities
+        settings = dataset.settings or {}
+        return _FitConfig(
+            n_iter=check_int("n_iter", self.n_iter, minimum=1),
+            lam=check_positive("lam", self.lam, maximum=MAX_PARAMETER),
+            gamma=check_positive("gamma", self.gamma, maximum=MAX_PARAMETER),
+            hyper=(check_positive("hyper_prior[0]", hp[0], maximum=MAX_PARAMETER),
+                   check_positive("hyper_prior[1]", hp[1], maximum=MAX_PARAMETER)),
+            weights=_per_modality("weights", self.weights, mods, settings, "weight"),
+            alpha0=_per_modality("alpha0", self.alpha0, mods, settings, "alpha0"),
+            resample=_per_modality("resample", self.resample, mods, settings, "resample"),
+        )
+
+    def _fit_rng(self):
+        """(seed, generator) of a fit: an int ``random_state`` is the seed; else one is drawn from it."""
+        rs = self.random_state
+        if is_int(rs):
+            return int(rs), check_random_state(rs)
+        seed = spawn_seed(check_random_state(rs))
+        return seed, np.random.default_rng(seed)
+
     def fit(self, dataset: Dataset) -> "MHDP":
         """Run the collapsed Gibbs sampler on a dataset.
 
@@ -218,124 +318,65 @@ class MHDP:
         -------
         self
         """
-        if not isinstance(dataset, Dataset):
-            raise InputError(f"fit expects an mhdp.data.Dataset, got {type(dataset).__name__}")
-        n_iter = _check_int("n_iter", self.n_iter, minimum=1)
-        lam = _check_positive("lam", self.lam)
-        gamma = _check_positive("gamma", self.gamma)
-        a_hyp, b_hyp = (_check_positive("hyper_prior[0]", self.hyper_prior[0]), _check_positive("hyper_prior[1]", self.hyper_prior[1]))
+        cfg = self._check_params(dataset)
+        seed, rng = self._fit_rng()
         mods = dataset.modalities
-        settings = dataset.settings or {}
-        weights = self._per_modality("weights", self.weights, mods, settings, "weight", 1.0)
-        alpha0 = self._per_modality("alpha0", self.alpha0, mods, settings, "alpha0", 1.0)
-        resample = self._per_modality("resample", self.resample, mods, settings, "resample", None, integer=True)
-        rng = check_random_state(self.random_state)
-
         counts = {m: dataset.counts[m] for m in mods}
-        if any(v is not None for v in resample.values()):
-            counts = {m: (resample_counts(counts[m], resample[m], rng) if resample[m] is not None else counts[m]) for m in mods}
-        dims = np.array([counts[m].shape[1] for m in mods], dtype=np.int64)
-        bin_offset = np.concatenate([[0], np.cumsum(dims)]).astype(np.int64)
-        bin_mod = np.repeat(np.arange(len(mods)), dims).astype(np.int64)
-        wvec = np.array([weights[m] for m in mods], dtype=np.float64)
-        avec = np.array([alpha0[m] for m in mods], dtype=np.float64)
-
-        J, D = counts[mods[0]].shape[0], int(bin_offset[-1])
-        tot = np.zeros(J, dtype=np.int64)
-        n_w = np.zeros(J)  # weighted number of features per object
-        for m, w in zip(mods, wvec):
-            t_m = counts[m].sum(axis=1)
-            tot += t_m
-            n_w += w * t_m
+        if any(v is not None for v in cfg.resample.values()):
+            counts = {m: (resample_counts(counts[m], cfg.resample[m], rng) if cfg.resample[m] is not None else counts[m])
+                      for m in mods}
+        tot = sum(counts[m].sum(axis=1) for m in mods)
         if np.any(tot == 0):
             j = int(np.flatnonzero(tot == 0)[0])
             raise InputError(f"object {dataset.object_ids[j]!r} has no features after resampling")
-        obj_start = np.concatenate([[0], np.cumsum(tot)]).astype(np.int64)
-        n_tok = int(obj_start[-1])
-        _TrainState.check_size(n_tok)
-        # the tokens (global bins), each object's in a random order, shuffled once (the sampler visits them in order)
-        tok_bin = np.empty(n_tok, dtype=np.int32)
-        fill = obj_start[:-1].copy()
-        c64 = [np.ascontiguousarray(counts[m], dtype=np.int64) for m in mods]
-        for j0 in range(0, J, 4096):  # blocks of objects, so their tokens stay in cache across modalities
-            j1 = min(J, j0 + 4096)
-            for mi in range(len(mods)):
-                _gibbs.fill_tokens(int(rng.integers(0, _U32)), c64[mi][j0:j1], int(bin_offset[mi]),
-                                   obj_start[j0 : j1 + 1], fill[j0:j1], tok_bin)
-        del c64
+        wvec = np.array([cfg.weights[m] for m in mods], dtype=np.float64)
+        avec = np.array([cfg.alpha0[m] for m in mods], dtype=np.float64)
+        st = TrainState.from_counts([counts[m] for m in mods], wvec, avec, rng)
+        lam, gamma, traces = self._run_sweeps(st, rng, cfg)
 
-        st = _TrainState(n_tok, J, obj_start, len(mods), D, dims, avec)
-        trace = np.empty(n_iter)
-        lam_trace = np.empty(n_iter)
-        gamma_trace = np.empty(n_iter)
-
-        it = range(n_iter)
-        bar = None
-        if self.progress:
-            from tqdm.auto import tqdm
-
-            bar = tqdm(total=n_iter, desc="Gibbs sweeps", unit="sweep", leave=False, disable=None)
-        for i in it:
-            start = 0
-            while True:
-                st.ensure_capacity()
-                seed = int(rng.integers(0, _U32))
-                stop = _gibbs.gibbs_sweep(
-                    seed, start, obj_start, tok_bin, st.tok_table, bin_mod, wvec, avec, dims, lam, gamma,
-                    st.table_n, st.table_ntok, st.table_dish, st.slot_perm, st.slot_pos, st.n_tables,
-                    st.dish_bin, st.dish_mod, st.dish_inv, st.dish_tables, st.dish_ntok, st.dish_list,
-                    st.dish_pos, st.n_dishes, st.dish_free, st.n_free, st.total_tables, True,
-                )
-                if stop < 0:
-                    break
-                st.grow()
-                start = stop
-            if self.resample_hyper:
-                lam, gamma = _resample_concentrations(rng, lam, gamma, n_w, st.n_tables, int(st.n_dishes[0]), a_hyp, b_hyp)
-            trace[i] = st.log_joint(n_w, bin_mod, wvec, avec, dims, lam, gamma, obj_start)
-            lam_trace[i] = lam
-            gamma_trace[i] = gamma
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix(categories=int(st.n_dishes[0]), tables=int(st.total_tables[0]), refresh=False)
-        if bar is not None:
-            bar.close()
-
-        # ---- final state: compact the categories ------------------------------
-        active = np.sort(st.dish_list[: st.n_dishes[0]])
-        slots = np.flatnonzero(st.table_ntok > 0)
-        slot_obj = np.searchsorted(obj_start, slots, side="right") - 1
-        post = np.zeros((J, st.dish_bin.shape[0]))
-        np.add.at(post, (slot_obj, st.table_dish[slots]), st.table_n[slots])
-        post = post[:, active] / n_w[:, None]
-        # order categories by the first training object for which each is the argmax
-        am = np.argmax(post, axis=1)
-        first = np.full(active.shape[0], J + np.arange(active.shape[0]))
-        for j in range(J - 1, -1, -1):
-            first[am[j]] = j
-        order = np.argsort(first, kind="stable")
-        active = active[order]
-        post = post[:, order]
-
+        self.seed_ = seed
         self.modalities_ = tuple(mods)
-        self.dims_ = {m: int(d) for m, d in zip(mods, dims)}
-        self.weights_ = dict(weights)
-        self.alpha0_ = dict(alpha0)
-        self.resample_ = dict(resample)
+        self.dims_ = {m: int(counts[m].shape[1]) for m in mods}
+        self.weights_ = dict(cfg.weights)
+        self.alpha0_ = dict(cfg.alpha0)
+        self.resample_ = dict(cfg.resample)
         self.lam_ = float(lam)
         self.gamma_ = float(gamma)
-        self.category_counts_ = st.dish_bin[active].copy()  # weighted counts (C, D)
-        self.category_tables_ = st.dish_tables[active].astype(np.int64)
-        self.category_posterior_ = post
-        self.log_likelihood_ = trace
-        self.lam_trace_ = lam_trace
-        self.gamma_trace_ = gamma_trace
+        self.category_counts_, self.category_tables_, self.category_posterior_ = st.categories()
+        self.log_joint_, self.lam_trace_, self.gamma_trace_ = traces
         self.n_tables_ = int(st.total_tables[0])
         self.object_ids_ = list(dataset.object_ids)
         self.actions_ = None if dataset.actions is None else {a: list(v) for a, v in dataset.actions.items()}
         self.training_counts_ = {m: counts[m].copy() for m in mods}
         self._finish()
         return self
+
+    def _run_sweeps(self, st, rng, cfg):
+        """``n_iter`` sweeps (and concentration updates); returns the final lam, gamma and the traces."""
+        lam, gamma = cfg.lam, cfg.gamma
+        trace = np.empty(cfg.n_iter)
+        lam_trace = np.empty(cfg.n_iter)
+        gamma_trace = np.empty(cfg.n_iter)
+        bar = None
+        if self.progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=cfg.n_iter, desc="Gibbs sweeps", unit="sweep", leave=False, disable=None)
+        try:
+            for i in range(cfg.n_iter):
+                st.sweep(rng, lam, gamma)
+                if self.resample_hyper:
+                    lam, gamma = st.resample_concentrations(rng, lam, gamma, *cfg.hyper)
+                trace[i] = st.log_joint(lam, gamma)
+                lam_trace[i] = lam
+                gamma_trace[i] = gamma
+                if bar is not None:
+                    bar.update(1)
+                    bar.set_postfix(categories=st.n_categories, tables=int(st.total_tables[0]), refresh=False)
+        finally:
+            if bar is not None:
+                bar.close()
+        return lam, gamma, (trace, lam_trace, gamma_trace)
 
     def _finish(self):
         """Derive emission matrices from the stored category counts."""
@@ -459,10 +500,10 @@ class MHDP:
         the state reached after the objects before it.
         """
         self._check_fitted()
-        n_samples = _check_int("n_samples", n_samples, minimum=1)
-        burn_in = _check_int("burn_in", burn_in, minimum=0)
-        thin = _check_int("thin", thin, minimum=1)
-        n_chains = _check_int("n_chains", n_chains, minimum=1)
+        n_samples = check_int("n_samples", n_samples, minimum=1)
+        burn_in = check_int("burn_in", burn_in, minimum=0)
+        thin = check_int("thin", thin, minimum=1)
+        n_chains = check_int("n_chains", n_chains, minimum=1)
         if n_samples % n_chains:
             raise InputError(f"n_samples ({n_samples}) must be a multiple of n_chains ({n_chains})")
         rng = check_random_state(random_state)
@@ -478,7 +519,7 @@ class MHDP:
         tok = np.concatenate(toks) if toks else np.zeros(0, np.int64)
         C1 = self._theta.shape[0]
         out = np.zeros((len(toks), per, C1))
-        _gibbs.recognize_many(
+        _recognize.recognize_many(
             np.array(seeds, dtype=np.int64), obj_start, tok, self._bin_mod, self._wvec, self._theta,
             self._log_theta, self._prior, float(self.lam_), burn_in, per, thin, out,
         )
@@ -532,15 +573,16 @@ class MHDP:
         """Write the model to ``path`` (``.npz`` + JSON metadata), atomically.
 
         The file holds only numeric arrays and a JSON string: it is read with
-        ``allow_pickle=False``.
+        ``allow_pickle=False``. It records the seed of the fit (``seed``).
         """
         self._check_fitted()
         path = Path(path)
         meta = {
             "format": "mhdp-model",
             "format_version": FORMAT_VERSION,
-            "mhdp_version": _version(),
-            "params": self.get_params(),
+            "mhdp_version": __version__,
+            "params": self._json_params(),
+            "seed": getattr(self, "seed_", None),
             "modalities": list(self.modalities_),
             "dims": self.dims_,
             "weights": self.weights_,
@@ -557,7 +599,7 @@ class MHDP:
             "category_counts": self.category_counts_,
             "category_tables": self.category_tables_,
             "category_posterior": self.category_posterior_,
-            "log_likelihood": self.log_likelihood_,
+            "log_joint": self.log_joint_,
             "lam_trace": self.lam_trace_,
             "gamma_trace": self.gamma_trace_,
         }
@@ -592,6 +634,7 @@ class MHDP:
         if not isinstance(ver, int) or ver > FORMAT_VERSION or ver < 1:
             raise ModelFileError(f"{path}: model format version {ver!r} is not supported (this mhdp reads 1..{FORMAT_VERSION})")
         params = dict(meta["params"])
+        params["hyper_prior"] = tuple(params["hyper_prior"])
         model = cls(**params)
         try:
             model.modalities_ = tuple(meta["modalities"])
@@ -604,10 +647,13 @@ class MHDP:
             model.n_tables_ = int(meta["n_tables"])
             model.object_ids_ = list(meta["object_ids"])
             model.actions_ = meta.get("actions")
+            seed = meta.get("seed", params.get("random_state"))
+            if seed is not None:
+                model.seed_ = int(seed)
             model.category_counts_ = np.asarray(data["category_counts"], dtype=np.float64)
             model.category_tables_ = np.asarray(data["category_tables"], dtype=np.int64)
             model.category_posterior_ = np.asarray(data["category_posterior"], dtype=np.float64)
-            model.log_likelihood_ = data["log_likelihood"]
+            model.log_joint_ = data["log_joint" if ver >= 2 else "log_likelihood"]
             model.lam_trace_ = data["lam_trace"]
             model.gamma_trace_ = data["gamma_trace"]
             model.training_counts_ = {m: data[f"training_counts/{m}"] for m in model.modalities_}
@@ -618,111 +664,3 @@ class MHDP:
             raise ModelFileError(f"{path}: category counts have shape {model.category_counts_.shape}, expected (C, {D})")
         model._finish()
         return model
-
-    def __repr__(self):
-        p = self.get_params()
-        inner = ", ".join(f"{k}={v!r}" for k, v in p.items() if k != "progress")
-        return f"MHDP({inner})"
-
-
-def _version():
-    return __version__
-
-
-def _resample_concentrations(rng, lam, gamma, n_w, n_tables, n_dishes, a, b, n_rounds=5):
-    """Auxiliary-variable updates of lambda and gamma (Escobar & West 1995; Teh et al. 2006)."""
-    T = float(n_tables.sum())
-    K = float(n_dishes)
-    for _ in range(n_rounds):
-        # gamma: the top-level DP with T "customers" (tables) and K dishes
-        eta = rng.beta(gamma + 1.0, T)
-        rate = b - np.log(eta)
-        odds = (a + K - 1.0) / (T * rate)
-        shape = a + K if rng.random() < odds / (1.0 + odds) else a + K - 1.0
-        gamma = rng.gamma(shape, 1.0 / rate)
-        # lambda: J restaurant processes sharing one concentration
-        w = rng.beta(lam + 1.0, n_w)
-        s = rng.random(n_w.shape[0]) < (n_w / (n_w + lam))
-        lam = rng.gamma(a + T - s.sum(), 1.0 / (b - np.log(w).sum()))
-    return float(max(lam, 1e-6)), float(max(gamma, 1e-6))
-
-
-class _TrainState:
-    """The arrays of the training sampler's state (see :mod:`mhdp._gibbs`).
-
-    Per feature: ``tok_table``, ``table_ntok``, ``table_dish`` (int32) and
-    ``table_n`` (float64, the weighted table sizes) -- 20 bytes, plus the
-    caller's int32 ``tok_bin``. ``slot_perm`` / ``slot_pos`` are empty (the
-    kernel keeps each object's tables compact). The dish arrays are
-    Fortran-ordered so the kernel's loops over dishes are contiguous.
-    """
-
-    _MAX_TOK = 2**31 - 1
-
-    @classmethod
-    def check_size(cls, n_tok):
-        if n_tok > cls._MAX_TOK:
-            raise InputError(f"{n_tok} features in total; the sampler supports at most {cls._MAX_TOK}")
-
-    def __init__(self, n_tok, J, obj_start, n_mod, D, dims, alpha0, kcap=32):
-        self.check_size(n_tok)
-        # written here (np.full, not calloc'd lazy zero pages): page faults taken inside the
-        # sampler's first sweep cost more than a sequential fill
-        self.tok_table = np.full(n_tok, -1, dtype=np.int32)
-        self.table_n = np.full(n_tok, 0.0)
-        self.table_ntok = np.full(n_tok, 0, dtype=np.int32)
-        self.table_dish = np.full(n_tok, 0, dtype=np.int32)
-        self.slot_perm = np.zeros(0, dtype=np.int32)
-        self.slot_pos = np.zeros(0, dtype=np.int32)
-        self.n_tables = np.zeros(J, dtype=np.int64)
-        self.total_tables = np.zeros(1, dtype=np.int64)
-        self.n_mod, self.D = n_mod, D
-        self.dims, self.alpha0 = dims, alpha0
-        self.n_dishes = np.zeros(1, dtype=np.int64)
-        self.n_free = np.zeros(1, dtype=np.int64)
-        self._alloc(kcap)
-
-    def _alloc(self, kcap, old=None):
-        dish_bin = np.zeros((kcap, self.D), order="F")
-        dish_mod = np.zeros((kcap, self.n_mod), order="F")
-        dish_inv = np.asfortranarray(np.tile(1.0 / (self.dims * self.alpha0), (kcap, 1)))
-        dish_tables = np.zeros(kcap, dtype=np.int64)
-        dish_ntok = np.zeros(kcap, dtype=np.int64)
-        dish_list = np.zeros(kcap, dtype=np.int64)
-        dish_pos = np.full(kcap, -1, dtype=np.int64)
-        if old is None:
-            dish_free = np.arange(kcap - 1, -1, -1, dtype=np.int64)
-            self.n_free[0] = kcap
-        else:
-            k0 = old.dish_bin.shape[0]
-            dish_bin[:k0] = old.dish_bin
-            dish_mod[:k0] = old.dish_mod
-            dish_inv[:k0] = old.dish_inv
-            dish_tables[:k0] = old.dish_tables
-            dish_ntok[:k0] = old.dish_ntok
-            dish_list[:k0] = old.dish_list
-            dish_pos[:k0] = old.dish_pos
-            nf = int(self.n_free[0])
-            newfree = np.arange(kcap - 1, k0 - 1, -1, dtype=np.int64)
-            dish_free = np.concatenate([newfree, old.dish_free[:nf]])
-            dish_free = np.concatenate([dish_free, np.zeros(kcap - dish_free.shape[0], dtype=np.int64)])
-            self.n_free[0] = nf + newfree.shape[0]
-        self.dish_bin, self.dish_mod, self.dish_inv = dish_bin, dish_mod, dish_inv
-        self.dish_tables, self.dish_ntok = dish_tables, dish_ntok
-        self.dish_list, self.dish_pos, self.dish_free = dish_list, dish_pos, dish_free
-
-    def grow(self):
-        old = dataclasses.make_dataclass("Old", [])()
-        for k in ("dish_bin", "dish_mod", "dish_inv", "dish_tables", "dish_ntok", "dish_list", "dish_pos", "dish_free"):
-            setattr(old, k, getattr(self, k))
-        self._alloc(2 * self.dish_bin.shape[0], old)
-
-    def ensure_capacity(self):
-        """Keep free dish rows for the table moves (which cannot grow the arrays)."""
-        while self.n_free[0] < int(self.n_dishes[0]) + 8:
-            self.grow()
-
-    def log_joint(self, n_w, bin_mod, wvec, avec, dims, lam, gamma, obj_start):
-        """Log joint of the features, the seating and the dishes; ``n_w`` = weighted features per object."""
-        return _gibbs.log_joint(self.dish_bin, self.dish_list, self.n_dishes, self.dish_tables, bin_mod, wvec, avec,
-                                dims, obj_start, self.n_tables, self.table_n, n_w, float(lam), float(gamma))
