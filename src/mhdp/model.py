@@ -58,7 +58,7 @@ from sklearn.base import BaseEstimator
 
 from . import _recognize
 from ._gibbs import TrainState
-from ._validation import check_int, check_positive, check_random_state, is_int, is_real, spawn_seed
+from ._validation import check_int, check_positive, check_random_state, is_int, is_real, normalize_actions, spawn_seed
 from ._version import __version__
 from .errors import InputError, ModelFileError
 from .data import Dataset, resample_counts, validate_observation
@@ -126,6 +126,26 @@ def _per_modality(name, value, mods, settings, key):
         else:
             out[m] = check_positive(f"{name}[{m!r}]", v, maximum=MAX_PARAMETER)
     return out
+
+
+#: Bytes per feature and chain of a recognition (the token array and the chain's per-table arrays).
+_REC_BYTES_PER_TOKEN = 96
+#: Bytes per feature of the training state (token, table and slot arrays, and the token build).
+_FIT_BYTES_PER_TOKEN = 40
+
+
+def _memory_budget() -> int:
+    """Memory a fit or a recognition may use: half of the machine's physical memory (8 GiB if unknown)."""
+    import os
+
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")) // 2
+    except (AttributeError, ValueError, OSError):
+        return 8 * 2**30
+
+
+def _gib(nbytes) -> str:
+    return f"{nbytes / 2**30:.3g} GiB"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -329,6 +349,11 @@ class MHDP(BaseEstimator):
         if np.any(tot == 0):
             j = int(np.flatnonzero(tot == 0)[0])
             raise InputError(f"object {dataset.object_ids[j]!r} has no features after resampling")
+        n_tok = int(tot.sum())
+        if n_tok * _FIT_BYTES_PER_TOKEN > _memory_budget():
+            raise InputError(
+                f"{n_tok} features would need about {_gib(n_tok * _FIT_BYTES_PER_TOKEN)} of memory, more than the "
+                f"{_gib(_memory_budget())} allowed: resample the histograms to fewer features (resample=N^m)")
         wvec = np.array([cfg.weights[m] for m in mods], dtype=np.float64)
         avec = np.array([cfg.alpha0[m] for m in mods], dtype=np.float64)
         st = TrainState.from_counts([counts[m] for m in mods], wvec, avec, rng)
@@ -428,8 +453,15 @@ class MHDP(BaseEstimator):
                    for m, c in obs.items()}
         return obs
 
-    def _tokens(self, observation, rng, resample: bool):
+    def _tokens(self, observation, rng, resample: bool, max_tokens=None):
         obs = self.prepare_observation(observation, rng, resample)
+        if max_tokens is not None:
+            n = sum(int(c.sum()) for c in obs.values())
+            if n > max_tokens:
+                raise InputError(
+                    f"an observation of {n} features is too large to recognise here (at most {max_tokens} with "
+                    f"these settings, {_gib(_memory_budget())} of memory allowed): resample it to fewer features "
+                    "(mhdp.data.resample_counts, or a model fitted with resample=N^m) or use fewer chains")
         toks = []
         for i, m in enumerate(self.modalities_):
             if m not in obs:
@@ -508,16 +540,24 @@ class MHDP(BaseEstimator):
             raise InputError(f"n_samples ({n_samples}) must be a multiple of n_chains ({n_chains})")
         rng = check_random_state(random_state)
         per = n_samples // n_chains
+        C1 = self._theta.shape[0]
+        observations = list(observations)
+        room = _memory_budget() - 8 * C1 * n_samples * len(observations)
+        if room < 0:
+            raise InputError(
+                f"{n_samples} samples of {C1} categories for {len(observations)} object(s) need "
+                f"{_gib(8 * C1 * n_samples * len(observations))} of memory, more than the {_gib(_memory_budget())} "
+                "allowed: lower n_samples (or recognise fewer objects at once)")
         toks, used, seeds = [], [], []
         for obs in observations:
-            t, u = self._tokens(obs, rng, resample)
+            t, u = self._tokens(obs, rng, resample, max_tokens=room // (_REC_BYTES_PER_TOKEN * n_chains))
+            room -= t.shape[0] * _REC_BYTES_PER_TOKEN * n_chains
             toks.extend([t] * n_chains)
             used.append(u)
             seeds.extend(int(s) for s in rng.integers(0, _U32, size=n_chains))
         lens = np.array([t.shape[0] for t in toks], dtype=np.int64)
         obj_start = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
         tok = np.concatenate(toks) if toks else np.zeros(0, np.int64)
-        C1 = self._theta.shape[0]
         out = np.zeros((len(toks), per, C1))
         _recognize.recognize_many(
             np.array(seeds, dtype=np.int64), obj_start, tok, self._bin_mod, self._wvec, self._theta,
@@ -574,6 +614,8 @@ class MHDP(BaseEstimator):
 
         The file holds only numeric arrays and a JSON string: it is read with
         ``allow_pickle=False``. It records the seed of the fit (``seed``).
+        A model whose state is not finite or not consistent is refused
+        (:class:`mhdp.errors.InputError`), so a saved file always loads.
         """
         self._check_fitted()
         path = Path(path)
@@ -595,7 +637,6 @@ class MHDP(BaseEstimator):
             "actions": self.actions_,
         }
         arrays = {
-            "meta": np.array(json.dumps(meta)),
             "category_counts": self.category_counts_,
             "category_tables": self.category_tables_,
             "category_posterior": self.category_posterior_,
@@ -605,62 +646,340 @@ class MHDP(BaseEstimator):
         }
         for m in self.modalities_:
             arrays[f"training_counts/{m}"] = self.training_counts_[m]
+
+        def refuse(msg):
+            raise InputError(f"cannot save {path}: {msg}")
+
+        try:
+            checked = _check_model_meta(json.loads(json.dumps(meta)), refuse)
+            arrays = {k: np.asarray(v) for k, v in arrays.items()}
+            _check_model_shapes(checked, {k: (a.shape, a.dtype) for k, a in arrays.items()}, refuse)
+            _check_model_values(checked, arrays, refuse)
+            text = json.dumps(meta, allow_nan=False)
+        except (TypeError, ValueError) as exc:
+            refuse(f"the model's settings are not JSON numbers and strings ({exc})")
         parent = path.parent if str(path.parent) else Path(".")
         if not parent.is_dir():
             raise InputError(f"cannot write {path}: no such directory {parent}")
         buf = _stdio.BytesIO()
-        np.savez_compressed(buf, **arrays)
+        np.savez_compressed(buf, meta=np.array(text), **arrays)
         atomic_write_bytes(path, buf.getvalue())
         return path
 
     @classmethod
     def load(cls, path) -> "MHDP":
-        """Read a model written by :meth:`save` (``allow_pickle=False``)."""
+        """Read a model written by :meth:`save`.
+
+        A model file is input from someone else: only the known members of
+        the ``.npz`` are read (no pickles, sizes checked before anything is
+        decompressed), and every array's shape, dtype and values are checked
+        against the metadata and each other before anything reaches a
+        compiled kernel. Any problem raises :class:`mhdp.errors.ModelFileError`.
+        """
         path = Path(path)
         if not path.is_file():
             raise ModelFileError(f"{path}: no such model file")
-        try:
-            with np.load(path, allow_pickle=False) as z:
-                data = {k: z[k] for k in z.files}
-        except Exception as exc:  # zipfile.BadZipFile, ValueError, OSError, ...
-            raise ModelFileError(f"{path}: not an mhdp model file ({type(exc).__name__}: {exc})") from None
-        try:
-            meta = json.loads(str(data["meta"]))
-        except (KeyError, ValueError):
-            raise ModelFileError(f"{path}: not an mhdp model file (no metadata)") from None
-        if meta.get("format") != "mhdp-model":
-            raise ModelFileError(f"{path}: not an mhdp model file")
-        ver = meta.get("format_version")
-        if not isinstance(ver, int) or ver > FORMAT_VERSION or ver < 1:
-            raise ModelFileError(f"{path}: model format version {ver!r} is not supported (this mhdp reads 1..{FORMAT_VERSION})")
-        params = dict(meta["params"])
-        params["hyper_prior"] = tuple(params["hyper_prior"])
-        model = cls(**params)
-        try:
-            model.modalities_ = tuple(meta["modalities"])
-            model.dims_ = {m: int(meta["dims"][m]) for m in model.modalities_}
-            model.weights_ = {m: float(meta["weights"][m]) for m in model.modalities_}
-            model.alpha0_ = {m: float(meta["alpha0"][m]) for m in model.modalities_}
-            model.resample_ = {m: (None if meta["resample"][m] is None else int(meta["resample"][m])) for m in model.modalities_}
-            model.lam_ = float(meta["lam"])
-            model.gamma_ = float(meta["gamma"])
-            model.n_tables_ = int(meta["n_tables"])
-            model.object_ids_ = list(meta["object_ids"])
-            model.actions_ = meta.get("actions")
-            seed = meta.get("seed", params.get("random_state"))
-            if seed is not None:
-                model.seed_ = int(seed)
-            model.category_counts_ = np.asarray(data["category_counts"], dtype=np.float64)
-            model.category_tables_ = np.asarray(data["category_tables"], dtype=np.int64)
-            model.category_posterior_ = np.asarray(data["category_posterior"], dtype=np.float64)
-            model.log_joint_ = data["log_joint" if ver >= 2 else "log_likelihood"]
-            model.lam_trace_ = data["lam_trace"]
-            model.gamma_trace_ = data["gamma_trace"]
-            model.training_counts_ = {m: data[f"training_counts/{m}"] for m in model.modalities_}
-        except KeyError as exc:
-            raise ModelFileError(f"{path}: model file is missing {exc}") from None
-        D = sum(model.dims_.values())
-        if model.category_counts_.ndim != 2 or model.category_counts_.shape[1] != D:
-            raise ModelFileError(f"{path}: category counts have shape {model.category_counts_.shape}, expected (C, {D})")
+
+        def refuse(msg):
+            raise ModelFileError(f"{path}: invalid mhdp model file: {msg}")
+
+        def check_shapes(meta, shapes):
+            meta = _check_model_meta(meta, refuse)
+            _check_model_shapes(meta, shapes, refuse)
+            return meta
+
+        meta, arrays = _read_model_file(path, check_shapes)
+        _check_model_values(meta, arrays, refuse)
+        model = cls(**meta["params"])
+        model.modalities_ = tuple(meta["modalities"])
+        model.dims_ = dict(meta["dims"])
+        model.weights_ = dict(meta["weights"])
+        model.alpha0_ = dict(meta["alpha0"])
+        model.resample_ = dict(meta["resample"])
+        model.lam_ = meta["lam"]
+        model.gamma_ = meta["gamma"]
+        model.n_tables_ = meta["n_tables"]
+        model.object_ids_ = list(meta["object_ids"])
+        model.actions_ = meta["actions"]
+        if meta["seed"] is not None:
+            model.seed_ = meta["seed"]
+        model.category_counts_ = arrays["category_counts"]
+        model.category_tables_ = arrays["category_tables"]
+        model.category_posterior_ = arrays["category_posterior"]
+        model.log_joint_ = arrays["log_joint"]
+        model.lam_trace_ = arrays["lam_trace"]
+        model.gamma_trace_ = arrays["gamma_trace"]
+        model.training_counts_ = {m: arrays[f"training_counts/{m}"] for m in model.modalities_}
         model._finish()
         return model
+
+
+# ---------------------------------------------------------------------------
+# Reading and checking model files
+# ---------------------------------------------------------------------------
+
+#: Largest member of a model file read (uncompressed), whatever the metadata says.
+MAX_MEMBER_BYTES = 2**30
+_MAX_META_BYTES = 2**28
+_META_KEYS = {"format", "format_version", "mhdp_version", "params", "seed", "modalities", "dims", "weights",
+              "alpha0", "resample", "lam", "gamma", "n_tables", "object_ids", "actions"}
+_META_OPTIONAL = {"mhdp_version", "seed", "actions"}
+_ARRAY_KINDS = {  # member -> accepted dtype kinds, dtype it is converted to
+    "category_counts": ("iuf", np.float64),
+    "category_tables": ("iu", np.int64),
+    "category_posterior": ("f", np.float64),
+    "log_joint": ("f", np.float64),
+    "lam_trace": ("f", np.float64),
+    "gamma_trace": ("f", np.float64),
+}
+_TRAINING = "training_counts/"
+
+
+def _npy_header(f):
+    """(shape, fortran_order, dtype) of an .npy stream, refusing object dtypes."""
+    version = np.lib.format.read_magic(f)
+    if version == (1, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+    elif version == (2, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+    else:
+        raise ValueError(f"unsupported .npy version {version}")
+    if dtype.hasobject or dtype.fields is not None or dtype.subdtype is not None:
+        raise ValueError(f"dtype {dtype} is not a plain number or string")
+    return shape, fortran, dtype
+
+
+def _read_model_file(path, check_shapes):
+    """The metadata and the known arrays of a model file, read defensively.
+
+    Every member must be a known ``.npy``; its declared uncompressed size must
+    be at most :data:`MAX_MEMBER_BYTES` and equal its header plus its data.
+    ``check_shapes(meta, shapes)`` gets the parsed metadata and
+    ``{member: (shape, dtype)}`` of the arrays before any array is
+    decompressed (only the headers are), and returns the checked metadata.
+    """
+    import zipfile
+
+    def bad(msg):
+        raise ModelFileError(f"{path}: not an mhdp model file ({msg})")
+
+    try:
+        zf = zipfile.ZipFile(path)
+    except Exception as exc:  # zipfile.BadZipFile, OSError, ValueError, ... from a damaged archive
+        bad(f"not a readable .npz archive: {exc}")
+    with zf:
+        infos = zf.infolist()
+        if len({i.filename for i in infos}) != len(infos):
+            bad("an archive member appears twice")
+        members = {}
+        for info in infos:
+            key = info.filename[:-4] if info.filename.endswith(".npy") else None
+            if key is None or not (key == "meta" or key in _ARRAY_KINDS or key == "log_likelihood"
+                                   or (key.startswith(_TRAINING) and len(key) > len(_TRAINING))):
+                bad(f"unknown member {info.filename!r}")
+            cap = _MAX_META_BYTES if key == "meta" else MAX_MEMBER_BYTES
+            if info.file_size > cap:
+                bad(f"member {key!r} declares {info.file_size} bytes, more than the {cap} allowed")
+            members[key] = info
+        if "meta" not in members:
+            bad("no metadata")
+        try:
+            headers = {key: _member_header(zf, info, key, bad) for key, info in members.items()}
+            meta = _parse_meta(_member_data(zf, members["meta"], headers["meta"], "meta", bad), bad)
+            meta = check_shapes(meta, {k: (h[0], h[2]) for k, h in headers.items() if k != "meta"})
+            arrays = {k: _member_data(zf, members[k], h, k, bad) for k, h in headers.items() if k != "meta"}
+        except ModelFileError:
+            raise
+        except Exception as exc:  # anything a damaged archive raises: zipfile, zlib, numpy's header parser
+            bad(f"{type(exc).__name__}: {exc}")
+    return meta, arrays
+
+
+def _member_header(zf, info, key, bad):
+    """(shape, fortran_order, dtype, header length) of a member, its size checked against its header."""
+    with zf.open(info) as f:
+        shape, fortran, dtype = _npy_header(f)
+        nbytes = (int(np.prod(shape, dtype=np.float64)) if shape else 1) * dtype.itemsize
+        if f.tell() + nbytes != info.file_size:
+            bad(f"member {key!r}: its header describes {nbytes} bytes of data, the archive {info.file_size - f.tell()}")
+        return shape, fortran, dtype, f.tell()
+
+
+def _member_data(zf, info, header, key, bad):
+    shape, fortran, dtype, offset = header
+    with zf.open(info) as f:
+        f.read(offset)
+        data = f.read(info.file_size - offset)
+    if len(data) != info.file_size - offset:
+        bad(f"member {key!r} is truncated")
+    return np.frombuffer(data, dtype=dtype).reshape(shape, order="F" if fortran else "C")
+
+
+def _parse_meta(arr, bad):
+    if arr.dtype.kind != "U" or arr.shape != ():
+        bad("the metadata is not a JSON string")
+
+    def no_constants(name):
+        raise ValueError(f"{name} is not a number in JSON")
+
+    try:
+        meta = json.loads(str(arr[()]), parse_constant=no_constants)
+    except ValueError as exc:
+        bad(f"the metadata is not valid JSON: {exc}")
+    if not isinstance(meta, dict) or meta.get("format") != "mhdp-model":
+        bad("the metadata does not say format 'mhdp-model'")
+    return meta
+
+
+def _check_model_meta(meta, fail):
+    """The metadata of a model file, checked (``fail(message)`` raises) and cleaned."""
+    ver = meta.get("format_version")
+    if not is_int(ver) or not 1 <= ver <= FORMAT_VERSION:
+        fail(f"format version {ver!r} is not supported (this mhdp reads 1..{FORMAT_VERSION})")
+    unknown = set(meta) - _META_KEYS
+    if unknown:
+        fail(f"unknown metadata keys {sorted(unknown)}")
+    missing = _META_KEYS - _META_OPTIONAL - set(meta)
+    if missing:
+        fail(f"metadata keys {sorted(missing)} are missing")
+    out = dict(meta)
+    mods = meta["modalities"]
+    if (not isinstance(mods, list) or not mods or not all(isinstance(m, str) and m for m in mods)
+            or len(set(mods)) != len(mods)):
+        fail("'modalities' must be a non-empty list of distinct names")
+    out["modalities"] = mods = tuple(mods)
+    try:
+        out.update(_check_meta_values(meta, mods))
+    except InputError as exc:
+        fail(str(exc))
+    return out
+
+
+def _check_model_shapes(meta, shapes, fail):
+    """The arrays' names, dtypes and shapes against the (checked) metadata and each other.
+
+    ``shapes``: member -> (shape, dtype); a format-1 ``log_likelihood`` is renamed ``log_joint`` in place.
+    """
+    if meta["format_version"] < 2 and "log_likelihood" in shapes and "log_joint" not in shapes:
+        shapes["log_joint"] = shapes.pop("log_likelihood")
+    mods, dims = meta["modalities"], meta["dims"]
+    expected = set(_ARRAY_KINDS) | {_TRAINING + m for m in mods}
+    if set(shapes) != expected:
+        extra, lack = sorted(set(shapes) - expected), sorted(expected - set(shapes))
+        fail(" ".join(([f"arrays {lack} are missing."] if lack else []) + ([f"unexpected arrays {extra}."] if extra else [])))
+    for key, (shape, dtype) in shapes.items():
+        if dtype.kind not in _ARRAY_KINDS.get(key, ("iu",))[0] or dtype.itemsize > 8:
+            fail(f"array {key!r} has dtype {dtype}")
+    D = sum(dims[m] for m in mods)
+    J = len(meta["object_ids"])
+    tables = shapes["category_tables"][0]
+    if len(tables) != 1 or tables[0] < 1:
+        fail(f"category_tables has shape {tables}, expected (C,) with at least one category")
+    C = tables[0]
+    want = {"category_counts": ((C, D), "categories x bins of all modalities"),
+            "category_posterior": ((J, C), "objects x categories")}
+    want.update({_TRAINING + m: ((J, dims[m]), "objects x bins") for m in mods})
+    for key, (shape, what) in want.items():
+        if tuple(shapes[key][0]) != shape:
+            fail(f"{key} has shape {tuple(shapes[key][0])}, expected {shape} ({what})")
+    n = tuple(shapes["log_joint"][0])
+    if len(n) != 1 or n[0] < 1:
+        fail(f"the log-joint trace has shape {n}, expected (n_iter,) with n_iter >= 1")
+    for key in ("lam_trace", "gamma_trace"):
+        if tuple(shapes[key][0]) != n:
+            fail(f"{key} has shape {tuple(shapes[key][0])}, expected {n} like the log-joint trace")
+
+
+def _check_model_values(meta, arrays, fail):
+    """The arrays' values (shapes already checked); converts ``arrays`` in place to float64 / int64."""
+    if meta["format_version"] < 2 and "log_likelihood" in arrays and "log_joint" not in arrays:
+        arrays["log_joint"] = arrays.pop("log_likelihood")
+    for key, a in arrays.items():
+        if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+            fail(f"array {key!r} holds NaN or infinite values")
+        if a.dtype.kind in "iu" and a.size and (a.min() < 0 or a.max() > 2**62):
+            fail(f"array {key!r} holds negative or too large counts")
+        arrays[key] = np.array(a, dtype=_ARRAY_KINDS.get(key, ("iu", np.int64))[1], order="C")
+    tables = arrays["category_tables"]
+    if tables.min() < 1:
+        fail("every category must have at least one table (category_tables >= 1)")
+    if int(tables.sum()) != meta["n_tables"]:
+        fail(f"category_tables sum to {int(tables.sum())}, the metadata says {meta['n_tables']} tables")
+    counts = arrays["category_counts"]
+    if counts.min() < -1e-9 * max(1.0, float(np.abs(counts).max())):
+        fail("category_counts holds negative counts")
+    post = arrays["category_posterior"]
+    if post.min() < -1e-9 or not np.allclose(post.sum(axis=1), 1.0, rtol=0, atol=1e-6):
+        fail("category_posterior rows must be probabilities summing to 1")
+    for key in ("lam_trace", "gamma_trace"):
+        if arrays[key].min() <= 0:
+            fail(f"{key} holds non-positive values")
+
+
+def _check_meta_values(meta, mods):
+    """The metadata's values, checked (raises InputError); ``mods`` already checked."""
+    out = {}
+    dims = meta["dims"]
+    if not isinstance(dims, dict) or set(dims) != set(mods):
+        raise InputError(f"'dims' must give the bins of each modality {list(mods)}")
+    out["dims"] = {m: check_int(f"dims[{m!r}]", dims[m], minimum=1, maximum=2**31 - 1) for m in mods}
+    for key, setting in (("weights", "weight"), ("alpha0", "alpha0"), ("resample", "resample")):
+        v = meta[key]
+        if not isinstance(v, dict) or set(v) != set(mods):
+            raise InputError(f"{key!r} must give a value for each modality {list(mods)}")
+        if setting == "resample" and any(x is None for x in v.values()):
+            v = {m: x for m, x in v.items() if x is not None}
+        out[key] = _per_modality(key, v, mods, {}, setting)
+    out["lam"] = check_positive("lam", meta["lam"], maximum=MAX_PARAMETER)
+    out["gamma"] = check_positive("gamma", meta["gamma"], maximum=MAX_PARAMETER)
+    out["n_tables"] = check_int("n_tables", meta["n_tables"], minimum=1)
+    ids = meta["object_ids"]
+    if not isinstance(ids, list) or not ids or not all(isinstance(i, str) for i in ids):
+        raise InputError("'object_ids' must be a non-empty list of strings")
+    seed = meta.get("seed")
+    out["seed"] = None if seed is None else check_int("seed", seed, minimum=0)
+    actions = meta.get("actions")
+    if actions is not None:
+        if not isinstance(actions, dict) or not actions or not all(
+                isinstance(v, list) and all(isinstance(x, str) for x in v) for v in actions.values()):
+            raise InputError("'actions' must map action names to lists of modalities")
+        actions = {a: list(v) for a, v in normalize_actions(actions, mods).items()}
+    out["actions"] = actions
+    out["params"] = _check_params_json(meta["params"], mods)
+    if out["seed"] is None and is_int(out["params"]["random_state"]):
+        out["seed"] = int(out["params"]["random_state"])  # format 1: the seed was the int random_state
+    return out
+
+
+def _check_params_json(params, mods):
+    """The constructor parameters stored in a model file (raises InputError)."""
+    if not isinstance(params, dict):
+        raise InputError("'params' must be a JSON object")
+    known = MHDP().get_params(deep=False)
+    unknown = set(params) - set(known)
+    if unknown:
+        raise InputError(f"unknown parameters {sorted(unknown)}")
+    p = {**known, **params}
+    check_int("params n_iter", p["n_iter"], minimum=1)
+    check_positive("params lam", p["lam"], maximum=MAX_PARAMETER)
+    check_positive("params gamma", p["gamma"], maximum=MAX_PARAMETER)
+    for key, setting in (("alpha0", "alpha0"), ("weights", "weight"), ("resample", "resample")):
+        v = p[key]
+        if v is not None:
+            if isinstance(v, (list, str, bool)):
+                raise InputError(f"params {key} must be a number or a per-modality object, got {v!r}")
+            if isinstance(v, dict) and setting == "resample":
+                v = {m: x for m, x in v.items() if x is not None}
+            _per_modality(f"params {key}", v, mods, {}, setting)
+    for key in ("resample_hyper", "progress"):
+        if not isinstance(p[key], bool):
+            raise InputError(f"params {key} must be true or false, got {p[key]!r}")
+    hp = p["hyper_prior"]
+    if not isinstance(hp, (list, tuple)) or len(hp) != 2:
+        raise InputError(f"params hyper_prior must be a pair, got {hp!r}")
+    p["hyper_prior"] = tuple(check_positive("params hyper_prior", x, maximum=MAX_PARAMETER) for x in hp)
+    if p["random_state"] is not None:
+        check_int("params random_state", p["random_state"], minimum=0)
+    return p
+
+
