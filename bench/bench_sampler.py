@@ -181,6 +181,7 @@ class _KernelTimer:
             raise RuntimeError("--profile needs a tree with mhdp._gibbs.TrainState.sweep")
         self.split_tokens = split_tokens
         self.sweep_s = []  # kernel seconds per sweep (restarts after a grow included)
+        self.sweep_cpu_s = []  # the same in process CPU time (less sensitive to other load on the machine)
         self.tok_only_s = []  # token-moves-only seconds per sweep (split_tokens)
         self.lj_s = 0.0
         self.first_call = None  # perf_counter of the first sweep (end of fit's setup)
@@ -193,12 +194,13 @@ class _KernelTimer:
             kernel = self._gibbs.gibbs_sweep
 
             def timed_kernel(*args):
-                t0 = time.perf_counter()
+                c0, t0 = time.process_time(), time.perf_counter()
                 if timer.first_call is None:
                     timer.first_call = t0
                 r = kernel(*args)
                 timer.last_end = time.perf_counter()
                 timer.sweep_s.append(timer.last_end - t0)
+                timer.sweep_cpu_s.append(time.process_time() - c0)
                 return r
 
             self._gibbs.gibbs_sweep = timed_kernel
@@ -215,12 +217,13 @@ class _KernelTimer:
                 t0 = time.perf_counter()
                 sweep(shadow, rng2, lam, gamma, do_tables=False)
                 timer.tok_only_s.append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             if timer.first_call is None:
                 timer.first_call = t0
             r = sweep(st, rng, lam, gamma, **kw)
             timer.last_end = time.perf_counter()
             timer.sweep_s.append(timer.last_end - t0)
+            timer.sweep_cpu_s.append(time.process_time() - c0)
             return r
 
         def timed_lj(st, *a, **k):
@@ -260,6 +263,7 @@ def work_mhdp(n, sweeps):
         "fit_s": wall,
         "kernel_s": float(sum(kt.sweep_s)),
         "kernel_sweep_s": kt.sweep_s,
+        "kernel_cpu_s": float(sum(kt.sweep_cpu_s)),
         "log_joint_s": kt.lj_s,
         "setup_s": kt.first_call - t0,
         "final_s": t1 - kt.last_end,
@@ -419,6 +423,9 @@ def summarise(n, runs_m, runs_t, runs_b=()):
         row["baseline_topics"] = runs_b[0]["n_topics"]
         row["vs_baseline_fit"] = row["mhdp_fit_mups"] / row["baseline_fit_mups"]
         row["vs_baseline_kernel"] = row["mhdp_kernel_mups"] / row["baseline_kernel_mups"]
+        row["baseline_kernel_cpu_mups"] = med(_mups(f, s, r["kernel_cpu_s"]) for r in runs_b)
+        row["mhdp_kernel_cpu_mups"] = med(_mups(f, s, r["kernel_cpu_s"]) for r in runs_m)
+        row["vs_baseline_kernel_cpu"] = row["mhdp_kernel_cpu_mups"] / row["baseline_kernel_cpu_mups"]
     return row
 
 
@@ -452,13 +459,16 @@ def print_table(rows):
     if rows and "baseline_fit_mups" in rows[0]:
         print()
         print("against the baseline tree (--baseline-src), same runs interleaved; ratio = this tree / baseline")
-        hdr = f"{'objects':>8} {'fit base':>9} {'fit this':>9} {'ratio':>6} {'kern base':>9} {'kern this':>9} {'ratio':>6} {'K base':>6} {'K this':>6}"
+        print("(kernel cpu: the sweeps' process CPU time, less sensitive to other load than the wall clock)")
+        hdr = (f"{'objects':>8} {'fit base':>9} {'fit this':>9} {'ratio':>6} {'kern base':>9} {'kern this':>9} {'ratio':>6} "
+               f"{'cpu base':>9} {'cpu this':>9} {'ratio':>6} {'K base':>6} {'K this':>6}")
         print(hdr)
         print("-" * len(hdr))
         for r in rows:
             print(
                 f"{r['n_objects']:>8} {r['baseline_fit_mups']:>9.3f} {r['mhdp_fit_mups']:>9.3f} {r['vs_baseline_fit']:>6.3f} "
                 f"{r['baseline_kernel_mups']:>9.3f} {r['mhdp_kernel_mups']:>9.3f} {r['vs_baseline_kernel']:>6.3f} "
+                f"{r['baseline_kernel_cpu_mups']:>9.3f} {r['mhdp_kernel_cpu_mups']:>9.3f} {r['vs_baseline_kernel_cpu']:>6.3f} "
                 f"{r['baseline_topics']:>6} {r['mhdp_topics']:>6}"
             )
 

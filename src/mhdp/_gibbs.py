@@ -981,7 +981,7 @@ class TrainState:
 
     def copy(self) -> "TrainState":
         """An independent copy (arrays copied in their memory order)."""
-        new = object.__new__(TrainState)
+        new = object.__new__(type(self))
         for k, v in self.__dict__.items():
             new.__dict__[k] = v.copy(order="K") if isinstance(v, np.ndarray) else v
         return new
