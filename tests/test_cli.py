@@ -50,10 +50,12 @@ def test_fit_info_recognize(model_file, data_dir, object_dir, capsys):
     assert main(["recognize", str(model_file), str(object_dir), "--observed", "m1", "--samples", "200"]) == 0
     assert "from m1" in capsys.readouterr().out
     assert main(["recognize", str(model_file), str(object_dir), "--modalities", "m1", "--samples", "200"]) == 0  # old name
+    assert "from m1" in capsys.readouterr().out
     # a folder of several objects: each row of the generic layout
     assert main(["recognize", str(model_file), str(data_dir), "--samples", "100", "--json"]) == 0
-    docs = json.loads(capsys.readouterr().out)
-    assert len(docs) == 63
+    got = capsys.readouterr()
+    assert got.out, got.err
+    assert len(json.loads(got.out)) == 63
 
 
 def test_same_seed_same_model(data_dir, tmp_path):
