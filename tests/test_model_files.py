@@ -369,7 +369,7 @@ def test_huge_observation_refused(small_model, monkeypatch):
     from mhdp import model as model_mod
 
     monkeypatch.setattr(model_mod, "_memory_budget", lambda: 2**30)
-    obs = {"m1": np.array([3 * 10**9] + [0] * 9)}
+    obs = {"m1": np.full(10, 2 * 10**8)}  # 2e9 features: under the data cap (2^31 - 1 per histogram), over the memory budget
     with pytest.raises(InputError, match="resample"):
         small_model.recognize(obs, 10)
     # a normal observation still runs under the same budget
