@@ -189,3 +189,23 @@ def test_missing_modality_is_never_revealed(small_model, small_data):
 def test_bad_protocol_arguments(small_model, small_data, kwargs, needle):
     with pytest.raises(InputError, match=needle):
         evaluate(small_model, small_data, n_samples=100, objects=[0], **kwargs)
+
+
+def test_labels_are_kept_and_map_test_labels_to_categories(small_model, small_data, tmp_path):
+    from mhdp.model import MHDP
+
+    assert np.array_equal(small_model.training_labels_, small_data.labels)
+    loaded = MHDP.load(small_model.save(tmp_path / "m.npz"))
+    assert np.array_equal(loaded.training_labels_, small_data.labels)
+    idx = [0, 10, 50]
+    test = _test_set(small_data, idx, ids=["x", "y", "z"])
+    ref, rule = reference_categories(loaded, test, "auto")
+    assert rule == "labels"
+    for r, j in zip(ref, idx):  # the category holding most training objects of the object's label
+        members = small_model.training_argmax_[small_data.labels == small_data.labels[j]]
+        assert r == np.bincount(members).argmax()
+    odd = Dataset(test.modalities, test.counts, test.object_ids, np.array([99, -1, 0]), source="t")
+    ref, _ = reference_categories(loaded, odd, "labels")
+    assert ref[0] == small_model.n_categories_ and ref[1] == -1  # unseen label -> not-yet-seen; no label -> never right
+    r = evaluate(loaded, test, ["m1"], ["greedy"], n_samples=200, random_state=0)
+    assert r.reference_rule == "labels" and r.reference == reference_categories(loaded, test)[0].tolist()

@@ -238,6 +238,10 @@ class MHDP(BaseEstimator):
     lam_trace_, gamma_trace_ : ndarray of shape (n_iter,)
     n_tables_ : int
     object_ids_ : list of str
+    training_labels_ : ndarray of shape (J,) or None
+        The training objects' labels (``labels.csv``; -1 = none), kept so that
+        agreement with them (``mhdp info``) and label-based evaluation
+        (:func:`mhdp.protocol.evaluate`, ``reference="labels"``) work after ``load``.
     training_counts_ : dict
         Modality -> (J, d_m) counts the fit saw (after resampling).
     actions_ : dict or None
@@ -371,6 +375,7 @@ class MHDP(BaseEstimator):
         self.log_joint_, self.lam_trace_, self.gamma_trace_ = traces
         self.n_tables_ = int(st.total_tables[0])
         self.object_ids_ = list(dataset.object_ids)
+        self.training_labels_ = None if dataset.labels is None else np.asarray(dataset.labels, dtype=np.int64).copy()
         self.actions_ = None if dataset.actions is None else {a: list(v) for a, v in dataset.actions.items()}
         self.training_counts_ = {m: counts[m].copy() for m in mods}
         self._finish()
@@ -646,6 +651,8 @@ class MHDP(BaseEstimator):
         }
         for m in self.modalities_:
             arrays[f"training_counts/{m}"] = self.training_counts_[m]
+        if getattr(self, "training_labels_", None) is not None:
+            arrays[_LABELS] = np.asarray(self.training_labels_, dtype=np.int64)
 
         def refuse(msg):
             raise InputError(f"cannot save {path}: {msg}")
@@ -710,6 +717,7 @@ class MHDP(BaseEstimator):
         model.lam_trace_ = arrays["lam_trace"]
         model.gamma_trace_ = arrays["gamma_trace"]
         model.training_counts_ = {m: arrays[f"training_counts/{m}"] for m in model.modalities_}
+        model.training_labels_ = arrays.get(_LABELS)
         model._finish()
         return model
 
@@ -733,6 +741,7 @@ _ARRAY_KINDS = {  # member -> accepted dtype kinds, dtype it is converted to
     "gamma_trace": ("f", np.float64),
 }
 _TRAINING = "training_counts/"
+_LABELS = "training_labels"  # optional: the training objects' labels (-1 = none)
 
 
 def _npy_header(f):
@@ -774,7 +783,7 @@ def _read_model_file(path, check_shapes):
         members = {}
         for info in infos:
             key = info.filename[:-4] if info.filename.endswith(".npy") else None
-            if key is None or not (key == "meta" or key in _ARRAY_KINDS or key == "log_likelihood"
+            if key is None or not (key == "meta" or key in _ARRAY_KINDS or key == "log_likelihood" or key == _LABELS
                                    or (key.startswith(_TRAINING) and len(key) > len(_TRAINING))):
                 bad(f"unknown member {info.filename!r}")
             cap = _MAX_META_BYTES if key == "meta" else MAX_MEMBER_BYTES
@@ -863,7 +872,7 @@ def _check_model_shapes(meta, shapes, fail):
     if meta["format_version"] < 2 and "log_likelihood" in shapes and "log_joint" not in shapes:
         shapes["log_joint"] = shapes.pop("log_likelihood")
     mods, dims = meta["modalities"], meta["dims"]
-    expected = set(_ARRAY_KINDS) | {_TRAINING + m for m in mods}
+    expected = set(_ARRAY_KINDS) | {_TRAINING + m for m in mods} | ({_LABELS} & set(shapes))
     if set(shapes) != expected:
         extra, lack = sorted(set(shapes) - expected), sorted(expected - set(shapes))
         fail(" ".join(([f"arrays {lack} are missing."] if lack else []) + ([f"unexpected arrays {extra}."] if extra else [])))
@@ -879,6 +888,8 @@ def _check_model_shapes(meta, shapes, fail):
     want = {"category_counts": ((C, D), "categories x bins of all modalities"),
             "category_posterior": ((J, C), "objects x categories")}
     want.update({_TRAINING + m: ((J, dims[m]), "objects x bins") for m in mods})
+    if _LABELS in shapes:
+        want[_LABELS] = ((J,), "one label per training object")
     for key, (shape, what) in want.items():
         if tuple(shapes[key][0]) != shape:
             fail(f"{key} has shape {tuple(shapes[key][0])}, expected {shape} ({what})")
@@ -897,8 +908,9 @@ def _check_model_values(meta, arrays, fail):
     for key, a in arrays.items():
         if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
             fail(f"array {key!r} holds NaN or infinite values")
-        if a.dtype.kind in "iu" and a.size and (a.min() < 0 or a.max() > 2**62):
-            fail(f"array {key!r} holds negative or too large counts")
+        low = -1 if key == _LABELS else 0
+        if a.dtype.kind in "iu" and a.size and (a.min() < low or a.max() > 2**62):
+            fail(f"array {key!r} holds negative or too large {'labels' if key == _LABELS else 'counts'}")
         arrays[key] = np.array(a, dtype=_ARRAY_KINDS.get(key, ("iu", np.int64))[1], order="C")
     tables = arrays["category_tables"]
     if tables.min() < 1:
