@@ -1,0 +1,115 @@
+"""Labelled real-data benchmarks for issue 8 (see bench/README.md, "bench_realdata.py").
+
+    PYTHONPATH=src:bench python bench/bench_realdata.py [--quick] [--part tune|heldout]
+        [--bench digits,mfeat,authors] [--candidates defaults,paper,...] [--no-ap] [--json OUT]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+import numpy as np  # noqa: E402
+
+from realdata import BUILDERS  # noqa: E402
+from realdata.candidates import CANDIDATES  # noqa: E402
+from realdata.harness import (active_perception, category_scores, first_action_agreement, fit_candidate,  # noqa: E402
+                              target_counts, tomotopy_scores)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--quick", action="store_true", help="fewer sweeps, samples and test objects")
+    p.add_argument("--part", default="tune", choices=["tune", "heldout"])
+    p.add_argument("--bench", default="digits,mfeat,authors")
+    p.add_argument("--candidates", default="defaults,paper,det100-ml")
+    p.add_argument("--ap", default="defaults,paper,det100-ml", help="candidates to run active perception on ('' = none)")
+    p.add_argument("--no-ap", action="store_true")
+    p.add_argument("--no-tomotopy", action="store_true")
+    p.add_argument("--agreement", default="defaults,paper,det100-ml", help="candidates for the 5-seed first-action agreement")
+    p.add_argument("--n-iter", type=int, default=None)
+    p.add_argument("--samples", type=int, default=None, help="K for recognition / IG (default 1000, quick 300)")
+    p.add_argument("--ap-objects", type=int, default=None, help="test objects in the active-perception loop")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", default=None)
+    a = p.parse_args(argv)
+    n_iter = a.n_iter or (30 if a.quick else 100)
+    K = a.samples or (300 if a.quick else 1000)
+    n_ap = a.ap_objects or (10 if a.quick else 30)
+    cands = [c for c in a.candidates.split(",") if c]
+    ap_c = [] if a.no_ap else [c for c in a.ap.split(",") if c]
+    ag_c = [c for c in a.agreement.split(",") if c]
+    results = {"n_iter": n_iter, "K": K, "part": a.part, "bench": {}}
+    t_all = time.perf_counter()
+    for bname in a.bench.split(","):
+        B = BUILDERS[bname](a.part)
+        res = results["bench"][bname] = {"fits": {}, "ap": {}}
+        means = {m: round(float(B.train.counts[m].sum(1).mean()), 1) for m in B.train.modalities}
+        print(f"\n=== {bname} (part {B.part}): {B.train.n_objects} train / {B.test.n_objects} test objects, "
+              f"{len(np.unique(B.train.labels))} labels; mean features per object {means}; {B.note}", flush=True)
+        print(f"{'candidate':<18}{'ARI':>7}{'NMI':>7}{'C':>5}{'fit s':>8}  chains-ARI  alpha0 / N^m")
+        fitted = {}
+        for cn in cands:
+            c = CANDIDATES[cn]
+            f = fit_candidate(c, B.train, n_iter, a.seed, authors=(bname == "authors"))
+            fitted[cn] = f
+            sc = category_scores(f.model, B.train.labels)
+            sc.update(seconds=f.seconds, chain_ari=f.chain_ari, alpha0=f.alpha0)
+            res["fits"][cn] = sc
+            extra = "" if f.alpha0 is None else " a0=" + ",".join(f"{m}:{v:.2g}" for m, v in f.alpha0.items())
+            nm = {m: v for m, v in (f.model.resample_ or {}).items() if v}
+            if c.balance in ("det", "weight"):
+                nm = {m: v for m, v in target_counts(B.train, c.rule).items() if v}
+            ca = "" if f.chain_ari is None else f"{f.chain_ari:.3f}"
+            print(f"{cn:<18}{sc['ari']:7.3f}{sc['nmi']:7.3f}{sc['C']:5d}{f.seconds:8.1f}  {ca:>10}  {nm}{extra}",
+                  flush=True)
+        if not a.no_tomotopy:
+            for tag, bal in (("tomotopy raw", None), ("tomotopy bal100", target_counts(B.train, "cap100"))):
+                best = None
+                for k0 in ((20,) if a.quick else (10, 20, 40)):
+                    for alpha in ((0.1,) if a.quick else (0.1, 1.0)):
+                        s = tomotopy_scores(B.train, a.seed, bal, initial_k=k0, alpha=alpha, iters=200 if a.quick else 500)
+                        s["settings"] = f"initial_k={k0} alpha={alpha}"
+                        if best is None or s["ari"] > best["ari"]:
+                            best = s
+                res["fits"][tag] = best
+                print(f"{tag:<18}{best['ari']:7.3f}{best['nmi']:7.3f}{best['C']:5d}{best['seconds']:8.1f}  "
+                      f"best of grid: {best['settings']} (eta 0.01, gamma 1)", flush=True)
+        for cn in ap_c:
+            if cn not in fitted:
+                continue
+            t0 = time.perf_counter()
+            r = active_perception(fitted[cn], B.train.labels, B.test, B.first, n_ap, K, a.seed)
+            r["seconds"] = time.perf_counter() - t0
+            res["ap"][cn] = r
+            print(f"-- active perception, {cn}: {r['n']} test objects, first = {B.first}, K = {K} ({r['seconds']:.0f} s)")
+            print(f"   accuracy  first only {r['acc0']:.3f}  full {r['acc_full']:.3f}")
+            for step in (1, 2):
+                print(f"   after {step}: acc greedy {r[f'g_acc{step}']:.3f} random {r[f'r_acc{step}']:.3f} "
+                      f"oracle {r[f'o_acc{step}']:.3f} | KL greedy {r[f'g_kl{step}']:.3f} random {r[f'r_kl{step}']:.3f} "
+                      f"oracle {r[f'o_kl{step}']:.3f}")
+            print("   greedy first choice: " + ", ".join(f"{m} {v:.2f}" for m, v in r["greedy_choice"].items()))
+            print("   calibration (one view after the first): modality pred IG / realised KL / ratio | top prob / acc")
+            for m, v in r["calibration"].items():
+                print(f"     {m:<6} {v['pred']:.3f} / {v['real']:.3f} / {v['ratio']:.2f} | {v['top']:.3f} / {v['acc']:.3f}")
+            sys.stdout.flush()
+        if bname == "authors":
+            res["agreement"] = {}
+            for cn in ag_c:
+                ag = first_action_agreement(CANDIDATES[cn], B, list(range(5)), n_iter, K)
+                res["agreement"][cn] = ag
+                print(f"-- first-action agreement (vision first, 5 seeds of fit + decision), {cn}: "
+                      f"all 5 same {ag['all_same']:.3f}, pairwise {ag['pairwise']:.3f}", flush=True)
+    print(f"\ntotal {time.perf_counter() - t_all:.0f} s")
+    if a.json:
+        with open(a.json, "w") as fh:
+            json.dump(results, fh, indent=1, default=float)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

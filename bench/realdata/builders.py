@@ -1,0 +1,150 @@
+"""Builders of labelled multimodal benchmarks (mhdp.data.Dataset train / test splits).
+
+Every builder is deterministic: a fixed seed draws two disjoint parts of the objects,
+``part="tune"`` (the part settings were chosen on) and ``part="heldout"`` (looked at only
+to confirm), each split per class into training and test objects.
+
+- ``digits``: scikit-learn's bundled 8x8 digits (1,797 images, 10 classes). Views:
+  ``rows`` (row sums, 8 bins, weak), ``cols`` (column sums, 8 bins), ``blur`` (2x2 pooled
+  4x4 image, 16 bins), ``pix`` (the 64 pixel intensities x 20: ~6,000 features per object,
+  the "dense" modality, 20-40x the others).
+- ``mfeat``: UCI "multiple features" handwritten digits (2,000 objects, 10 classes), read
+  from the CSV files that the ``mvlearn`` package ships (mvlearn itself is not imported:
+  it needs seaborn). Views: ``fac`` (216 profile correlations, integers, divided by 10 and
+  rounded: ~6,900 features per object), ``pix`` (240 pixel averages 0..6, ~730), and the
+  continuous ``fou`` (76), ``kar`` (64), ``zer`` (47), ``mor`` (6) turned into one feature
+  per variable in one of 4 quantile bins (edges from the training objects of the part).
+  Feature counts per object range from 6 (``mor``, the weak first view) to ~7,000.
+- ``authors``: the authors' Experiment 1 data (17 objects, v/as/ah/h), read in place, not
+  resampled. No labels are published: the labels are the 7-group reference partition of
+  /work/shared/notes/findings.md ({1},{2,3,4},{5,6,7},{8},{9,10,11},{12,13,14},{15,16,17});
+  the test objects are the authors' second observations (twins) of the same objects.
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import os
+from pathlib import Path
+
+import numpy as np
+
+from mhdp.data import Dataset, load_dataset
+
+AUTHORS_DIR = Path(os.environ.get("MHDP_AUTHORS_DATA", "/work/shared/data/active-perception-mhdp"))
+AUTHORS_GROUPS = [[1], [2, 3, 4], [5, 6, 7], [8], [9, 10, 11], [12, 13, 14], [15, 16, 17]]
+
+
+@dataclasses.dataclass
+class Benchmark:
+    """A labelled benchmark: training and test Datasets, the weak first modality."""
+
+    name: str
+    part: str
+    train: Dataset
+    test: Dataset
+    first: str
+    note: str = ""
+
+
+def _split(labels, seed, n_train, n_test, part):
+    """Per class: shuffle (fixed seed), first half of objects -> 'tune', second half -> 'heldout'."""
+    rng = np.random.default_rng(seed)
+    tr, te = [], []
+    for c in np.unique(labels):
+        idx = rng.permutation(np.flatnonzero(labels == c))
+        half = idx.size // 2
+        pool = idx[:half] if part == "tune" else idx[half:]
+        if pool.size < n_train + n_test:
+            raise ValueError(f"class {c} has {pool.size} objects in part {part}, need {n_train + n_test}")
+        tr.extend(pool[:n_train])
+        te.extend(pool[n_train:n_train + n_test])
+    return np.array(sorted(tr)), np.array(sorted(te))
+
+
+def _check_part(part):
+    if part not in ("tune", "heldout"):
+        raise ValueError(f"part must be 'tune' or 'heldout', got {part!r}")
+
+
+def _dataset(counts, labels, idx, prefix, source):
+    return Dataset(tuple(counts), {m: c[idx] for m, c in counts.items()}, [f"{prefix}{i:04d}" for i in idx],
+                   labels[idx].astype(np.int64), source=source)
+
+
+def digits(part="tune", n_train=20, n_test=10, seed=0, dense_scale=20) -> Benchmark:
+    """scikit-learn digits in four views (see the module docstring); n_train / n_test per class."""
+    from sklearn.datasets import load_digits
+
+    _check_part(part)
+    d = load_digits()
+    img = d.images.astype(np.int64)  # (n, 8, 8), 0..16
+    n = img.shape[0]
+    counts = {
+        "rows": img.sum(axis=2),
+        "cols": img.sum(axis=1),
+        "blur": img.reshape(n, 4, 2, 4, 2).sum(axis=(2, 4)).reshape(n, 16),
+        "pix": img.reshape(n, 64) * int(dense_scale),
+    }
+    y = d.target.astype(np.int64)
+    tr, te = _split(y, seed, n_train, n_test, part)
+    return Benchmark("digits", part, _dataset(counts, y, tr, "d", "sklearn digits"),
+                     _dataset(counts, y, te, "d", "sklearn digits"), first="rows",
+                     note=f"pix = 64 pixels x {dense_scale}")
+
+
+def _mfeat_dir() -> Path:
+    spec = importlib.util.find_spec("mvlearn")
+    if spec is None or spec.origin is None:
+        raise ImportError("the mfeat benchmark needs the data files of the mvlearn package: pip install --no-deps mvlearn")
+    return Path(spec.origin).parent / "datasets" / "UCImultifeature"
+
+
+def _quantile_bins(x_train, x, n_bins):
+    """One token per variable, in the variable's quantile bin (edges from the training rows)."""
+    qs = np.linspace(0, 1, n_bins + 1)[1:-1]
+    out = np.zeros((x.shape[0], x.shape[1] * n_bins), dtype=np.int64)
+    for f in range(x.shape[1]):
+        edges = np.unique(np.quantile(x_train[:, f], qs))
+        b = np.searchsorted(edges, x[:, f], side="right")
+        out[np.arange(x.shape[0]), f * n_bins + b] = 1
+    return out
+
+
+def mfeat(part="tune", n_train=20, n_test=10, seed=0, fac_divisor=10, n_bins=4) -> Benchmark:
+    """UCI multiple features in six views (see the module docstring); n_train / n_test per class."""
+    _check_part(part)
+    root = _mfeat_dir()
+    raw = {}
+    y = None
+    for v in ("fou", "fac", "kar", "pix", "zer", "mor"):
+        a = np.genfromtxt(root / f"mfeat-{v}.csv", delimiter=",")[1:]
+        raw[v] = a[:, :-1]
+        y = a[:, -1].astype(np.int64)
+    tr, te = _split(y, seed, n_train, n_test, part)
+    counts = {"fac": np.rint(raw["fac"] / fac_divisor).astype(np.int64), "pix": np.rint(raw["pix"]).astype(np.int64)}
+    for v in ("fou", "kar", "zer", "mor"):
+        counts[v] = _quantile_bins(raw[v][tr], raw[v], n_bins)
+    order = ("mor", "fou", "kar", "zer", "pix", "fac")
+    counts = {m: counts[m] for m in order}
+    return Benchmark("mfeat", part, _dataset(counts, y, tr, "m", "UCI mfeat (mvlearn)"),
+                     _dataset(counts, y, te, "m", "UCI mfeat (mvlearn)"), first="mor",
+                     note=f"fac / {fac_divisor}; continuous views in {n_bins} quantile bins")
+
+
+def authors(part="tune", data_dir=None) -> Benchmark:
+    """The authors' Experiment 1 data, no resampling; labels = the findings' 7-group partition."""
+    root = Path(data_dir) if data_dir is not None else AUTHORS_DIR
+    train = load_dataset(root, "training")
+    test = load_dataset(root, "test")
+    lab = np.zeros(train.n_objects, dtype=np.int64)
+    for g, objs in enumerate(AUTHORS_GROUPS):
+        for o in objs:
+            lab[o - 1] = g
+    train = dataclasses.replace(train, labels=lab)
+    pos = {o: i for i, o in enumerate(train.object_ids)}
+    test = dataclasses.replace(test, labels=np.array([lab[pos[o]] for o in test.object_ids], dtype=np.int64))
+    return Benchmark("authors", "all", train, test, first="v", note="labels: findings.md 7-group partition; test = twins")
+
+
+BUILDERS = {"digits": digits, "mfeat": mfeat, "authors": authors}

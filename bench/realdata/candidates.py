@@ -1,0 +1,25 @@
+"""The candidate settings measured by bench_realdata.py (see bench/README.md)."""
+from .harness import Candidate
+
+CANDIDATES = {c.name: c for c in [
+    Candidate("defaults", defaults=True),
+    # the paper's hyperparameters with random resampling to 200 features where a modality has more
+    Candidate("paper", balance="resample", rule="cap200", paper_authors=True),
+    Candidate("resample100", balance="resample", rule="cap100"),
+    Candidate("det200", balance="det", rule="cap200"),
+    Candidate("det100", balance="det", rule="cap100"),
+    Candidate("det50", balance="det", rule="cap50"),
+    Candidate("detsqrt", balance="det", rule="sqrt"),
+    Candidate("weight200", balance="weight", rule="cap200"),
+    Candidate("weight100", balance="weight", rule="cap100"),
+    Candidate("det100-hyper", balance="det", rule="cap100", hyper=True),
+    Candidate("det100-ml", balance="det", rule="cap100", alpha0="ml"),
+    Candidate("det100-ml-hyper", balance="det", rule="cap100", alpha0="ml", hyper=True),
+    Candidate("det100-a1", balance="det", rule="cap100", alpha0=1.0),
+    Candidate("det100-a05", balance="det", rule="cap100", alpha0=0.5),
+    Candidate("det100-l1", balance="det", rule="cap100", lam=1.0),
+    Candidate("det100-3ch", balance="det", rule="cap100", chains=3),
+    Candidate("det100-ml-3ch", balance="det", rule="cap100", alpha0="ml", chains=3),
+    Candidate("det200-ml", balance="det", rule="cap200", alpha0="ml"),
+    Candidate("detsqrt-ml", balance="det", rule="sqrt", alpha0="ml"),
+]}

@@ -1,0 +1,296 @@
+"""Harness: candidate settings, category scores, active perception, IG calibration, peers.
+
+Every fix is prototyped here, outside the library: a candidate is a preprocessing of the
+Dataset (deterministic resampling or per-modality weights), hyperparameters chosen from the
+data, and a number of chains; the fitted model comes with a ``transform`` applied to every
+test observation before recognition (the same preprocessing as its training data).
+"""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import time
+
+import numpy as np
+from scipy.special import gammaln
+from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
+
+from mhdp.active import ActivePerception, kl_divergence
+from mhdp.data import PAPER_RESAMPLE, Dataset
+from mhdp.model import MHDP
+
+
+# ----------------------------------------------------------------------------- balancing
+def largest_remainder(row, n):
+    """Deterministic 'resampling' of one histogram to n features: largest-remainder rounding of n * h / sum(h)."""
+    row = np.asarray(row, dtype=np.int64)
+    tot = row.sum()
+    if tot == 0 or n is None:
+        return row.copy()
+    x = row * (n / tot)
+    out = np.floor(x).astype(np.int64)
+    short = int(n - out.sum())
+    if short > 0:
+        # ties broken by bin index (stable), so the result is a function of the row only
+        order = np.argsort(-(x - out), kind="stable")
+        out[order[:short]] += 1
+    return out
+
+
+def det_resample(counts, n):
+    return np.stack([largest_remainder(r, n) for r in counts]) if n is not None else counts.copy()
+
+
+def target_counts(train: Dataset, rule: str):
+    """N^m from the data. 'capN': min(N, mean features per object); 'sqrt': ceil(sqrt(mean * d_m))
+    capped by the mean; 'none': no change."""
+    out = {}
+    for m in train.modalities:
+        tot = train.counts[m].sum(axis=1)
+        mean = float(tot[tot > 0].mean())
+        d = train.counts[m].shape[1]
+        if rule == "none":
+            out[m] = None
+        elif rule.startswith("cap"):
+            cap = int(rule[3:])
+            out[m] = int(round(mean)) if mean > cap else None
+            if out[m] is not None:
+                out[m] = cap
+        elif rule == "sqrt":
+            n = int(np.ceil(np.sqrt(mean * d)))
+            out[m] = n if n < mean else None
+        else:
+            raise ValueError(f"unknown N^m rule {rule!r}")
+    return out
+
+
+# ----------------------------------------------------------------------------- candidates
+@dataclasses.dataclass
+class Candidate:
+    """One setting to fit. balance: 'none' | 'resample' (random, the library's) | 'det' (largest
+    remainder) | 'weight' (w^m = N^m / mean features); rule: N^m rule (see target_counts);
+    alpha0: number | 'ml' (Dirichlet-multinomial marginal likelihood of an initial fit's
+    categories); chains: fits with different seeds, the best log joint kept."""
+
+    name: str
+    balance: str = "none"
+    rule: str = "none"
+    lam: float = 0.1
+    gamma: float = 1.0
+    alpha0: object = 2.0
+    hyper: bool = False
+    chains: int = 1
+    paper_authors: bool = False  # on the authors' data use PAPER_RESAMPLE instead of the rule
+    defaults: bool = False  # MHDP() with no options at all (besides n_iter / random_state)
+
+
+@dataclasses.dataclass
+class Fitted:
+    cand: Candidate
+    model: MHDP
+    transform: object  # observation dict -> observation dict (deterministic)
+    seconds: float
+    chain_ari: float | None = None
+    alpha0: dict | None = None
+    log_joint: float = float("nan")
+
+
+def _dm_loglik(counts_k, a):
+    """Sum over categories of log DirMult(pooled counts | symmetric a)."""
+    d = counts_k.shape[1]
+    n = counts_k.sum(axis=1)
+    return float(np.sum(gammaln(d * a) - gammaln(d * a + n) + np.sum(gammaln(a + counts_k) - gammaln(a), axis=1)))
+
+
+ALPHA_GRID = np.exp(np.linspace(np.log(0.01), np.log(20.0), 25))
+
+
+def alpha0_ml(train: Dataset, assign, grid=ALPHA_GRID):
+    """Per modality, the alpha0 of the grid maximising the marginal likelihood of the categories' pooled histograms."""
+    out = {}
+    cats = np.unique(assign)
+    for m in train.modalities:
+        pooled = np.stack([train.counts[m][assign == k].sum(axis=0) for k in cats]).astype(np.float64)
+        ll = [_dm_loglik(pooled, a) for a in grid]
+        out[m] = float(grid[int(np.argmax(ll))])
+    return out
+
+
+def fit_candidate(c: Candidate, train: Dataset, n_iter: int, seed: int, authors: bool = False) -> Fitted:
+    t0 = time.perf_counter()
+    if c.defaults:
+        model = MHDP(n_iter=n_iter, random_state=seed).fit(train)
+        return Fitted(c, model, lambda o: o, time.perf_counter() - t0, log_joint=float(model.log_likelihood_[-1]))
+    nm = PAPER_RESAMPLE if (authors and c.paper_authors) else target_counts(train, c.rule)
+    transform = lambda o: o  # noqa: E731
+    kw = dict(lam=c.lam, gamma=c.gamma, resample_hyper=c.hyper)
+    data = train
+    if c.balance == "resample":
+        kw["resample"] = {m: v for m, v in nm.items() if v is not None} or None
+    elif c.balance == "det":
+        data = dataclasses.replace(train, counts={m: det_resample(train.counts[m], nm[m]) for m in train.modalities})
+        transform = lambda o: {m: largest_remainder(v, nm[m]) for m, v in o.items()}  # noqa: E731
+    elif c.balance == "weight":
+        means = {m: float(train.counts[m].sum(1)[train.counts[m].sum(1) > 0].mean()) for m in train.modalities}
+        kw["weights"] = {m: (nm[m] / means[m] if nm[m] is not None else 1.0) for m in train.modalities}
+    elif c.balance != "none":
+        raise ValueError(c.balance)
+    alpha0 = c.alpha0
+    if alpha0 == "ml":
+        init = MHDP(n_iter=max(10, n_iter // 2), alpha0=2.0, random_state=seed, **kw).fit(data)
+        alpha0 = alpha0_ml(data, init.training_argmax_)
+    models = []
+    for ch in range(c.chains):
+        models.append(MHDP(n_iter=n_iter, alpha0=alpha0, random_state=seed + 1000 * ch, **kw).fit(data))
+    lj = [float(np.mean(m.log_likelihood_[-max(1, n_iter // 10):])) for m in models]
+    best = models[int(np.argmax(lj))]
+    chain_ari = None
+    if len(models) > 1:
+        chain_ari = float(np.mean([adjusted_rand_score(a.training_argmax_, b.training_argmax_)
+                                   for a, b in itertools.combinations(models, 2)]))
+    return Fitted(c, best, transform, time.perf_counter() - t0, chain_ari,
+                  alpha0 if isinstance(alpha0, dict) else None, max(lj))
+
+
+def category_scores(model, labels):
+    z = model.training_argmax_
+    return {"ari": float(adjusted_rand_score(labels, z)), "nmi": float(normalized_mutual_info_score(labels, z)),
+            "C": int(model.n_categories_)}
+
+
+def label_to_category(model, labels):
+    """Each label -> the category holding most training objects of that label."""
+    z = model.training_argmax_
+    return {int(l): int(np.bincount(z[labels == l]).argmax()) for l in np.unique(labels)}
+
+
+# ----------------------------------------------------------------------------- tomotopy
+def tomotopy_scores(train: Dataset, seed: int, balance_n=None, initial_k=20, alpha=0.1, eta=0.01, gamma=1.0,
+                    iters=500):
+    """tomotopy HDPModel on the concatenated vocabulary; category = argmax topic of each document."""
+    import tomotopy as tp
+
+    t0 = time.perf_counter()
+    mdl = tp.HDPModel(initial_k=initial_k, alpha=alpha, eta=eta, gamma=gamma, seed=seed)
+    for j in range(train.n_objects):
+        words = []
+        for m in train.modalities:
+            row = train.counts[m][j]
+            if balance_n is not None and balance_n.get(m) is not None:
+                row = largest_remainder(row, balance_n[m])
+            for b in np.flatnonzero(row):
+                words.extend([f"{m}:{b}"] * int(row[b]))
+        mdl.add_doc(words)
+    mdl.optim_interval = 0
+    mdl.train(iters, workers=1)
+    z = np.array([int(np.argmax(d.get_topic_dist())) for d in mdl.docs])
+    lab = train.labels
+    return {"ari": float(adjusted_rand_score(lab, z)), "nmi": float(normalized_mutual_info_score(lab, z)),
+            "C": int(len(np.unique(z))), "seconds": time.perf_counter() - t0}
+
+
+# ----------------------------------------------------------------------------- active perception
+def active_perception(fitted: Fitted, train_labels, test: Dataset, first: str, n_objects: int, n_samples: int, seed: int):
+    """Greedy IG vs random vs per-object oracle, after one and two actions (one action per modality).
+
+    Accuracy: argmax of the posterior == the category of the object's label (label_to_category).
+    KL: KL(full-information posterior || posterior after the actions). Oracle: per object, the
+    best action (set) for each score separately (any correct one for accuracy, least KL for KL). Calibration per modality:
+    predicted IG of the first action vs realised KL(after || before), top probability vs accuracy.
+    """
+    model = fitted.model
+    ap = ActivePerception(model, n_samples=n_samples, random_state=seed)
+    rng = np.random.default_rng(seed)
+    lab2cat = label_to_category(model, train_labels)
+    cands = [m for m in model.modalities_ if m != first]
+    idx = np.arange(test.n_objects)
+    if n_objects < idx.size:  # the same objects for every candidate: fixed stride over the sorted test set
+        idx = idx[np.linspace(0, idx.size - 1, n_objects).round().astype(int)]
+    obs = [ap.prepare(fitted.transform(test.observation(int(j))), rng) for j in idx]
+    truth = np.array([lab2cat.get(int(test.labels[j]), -1) for j in idx])
+    sets = [(first,)] + [(first, a) for a in cands] + [tuple(sorted((first,) + p)) for p in itertools.combinations(cands, 2)]
+    sets.append(tuple(model.modalities_))
+    sets = list(dict.fromkeys(sets))
+    recs = {}
+    for s in sets:
+        rs = ap.recognize_many([{m: o[m] for m in s} for o in obs], random_state=rng, prepared=True)
+        recs[s] = rs
+    full = recs[tuple(model.modalities_)]
+    n = len(idx)
+    key1 = {a: (first, a) for a in cands}
+    key2 = {p: tuple(sorted((first,) + p)) for p in itertools.combinations(cands, 2)}
+
+    def acc(s, i):
+        return float(recs[s][i].argmax == truth[i])
+
+    def kl(s, i):
+        return kl_divergence(full[i].posterior, recs[s][i].posterior)
+
+    out = {k: [] for k in ("acc0", "kl0", "g_acc1", "g_kl1", "r_acc1", "r_kl1", "o_acc1", "o_kl1",
+                           "g_acc2", "g_kl2", "r_acc2", "r_kl2", "o_acc2", "o_kl2", "acc_full")}
+    cal = {a: {"pred": [], "real": [], "top": [], "acc": []} for a in cands}
+    chosen = []
+    for i in range(n):
+        r0 = recs[(first,)][i]
+        out["acc0"].append(acc((first,), i))
+        out["kl0"].append(kl((first,), i))
+        out["acc_full"].append(acc(tuple(model.modalities_), i))
+        ig = {a: ap.set_gain(r0, [a], random_state=rng).value for a in cands}
+        for a in cands:
+            r1 = recs[key1[a]][i]
+            cal[a]["pred"].append(ig[a])
+            cal[a]["real"].append(kl_divergence(r1.posterior, r0.posterior))
+            cal[a]["top"].append(float(r1.posterior.max()))
+            cal[a]["acc"].append(acc(key1[a], i))
+        g1 = max(cands, key=lambda a: ig[a])
+        chosen.append(g1)
+        out["g_acc1"].append(acc(key1[g1], i))
+        out["g_kl1"].append(kl(key1[g1], i))
+        out["r_acc1"].append(np.mean([acc(key1[a], i) for a in cands]))
+        out["r_kl1"].append(np.mean([kl(key1[a], i) for a in cands]))
+        o1 = min(cands, key=lambda a: kl(key1[a], i))
+        out["o_acc1"].append(max(acc(key1[a], i) for a in cands))
+        out["o_kl1"].append(kl(key1[o1], i))
+        if len(cands) >= 2:
+            r1 = recs[key1[g1]][i]
+            rest = [a for a in cands if a != g1]
+            ig2 = {a: ap.set_gain(r1, [a], random_state=rng).value for a in rest}
+            g2 = max(rest, key=lambda a: ig2[a])
+            pk = lambda a, b: key2[tuple(x for x in cands if x in (a, b))]  # noqa: E731
+            out["g_acc2"].append(acc(pk(g1, g2), i))
+            out["g_kl2"].append(kl(pk(g1, g2), i))
+            out["r_acc2"].append(np.mean([acc(s, i) for s in key2.values()]))
+            out["r_kl2"].append(np.mean([kl(s, i) for s in key2.values()]))
+            o2 = min(key2.values(), key=lambda s: kl(s, i))
+            out["o_acc2"].append(max(acc(s, i) for s in key2.values()))
+            out["o_kl2"].append(kl(o2, i))
+    res = {k: float(np.mean(v)) if v else float("nan") for k, v in out.items()}
+    res["n"] = n
+    res["greedy_choice"] = {a: chosen.count(a) / n for a in cands}
+    res["calibration"] = {
+        a: {"pred": float(np.mean(v["pred"])), "real": float(np.mean(v["real"])),
+            "ratio": float(np.mean(v["real"]) / max(np.mean(v["pred"]), 1e-12)),
+            "top": float(np.mean(v["top"])), "acc": float(np.mean(v["acc"]))}
+        for a, v in cal.items()}
+    return res
+
+
+def first_action_agreement(cand: Candidate, bench, seeds, n_iter, n_samples):
+    """Authors' data, vision first: the greedy first action of each test object for each seed (fit + decision)."""
+    choices = []
+    for s in seeds:
+        f = fit_candidate(cand, bench.train, n_iter, s, authors=True)
+        ap = ActivePerception(f.model, n_samples=n_samples, random_state=s)
+        rng = np.random.default_rng(s)
+        cands = [m for m in f.model.modalities_ if m != bench.first]
+        row = []
+        obs = [ap.prepare(f.transform(bench.test.observation(j)), rng) for j in range(bench.test.n_objects)]
+        recs = ap.recognize_many([{bench.first: o[bench.first]} for o in obs], random_state=rng, prepared=True)
+        for r in recs:
+            ig = {a: ap.set_gain(r, [a], random_state=rng).value for a in cands}
+            row.append(max(cands, key=lambda a: ig[a]))
+        choices.append(row)
+    ch = np.array(choices)
+    same = np.all(ch == ch[0], axis=0)
+    pairs = float(np.mean([np.mean(ch[i] == ch[j]) for i, j in itertools.combinations(range(len(seeds)), 2)]))
+    return {"all_same": float(same.mean()), "pairwise": pairs, "choices": ch.T.tolist()}
