@@ -23,3 +23,16 @@ CANDIDATES = {c.name: c for c in [
     Candidate("det200-ml", balance="det", rule="cap200", alpha0="ml"),
     Candidate("detsqrt-ml", balance="det", rule="sqrt", alpha0="ml"),
 ]}
+
+# equal total per modality (deterministic largest-remainder rounding of each histogram to 100 features)
+for _c in [
+    Candidate("eq100", balance="det", rule="eq100"),
+    Candidate("eq100-ml", balance="det", rule="eq100", alpha0="ml"),
+    Candidate("eq100-ml-g5", balance="det", rule="eq100", alpha0="ml", gamma=5.0),
+    Candidate("eq100-ml-hyper", balance="det", rule="eq100", alpha0="ml", hyper=True),
+    Candidate("eq100-ml-3ch", balance="det", rule="eq100", alpha0="ml", chains=3),
+    Candidate("eq100-ml-g5-3ch", balance="det", rule="eq100", alpha0="ml", gamma=5.0, chains=3),
+    Candidate("eq100-ml-hyper-3ch", balance="det", rule="eq100", alpha0="ml", hyper=True, chains=3),
+    Candidate("weq100-ml", balance="weight", rule="eq100", alpha0="ml"),
+]:
+    CANDIDATES[_c.name] = _c

@@ -42,7 +42,8 @@ def det_resample(counts, n):
 
 
 def target_counts(train: Dataset, rule: str):
-    """N^m from the data. 'capN': min(N, mean features per object); 'sqrt': ceil(sqrt(mean * d_m))
+    """N^m from the data. 'capN': N where the mean features per object exceed N, else unchanged;
+    'eqN': N for every modality (up or down: equal total per object); 'sqrt': ceil(sqrt(mean * d_m))
     capped by the mean; 'none': no change."""
     out = {}
     for m in train.modalities:
@@ -56,6 +57,8 @@ def target_counts(train: Dataset, rule: str):
             out[m] = int(round(mean)) if mean > cap else None
             if out[m] is not None:
                 out[m] = cap
+        elif rule.startswith("eq"):
+            out[m] = int(rule[2:])  # every modality to the same total, up or down
         elif rule == "sqrt":
             n = int(np.ceil(np.sqrt(mean * d)))
             out[m] = n if n < mean else None
