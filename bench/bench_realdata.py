@@ -39,7 +39,7 @@ def main(argv=None):
     a = p.parse_args(argv)
     n_iter = a.n_iter or (30 if a.quick else 100)
     K = a.samples or (300 if a.quick else 1000)
-    n_ap = a.ap_objects or (10 if a.quick else 30)
+    n_ap = a.ap_objects or (10 if a.quick else 20)
     cands = [c for c in a.candidates.split(",") if c]
     ap_c = [] if a.no_ap else [c for c in a.ap.split(",") if c]
     ag_c = [c for c in a.agreement.split(",") if c]
@@ -68,17 +68,21 @@ def main(argv=None):
             print(f"{cn:<18}{sc['ari']:7.3f}{sc['nmi']:7.3f}{sc['C']:5d}{f.seconds:8.1f}  {ca:>10}  {nm}{extra}",
                   flush=True)
         if not a.no_tomotopy:
-            for tag, bal in (("tomotopy raw", None), ("tomotopy bal100", target_counts(B.train, "cap100"))):
-                best = None
-                for k0 in ((20,) if a.quick else (10, 20, 40)):
-                    for alpha in ((0.1,) if a.quick else (0.1, 1.0)):
-                        s = tomotopy_scores(B.train, a.seed, bal, initial_k=k0, alpha=alpha, iters=200 if a.quick else 500)
-                        s["settings"] = f"initial_k={k0} alpha={alpha}"
-                        if best is None or s["ari"] > best["ari"]:
-                            best = s
-                res["fits"][tag] = best
-                print(f"{tag:<18}{best['ari']:7.3f}{best['nmi']:7.3f}{best['C']:5d}{best['seconds']:8.1f}  "
-                      f"best of grid: {best['settings']} (eta 0.01, gamma 1)", flush=True)
+            # grid on the balanced input (cheap); the raw input (up to ~10^7 tokens) with the grid's best setting
+            bal = target_counts(B.train, "eq100")
+            best = None
+            for k0 in ((20,) if a.quick else (10, 20, 40)):
+                for alpha in ((0.1,) if a.quick else (0.1, 1.0)):
+                    s = tomotopy_scores(B.train, a.seed, bal, initial_k=k0, alpha=alpha, iters=200 if a.quick else 500)
+                    s["settings"] = dict(initial_k=k0, alpha=alpha)
+                    if best is None or s["ari"] > best["ari"]:
+                        best = s
+            raw = tomotopy_scores(B.train, a.seed, None, iters=100 if a.quick else 200, **best["settings"])
+            raw["settings"] = best["settings"]
+            for tag, s in (("tomotopy raw", raw), ("tomotopy eq100", best)):
+                res["fits"][tag] = s
+                print(f"{tag:<18}{s['ari']:7.3f}{s['nmi']:7.3f}{s['C']:5d}{s['seconds']:8.1f}  "
+                      f"{s['settings']} (eta 0.01, gamma 1; grid best on eq100)", flush=True)
         for cn in ap_c:
             if cn not in fitted:
                 continue

@@ -36,3 +36,10 @@ for _c in [
     Candidate("weq100-ml", balance="weight", rule="eq100", alpha0="ml"),
 ]:
     CANDIDATES[_c.name] = _c
+
+# downsampling only (N^m = 100 where a modality has more), same hyperparameter choices: better calibrated, coarser
+for _c in [
+    Candidate("det100-ml-g5", balance="det", rule="cap100", alpha0="ml", gamma=5.0),
+    Candidate("det100-ml-g5-3ch", balance="det", rule="cap100", alpha0="ml", gamma=5.0, chains=3),
+]:
+    CANDIDATES[_c.name] = _c
