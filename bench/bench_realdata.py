@@ -105,9 +105,11 @@ def main(argv=None):
             res["agreement"] = {}
             for cn in ag_c:
                 ag = first_action_agreement(CANDIDATES[cn], B, list(range(5)), n_iter, K)
-                res["agreement"][cn] = ag
-                print(f"-- first-action agreement (vision first, 5 seeds of fit + decision), {cn}: "
-                      f"all 5 same {ag['all_same']:.3f}, pairwise {ag['pairwise']:.3f}", flush=True)
+                ag1 = first_action_agreement(CANDIDATES[cn], B, list(range(5)), n_iter, K, fixed_fit=True)
+                res["agreement"][cn] = {"fit_and_decision": ag, "decision_only": ag1}
+                print(f"-- first-action agreement (vision first, 5 seeds), {cn}: seeds of fit + decision: "
+                      f"all 5 same {ag['all_same']:.3f}, pairwise {ag['pairwise']:.3f}; model fixed, seeds of the "
+                      f"decision only: all 5 same {ag1['all_same']:.3f}, pairwise {ag1['pairwise']:.3f}", flush=True)
     print(f"\ntotal {time.perf_counter() - t_all:.0f} s")
     if a.json:
         with open(a.json, "w") as fh:

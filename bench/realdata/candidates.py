@@ -43,3 +43,10 @@ for _c in [
     Candidate("det100-ml-g5-3ch", balance="det", rule="cap100", alpha0="ml", gamma=5.0, chains=3),
 ]:
     CANDIDATES[_c.name] = _c
+
+# fit with equal totals (eq100), recognise and compute IG with downsampling only (cap100): the small modalities
+# are not inflated at recognition, so the posterior from a weak view is not overconfident
+for _c in [
+    Candidate("eq100-ml-g5-3ch-r", balance="det", rule="eq100", alpha0="ml", gamma=5.0, chains=3, recog_rule="cap100"),
+]:
+    CANDIDATES[_c.name] = _c

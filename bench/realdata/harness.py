@@ -85,6 +85,7 @@ class Candidate:
     chains: int = 1
     paper_authors: bool = False  # on the authors' data use PAPER_RESAMPLE instead of the rule
     defaults: bool = False  # MHDP() with no options at all (besides n_iter / random_state)
+    recog_rule: str | None = None  # N^m rule for recognition / IG (det only): fit on `rule`, recognise on this one
 
 
 @dataclasses.dataclass
@@ -151,6 +152,13 @@ def fit_candidate(c: Candidate, train: Dataset, n_iter: int, seed: int, authors:
     if len(models) > 1:
         chain_ari = float(np.mean([adjusted_rand_score(a.training_argmax_, b.training_argmax_)
                                    for a, b in itertools.combinations(models, 2)]))
+    if c.recog_rule is not None and c.balance == "det":
+        # recognise from histograms balanced by another rule (e.g. fit with equal totals, recognise without
+        # inflating small modalities); the IG's virtual observation counts (n_features = the median of
+        # training_counts_) follow the same rule
+        nr = target_counts(train, c.recog_rule)
+        transform = lambda o: {m: largest_remainder(v, nr[m]) for m, v in o.items()}  # noqa: E731
+        best.training_counts_ = {m: det_resample(train.counts[m], nr[m]) for m in train.modalities}
     return Fitted(c, best, transform, time.perf_counter() - t0, chain_ari,
                   alpha0 if isinstance(alpha0, dict) else None, max(lj))
 
@@ -278,11 +286,13 @@ def active_perception(fitted: Fitted, train_labels, test: Dataset, first: str, n
     return res
 
 
-def first_action_agreement(cand: Candidate, bench, seeds, n_iter, n_samples):
-    """Authors' data, vision first: the greedy first action of each test object for each seed (fit + decision)."""
+def first_action_agreement(cand: Candidate, bench, seeds, n_iter, n_samples, fixed_fit=False):
+    """Authors' data, vision first: the greedy first action of each test object for each seed (fit + decision;
+    with ``fixed_fit`` one model fitted with seed 0 and only the decision's seed varies)."""
     choices = []
+    f0 = fit_candidate(cand, bench.train, n_iter, 0, authors=True) if fixed_fit else None
     for s in seeds:
-        f = fit_candidate(cand, bench.train, n_iter, s, authors=True)
+        f = f0 if fixed_fit else fit_candidate(cand, bench.train, n_iter, s, authors=True)
         ap = ActivePerception(f.model, n_samples=n_samples, random_state=s)
         rng = np.random.default_rng(s)
         cands = [m for m in f.model.modalities_ if m != bench.first]
