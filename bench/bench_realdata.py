@@ -35,6 +35,8 @@ def main(argv=None):
     p.add_argument("--samples", type=int, default=None, help="K for recognition / IG (default 1000, quick 300)")
     p.add_argument("--ap-objects", type=int, default=None, help="test objects in the active-perception loop")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--fit-seeds", default=None,
+                   help="e.g. 0,1,2: only the category table, mean (min) ARI / NMI over these fit seeds")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     n_iter = a.n_iter or (30 if a.quick else 100)
@@ -53,6 +55,21 @@ def main(argv=None):
               f"{len(np.unique(B.train.labels))} labels; mean features per object {means}; {B.note}", flush=True)
         print(f"{'candidate':<18}{'ARI':>7}{'NMI':>7}{'C':>5}{'fit s':>8}  chains-ARI  alpha0 / N^m")
         fitted = {}
+        if a.fit_seeds:
+            seeds = [int(x) for x in a.fit_seeds.split(",")]
+            for cn in cands:
+                rows = []
+                for sd in seeds:
+                    f = fit_candidate(CANDIDATES[cn], B.train, n_iter, sd, authors=(bname == "authors"))
+                    sc = category_scores(f.model, B.train.labels)
+                    rows.append((sc["ari"], sc["nmi"], sc["C"], f.seconds, np.nan if f.chain_ari is None else f.chain_ari))
+                r = np.array(rows)
+                res["fits"][cn] = {"ari": r[:, 0].tolist(), "nmi": r[:, 1].tolist(), "C": r[:, 2].tolist(),
+                                   "seconds": r[:, 3].tolist(), "chain_ari": r[:, 4].tolist()}
+                ca = "" if np.all(np.isnan(r[:, 4])) else f"{np.nanmean(r[:, 4]):.3f}"
+                print(f"{cn:<18}{r[:, 0].mean():7.3f}{r[:, 1].mean():7.3f}{r[:, 2].mean():5.1f}{r[:, 3].mean():8.1f}  "
+                      f"{ca:>10}  (mean of seeds {seeds}; min ARI {r[:, 0].min():.3f})", flush=True)
+            continue
         for cn in cands:
             c = CANDIDATES[cn]
             f = fit_candidate(c, B.train, n_iter, a.seed, authors=(bname == "authors"))
