@@ -29,6 +29,7 @@ import numpy as np
 
 from . import selection as _sel
 from ._validation import check_int, check_random_state, normalize_actions, remaining_actions, spawn_seed
+from ._balance import round_to_total
 from .data import resample_counts
 from .errors import InputError
 from .infogain import IGEstimate, information_gain
@@ -50,6 +51,39 @@ _KL_FLOOR = 1e-10
 # neither TBB nor OpenMP is there) aborts when two Python threads run parallel kernels at once. Sessions in
 # separate threads thus interleave between kernel calls, each call still using every core.
 _KERNEL_LOCK = threading.RLock()
+
+
+def effective_features(model) -> dict:
+    """Per modality, how many features of a new object the model's categories can vouch for (N_eff^m <= N^m).
+
+    One categorical per category assumes that an object's features are
+    independent draws from its category's emission; real histograms vary more
+    between the objects of one category (overdispersion), so a real histogram
+    tells less than its N features, and the information gain expected under the
+    model overstates what a view delivers (``shared/notes/findings.md``). By
+    the method of moments on the training objects (each against its argmax
+    category): phi^m = sum_j ||p_j - theta_k||^2 / sum_j (1 - ||theta_k||^2) / N_j,
+    the ratio of the observed spread of the objects' proportions around their
+    category to the multinomial spread; for a Dirichlet-multinomial it is
+    (N + c) / (1 + c), and N_eff = N^m / phi^m (at least 1, at most N^m).
+    """
+    C = model.n_categories_
+    out = {}
+    for m in model.modalities_:
+        n_m = model.n_features(m)
+        c = np.asarray(model.training_counts_[m], dtype=np.float64)
+        tot = c.sum(axis=1)
+        keep = tot > 0
+        if keep.sum() < 2 or n_m < 1:
+            out[m] = max(int(n_m), 1)
+            continue
+        theta = model.emissions_[m][:C][model.training_argmax_[keep]]
+        p = c[keep] / tot[keep, None]
+        observed = np.sum((p - theta) ** 2)
+        expected = np.sum((1.0 - np.sum(theta**2, axis=1)) / tot[keep])
+        phi = max(observed / expected, 1.0) if expected > 0 else 1.0
+        out[m] = int(min(n_m, max(1, round(n_m / phi))))
+    return out
 
 
 def kl_divergence(p, q, floor: float = _KL_FLOOR) -> float:
@@ -117,6 +151,13 @@ class ActivePerception:
         a decision does not hang on one random resample, and the IG's
         standard error (batch means over the chains of all resamples)
         includes the spread between resamples. K must be a multiple of R.
+    calibrate : bool, default=False
+        Use :func:`effective_features`: a new object's histogram of modality m
+        is scaled down (deterministically) to N_eff^m features before
+        recognition, and the virtual observations of the IG have N_eff^m
+        features, so that the expected gain matches what a view really
+        delivers when the objects of a category vary more than the model's
+        categoricals allow. False is the paper's estimator.
     random_state : None, int or numpy.random.Generator
     """
 
@@ -124,7 +165,7 @@ class ActivePerception:
     MAX_SAMPLES = 1_000_000
 
     def __init__(self, model, actions=None, n_samples: int = 5000, burn_in: int = 100, n_chains: int = 4,
-                 random_state=None, n_resamples: int = 1):
+                 random_state=None, n_resamples: int = 1, calibrate: bool = False):
         model._check_fitted()
         self.model = model
         if actions is None:
@@ -139,6 +180,14 @@ class ActivePerception:
         # the samples are split evenly: the largest chain count <= n_chains that divides K (per resample)
         self.n_chains = math.gcd(self.n_samples // self.n_resamples, n_chains)
         self.rng = check_random_state(random_state)
+        self.calibrate = bool(calibrate)
+        self.features = effective_features(model) if self.calibrate else {m: model.n_features(m) for m in model.modalities_}
+
+    def temper(self, counts: Mapping) -> dict:
+        """With ``calibrate``: each histogram scaled down to N_eff^m features (a no-op otherwise)."""
+        if not self.calibrate:
+            return dict(counts)
+        return {m: round_to_total(c, self.features[m], up=False) for m, c in counts.items()}
 
     def _rng(self, random_state) -> np.random.Generator:
         """``random_state`` as a generator, or this object's own stream when it is None."""
@@ -151,7 +200,7 @@ class ActivePerception:
     def prepare(self, observation: Mapping, random_state=None) -> dict:
         """Validate an observation and resample it once to the model's N^m (see :meth:`MHDP.prepare_observation`)."""
         rng = self._rng(random_state)
-        return self.model.prepare_observation(observation, rng)
+        return self.temper(self.model.prepare_observation(observation, rng))
 
     def recognize(self, observation: Mapping, modalities=None, random_state=None, prepared: bool = False):
         """Posterior samples of an object from the given modalities of ``observation``.
@@ -203,7 +252,7 @@ class ActivePerception:
             return IGEstimate(0.0, 0.0, 0, 0)
         rng = self._rng(random_state)
         em = [self.model.emissions_[m] for m in mods]
-        counts = [self.model.n_features(m) for m in mods]
+        counts = [self.features[m] for m in mods]
         # batch means over five batches per chain: long enough for the chains' autocorrelation
         with _KERNEL_LOCK:
             return information_gain(_chain_prefix(recognition, n_samples), em, counts, n_samples=None, random_state=rng,
@@ -308,7 +357,7 @@ class RecognitionCache:
                 c = obs[m]
                 if n is not None:
                     c = resample_counts(c, n, np.random.default_rng([self.seed, 0, i, r]))
-                store[m] = c
+                store[m] = self.ap.temper({m: c})[m]
             self.observed[m] = self._resampled[0][m]
         return {m: self.observed[m] for m in obs}
 

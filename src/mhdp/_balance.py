@@ -1,0 +1,111 @@
+"""Balancing modalities of very different sizes, deterministically, and alpha0 from the data.
+
+The MHDP weighs every feature alike: a modality with 10^4 features per object
+next to one with 10 decides every category alone, and each object's own big
+histogram outweighs any category (``shared/notes/findings.md``). The paper
+resampled every histogram at random to hand-set totals N^m. Here:
+
+* :func:`round_to_total` scales a histogram to ``n`` features by
+  largest-remainder rounding of ``n * h / sum(h)`` -- the expected histogram of
+  the paper's resampling, with no randomness and no data discarded at random
+  (ties broken by bin index);
+* :func:`balance_targets` is the default rule (``MHDP(balance="auto")``): when
+  the modalities' mean feature counts per object differ by a factor of
+  :data:`AUTO_RATIO` or more, every modality is scaled to the same total
+  :data:`AUTO_TOTAL` per object (up or down), else nothing changes. Measured
+  on labelled data nobody tuned on (``bench/bench_realdata.py``): equal totals
+  beat downsampling only, random resampling and per-modality weights;
+* :func:`alpha0_ml` picks each modality's Dirichlet alpha0 by the marginal
+  likelihood of the categories' pooled histograms (``MHDP(alpha0="ml")``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.special import gammaln
+
+__all__ = ["AUTO_RATIO", "AUTO_TOTAL", "ALPHA0_GRID", "round_to_total", "balance_targets", "alpha0_ml"]
+
+#: ``balance="auto"`` balances when the largest mean feature count per object is at least this many times the smallest.
+AUTO_RATIO = 10.0
+#: The total per object and modality ``balance="auto"`` scales to.
+AUTO_TOTAL = 100
+#: The grid :func:`alpha0_ml` searches.
+ALPHA0_GRID = np.array([0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0])
+
+
+def round_to_total(counts, n: int, *, up: bool = True) -> np.ndarray:
+    """Scale each histogram (row) to ``n`` features by largest-remainder rounding; all-zero rows stay zero.
+
+    Parameters
+    ----------
+    counts : array_like of shape (d,) or (J, d)
+        Non-negative integer counts.
+    n : int
+        The total of every non-empty row afterwards.
+    up : bool, default=True
+        With False, rows with fewer than ``n`` features are left as they are
+        (only larger ones are scaled down).
+    """
+    arr = np.asarray(counts, dtype=np.int64)
+    one = arr.ndim == 1
+    a = np.atleast_2d(arr)
+    tot = a.sum(axis=1)
+    out = a.copy()
+    rows = np.flatnonzero((tot > 0) & ((tot != n) if up else (tot > n)))
+    if rows.size:
+        x = a[rows] * (float(n) / tot[rows])[:, None]
+        fl = np.floor(x).astype(np.int64)
+        short = n - fl.sum(axis=1)
+        # the `short` largest remainders of each row get one more (stable: ties to the lower bin)
+        order = np.argsort(-(x - fl), axis=1, kind="stable")
+        rank = np.empty_like(order)
+        np.put_along_axis(rank, order, np.arange(a.shape[1])[None, :].repeat(rows.size, axis=0), axis=1)
+        out[rows] = fl + (rank < short[:, None])
+    return out[0] if one else out
+
+
+def balance_targets(counts: dict, ratio: float = AUTO_RATIO, total: int = AUTO_TOTAL) -> dict:
+    """The ``balance="auto"`` rule: modality -> total per object, or {} when the modalities are comparable.
+
+    ``counts``: modality -> (J, d_m) training counts. Balancing applies when
+    max / min of the modalities' mean features per (observing) object is at
+    least ``ratio``; then every modality gets ``total``.
+    """
+    means = {}
+    for m, c in counts.items():
+        t = np.asarray(c).sum(axis=1)
+        t = t[t > 0]
+        means[m] = float(t.mean()) if t.size else 0.0
+    positive = [v for v in means.values() if v > 0]
+    if len(positive) < 2 or max(positive) < ratio * min(positive):
+        return {}
+    return {m: int(total) for m in counts}
+
+
+def _dm_loglik(pooled: np.ndarray, a: float) -> float:
+    """Dirichlet-multinomial log likelihood (without the multinomial coefficients) of rows of ``pooled``."""
+    d = pooled.shape[1]
+    n = pooled.sum(axis=1)
+    return float(np.sum(gammaln(d * a) - gammaln(n + d * a)) + np.sum(gammaln(pooled + a) - gammaln(a)))
+
+
+def alpha0_ml(counts: dict, assign: np.ndarray, grid=ALPHA0_GRID) -> dict:
+    """Per modality, the alpha0 of ``grid`` maximising the marginal likelihood of the categories' pooled histograms.
+
+    ``counts``: modality -> (J, d_m); ``assign``: (J,) category of each object
+    (e.g. the training argmax of a first fit).
+    """
+    assign = np.asarray(assign)
+    cats = np.unique(assign)
+    out = {}
+    for m, c in counts.items():
+        c = np.asarray(c, dtype=np.float64)
+        pooled = np.stack([c[assign == k].sum(axis=0) for k in cats])
+        pooled = pooled[pooled.sum(axis=1) > 0]
+        if pooled.size == 0:
+            out[m] = float(grid[len(grid) // 2])
+            continue
+        ll = [_dm_loglik(pooled, float(a)) for a in grid]
+        out[m] = float(grid[int(np.argmax(ll))])
+    return out
