@@ -1,0 +1,177 @@
+"""mhdp.serve: the JSON-lines session server, driven through io.StringIO."""
+
+import io
+import json
+
+import numpy as np
+import pytest
+
+session_mod = pytest.importorskip("mhdp.session", reason="mhdp.session (Session) is not in this tree")
+
+from mhdp.serve import serve  # noqa: E402
+
+K = 200
+
+
+def _strict(text):
+    def bad(name):
+        raise AssertionError(f"non-strict JSON constant {name}")
+
+    return [json.loads(line, parse_constant=bad) for line in text.splitlines()]
+
+
+def run(model, requests, **defaults):
+    lines = [r if isinstance(r, str) else json.dumps(r) for r in requests]
+    out = io.StringIO()
+    n = serve(model, io.StringIO("\n".join(lines) + "\n"), out, **defaults)
+    answers = _strict(out.getvalue())
+    assert n == len(answers)
+    return answers
+
+
+def counts(ds, j, m):
+    return ds.counts[m][j].tolist()
+
+
+@pytest.fixture(scope="module")
+def model(fitted_synthetic):
+    return fitted_synthetic
+
+
+def test_loop_agrees_with_a_session(model, synthetic_small):
+    ds = synthetic_small
+    reqs = [
+        {"op": "start", "id": "a", "observe": {"m1": counts(ds, 3, "m1")}, "seed": 5, "n_samples": K},
+        {"op": "suggest", "id": "a"},
+        {"op": "observe", "id": "a", "action": "m2", "counts": {"m2": counts(ds, 3, "m2")}},
+        {"op": "posterior", "id": "a"},
+        {"op": "end", "id": "a"},
+    ]
+    ans = run(model, reqs)
+    assert [a["ok"] for a in ans] == [True] * 5
+    assert [a["op"] for a in ans] == ["start", "suggest", "observe", "posterior", "end"]
+    assert all(a["id"] == "a" for a in ans)
+    s = session_mod.Session(model, {"m1": ds.counts["m1"][3]}, n_samples=K, random_state=5)
+    np.testing.assert_allclose(ans[0]["posterior"], s.posterior, rtol=0, atol=1e-15)
+    assert ans[0]["category"] == s.category and ans[0]["history"] == [] and ans[0]["actions"]["m2"] == ["m2"]
+    sug = s.suggest()
+    assert ans[1]["action"] == sug.action and ans[1]["reason"] is None
+    assert ans[1]["gain"] == pytest.approx(sug.gain, abs=1e-15)
+    assert set(ans[1]["gains"]) == set(sug.gains)
+    for a, g in sug.gains.items():
+        assert ans[1]["gains"][a] == {"value": pytest.approx(g.value, abs=1e-15), "stderr": pytest.approx(g.stderr, abs=1e-15)}
+    s.observe("m2", {"m2": ds.counts["m2"][3]})
+    for a in ans[2:]:
+        np.testing.assert_allclose(a["posterior"], s.posterior, rtol=0, atol=1e-15)
+        assert a["history"] == ["m2"] and a["spent"] == pytest.approx(s.spent) and a["category"] == s.category
+        assert "m2" not in a["remaining"] and len(a["remaining"]) == 18
+    assert len(ans[3]["posterior"]) == model.n_categories_ + 1
+
+
+def test_sessions_by_id_do_not_mix(model, synthetic_small):
+    ds = synthetic_small
+    start = lambda i, j: {"op": "start", "id": i, "observe": {"m1": counts(ds, j, "m1")}, "seed": 1}  # noqa: E731
+    obs = lambda i, j: {"op": "observe", "id": i, "action": "m3", "counts": {"m3": counts(ds, j, "m3")}}  # noqa: E731
+    post = lambda i: {"op": "posterior", "id": i}  # noqa: E731
+    together = run(model, [start("x", 0), start(7, 40), obs(7, 40), obs("x", 0), post("x"), post(7)], n_samples=K)
+    alone_x = run(model, [start("x", 0), obs("x", 0), post("x")], n_samples=K)
+    alone_7 = run(model, [start(7, 40), obs(7, 40), post(7)], n_samples=K)
+    assert together[4]["posterior"] == alone_x[2]["posterior"]
+    assert together[5]["posterior"] == alone_7[2]["posterior"]
+    assert together[5]["id"] == 7
+    assert together[4]["posterior"] != together[5]["posterior"]
+
+
+def test_every_error_class_answers_and_the_server_goes_on(model, synthetic_small):
+    ds = synthetic_small
+    good = {"op": "start", "id": "a", "observe": {"m1": counts(ds, 0, "m1")}}
+    reqs = [
+        "{not json",                                              # malformed line
+        "[1, 2]",                                                 # not an object
+        '{"op": "start", "id": "n", "observe": {"m1": [NaN, 1]}}',  # non-strict JSON
+        {"op": "suggest"},                                        # no id
+        {"op": "dance", "id": "a"},                               # unknown op
+        {"op": "suggest", "id": "nobody"},                        # unknown id
+        good,
+        good,                                                     # id in use
+        {"op": "suggest", "id": "a", "extra": 1},                 # unknown key
+        {"op": "observe", "id": "a", "action": "m2", "counts": {"m2": [1, 2]}},  # wrong number of bins
+        {"op": "observe", "id": "a", "action": "m2", "counts": {"m2": [-1] + [1] * 9}},  # negative
+        {"op": "observe", "id": "a", "action": "m2", "counts": {"m2": [1.5] * 10}},  # not integers
+        {"op": "observe", "id": "a", "action": "m2", "counts": {"m2": "abc"}},  # not a list
+        {"op": "observe", "id": "a", "action": "m2", "counts": [1, 2]},  # not a mapping
+        {"op": "observe", "id": "a", "action": "m2", "counts": {"zz": [1] * 10}},  # unknown modality
+        {"op": "observe", "id": "a", "action": "fly", "counts": {"m2": counts(ds, 0, "m2")}},  # unknown action
+        {"op": "observe", "id": "a", "action": "m2"},             # no counts
+        {"op": "start", "id": "b", "observe": {"m1": counts(ds, 0, "m1")}, "method": "psychic"},  # bad option
+        {"op": "start", "id": "c", "observe": {"m1": counts(ds, 0, "m1")}, "costs": {"m2": "cheap"}},  # bad costs
+        {"op": "posterior", "id": "a"},                           # still alive, nothing observed
+        {"op": "end", "id": "a"},
+        {"op": "posterior", "id": "a"},                           # ended
+    ]
+    ans = run(model, reqs, n_samples=K)
+    assert len(ans) == len(reqs)
+    oks = [a["ok"] for a in ans]
+    ok_at = {6, 19, 20}
+    assert oks == [i in ok_at for i in range(len(reqs))], [(i, a.get("error")) for i, a in enumerate(ans)]
+    for i, a in enumerate(ans):
+        if not a["ok"]:
+            assert isinstance(a["error"], str) and a["error"], i
+            assert not a["error"].startswith("internal error"), (i, a["error"])
+    assert ans[0]["id"] is None and ans[3]["id"] is None
+    assert ans[4]["op"] == "dance" and "unknown op" in ans[4]["error"]
+    assert ans[5]["id"] == "nobody" and "unknown session" in ans[5]["error"]
+    assert "in use" in ans[7]["error"]
+    assert ans[19]["history"] == [] and ans[20]["history"] == []
+
+
+def test_stop_reason_and_nulls(model, synthetic_small):
+    ds = synthetic_small
+    obs = {m: counts(ds, 2, m) for m in ds.modalities}  # everything seen: nothing left to do
+    ans = run(model, [{"op": "start", "id": 1, "observe": obs, "seed": 0}, {"op": "suggest", "id": 1}], n_samples=K)
+    assert ans[1]["ok"] and ans[1]["action"] is None and ans[1]["reason"] == "no_actions"
+    assert ans[1]["gain"] is None and ans[1]["stderr"] is None
+    assert ans[0]["remaining"] == []
+
+
+def test_save_and_resume(model, synthetic_small):
+    ds = synthetic_small
+    ans = run(model, [
+        {"op": "start", "id": "a", "observe": {"m1": counts(ds, 5, "m1")}, "seed": 2},
+        {"op": "observe", "id": "a", "action": "m4", "counts": {"m4": counts(ds, 5, "m4")}},
+        {"op": "save", "id": "a"},
+    ], n_samples=K)
+    state = ans[2]["state"]
+    assert isinstance(state, str)
+    res = run(model, [{"op": "start", "id": "b", "state": state}, {"op": "posterior", "id": "b"},
+                      {"op": "start", "id": "c", "state": "{}"}, {"op": "start", "id": "d", "state": state, "seed": 1}],
+              n_samples=K)
+    assert res[0]["ok"] and res[1]["posterior"] == ans[1]["posterior"] and res[1]["history"] == ["m4"]
+    assert not res[2]["ok"] and not res[3]["ok"]
+
+
+class _Flushes(io.StringIO):
+    def __init__(self):
+        super().__init__()
+        self.flushed_at = []
+
+    def flush(self):
+        self.flushed_at.append(self.getvalue().count("\n"))
+        super().flush()
+
+
+def test_each_answer_flushed_in_order_and_blank_lines_skipped(model, synthetic_small):
+    ds = synthetic_small
+    inp = "\n".join([
+        json.dumps({"op": "start", "id": "a", "observe": {"m1": counts(ds, 0, "m1")}}),
+        "",
+        "   ",
+        json.dumps({"op": "posterior", "id": "a"}),
+        "oops",
+    ]) + "\n"
+    out = _Flushes()
+    n = serve(model, io.StringIO(inp), out, n_samples=K)
+    assert n == 3
+    assert out.flushed_at[:3] == [1, 2, 3]
+    ans = _strict(out.getvalue())
+    assert [a["ok"] for a in ans] == [True, True, False]
