@@ -256,3 +256,22 @@ def test_posterior_prediction_wrapper(small):
     assert info["prediction"]["loss"] == pytest.approx(expected, rel=1e-9)
     ret, steps, info = run_episode(env, pol, seed=0, options={"object": 0})
     assert steps == 2
+
+
+def test_fit_fixed_order_learns_the_best_first_action(small):
+    from mhdp.envs import fit_fixed_order
+
+    env = make(small)
+    objects = [0, 3, 6]
+    order = fit_fixed_order(env, objects, n_steps=2, seed=11)
+    assert len(order) == 2 and len(set(order)) == 2 and "m1" not in order
+    # the first entry is the single action of best mean reward, found by brute force
+    means = {}
+    for i, a in enumerate(env.unwrapped.action_names[1:], start=1):
+        tot = 0.0
+        for j in objects:
+            env.reset(seed=11 + j, options={"object": j})
+            tot += env.step(i)[1]
+        means[a] = tot / len(objects)
+    assert order[0] == max(means, key=means.get)
+    assert fit_fixed_order(make(small, max_steps=1), objects, n_steps=2, seed=11) == order[:1]

@@ -156,9 +156,11 @@ def run_episode(env, policy, *, seed=None, options=None):
 def fit_fixed_order(env, objects, n_steps=None, seed=0):
     """Learn a fixed order of actions greedily on training episodes (a simple learned baseline).
 
-    Position by position, the action (among those not in the order yet) whose
-    episodes, played as ``order + [action]`` and truncated there, have the
-    highest mean return over ``objects``.
+    Position by position, the action (among those not in the order yet)
+    with the highest mean reward over ``objects`` at that position, the
+    earlier positions played as learned. Each object's episode is played
+    once up to the position; every candidate is tried on a copy of the
+    environment there (the model and data are shared, not copied).
 
     Parameters
     ----------
@@ -174,29 +176,47 @@ def fit_fixed_order(env, objects, n_steps=None, seed=0):
     Returns
     -------
     list of str
+        Shorter than ``n_steps`` when the episodes end before (``max_steps``).
     """
+    import copy
+
     base = env.unwrapped
     acts = [a for a in base.action_names if a != STOP]
     n_steps = len(acts) if n_steps is None else check_int("n_steps", n_steps, minimum=1, maximum=len(acts))
+    objects = [int(j) for j in objects]
+
+    def action(name):
+        i = base.action_names.index(name)
+        return {"action": i, "prediction": np.zeros(base.prediction_space.shape)} if base.prediction else i
+
     order = []
     for _ in range(n_steps):
-        best, best_mean = None, -np.inf
-        for cand in acts:
-            if cand in order:
+        totals = None
+        reached = 0
+        for j in objects:
+            _, info = base.reset(seed=int(seed) + j, options={"object": j})
+            if totals is None:  # the actions the initial modalities leave worth taking
+                totals = {a: 0.0 for i, a in enumerate(acts) if info["action_mask"][i] and a not in order}
+            over = False
+            for a in order:
+                *_, term, trunc, _ = base.step(action(a))
+                if term or trunc:
+                    over = True
+                    break
+            if over:
                 continue
-            seq = order + [cand]
-            tot = 0.0
-            for j in objects:
-                env.reset(seed=int(seed) + int(j), options={"object": int(j)})
-                for a in seq:
-                    _, r, term, trunc, _ = env.step(base.action_names.index(a) if not base.prediction else
-                                                    {"action": base.action_names.index(a),
-                                                     "prediction": np.zeros(base.prediction_space.shape)})
-                    tot += r
-                    if term or trunc:
-                        break
-            mean = tot / max(len(objects), 1)
-            if mean > best_mean:
-                best, best_mean = cand, mean
-        order.append(best)
+            reached += 1
+            memo = {id(base.model): base.model, id(base.dataset): base.dataset}
+            for cand in totals:
+                try:
+                    trial = copy.deepcopy(base, memo=dict(memo))
+                except TypeError:  # a session that cannot be copied (a lock, say): replay the episode
+                    trial = base
+                    trial.reset(seed=int(seed) + j, options={"object": j})
+                    for a in order:
+                        trial.step(action(a))
+                totals[cand] += trial.step(action(cand))[1]
+        if not totals or not reached:  # every episode ends before this position
+            break
+        order.append(max(totals, key=lambda a: totals[a]))
     return order
