@@ -91,6 +91,8 @@ def test_every_error_class_answers_and_the_server_goes_on(model, synthetic_small
         '{"op": "start", "id": "n", "observe": {"m1": [NaN, 1]}}',  # non-strict JSON
         {"op": "suggest"},                                        # no id
         {"op": "dance", "id": "a"},                               # unknown op
+        {"op": ["start"], "id": "a"},                             # op not a string
+        {"op": "suggest", "id": 1.5},                             # id neither string nor integer
         {"op": "suggest", "id": "nobody"},                        # unknown id
         good,
         good,                                                     # id in use
@@ -112,7 +114,7 @@ def test_every_error_class_answers_and_the_server_goes_on(model, synthetic_small
     ans = run(model, reqs, n_samples=K)
     assert len(ans) == len(reqs)
     oks = [a["ok"] for a in ans]
-    ok_at = {6, 19, 20}
+    ok_at = {8, 21, 22}
     assert oks == [i in ok_at for i in range(len(reqs))], [(i, a.get("error")) for i, a in enumerate(ans)]
     for i, a in enumerate(ans):
         if not a["ok"]:
@@ -120,9 +122,10 @@ def test_every_error_class_answers_and_the_server_goes_on(model, synthetic_small
             assert not a["error"].startswith("internal error"), (i, a["error"])
     assert ans[0]["id"] is None and ans[3]["id"] is None
     assert ans[4]["op"] == "dance" and "unknown op" in ans[4]["error"]
-    assert ans[5]["id"] == "nobody" and "unknown session" in ans[5]["error"]
-    assert "in use" in ans[7]["error"]
-    assert ans[19]["history"] == [] and ans[20]["history"] == []
+    assert ans[5]["op"] is None and ans[6]["id"] is None
+    assert ans[7]["id"] == "nobody" and "unknown session" in ans[7]["error"]
+    assert "in use" in ans[9]["error"]
+    assert ans[21]["history"] == [] and ans[22]["history"] == []
 
 
 def test_stop_reason_and_nulls(model, synthetic_small):

@@ -146,14 +146,13 @@ class SessionServer:
                 raise InputError(f"not valid JSON: {exc}") from None
             if not isinstance(req, dict):
                 raise InputError("a request must be a JSON object")
-            rid = req.get("id")
-            op = req.get("op")
+            rid, bad_op = req.get("id"), req.get("op")
+            op = bad_op if isinstance(bad_op, str) else None
             if not isinstance(rid, str) and not is_int(rid):
                 rid = None
                 raise InputError("every request needs an \"id\": a string or an integer")
             if op not in OPS:
-                bad, op = op, (op if isinstance(op, str) else None)
-                raise InputError(f"unknown op {bad!r}; the ops are {', '.join(OPS)}")
+                raise InputError(f"unknown op {bad_op!r}; the ops are {', '.join(OPS)}")
             extra = set(req) - _KEYS[op]
             if extra:
                 raise InputError(f"{op}: unknown keys {sorted(extra)}; allowed: {sorted(_KEYS[op])}")
