@@ -142,10 +142,22 @@ def test_reference_by_labels(small):
         assert ref[j] == np.bincount(members).argmax()
     assert reference_categories(model, test, None) is None
     with pytest.raises(InputError, match="reference"):
-        gym.make(ENV_ID, model=model, dataset=test, reward="accuracy", n_samples=K)
-    env = gym.make(ENV_ID, model=model, dataset=test, reward="accuracy", n_samples=K, train_labels=full.labels)
+        gym.make(ENV_ID, model=model, dataset=test, initial=["m1"], reward="accuracy", n_samples=K)
+    env = gym.make(ENV_ID, model=model, dataset=test, initial=["m1"], reward="accuracy", n_samples=K,
+                   train_labels=full.labels)
     _, info = env.reset(seed=0, options={"object": 1})
     assert info["reference"] == ref[1]
+
+
+def test_nothing_observed_at_the_start(small):
+    try:
+        env = make(small, initial=None)
+    except InputError as exc:  # a Session that must start from an observation
+        assert "initial" in str(exc)
+        return
+    obs, info = env.reset(seed=0, options={"object": 0})
+    assert obs["taken"].sum() == 0 and info["history"] == []
+    assert obs["posterior"].sum() == pytest.approx(1.0, abs=1e-9)
 
 
 def test_costs_stop_and_repeats(small):

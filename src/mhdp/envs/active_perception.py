@@ -240,6 +240,11 @@ class ActivePerceptionEnv(gym.Env):
             raise InputError("reward='accuracy' and prediction=True need a reference category per object: "
                              "test ids matching training ids, or train_labels with labelled test objects, or reference=")
         self.render_mode = None
+        if not self.initial:
+            try:  # the contract lets a session start from nothing; say so early if this one does not
+                Session(model, {}, actions=self.actions, n_samples=self.n_samples, n_chains=self.n_chains, random_state=0)
+            except InputError as exc:
+                raise InputError(f"initial: name the modalities observed at the start ({exc})") from None
 
         self.action_names = list(self.actions) + ([STOP] if costs is not None else [])
         self.n_actions = len(self.actions)
