@@ -160,7 +160,9 @@ def fit_fixed_order(env, objects, n_steps=None, seed=0):
     with the highest mean reward over ``objects`` at that position, the
     earlier positions played as learned. Each object's episode is played
     once up to the position; every candidate is tried on a copy of the
-    environment there (the model and data are shared, not copied).
+    environment there (the model and data are shared, not copied), or, when
+    the session cannot be copied, on a replay of the episode from its reset
+    (same seed, same result).
 
     Parameters
     ----------
@@ -190,6 +192,7 @@ def fit_fixed_order(env, objects, n_steps=None, seed=0):
         return {"action": i, "prediction": np.zeros(base.prediction_space.shape)} if base.prediction else i
 
     order = []
+    copyable = True
     for _ in range(n_steps):
         totals = None
         reached = 0
@@ -208,9 +211,13 @@ def fit_fixed_order(env, objects, n_steps=None, seed=0):
             reached += 1
             memo = {id(base.model): base.model, id(base.dataset): base.dataset}
             for cand in totals:
-                try:
-                    trial = copy.deepcopy(base, memo=dict(memo))
-                except TypeError:  # a session that cannot be copied (a lock, say): replay the episode
+                trial = None
+                if copyable:
+                    try:
+                        trial = copy.deepcopy(base, memo=dict(memo))
+                    except TypeError:  # a session that cannot be copied (a generator, a lock): replay instead
+                        copyable = False
+                if trial is None:
                     trial = base
                     trial.reset(seed=int(seed) + j, options={"object": j})
                     for a in order:
