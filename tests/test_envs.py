@@ -140,9 +140,12 @@ def test_reference_by_labels(small):
     for j in range(6):
         members = model.training_argmax_[full.labels == full.labels[j]]
         assert ref[j] == np.bincount(members).argmax()
-    assert reference_categories(model, test, None) is None
+    # the model keeps its training labels: without train_labels they are used
+    assert np.array_equal(reference_categories(model, test, None), ref)
+    unlabelled = Dataset(test.modalities, test.counts, test.object_ids, None)
+    assert reference_categories(model, unlabelled, None) is None
     with pytest.raises(InputError, match="reference"):
-        gym.make(ENV_ID, model=model, dataset=test, initial=["m1"], reward="accuracy", n_samples=K)
+        gym.make(ENV_ID, model=model, dataset=unlabelled, initial=["m1"], reward="accuracy", n_samples=K)
     env = gym.make(ENV_ID, model=model, dataset=test, initial=["m1"], reward="accuracy", n_samples=K,
                    train_labels=full.labels)
     _, info = env.reset(seed=0, options={"object": 1})

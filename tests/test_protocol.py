@@ -21,7 +21,7 @@ def all_methods(small_model, small_data):
 
 def test_protocol_invariants(all_methods):
     r = all_methods
-    assert r.candidates == ["m2", "m3", "m4", "m5"] and r.reference_rule == "twins"
+    assert r.candidates == ["m2", "m3", "m4", "m5"] and r.reference_rule == "labels"  # the model keeps its labels
     for m in r.methods:
         e = r[m]
         assert len(e.kl) == 5 and len(e.accuracy) == 5 and len(e.kl_per_object) == len(OBJECTS)

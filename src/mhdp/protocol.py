@@ -53,7 +53,7 @@ REFERENCES = ("auto", "labels", "twins")
 # ---------------------------------------------------------------------------
 
 
-def reference_categories(model, test, reference="auto") -> tuple[np.ndarray, str]:
+def reference_categories(model, test, reference="auto", *, train_labels=None) -> tuple[np.ndarray, str]:
     """The category that counts as correct for each test object, and how it was found.
 
     Parameters
@@ -70,6 +70,8 @@ def reference_categories(model, test, reference="auto") -> tuple[np.ndarray, str
         ``"auto"``: labels when both sides have them, else twins when every
         test id is a training id, else an error. An array gives the
         categories directly.
+    train_labels : array of int, optional
+        The training objects' labels, in place of ``model.training_labels_``.
 
     Returns
     -------
@@ -78,12 +80,16 @@ def reference_categories(model, test, reference="auto") -> tuple[np.ndarray, str
     """
     if reference is not None and not isinstance(reference, str):
         ref = np.asarray(reference)
-        if ref.shape != (test.n_objects,) or not np.issubdtype(ref.dtype, np.integer):
-            raise InputError(f"reference must hold one integer category per test object ({test.n_objects})")
+        C = model.n_categories_
+        if ref.shape != (test.n_objects,) or not np.issubdtype(ref.dtype, np.integer) or (ref.size and (ref.min() < -1 or ref.max() > C)):
+            raise InputError(f"reference must hold one category in 0..{C} (or -1) per test object ({test.n_objects})")
         return ref.astype(np.int64), "given"
     if reference not in REFERENCES:
         raise InputError(f"reference must be one of {', '.join(REFERENCES)}, got {reference!r}")
-    train_labels = getattr(model, "training_labels_", None)
+    if train_labels is None:
+        train_labels = getattr(model, "training_labels_", None)
+    elif np.shape(train_labels) != (len(model.object_ids_),) or not np.issubdtype(np.asarray(train_labels).dtype, np.integer):
+        raise InputError(f"train_labels must hold one integer label per training object ({len(model.object_ids_)})")
     has_labels = train_labels is not None and test.labels is not None
     ids = list(model.object_ids_)
     if reference == "labels" or (reference == "auto" and has_labels):

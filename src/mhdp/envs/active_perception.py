@@ -52,57 +52,29 @@ def _log_softmax(x: np.ndarray) -> np.ndarray:
 
 
 def reference_categories(model, dataset: Dataset, reference=None, train_labels=None) -> np.ndarray | None:
-    """The category each object of ``dataset`` should be recognised as.
+    """The category each object of ``dataset`` should be recognised as (:func:`mhdp.protocol.reference_categories`).
 
-    Parameters
-    ----------
-    model : MHDP
-        A fitted model.
-    dataset : Dataset
-        The test objects.
-    reference : None, "twin", "labels" or array_like of int
-        ``"twin"``: the category of the training object with the same id
-        (``model.training_argmax_``). ``"labels"``: the category holding most
-        training objects of the object's label (needs ``train_labels`` and
-        ``dataset.labels``). An array gives one category per test object.
-        ``None`` tries ``"twin"``, then ``"labels"``, and returns ``None``
-        when neither applies.
-    train_labels : array_like of int, optional
-        The labels of the model's training objects, in training order.
-
-    Returns
-    -------
-    ndarray of shape (J,) or None
+    ``reference``: ``"twin"`` (the training object of the same id), ``"labels"``
+    (the category holding most training objects of the object's label; the
+    training labels are ``train_labels`` or the model's ``training_labels_``),
+    an array of categories, or None: twins when every id is a training id,
+    else labels when both sides have them, else None (no reference: only the
+    KL reward is available).
     """
-    C = model.n_categories_
-    J = dataset.n_objects
+    from ..protocol import reference_categories as _reference
+
     if reference is not None and not isinstance(reference, str):
-        ref = np.asarray(reference)
-        if ref.shape != (J,) or not np.issubdtype(ref.dtype, np.integer) or ref.min() < 0 or ref.max() > C:
-            raise InputError(f"reference must hold one category in 0..{C} per test object ({J})")
-        return ref.astype(np.int64)
+        return _reference(model, dataset, reference, train_labels=train_labels)[0]
     if reference not in (None, "twin", "labels"):
         raise InputError(f"reference must be None, 'twin', 'labels' or an array of categories, got {reference!r}")
-    ids = {o: i for i, o in enumerate(model.object_ids_)}
-    if reference in (None, "twin"):
-        if all(o in ids for o in dataset.object_ids):
-            return np.array([model.training_argmax_[ids[o]] for o in dataset.object_ids], dtype=np.int64)
-        if reference == "twin":
-            missing = [o for o in dataset.object_ids if o not in ids][:3]
-            raise InputError(f"reference 'twin': test objects {missing} have no training object of the same id")
-    if train_labels is None or dataset.labels is None:
-        if reference == "labels":
-            raise InputError("reference 'labels' needs train_labels (the training objects' labels) and test labels")
-        return None
-    tl = np.asarray(train_labels)
-    if tl.shape != (len(model.object_ids_),) or not np.issubdtype(tl.dtype, np.integer):
-        raise InputError(f"train_labels must hold one integer label per training object ({len(model.object_ids_)})")
-    ref = np.full(J, C, dtype=np.int64)  # a label never seen in training: the not-yet-seen category
-    for lab in np.unique(dataset.labels):
-        members = model.training_argmax_[tl == lab]
-        if members.size:
-            ref[dataset.labels == lab] = int(np.bincount(members, minlength=C + 1).argmax())
-    return ref
+    rules = {"twin": ["twins"], "labels": ["labels"], None: ["twins", "labels"]}[reference]
+    for i, rule in enumerate(rules):
+        try:
+            return _reference(model, dataset, rule, train_labels=train_labels)[0]
+        except InputError:
+            if reference is not None and i == len(rules) - 1:
+                raise
+    return None
 
 
 class ActivePerceptionEnv(gym.Env):
