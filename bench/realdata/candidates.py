@@ -50,3 +50,11 @@ for _c in [
     Candidate("eq100-ml-g5-3ch-r", balance="det", rule="eq100", alpha0="ml", gamma=5.0, chains=3, recog_rule="cap100"),
 ]:
     CANDIDATES[_c.name] = _c
+
+# the same, with calibrated information gain (effective feature counts from the categories' overdispersion)
+for _c in [
+    Candidate("paper-cal", balance="resample", rule="cap200", paper_authors=True, calibrate=True),
+    Candidate("eq100-ml-g5-3ch-r-cal", balance="det", rule="eq100", alpha0="ml", gamma=5.0, chains=3, recog_rule="cap100",
+              calibrate=True),
+]:
+    CANDIDATES[_c.name] = _c

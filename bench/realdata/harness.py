@@ -86,6 +86,7 @@ class Candidate:
     paper_authors: bool = False  # on the authors' data use PAPER_RESAMPLE instead of the rule
     defaults: bool = False  # MHDP() with no options at all (besides n_iter / random_state)
     recog_rule: str | None = None  # N^m rule for recognition / IG (det only): fit on `rule`, recognise on this one
+    calibrate: bool = False  # ActivePerception(calibrate=True): effective feature counts from the overdispersion
 
 
 @dataclasses.dataclass
@@ -210,7 +211,7 @@ def active_perception(fitted: Fitted, train_labels, test: Dataset, first: str, n
     predicted IG of the first action vs realised KL(after || before), top probability vs accuracy.
     """
     model = fitted.model
-    ap = ActivePerception(model, n_samples=n_samples, random_state=seed)
+    ap = ActivePerception(model, n_samples=n_samples, random_state=seed, calibrate=fitted.cand.calibrate)
     rng = np.random.default_rng(seed)
     lab2cat = label_to_category(model, train_labels)
     cands = [m for m in model.modalities_ if m != first]

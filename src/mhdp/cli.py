@@ -430,13 +430,11 @@ def cmd_reproduce(args):
 
 
 def cmd_serve(args):
-    try:
-        from .serve import serve
-    except ImportError:  # pragma: no cover - the server module is part of the package
-        raise InputError("this mhdp has no server") from None
+    from .serve import serve
+
     model = _load_model(args.model)
-    defaults = {"n_samples": args.samples}
-    return serve(model, sys.stdin, sys.stdout, **defaults) or 0
+    serve(model, sys.stdin, sys.stdout, n_samples=args.samples)
+    return 0
 
 
 # ------------------------------------------------------------------ parser
