@@ -138,3 +138,27 @@ def test_adaptive_objective_reveals_through_a_callback(small_model, small_data):
         AdaptiveObjective(ap, {"m1": full["m1"]}, lambda a, ms: {}, random_state=0).commit("m2")
     with pytest.raises(InputError, match="combine"):
         AdaptiveObjective(ap, {"m1": full["m1"]}, {}, combine="magic")
+
+
+def test_effective_features_see_overdispersion_and_nothing_else(small_model, small_data):
+    """Multinomial data: N_eff ~ N. Histograms that vary more than the categories allow: N_eff well below N."""
+    from mhdp.active import effective_features
+    from mhdp.data import Dataset
+    from mhdp.model import MHDP
+
+    eff = effective_features(small_model)
+    for m in small_model.modalities_:
+        assert 0.7 * small_model.n_features(m) <= eff[m] <= small_model.n_features(m)
+    rng = np.random.default_rng(0)
+    labels = np.repeat(np.arange(6), 10)
+    theta = rng.dirichlet(np.full(8, 0.5), size=6)
+    # each object draws its own proportions around its class (Dirichlet with concentration 20), then 200 features
+    own = np.stack([rng.dirichlet(20 * theta[k]) for k in labels])
+    over = Dataset(("a",), {"a": np.stack([rng.multinomial(200, p) for p in own])}, None, labels)
+    m = MHDP(n_iter=60, random_state=0).fit(over)
+    n_eff = effective_features(m)["a"]
+    # Dirichlet-multinomial: N (1 + c) / (N + c) = 19 with c = 20 against the true classes; the fitted categories
+    # split the classes somewhat and absorb part of the spread, so the estimate is larger, but far below N
+    assert n_eff < 0.5 * m.n_features("a")
+    ap = ActivePerception(m, n_samples=200, calibrate=True, random_state=0)
+    assert ap.features["a"] == n_eff and ap.prepare({"a": over.counts["a"][0]})["a"].sum() == n_eff

@@ -39,8 +39,8 @@ def test_round_to_total_rows_and_down_only():
 def test_balance_targets_only_when_the_sizes_differ_wildly():
     same = {"a": np.full((3, 4), 5), "b": np.full((3, 2), 20)}
     assert balance_targets(same) == {}  # 20 vs 40 features: comparable
-    wild = {"a": np.full((3, 4), 5), "b": np.full((3, 2), 500)}
-    assert balance_targets(wild) == {"a": 100, "b": 100}
+    wild = {"a": np.full((3, 4), 5), "b": np.full((3, 2), 500), "c": np.full((3, 5), 10)}
+    assert balance_targets(wild) == {"b": 50}  # 20, 1000, 50 features: the big one down to the median, 50
     assert balance_targets({"a": np.ones((2, 3))}) == {}
 
 
@@ -53,3 +53,55 @@ def test_alpha0_ml_recovers_the_concentration_of_planted_categories():
         counts[m] = np.stack([rng.multinomial(200, theta[k]) for k in assign])
     got = alpha0_ml(counts, assign)
     assert got["peaked"] <= 0.1 and got["flat"] >= 2.0
+
+
+def _lopsided(seed=0):
+    """The Experiment 2 recipe with one uninformative modality 500 times larger than the others."""
+    from mhdp.data import Dataset
+    from mhdp.datasets import synthetic
+
+    ds = synthetic(n_modalities=5, n_features=20, random_state=seed)
+    rng = np.random.default_rng(seed)
+    counts = dict(ds.counts)
+    counts["big"] = rng.multinomial(10_000, np.full(10, 0.1), size=ds.n_objects)  # flat: no information at all
+    return Dataset(ds.modalities + ("big",), counts, ds.object_ids, ds.labels, source="lopsided")
+
+
+def test_auto_balance_recovers_what_a_huge_modality_hides(tmp_path):
+    from sklearn.metrics import adjusted_rand_score
+
+    from mhdp.model import MHDP
+
+    ds = _lopsided()
+    pure = ds.labels < 14
+    raw = MHDP(n_iter=100, balance=None, random_state=0).fit(ds)
+    auto = MHDP(n_iter=100, random_state=0).fit(ds)
+    ari_raw = adjusted_rand_score(ds.labels[pure], raw.training_argmax_[pure])
+    ari_auto = adjusted_rand_score(ds.labels[pure], auto.training_argmax_[pure])
+    assert auto.balance_ == {**{m: None for m in ds.modalities}, "big": 20} and raw.balance_ == {m: None for m in ds.modalities}
+    assert ari_auto >= 0.9 and ari_raw < 0.5, (ari_auto, ari_raw)
+    assert set(auto.training_counts_["big"].sum(axis=1)) == {20}  # deterministic: every row to 20 exactly
+    assert auto.n_features("m1") == 20 and auto.n_features("big") == 20  # the IG's N^m: median, capped by the total
+    obs = auto.prepare_observation({"big": ds.counts["big"][0], "m1": ds.counts["m1"][0]})
+    assert obs["big"].sum() == 20 and obs["m1"].sum() == 20
+    loaded = MHDP.load(auto.save(tmp_path / "m.npz"))
+    assert loaded.balance_ == auto.balance_ and loaded.features_ == auto.features_
+    np.testing.assert_array_equal(loaded.prepare_observation({"big": ds.counts["big"][0]})["big"], obs["big"])
+
+
+def test_comparable_modalities_are_left_alone(small_data):
+    from mhdp.model import MHDP
+
+    a = MHDP(n_iter=5, random_state=0).fit(small_data)
+    b = MHDP(n_iter=5, balance=None, random_state=0).fit(small_data)
+    np.testing.assert_array_equal(a.category_counts_, b.category_counts_)
+    assert all(v is None for v in a.balance_.values())
+
+
+def test_alpha0_ml_in_the_model(small_data):
+    from mhdp.model import MHDP
+
+    m = MHDP(n_iter=40, alpha0="ml", random_state=0).fit(small_data)
+    # the recipe: modality 1 nearly uniform (Dirichlet 10), modality 2 peaked (0.4)
+    assert m.alpha0_["m1"] > m.alpha0_["m2"]
+    assert m.get_params()["alpha0"] == "ml"

@@ -456,7 +456,7 @@ def test_sklearn_clone_and_params():
     # the constructor only stores: nothing is validated before fit
     bad = MHDP(lam=-1, alpha0="x")
     assert bad.lam == -1 and sklearn.base.clone(bad).alpha0 == "x"
-    assert set(MHDP().get_params()) == {"n_iter", "lam", "gamma", "alpha0", "weights", "resample", "resample_hyper",
+    assert set(MHDP().get_params()) == {"n_iter", "lam", "gamma", "alpha0", "weights", "resample", "balance", "resample_hyper",
                                         "hyper_prior", "random_state", "progress"}
 
 

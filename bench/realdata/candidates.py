@@ -58,3 +58,7 @@ for _c in [
               calibrate=True),
 ]:
     CANDIDATES[_c.name] = _c
+
+# the library's defaults (balance="auto": sizes differing tenfold scaled down to the median size) with calibrated IG
+for _c in [Candidate("defaults-cal", defaults=True, calibrate=True)]:
+    CANDIDATES[_c.name] = _c

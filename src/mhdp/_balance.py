@@ -11,10 +11,13 @@ resampled every histogram at random to hand-set totals N^m. Here:
   (ties broken by bin index);
 * :func:`balance_targets` is the default rule (``MHDP(balance="auto")``): when
   the modalities' mean feature counts per object differ by a factor of
-  :data:`AUTO_RATIO` or more, every modality is scaled to the same total
-  :data:`AUTO_TOTAL` per object (up or down), else nothing changes. Measured
-  on labelled data nobody tuned on (``bench/bench_realdata.py``): equal totals
-  beat downsampling only, random resampling and per-modality weights;
+  :data:`AUTO_RATIO` or more, every modality larger than the median of the
+  modalities' mean sizes is scaled *down* to that median; smaller ones are
+  left alone. Histograms are never scaled up: rounding 20 features up to 100
+  multiplies their sampling noise by five, and the sampler then splits every
+  object into a category of its own (measured: the planted classes of a
+  lopsided recipe, ARI 1.0 when the big modality is scaled down to the
+  others' 20 features, 0.24 when everything is scaled to 100);
 * :func:`alpha0_ml` picks each modality's Dirichlet alpha0 by the marginal
   likelihood of the categories' pooled histograms (``MHDP(alpha0="ml")``).
 """
@@ -24,12 +27,10 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import gammaln
 
-__all__ = ["AUTO_RATIO", "AUTO_TOTAL", "ALPHA0_GRID", "round_to_total", "balance_targets", "alpha0_ml"]
+__all__ = ["AUTO_RATIO", "ALPHA0_GRID", "round_to_total", "balance_targets", "alpha0_ml"]
 
 #: ``balance="auto"`` balances when the largest mean feature count per object is at least this many times the smallest.
 AUTO_RATIO = 10.0
-#: The total per object and modality ``balance="auto"`` scales to.
-AUTO_TOTAL = 100
 #: The grid :func:`alpha0_ml` searches.
 ALPHA0_GRID = np.array([0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0])
 
@@ -65,22 +66,24 @@ def round_to_total(counts, n: int, *, up: bool = True) -> np.ndarray:
     return out[0] if one else out
 
 
-def balance_targets(counts: dict, ratio: float = AUTO_RATIO, total: int = AUTO_TOTAL) -> dict:
-    """The ``balance="auto"`` rule: modality -> total per object, or {} when the modalities are comparable.
+def balance_targets(counts: dict, ratio: float = AUTO_RATIO) -> dict:
+    """The ``balance="auto"`` rule: modality -> the total it is scaled down to; {} when the sizes are comparable.
 
-    ``counts``: modality -> (J, d_m) training counts. Balancing applies when
-    max / min of the modalities' mean features per (observing) object is at
-    least ``ratio``; then every modality gets ``total``.
+    ``counts``: modality -> (J, d_m) training counts. When max / min of the
+    modalities' mean features per (observing) object is at least ``ratio``,
+    every modality whose mean exceeds the median of those means is scaled down
+    to that median (rounded); the others are not listed (left alone).
     """
     means = {}
     for m, c in counts.items():
         t = np.asarray(c).sum(axis=1)
         t = t[t > 0]
-        means[m] = float(t.mean()) if t.size else 0.0
-    positive = [v for v in means.values() if v > 0]
-    if len(positive) < 2 or max(positive) < ratio * min(positive):
+        if t.size:
+            means[m] = float(t.mean())
+    if len(means) < 2 or max(means.values()) < ratio * min(means.values()):
         return {}
-    return {m: int(total) for m in counts}
+    target = max(1, int(round(float(np.median(list(means.values()))))))
+    return {m: target for m, v in means.items() if v > target}
 
 
 def _dm_loglik(pooled: np.ndarray, a: float) -> float:

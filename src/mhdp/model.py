@@ -61,6 +61,7 @@ from ._gibbs import TrainState
 from ._validation import check_int, check_positive, check_random_state, is_int, is_real, normalize_actions, spawn_seed
 from ._version import __version__
 from .errors import InputError, ModelFileError
+from ._balance import alpha0_ml, balance_targets, round_to_total
 from .data import Dataset, resample_counts, validate_observation
 from .util import atomic_write_bytes
 
@@ -159,6 +160,7 @@ class _FitConfig:
     weights: dict
     alpha0: dict
     resample: dict
+    alpha0_ml: bool = False
 
 
 class MHDP(BaseEstimator):
@@ -261,6 +263,7 @@ class MHDP(BaseEstimator):
         hyper_prior: tuple = (1.0, 1.0),
         random_state=None,
         progress: bool = False,
+        balance="auto",
     ):
         self.n_iter = n_iter
         self.lam = lam
@@ -272,6 +275,7 @@ class MHDP(BaseEstimator):
         self.hyper_prior = hyper_prior
         self.random_state = random_state
         self.progress = progress
+        self.balance = balance
 
     @property
     def log_likelihood_(self):
@@ -318,8 +322,9 @@ class MHDP(BaseEstimator):
             hyper=(check_positive("hyper_prior[0]", hp[0], maximum=MAX_PARAMETER),
                    check_positive("hyper_prior[1]", hp[1], maximum=MAX_PARAMETER)),
             weights=_per_modality("weights", self.weights, mods, settings, "weight"),
-            alpha0=_per_modality("alpha0", self.alpha0, mods, settings, "alpha0"),
+            alpha0=_per_modality("alpha0", None if self.alpha0 == "ml" else self.alpha0, mods, settings, "alpha0"),
             resample=_per_modality("resample", self.resample, mods, settings, "resample"),
+            alpha0_ml=isinstance(self.alpha0, str) and self.alpha0 == "ml",
         )
 
     def _fit_rng(self):
@@ -349,6 +354,8 @@ class MHDP(BaseEstimator):
         if any(v is not None for v in cfg.resample.values()):
             counts = {m: (resample_counts(counts[m], cfg.resample[m], rng) if cfg.resample[m] is not None else counts[m])
                       for m in mods}
+        balance, features = self._balance_plan(counts, cfg)
+        counts = {m: round_to_total(counts[m], balance[m], up=False) if balance[m] is not None else counts[m] for m in mods}
         tot = sum(counts[m].sum(axis=1) for m in mods)
         if np.any(tot == 0):
             j = int(np.flatnonzero(tot == 0)[0])
@@ -359,6 +366,8 @@ class MHDP(BaseEstimator):
                 f"{n_tok} features would need about {_gib(n_tok * _FIT_BYTES_PER_TOKEN)} of memory, more than the "
                 f"{_gib(_memory_budget())} allowed: resample the histograms to fewer features (resample=N^m)")
         wvec = np.array([cfg.weights[m] for m in mods], dtype=np.float64)
+        if cfg.alpha0_ml:
+            cfg = dataclasses.replace(cfg, alpha0=self._pilot_alpha0(counts, mods, wvec, cfg, rng))
         avec = np.array([cfg.alpha0[m] for m in mods], dtype=np.float64)
         st = TrainState.from_counts([counts[m] for m in mods], wvec, avec, rng)
         lam, gamma, traces = self._run_sweeps(st, rng, cfg)
@@ -369,6 +378,8 @@ class MHDP(BaseEstimator):
         self.weights_ = dict(cfg.weights)
         self.alpha0_ = dict(cfg.alpha0)
         self.resample_ = dict(cfg.resample)
+        self.balance_ = balance
+        self.features_ = features
         self.lam_ = float(lam)
         self.gamma_ = float(gamma)
         self.category_counts_, self.category_tables_, self.category_posterior_ = st.categories()
@@ -380,6 +391,53 @@ class MHDP(BaseEstimator):
         self.training_counts_ = {m: counts[m].copy() for m in mods}
         self._finish()
         return self
+
+    def _balance_plan(self, counts, cfg):
+        """(balance_, features_): the total each modality is rounded to (None: left alone), and N^m for the IG.
+
+        ``balance`` applies to modalities without ``resample``: ``"auto"`` is
+        :func:`mhdp._balance.balance_targets` (when the modalities' sizes
+        differ tenfold or more, those above the median size are scaled down to
+        it), an int a cap for every modality, a dict per modality, None
+        nothing. Histograms are only ever scaled *down* (largest-remainder
+        rounding, deterministic), in training and for new objects alike; the
+        IG's virtual observations have the median features a training object
+        had, capped by the total.
+        """
+        mods = list(counts)
+        b = self.balance
+        free = {m: counts[m] for m in mods if cfg.resample[m] is None}
+        if b is None:
+            target = {}
+        elif isinstance(b, str):
+            if b != "auto":
+                raise InputError(f"balance must be 'auto', None, a positive integer or a per-modality dict, got {b!r}")
+            target = balance_targets(free)
+        elif isinstance(b, Mapping):
+            unknown = set(b) - set(mods)
+            if unknown:
+                raise InputError(f"balance names unknown modalities {sorted(map(str, unknown))}; the data has {mods}")
+            target = {m: check_int(f"balance[{m!r}]", v, minimum=1, maximum=10**7) for m, v in b.items() if v is not None}
+        else:
+            n = check_int("balance", b, minimum=1, maximum=10**7)
+            target = {m: n for m in free}
+        balance = {m: (int(target[m]) if m in target and m in free else None) for m in mods}
+        features = {}
+        for m in mods:
+            t = counts[m].sum(axis=1)
+            t = t[t > 0]
+            med = int(np.median(t)) if t.size else 0
+            features[m] = min(med, balance[m]) if balance[m] is not None else None
+        return balance, features
+
+    def _pilot_alpha0(self, counts, mods, wvec, cfg, rng) -> dict:
+        """``alpha0="ml"``: a pilot fit (alpha0 2, a quarter of the sweeps), then each modality's alpha0 by
+        the marginal likelihood of the pilot categories' pooled histograms (:func:`mhdp._balance.alpha0_ml`)."""
+        pilot = dataclasses.replace(cfg, n_iter=max(20, cfg.n_iter // 4), alpha0_ml=False)
+        st = TrainState.from_counts([counts[m] for m in mods], wvec, np.full(len(mods), 2.0), rng)
+        self._run_sweeps(st, rng, pilot)
+        assign = np.argmax(st.categories()[2], axis=1)
+        return alpha0_ml(counts, assign)
 
     def _run_sweeps(self, st, rng, cfg):
         """``n_iter`` sweeps (and concentration updates); returns the final lam, gamma and the traces."""
@@ -456,7 +514,9 @@ class MHDP(BaseEstimator):
         if resample:
             obs = {m: (resample_counts(c, self.resample_[m], rng) if self.resample_.get(m) is not None and c.sum() > 0 else c)
                    for m, c in obs.items()}
-        return obs
+        balance = getattr(self, "balance_", None) or {}
+        # balanced modalities: scaled down to the total, never inflated (deterministic, so idempotent)
+        return {m: (round_to_total(c, balance[m], up=False) if balance.get(m) is not None else c) for m, c in obs.items()}
 
     def _tokens(self, observation, rng, resample: bool, max_tokens=None):
         obs = self.prepare_observation(observation, rng, resample)
@@ -609,6 +669,8 @@ class MHDP(BaseEstimator):
         self._check_fitted()
         if self.resample_.get(modality) is not None:
             return int(self.resample_[modality])
+        if (getattr(self, "features_", None) or {}).get(modality) is not None:
+            return int(self.features_[modality])
         tot = self.training_counts_[modality].sum(axis=1)
         tot = tot[tot > 0]
         return int(np.median(tot)) if tot.size else 0
@@ -635,6 +697,8 @@ class MHDP(BaseEstimator):
             "weights": self.weights_,
             "alpha0": self.alpha0_,
             "resample": self.resample_,
+            "balance": getattr(self, "balance_", None),
+            "features": getattr(self, "features_", None),
             "lam": self.lam_,
             "gamma": self.gamma_,
             "n_tables": self.n_tables_,
@@ -703,6 +767,8 @@ class MHDP(BaseEstimator):
         model.weights_ = dict(meta["weights"])
         model.alpha0_ = dict(meta["alpha0"])
         model.resample_ = dict(meta["resample"])
+        model.balance_ = meta.get("balance") or {m: None for m in model.modalities_}
+        model.features_ = meta.get("features") or {m: None for m in model.modalities_}
         model.lam_ = meta["lam"]
         model.gamma_ = meta["gamma"]
         model.n_tables_ = meta["n_tables"]
@@ -730,8 +796,8 @@ class MHDP(BaseEstimator):
 MAX_MEMBER_BYTES = 2**30
 _MAX_META_BYTES = 2**28
 _META_KEYS = {"format", "format_version", "mhdp_version", "params", "seed", "modalities", "dims", "weights",
-              "alpha0", "resample", "lam", "gamma", "n_tables", "object_ids", "actions"}
-_META_OPTIONAL = {"mhdp_version", "seed", "actions"}
+              "alpha0", "resample", "lam", "gamma", "n_tables", "object_ids", "actions", "balance", "features"}
+_META_OPTIONAL = {"mhdp_version", "seed", "actions", "balance", "features"}
 _ARRAY_KINDS = {  # member -> accepted dtype kinds, dtype it is converted to
     "category_counts": ("iuf", np.float64),
     "category_tables": ("iu", np.int64),
@@ -942,6 +1008,15 @@ def _check_meta_values(meta, mods):
         if setting == "resample" and any(x is None for x in v.values()):
             v = {m: x for m, x in v.items() if x is not None}
         out[key] = _per_modality(key, v, mods, {}, setting)
+    for key in ("balance", "features"):  # optional: modality -> int or null
+        v = meta.get(key)
+        if v is None:
+            out[key] = None
+            continue
+        if not isinstance(v, dict) or set(v) != set(mods):
+            raise InputError(f"{key!r} must give a value (or null) for each modality {list(mods)}")
+        out[key] = {m: (None if x is None else check_int(f"{key}[{m!r}]", x, minimum=0 if key == "features" else 1,
+                                                          maximum=10**7)) for m, x in v.items()}
     out["lam"] = check_positive("lam", meta["lam"], maximum=MAX_PARAMETER)
     out["gamma"] = check_positive("gamma", meta["gamma"], maximum=MAX_PARAMETER)
     out["n_tables"] = check_int("n_tables", meta["n_tables"], minimum=1)
@@ -975,8 +1050,13 @@ def _check_params_json(params, mods):
     check_int("params n_iter", p["n_iter"], minimum=1)
     check_positive("params lam", p["lam"], maximum=MAX_PARAMETER)
     check_positive("params gamma", p["gamma"], maximum=MAX_PARAMETER)
+    b = p["balance"]
+    if not (b is None or b == "auto" or (is_int(b) and 1 <= b <= 10**7) or isinstance(b, dict)):
+        raise InputError(f"params balance must be 'auto', null, an integer or a per-modality object, got {b!r}")
     for key, setting in (("alpha0", "alpha0"), ("weights", "weight"), ("resample", "resample")):
         v = p[key]
+        if key == "alpha0" and v == "ml":
+            continue
         if v is not None:
             if isinstance(v, (list, str, bool)):
                 raise InputError(f"params {key} must be a number or a per-modality object, got {v!r}")

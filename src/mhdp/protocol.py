@@ -316,7 +316,7 @@ def _adaptive_run(setup, meth, cache, cand, object_seed, curves, keep_details) -
                 costs=opt["costs"], time_budget=opt["time_budget"], stop_gain=opt["stop_gain_below"],
                 stop_confidence=opt["stop_confidence_above"], n_samples=setup.ap.n_samples,
                 n_chains=setup.ap.n_chains, burn_in=setup.ap.burn_in, n_resamples=setup.ap.n_resamples,
-                mc=opt["mc"], combine=opt["combine"], random_state=object_seed, cache=cache)
+                mc=opt["mc"], combine=opt["combine"], calibrate=setup.ap.calibrate, random_state=object_seed, cache=cache)
     while True:
         sug = s.suggest()
         if sug.action is None:
@@ -373,7 +373,8 @@ def _check_methods(methods) -> tuple:
     return methods
 
 
-def _setup(model, test, initial, methods, actions, n_samples, n_chains, burn_in, n_resamples, options) -> _Setup:
+def _setup(model, test, initial, methods, actions, n_samples, n_chains, burn_in, n_resamples, options,
+           calibrate=False) -> _Setup:
     model._check_fitted()
     methods = _check_methods(methods)
     initial = tuple(initial)
@@ -388,7 +389,8 @@ def _setup(model, test, initial, methods, actions, n_samples, n_chains, burn_in,
     wrong = [m for m in test.modalities if test.dims[m] != model.dims_[m]]
     if wrong:
         raise InputError(f"the test data's modality {wrong[0]!r} has {test.dims[wrong[0]]} bins, the model {model.dims_[wrong[0]]}")
-    ap = ActivePerception(model, actions, n_samples=n_samples, burn_in=burn_in, n_chains=n_chains, n_resamples=n_resamples)
+    ap = ActivePerception(model, actions, n_samples=n_samples, burn_in=burn_in, n_chains=n_chains, n_resamples=n_resamples,
+                          calibrate=calibrate)
     cand = remaining_actions(ap.actions, initial)
     if not cand:
         raise InputError(f"nothing to choose: the initial modalities {list(initial)} are all that the actions yield")
@@ -440,7 +442,7 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
              n_samples: int = 5000, n_chains: int = 4, burn_in: int = 100, n_resamples: int = 1, seeds: int = 1,
              random_state=0, reference="auto", objects=None, costs=None, time_budget=None, stop_gain_below=None,
              stop_confidence_above=None, mc: AdaptiveMC | None = None, combine: str = "joint",
-             progress: bool = False) -> EvaluationResult:
+             calibrate: bool = False, progress: bool = False) -> EvaluationResult:
     """The simulated active-perception protocol of sections 5 and 6 of the paper.
 
     Methods: ``greedy`` (Algorithm 1), ``lazy`` (Algorithm 2, Minoux),
@@ -473,7 +475,7 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
         See :func:`reference_categories`.
     objects : sequence of int, optional
         Indices of the test objects to evaluate (default: all).
-    costs, time_budget, stop_gain_below, stop_confidence_above, mc, combine
+    costs, time_budget, stop_gain_below, stop_confidence_above, mc, combine, calibrate
         As for :class:`mhdp.session.Session` (``stop_gain``, ``stop_confidence``).
     progress : bool
         Show a progress bar.
@@ -486,7 +488,7 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
     seeds = check_int("seeds", seeds, minimum=1)
     options = {"costs": None if costs is None else dict(costs), "time_budget": time_budget, "stop_gain_below": stop_gain_below,
                "stop_confidence_above": stop_confidence_above, "mc": mc, "combine": combine}
-    setup = _setup(model, test, initial, methods, actions, n_samples, n_chains, burn_in, n_resamples, options)
+    setup = _setup(model, test, initial, methods, actions, n_samples, n_chains, burn_in, n_resamples, options, calibrate)
     ref, rule = reference_categories(model, test, reference)
     idx = list(range(test.n_objects)) if objects is None else [check_int("object index", j, 0, test.n_objects - 1) for j in objects]
     seed_runs = [spawn_seed(rng) for _ in range(seeds)]

@@ -127,6 +127,8 @@ class Session:
         Adaptive Monte Carlo for the IG evaluations.
     combine : {"joint", "sum", "max"}, default="joint"
         The value of an action yielding several modalities.
+    calibrate : bool, default=False
+        Calibrated information gain (:func:`mhdp.active.effective_features`).
     random_state : None, int or numpy.random.Generator, default=0
         An int is the session's seed (:attr:`seed`); a Generator or None
         draws one.
@@ -138,7 +140,7 @@ class Session:
     def __init__(self, model, observed: Mapping, *, method: str = "greedy", actions=None, costs=None, time_budget=None,
                  budget=None, stop_gain=None, stop_confidence=None, n_samples: int = 5000, n_chains: int = 4,
                  burn_in: int = 100, n_resamples: int = 1, mc: AdaptiveMC | None = None, combine: str = "joint",
-                 random_state=0, cache=None):
+                 calibrate: bool = False, random_state=0, cache=None):
         if is_int(random_state) and int(random_state) >= 0:
             seed = int(random_state)
         else:
@@ -146,11 +148,11 @@ class Session:
         self.seed = seed
         self.model = model
         self._ap = ActivePerception(model, actions, n_samples=n_samples, burn_in=burn_in, n_chains=n_chains,
-                                    n_resamples=n_resamples)
+                                    n_resamples=n_resamples, calibrate=calibrate)
         self._params = {"method": method, "actions": {a: list(v) for a, v in self._ap.actions.items()}, "costs": costs,
                         "time_budget": time_budget, "budget": budget, "stop_gain": stop_gain,
                         "stop_confidence": stop_confidence, "n_samples": n_samples, "n_chains": n_chains,
-                        "burn_in": burn_in, "n_resamples": n_resamples, "combine": combine,
+                        "burn_in": burn_in, "n_resamples": n_resamples, "combine": combine, "calibrate": bool(calibrate),
                         "mc": None if mc is None else dataclasses.asdict(mc)}
         self._log: list = []  # what happened, for to_json: ["observe", action|None, counts] and ["suggest"]
         if cache is None:
