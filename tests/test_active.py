@@ -31,7 +31,7 @@ def test_informative_modalities_have_more_ig(fitted_synthetic, synthetic_small):
 
 def test_set_gain_is_the_estimator_on_recognition_samples(small_model, small_data):
     # K = 600 over 4 chains: the model's batches (5 per chain = 20) differ from the estimator's default (isqrt(600) = 24)
-    ap = ActivePerception(small_model, n_samples=600, random_state=0)
+    ap = ActivePerception(small_model, n_samples=600, random_state=0, calibrate=False)
     rec = ap.recognize(small_data.observation(3, ["m1"]), random_state=1)
     a = ap.set_gain(rec, ["m2", "m3"], random_state=5)
     m = small_model

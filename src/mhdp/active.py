@@ -151,13 +151,15 @@ class ActivePerception:
         a decision does not hang on one random resample, and the IG's
         standard error (batch means over the chains of all resamples)
         includes the spread between resamples. K must be a multiple of R.
-    calibrate : bool, default=False
+    calibrate : bool, default=True
         Use :func:`effective_features`: a new object's histogram of modality m
         is scaled down (deterministically) to N_eff^m features before
         recognition, and the virtual observations of the IG have N_eff^m
         features, so that the expected gain matches what a view really
         delivers when the objects of a category vary more than the model's
-        categoricals allow. False is the paper's estimator.
+        categoricals allow; on data the model fits (multinomial histograms)
+        N_eff^m is close to N^m and little changes. False is the paper's
+        estimator (the reproductions use it).
     random_state : None, int or numpy.random.Generator
     """
 
@@ -165,7 +167,7 @@ class ActivePerception:
     MAX_SAMPLES = 1_000_000
 
     def __init__(self, model, actions=None, n_samples: int = 5000, burn_in: int = 100, n_chains: int = 4,
-                 random_state=None, n_resamples: int = 1, calibrate: bool = False):
+                 random_state=None, n_resamples: int = 1, calibrate: bool = True):
         model._check_fitted()
         self.model = model
         if actions is None:

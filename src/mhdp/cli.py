@@ -107,10 +107,23 @@ def _resample_arg(text):
 def _alpha_arg(text):
     if text is None:
         return None
+    if text.strip().lower() == "ml":
+        return "ml"
     try:
         return float(text)
     except ValueError:
         return _kv_list(text, float, "--alpha0")
+
+
+def _balance_arg(text):
+    t = text.strip().lower()
+    if t == "auto":
+        return "auto"
+    if t in ("none", "off"):
+        return None
+    if t.isdigit():
+        return int(t)
+    return _kv_list(text, int, "--balance")
 
 
 def _actions_arg(text):
@@ -200,9 +213,10 @@ def cmd_fit(args):
     weights = _kv_list(args.weights, float, "--weights") or None
     resample = _resample_arg(args.resample)
     alpha0 = _alpha_arg(args.alpha0)
+    balance = _balance_arg(args.balance)
     ds = load_dataset(args.data, split=args.split, layout=args.layout)
     model = MHDP(n_iter=args.iterations, lam=args.lam, gamma=args.gamma, weights=weights,
-                 resample=resample, resample_hyper=args.resample_hyper, random_state=args.seed,
+                 resample=resample, balance=balance, resample_hyper=args.resample_hyper, random_state=args.seed,
                  progress=not args.quiet, **({} if alpha0 is None else {"alpha0": alpha0}))
     model.fit(ds)
     model.save(args.output)
@@ -347,7 +361,8 @@ def cmd_plan(args):
     opts = _cost_opts(args, actions, cand)
     if opts["stop_confidence_above"] is not None:
         raise InputError("--stop-confidence needs observations revealed as actions are taken: use mhdp evaluate or mhdp serve")
-    ap = ActivePerception(model, actions, n_samples=args.samples, random_state=args.seed, n_resamples=args.resamples)
+    ap = ActivePerception(model, actions, n_samples=args.samples, random_state=args.seed, n_resamples=args.resamples,
+                          calibrate=args.calibrate)
     budget = None if opts["time_budget"] is not None else args.budget
     cache = ap.cache(args.seed)
     cache.add(obs)
@@ -392,7 +407,7 @@ def cmd_evaluate(args):
     mc = None if args.adaptive_mc is None else AdaptiveMC(target_se=args.adaptive_mc)
     res = evaluate(model, test, initial, methods, actions=actions, n_samples=args.samples, seeds=args.seeds,
                    random_state=args.seed, reference=args.reference, progress=not args.quiet, mc=mc,
-                   n_resamples=args.resamples, **opts)
+                   n_resamples=args.resamples, calibrate=args.calibrate, **opts)
     if target is not None:
         _emit_json(res.to_json(), target)
     if target != "-":
@@ -463,6 +478,12 @@ def _add_samples(p, default):
     p.add_argument("--samples", type=_pos_int, default=default, help=f"posterior samples K (default {default})")
 
 
+def _add_calibrate(p):
+    p.add_argument("--calibrate", action=argparse.BooleanOptionalAction, default=True,
+                   help="calibrated information gain: effective feature counts from the categories' overdispersion "
+                        "(default); --no-calibrate is the paper's estimator")
+
+
 def _add_resamples(p):
     p.add_argument("--resamples", type=_pos_int, default=1, metavar="R",
                    help="pool R independent resamples of each observation (when the model resamples to N^m), "
@@ -491,7 +512,11 @@ def _parser_fit(sub):
     _add_seed(f)
     f.add_argument("--resample", default=None, help="resample histograms to fixed totals: v=100,as=80,... or 'paper'")
     f.add_argument("--weights", default=None, help="modality weights w^m: v=1,h=2")
-    f.add_argument("--alpha0", default=None, help="Dirichlet alpha0: one number or v=2,h=1 (default: modalities.toml, else 2)")
+    f.add_argument("--alpha0", default=None, help="Dirichlet alpha0: one number, v=2,h=1, or 'ml' (per modality, by the "
+                   "marginal likelihood of a pilot fit's categories); default: modalities.toml, else 2")
+    f.add_argument("--balance", default="auto", help="modalities of very different sizes: 'auto' (default: when the sizes "
+                   "differ tenfold, those above the median size are scaled down to it, deterministically), 'none', "
+                   "a cap N for every modality, or v=200,h=50")
     f.add_argument("--lam", type=_number("--lam", positive=True, maximum=1e6), default=0.1, help="table concentration lambda (default 0.1)")
     f.add_argument("--gamma", type=_number("--gamma", positive=True, maximum=1e6), default=1.0, help="category concentration gamma (default 1)")
     f.add_argument("--resample-hyper", action="store_true", help="resample lambda and gamma during sampling")
@@ -531,6 +556,7 @@ def _parser_plan_evaluate(sub):
     p.add_argument("--method", default="lazy", choices=sorted(OPTIMIZERS), help="optimizer (default lazy)")
     _add_samples(p, 5000)
     _add_resamples(p)
+    _add_calibrate(p)
     _add_seed(p)
     _add_cost_options(p)
     _add_json(p)
@@ -544,6 +570,7 @@ def _parser_plan_evaluate(sub):
     e.add_argument("--methods", default="greedy,lazy,random", help=f"comma list of {','.join(EVAL_METHODS)} (default greedy,lazy,random)")
     _add_samples(e, 5000)
     _add_resamples(e)
+    _add_calibrate(e)
     e.add_argument("--seeds", type=_pos_int, default=1, help="repeat the protocol with this many seeds (default 1)")
     _add_seed(e)
     e.add_argument("--reference", default="auto", choices=REFERENCES,

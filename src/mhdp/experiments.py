@@ -115,8 +115,8 @@ def _exp1_seed(train, test, seed, n_samples, n_iter, resample, progress, log, t_
     ref = np.array([model.training_argmax_[pos[o]] for o in test.object_ids])
     _say(log, f"[exp1] seed {seed}: sequential selection (greedy, lazy, random, best, worst, average)")
     ev = evaluate(model, test, ["v"], ["greedy", "lazy", "random", "best", "worst", "average"], n_samples=n_samples,
-                  random_state=seed, reference="twins", progress=progress)
-    ap = ActivePerception(model, n_samples=n_samples, random_state=seed)
+                  random_state=seed, reference="twins", progress=progress, calibrate=False)
+    ap = ActivePerception(model, n_samples=n_samples, random_state=seed, calibrate=False)
     # the protocol's recognitions again (same object seeds, same posteriors) for the first-action analysis
     caches = []
     for j in range(J):
@@ -183,7 +183,7 @@ def _exp1_sd_vs_k(model, test, sd_ks, sd_repeats, random_state, progress) -> dic
     rng = np.random.default_rng([random_state, 12])
     bar = _bar(len(sd_ks) * sd_repeats, "exp1: IG SD against K (object 15)", progress)
     for K in sd_ks:
-        apk = ActivePerception(model, n_samples=int(K), random_state=rng)
+        apk = ActivePerception(model, n_samples=int(K), random_state=rng, calibrate=False)
         vals = {a: [] for a in acts}
         ses = {a: [] for a in acts}
         for r in range(sd_repeats):
@@ -392,12 +392,13 @@ def exp2(out, seeds: int = 1, n_samples: int = 5000, n_iter: int = 200, progress
         seed = random_state + s
         data = synthetic(random_state=seed)
         _say(log, f"[exp2] seed {seed}: fitting the MHDP on {data.n_objects} synthetic objects, {len(data.modalities)} modalities")
-        model = MHDP(n_iter=n_iter, random_state=seed, progress=progress).fit(data)
+        model = MHDP(n_iter=n_iter, balance=None, random_state=seed, progress=progress).fit(data)
         pure = data.labels < data.n_pure
         ari = adjusted_rand_score(data.labels[pure], model.training_argmax_[pure])
         _say(log, f"[exp2] seed {seed}: {len(set(model.training_argmax_.tolist()))} categories, ARI on pure objects {ari:.3f}; "
              f"selecting actions for {data.n_objects if objects is None else len(objects)} objects")
-        ev = evaluate(model, data, ["m1"], list(methods), n_samples=n_samples, random_state=seed, objects=objects, progress=progress)
+        ev = evaluate(model, data, ["m1"], list(methods), n_samples=n_samples, random_state=seed, objects=objects,
+                      progress=progress, calibrate=False)
         rec = {
             "seed": seed,
             "n_categories": int(len(set(model.training_argmax_.tolist()))),
@@ -514,11 +515,11 @@ def bundled(out, seeds: int = 3, n_samples: int = 2000, n_iter: int = 200, progr
         seed = random_state + s
         data = bundled_actions(random_state=seed)
         _say(log, f"[bundled] seed {seed}: fitting {data.n_objects} objects, actions {data.actions}")
-        model = MHDP(n_iter=n_iter, random_state=seed, progress=progress).fit(data)
+        model = MHDP(n_iter=n_iter, balance=None, random_state=seed, progress=progress).fit(data)
         rec = {"seed": seed, "n_categories": model.n_categories_}
         for rule in rules:
             ev = evaluate(model, data, ["start"], ["greedy"], actions=data.actions, n_samples=n_samples, random_state=seed,
-                          combine=rule, progress=progress)
+                          combine=rule, progress=progress, calibrate=False)
             g = ev["greedy"]
             rec[rule] = {"kl": g.kl, "accuracy": g.accuracy,
                          "first_action": {a: float(np.mean([q[0] == a for q in g.sequences])) for a in data.actions}}

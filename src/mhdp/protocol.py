@@ -374,7 +374,7 @@ def _check_methods(methods) -> tuple:
 
 
 def _setup(model, test, initial, methods, actions, n_samples, n_chains, burn_in, n_resamples, options,
-           calibrate=False) -> _Setup:
+           calibrate=True) -> _Setup:
     model._check_fitted()
     methods = _check_methods(methods)
     initial = tuple(initial)
@@ -442,7 +442,7 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
              n_samples: int = 5000, n_chains: int = 4, burn_in: int = 100, n_resamples: int = 1, seeds: int = 1,
              random_state=0, reference="auto", objects=None, costs=None, time_budget=None, stop_gain_below=None,
              stop_confidence_above=None, mc: AdaptiveMC | None = None, combine: str = "joint",
-             calibrate: bool = False, progress: bool = False) -> EvaluationResult:
+             calibrate: bool = True, progress: bool = False) -> EvaluationResult:
     """The simulated active-perception protocol of sections 5 and 6 of the paper.
 
     Methods: ``greedy`` (Algorithm 1), ``lazy`` (Algorithm 2, Minoux),
@@ -600,7 +600,8 @@ def stopping_analysis(entry: dict, kl_first_seed, acc_first_seed, costs=None, ga
 
 
 def compare_adaptive_mc(model, test, initial, methods=("greedy", "lazy"), mc: AdaptiveMC | None = None, *, actions=None,
-                        n_samples: int = 5000, n_chains: int = 4, objects=None, random_state=0, progress: bool = False) -> dict:
+                        n_samples: int = 5000, n_chains: int = 4, objects=None, random_state=0, progress: bool = False,
+                        calibrate: bool = True) -> dict:
     """Adaptive Monte Carlo against fixed K, decision by decision, on the states of the fixed-K runs.
 
     For every object, the fixed-K run of each method is replayed; at every
@@ -614,7 +615,7 @@ def compare_adaptive_mc(model, test, initial, methods=("greedy", "lazy"), mc: Ad
     """
     mc = mc or AdaptiveMC()
     rng = check_random_state(random_state)
-    ap = ActivePerception(model, actions, n_samples=n_samples, n_chains=n_chains, random_state=rng)
+    ap = ActivePerception(model, actions, n_samples=n_samples, n_chains=n_chains, random_state=rng, calibrate=calibrate)
     cand = remaining_actions(ap.actions, initial)
     idx = list(range(test.n_objects)) if objects is None else list(objects)
     seed = spawn_seed(rng)

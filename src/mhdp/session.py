@@ -127,7 +127,7 @@ class Session:
         Adaptive Monte Carlo for the IG evaluations.
     combine : {"joint", "sum", "max"}, default="joint"
         The value of an action yielding several modalities.
-    calibrate : bool, default=False
+    calibrate : bool, default=True
         Calibrated information gain (:func:`mhdp.active.effective_features`).
     random_state : None, int or numpy.random.Generator, default=0
         An int is the session's seed (:attr:`seed`); a Generator or None
@@ -140,7 +140,7 @@ class Session:
     def __init__(self, model, observed: Mapping, *, method: str = "greedy", actions=None, costs=None, time_budget=None,
                  budget=None, stop_gain=None, stop_confidence=None, n_samples: int = 5000, n_chains: int = 4,
                  burn_in: int = 100, n_resamples: int = 1, mc: AdaptiveMC | None = None, combine: str = "joint",
-                 calibrate: bool = False, random_state=0, cache=None):
+                 calibrate: bool = True, random_state=0, cache=None):
         if is_int(random_state) and int(random_state) >= 0:
             seed = int(random_state)
         else:
