@@ -277,7 +277,7 @@ def _categorical(weights, n, u):
 # ---------------------------------------------------------------------------
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def gibbs_sweep(seed, start_token, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0, dims, lam, gamma,
                 table_n, table_ntok, table_dish, n_tables, dish_bin, dish_mod, dish_tables, dish_list, dish_pos,
                 n_dishes, dish_free, n_free, total_tables, do_tables):
@@ -754,7 +754,7 @@ def _table_moves(rs, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0,
             total_tables[0] += 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def fill_tokens(seed, counts, offset, obj_start, fill, tok_bin):
     """Append one modality's features (bins ``offset + x``, ``counts`` (J, d)) to every object's tokens.
 
@@ -777,7 +777,7 @@ def fill_tokens(seed, counts, offset, obj_start, fill, tok_bin):
         fill[j] = pos
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def log_joint(dish_bin, dish_list, n_dishes, dish_tables, bin_mod, mod_weight, alpha0, dims,
               obj_start, n_tables, table_n, n_w, lam, gamma):
     """Log joint of the features, the seating and the dishes (see ``MHDP.log_likelihood_``).

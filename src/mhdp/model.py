@@ -58,7 +58,7 @@ from sklearn.base import BaseEstimator
 
 from . import _recognize
 from ._gibbs import TrainState
-from ._validation import check_int, check_positive, check_random_state, is_int, is_real, normalize_actions, spawn_seed
+from ._validation import check_int, check_positive, check_random_state, check_real, is_int, is_real, normalize_actions, spawn_seed
 from ._version import __version__
 from .errors import InputError, ModelFileError
 from .data import Dataset, resample_counts, validate_observation
@@ -148,6 +148,28 @@ def _gib(nbytes) -> str:
     return f"{nbytes / 2**30:.3g} GiB"
 
 
+def _check_n_jobs(n_jobs, n_chains) -> int:
+    """Chains run at a time: None -> min(n_chains, cores), -1 -> cores, else an int >= 1."""
+    import os
+
+    cores = os.cpu_count() or 1
+    if n_jobs is None:
+        return max(1, min(check_int("n_chains", n_chains, minimum=1), cores))
+    n_jobs = check_int("n_jobs", n_jobs, minimum=-1)
+    if n_jobs == 0:
+        raise InputError("n_jobs must be a positive number of threads, -1 (all cores) or None")
+    return cores if n_jobs == -1 else n_jobs
+
+
+def _mean_pairwise_ari(labelings) -> float:
+    """Mean adjusted Rand index over the pairs of labelings (NaN with fewer than two)."""
+    from sklearn.metrics import adjusted_rand_score
+
+    vals = [adjusted_rand_score(labelings[a], labelings[b])
+            for a in range(len(labelings)) for b in range(a + 1, len(labelings))]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
 @dataclasses.dataclass(frozen=True)
 class _FitConfig:
     """The validated parameters of one fit."""
@@ -159,6 +181,8 @@ class _FitConfig:
     weights: dict
     alpha0: dict
     resample: dict
+    n_chains: int = 1
+    n_jobs: int = 1
 
 
 class MHDP(BaseEstimator):
@@ -203,6 +227,19 @@ class MHDP(BaseEstimator):
         seed used is ``seed_`` and is written to the model file.
     progress : bool, default=False
         Show a progress bar while fitting.
+    n_chains : int, default=1
+        Independent training chains. Chain ``c`` is seeded with
+        ``numpy.random.SeedSequence([seed_, c])`` (resampling, when set, is
+        done once from ``seed_`` and shared by all chains). The model keeps
+        the chain with the highest mean log joint over its last
+        ``max(1, n_iter // 10)`` sweeps (the first such chain on ties; a mean
+        is more robust than the last value of a noisy trace) and reports the
+        agreement between chains (``chain_ari_``). With 1 (the default) the
+        fit is the single chain seeded by ``seed_``, as before.
+    n_jobs : int or None, default=None
+        Chains run at the same time, in threads (the compiled sweeps release
+        the GIL). None: ``min(n_chains, os.cpu_count())``; -1: all cores.
+        The result does not depend on it.
 
     lam, gamma, alpha0 and weights must be finite, positive and at most
     :data:`MAX_PARAMETER` (1e6).
@@ -247,6 +284,19 @@ class MHDP(BaseEstimator):
     actions_ : dict or None
         Action name -> modalities, from the dataset's ``modalities.toml``
         (used by :class:`mhdp.active.ActivePerception` when none are given).
+    n_chains_ : int
+        Number of training chains run.
+    best_chain_ : int
+        Index of the chain kept.
+    chain_log_joint_ : ndarray of shape (n_chains_,)
+        Final log joint of each chain.
+    chain_score_ : ndarray of shape (n_chains_,)
+        The selection score of each chain: mean log joint over its last
+        ``max(1, n_iter // 10)`` sweeps.
+    chain_ari_ : float
+        Mean pairwise adjusted Rand index between the chains' training
+        argmax (1.0: every chain grouped the objects the same way; NaN with
+        one chain).
     """
 
     def __init__(
@@ -261,6 +311,8 @@ class MHDP(BaseEstimator):
         hyper_prior: tuple = (1.0, 1.0),
         random_state=None,
         progress: bool = False,
+        n_chains: int = 1,
+        n_jobs=None,
     ):
         self.n_iter = n_iter
         self.lam = lam
@@ -272,6 +324,8 @@ class MHDP(BaseEstimator):
         self.hyper_prior = hyper_prior
         self.random_state = random_state
         self.progress = progress
+        self.n_chains = n_chains
+        self.n_jobs = n_jobs
 
     @property
     def log_likelihood_(self):
@@ -320,6 +374,8 @@ class MHDP(BaseEstimator):
             weights=_per_modality("weights", self.weights, mods, settings, "weight"),
             alpha0=_per_modality("alpha0", self.alpha0, mods, settings, "alpha0"),
             resample=_per_modality("resample", self.resample, mods, settings, "resample"),
+            n_chains=check_int("n_chains", self.n_chains, minimum=1),
+            n_jobs=_check_n_jobs(self.n_jobs, self.n_chains),
         )
 
     def _fit_rng(self):
@@ -354,14 +410,36 @@ class MHDP(BaseEstimator):
             j = int(np.flatnonzero(tot == 0)[0])
             raise InputError(f"object {dataset.object_ids[j]!r} has no features after resampling")
         n_tok = int(tot.sum())
-        if n_tok * _FIT_BYTES_PER_TOKEN > _memory_budget():
+        n_chains = cfg.n_chains
+        n_jobs = min(cfg.n_jobs, n_chains)
+        need = n_tok * _FIT_BYTES_PER_TOKEN * n_jobs
+        if need > _memory_budget():
             raise InputError(
-                f"{n_tok} features would need about {_gib(n_tok * _FIT_BYTES_PER_TOKEN)} of memory, more than the "
-                f"{_gib(_memory_budget())} allowed: resample the histograms to fewer features (resample=N^m)")
+                f"{n_tok} features would need about {_gib(need)} of memory"
+                f"{f' ({n_jobs} chains at a time)' if n_jobs > 1 else ''}, more than the "
+                f"{_gib(_memory_budget())} allowed: resample the histograms to fewer features (resample=N^m)"
+                f"{' or run fewer chains at a time (n_jobs)' if n_jobs > 1 else ''}")
         wvec = np.array([cfg.weights[m] for m in mods], dtype=np.float64)
         avec = np.array([cfg.alpha0[m] for m in mods], dtype=np.float64)
-        st = TrainState.from_counts([counts[m] for m in mods], wvec, avec, rng)
-        lam, gamma, traces = self._run_sweeps(st, rng, cfg)
+        mats = [counts[m] for m in mods]
+        if n_chains == 1:
+            st = TrainState.from_counts(mats, wvec, avec, rng)
+            lam, gamma, traces = self._run_sweeps(st, rng, cfg)
+            chains = [(st.categories(), lam, gamma, traces, int(st.total_tables[0]))]
+            del st
+        else:
+            chains = self._run_chains(seed, mats, wvec, avec, cfg, n_jobs)
+        finals = np.array([c[3][0][-1] for c in chains])
+        tail = max(1, cfg.n_iter // 10)
+        scores = np.array([float(np.mean(c[3][0][-tail:])) for c in chains])
+        best = int(np.argmax(scores))
+        (cat, lam, gamma, traces, n_tables) = chains[best]
+        argmaxes = [np.argmax(c[0][2], axis=1) for c in chains]
+        self.n_chains_ = n_chains
+        self.best_chain_ = best
+        self.chain_log_joint_ = finals
+        self.chain_score_ = scores
+        self.chain_ari_ = _mean_pairwise_ari(argmaxes)
 
         self.seed_ = seed
         self.modalities_ = tuple(mods)
@@ -371,9 +449,9 @@ class MHDP(BaseEstimator):
         self.resample_ = dict(cfg.resample)
         self.lam_ = float(lam)
         self.gamma_ = float(gamma)
-        self.category_counts_, self.category_tables_, self.category_posterior_ = st.categories()
+        self.category_counts_, self.category_tables_, self.category_posterior_ = cat
         self.log_joint_, self.lam_trace_, self.gamma_trace_ = traces
-        self.n_tables_ = int(st.total_tables[0])
+        self.n_tables_ = n_tables
         self.object_ids_ = list(dataset.object_ids)
         self.training_labels_ = None if dataset.labels is None else np.asarray(dataset.labels, dtype=np.int64).copy()
         self.actions_ = None if dataset.actions is None else {a: list(v) for a, v in dataset.actions.items()}
@@ -381,14 +459,55 @@ class MHDP(BaseEstimator):
         self._finish()
         return self
 
-    def _run_sweeps(self, st, rng, cfg):
-        """``n_iter`` sweeps (and concentration updates); returns the final lam, gamma and the traces."""
+    def _run_chains(self, seed, mats, wvec, avec, cfg, n_jobs):
+        """``n_chains`` independent chains, ``n_jobs`` at a time in threads; one result per chain, in order.
+
+        Chain ``c`` draws everything (token order, sweeps) from
+        ``default_rng(SeedSequence([seed, c]))``, so its result does not depend
+        on ``n_jobs`` or on the order in which the chains finish.
+        """
+        import threading
+        from concurrent.futures import ThreadPoolExecutor
+
+        bar = None
+        if self.progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=cfg.n_chains * cfg.n_iter, desc=f"Gibbs sweeps ({cfg.n_chains} chains)", unit="sweep",
+                       leave=False, disable=None)
+        lock = threading.Lock()
+
+        def tick(st):
+            if bar is not None:
+                with lock:
+                    bar.update(1)
+
+        def one(c):
+            rng = np.random.default_rng(np.random.SeedSequence([seed, c]))
+            st = TrainState.from_counts(mats, wvec, avec, rng)
+            lam, gamma, traces = self._run_sweeps(st, rng, cfg, tick=tick)
+            return st.categories(), lam, gamma, traces, int(st.total_tables[0])
+
+        try:
+            if n_jobs == 1:
+                return [one(c) for c in range(cfg.n_chains)]
+            with ThreadPoolExecutor(max_workers=n_jobs) as ex:
+                return list(ex.map(one, range(cfg.n_chains)))
+        finally:
+            if bar is not None:
+                bar.close()
+
+    def _run_sweeps(self, st, rng, cfg, tick=None):
+        """``n_iter`` sweeps (and concentration updates); returns the final lam, gamma and the traces.
+
+        ``tick(st)``, when given, is called after each sweep (and no progress bar is shown).
+        """
         lam, gamma = cfg.lam, cfg.gamma
         trace = np.empty(cfg.n_iter)
         lam_trace = np.empty(cfg.n_iter)
         gamma_trace = np.empty(cfg.n_iter)
         bar = None
-        if self.progress:
+        if self.progress and tick is None:
             from tqdm.auto import tqdm
 
             bar = tqdm(total=cfg.n_iter, desc="Gibbs sweeps", unit="sweep", leave=False, disable=None)
@@ -400,6 +519,8 @@ class MHDP(BaseEstimator):
                 trace[i] = st.log_joint(lam, gamma)
                 lam_trace[i] = lam
                 gamma_trace[i] = gamma
+                if tick is not None:
+                    tick(st)
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix(categories=st.n_categories, tables=int(st.total_tables[0]), refresh=False)
@@ -641,6 +762,14 @@ class MHDP(BaseEstimator):
             "object_ids": self.object_ids_,
             "actions": self.actions_,
         }
+        if getattr(self, "n_chains_", 1) > 1:
+            meta["chains"] = {
+                "n_chains": int(self.n_chains_),
+                "best": int(self.best_chain_),
+                "ari": float(self.chain_ari_),
+                "log_joint": [float(x) for x in self.chain_log_joint_],
+                "score": [float(x) for x in self.chain_score_],
+            }
         arrays = {
             "category_counts": self.category_counts_,
             "category_tables": self.category_tables_,
@@ -718,6 +847,16 @@ class MHDP(BaseEstimator):
         model.gamma_trace_ = arrays["gamma_trace"]
         model.training_counts_ = {m: arrays[f"training_counts/{m}"] for m in model.modalities_}
         model.training_labels_ = arrays.get(_LABELS)
+        ch = meta.get("chains")
+        if ch is None:  # one chain (or a file from before several chains)
+            model.n_chains_, model.best_chain_, model.chain_ari_ = 1, 0, float("nan")
+            model.chain_log_joint_ = model.log_joint_[-1:].copy()
+            tail = max(1, model.log_joint_.shape[0] // 10)
+            model.chain_score_ = np.array([float(np.mean(model.log_joint_[-tail:]))])
+        else:
+            model.n_chains_, model.best_chain_, model.chain_ari_ = ch["n_chains"], ch["best"], ch["ari"]
+            model.chain_log_joint_ = np.array(ch["log_joint"], dtype=np.float64)
+            model.chain_score_ = np.array(ch["score"], dtype=np.float64)
         model._finish()
         return model
 
@@ -730,8 +869,8 @@ class MHDP(BaseEstimator):
 MAX_MEMBER_BYTES = 2**30
 _MAX_META_BYTES = 2**28
 _META_KEYS = {"format", "format_version", "mhdp_version", "params", "seed", "modalities", "dims", "weights",
-              "alpha0", "resample", "lam", "gamma", "n_tables", "object_ids", "actions"}
-_META_OPTIONAL = {"mhdp_version", "seed", "actions"}
+              "alpha0", "resample", "lam", "gamma", "n_tables", "object_ids", "actions", "chains"}
+_META_OPTIONAL = {"mhdp_version", "seed", "actions", "chains"}
 _ARRAY_KINDS = {  # member -> accepted dtype kinds, dtype it is converted to
     "category_counts": ("iuf", np.float64),
     "category_tables": ("iu", np.int64),
@@ -957,9 +1096,30 @@ def _check_meta_values(meta, mods):
             raise InputError("'actions' must map action names to lists of modalities")
         actions = {a: list(v) for a, v in normalize_actions(actions, mods).items()}
     out["actions"] = actions
+    if meta.get("chains") is not None:
+        out["chains"] = _check_chains_meta(meta["chains"])
     out["params"] = _check_params_json(meta["params"], mods)
     if out["seed"] is None and is_int(out["params"]["random_state"]):
         out["seed"] = int(out["params"]["random_state"])  # format 1: the seed was the int random_state
+    return out
+
+
+def _check_chains_meta(ch):
+    """The optional ``chains`` report of a model file (several training chains; raises InputError)."""
+    keys = {"n_chains", "best", "ari", "log_joint", "score"}
+    if not isinstance(ch, dict) or set(ch) != keys:
+        raise InputError(f"'chains' must be an object with the keys {sorted(keys)}")
+    n = check_int("chains n_chains", ch["n_chains"], minimum=2)
+    best = check_int("chains best", ch["best"], minimum=0, maximum=n - 1)
+    ari = check_real("chains ari", ch["ari"], minimum=-1.0, maximum=1.0)
+    out = {"n_chains": n, "best": best, "ari": ari}
+    for key in ("log_joint", "score"):
+        v = ch[key]
+        if not isinstance(v, list) or len(v) != n:
+            raise InputError(f"chains {key} must be a list of {n} numbers")
+        out[key] = [check_real(f"chains {key}", x) for x in v]
+    if max(out["score"]) != out["score"][best]:
+        raise InputError("chains best is not the chain with the highest score")
     return out
 
 
@@ -992,6 +1152,9 @@ def _check_params_json(params, mods):
     p["hyper_prior"] = tuple(check_positive("params hyper_prior", x, maximum=MAX_PARAMETER) for x in hp)
     if p["random_state"] is not None:
         check_int("params random_state", p["random_state"], minimum=0)
+    check_int("params n_chains", p["n_chains"], minimum=1)
+    if p["n_jobs"] is not None:
+        _check_n_jobs(p["n_jobs"], p["n_chains"])
     return p
 
 
