@@ -93,8 +93,9 @@ def run_chain(objects, dims, alpha0, weights, lam, gamma, n_sweeps, seed):
     keys = []
     for s in range(n_sweeps):
         st.sweep(rng, lam, gamma)
-        d0 = st.table_dish[st.tok_table[o0]]
-        d1 = st.table_dish[st.tok_table[o1]]
+        tab = st.token_table()
+        d0 = st.table_dish[tab[o0]]
+        d1 = st.table_dish[tab[o1]]
         keys.append((st.n_categories, bool(d0 == d1)))
         # invariants of the state
         assert st.total_tables[0] == st.n_tables.sum()
@@ -165,7 +166,7 @@ def _token_move_outcomes(st, i, lam, gamma, weights):
     n = st.tok_bin.shape[0]
     weights = np.asarray(weights, dtype=np.float64)
     w_tok = weights[st.bin_mod[st.tok_bin]]
-    tab = st.tok_table.astype(np.int64)
+    tab = st.token_table()
     dish = st.table_dish[tab].astype(np.int64)
     j_i = int(np.searchsorted(st.obj_start, i, side="right") - 1)
     b = int(st.tok_bin[i])
@@ -199,7 +200,7 @@ def _token_move_outcomes(st, i, lam, gamma, weights):
 
 
 def _seat_of(st, i):
-    tab = st.tok_table.astype(np.int64)
+    tab = st.token_table()
     mates = frozenset(int(q) for q in np.flatnonzero(tab == tab[i]) if q != i)
     if mates:
         return ("table", mates)
@@ -457,7 +458,7 @@ def test_sklearn_clone_and_params():
     bad = MHDP(lam=-1, alpha0="x")
     assert bad.lam == -1 and sklearn.base.clone(bad).alpha0 == "x"
     assert set(MHDP().get_params()) == {"n_iter", "lam", "gamma", "alpha0", "weights", "resample", "resample_hyper",
-                                        "hyper_prior", "random_state", "progress"}
+                                        "hyper_prior", "random_state", "progress", "n_chains", "n_jobs"}
 
 
 @pytest.mark.parametrize("make_rs", [lambda: None, lambda: np.random.default_rng(42)], ids=["None", "Generator"])

@@ -14,11 +14,13 @@ State layout
 Tokens (features) are stored per object, contiguously: object ``j`` owns
 tokens ``obj_start[j]:obj_start[j+1]``. ``tok_bin`` is the global bin index
 (``bin_offset[m] + x``), ``bin_mod`` maps a global bin to its modality.
-Each object owns as many table *slots* as it has tokens, and its active tables
-are kept compact: they are slots ``obj_start[j] : obj_start[j] + n_tables[j]``
+Tables live in a pool sized by tables (see :class:`TrainState`): object ``j``
+owns slots ``tab_start[j] : tab_start[j] + tab_cap[j]``, and its active tables
+are kept compact: they are slots ``tab_start[j] : tab_start[j] + n_tables[j]``
 (when a table empties, the object's last table moves into its slot and its
 tokens are relabelled). Slots past ``n_tables[j]`` have ``table_n == 0`` and
-``table_ntok == 0``. ``tok_table`` holds global slot ids.
+``table_ntok == 0``. ``tok_table`` holds table numbers within the object
+(slot = ``tab_start[j] + tok_table[i]``).
 Dishes (categories) live in rows of ``dish_bin`` (weighted counts per global
 bin) with ``dish_mod`` (weighted totals per modality) and ``dish_tables``
 (M_k); ``dish_list[:n_dishes[0]]`` lists the active ones, ``dish_free`` the
@@ -158,7 +160,7 @@ def _reset_dish(k, dish_bin, dish_mod):
 
 
 @njit(cache=True)
-def _compact_dishes(obj_start, table_dish, n_tables, dish_bin, dish_mod, dish_tables,
+def _compact_dishes(tab_start, table_dish, n_tables, dish_bin, dish_mod, dish_tables,
                     dish_list, dish_pos, n_dishes, dish_free, n_free):
     """Renumber the active dishes to rows 0..nd-1 (in their row order); free rows above."""
     nd = n_dishes[0]
@@ -185,8 +187,8 @@ def _compact_dishes(obj_start, table_dish, n_tables, dish_bin, dish_mod, dish_ta
                 dish_tables[q] = dish_tables[k]
                 dish_tables[k] = 0
                 _reset_dish(k, dish_bin, dish_mod)
-        for j in range(obj_start.shape[0] - 1):
-            base = obj_start[j]
+        for j in range(n_tables.shape[0]):
+            base = tab_start[j]
             for s in range(base, base + n_tables[j]):
                 table_dish[s] = remap[table_dish[s]]
     for q in range(nd):
@@ -278,26 +280,36 @@ def _categorical(weights, n, u):
 
 
 @njit(cache=True, nogil=True)
-def gibbs_sweep(seed, start_token, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0, dims, lam, gamma,
-                table_n, table_ntok, table_dish, n_tables, dish_bin, dish_mod, dish_tables, dish_list, dish_pos,
-                n_dishes, dish_free, n_free, total_tables, do_tables):
+def gibbs_sweep(seed, resume, rs, hw_io, start_token, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0,
+                dims, lam, gamma, tab_start, tab_cap, pool_used, table_n, table_ntok, table_dish, n_tables, dish_bin,
+                dish_mod, dish_tables, dish_list, dish_pos, n_dishes, dish_free, n_free, total_tables, do_tables):
     """One sweep of token (table) moves from ``start_token`` on, then table (dish) moves.
 
-    Returns the token index at which it stopped for lack of a free dish row
-    (the caller grows the dish arrays and calls again from there), or -1 when
-    the sweep is complete. Unassigned tokens (``tok_table == -1``) are seated
-    sequentially, which is the initialisation. Called by
-    :meth:`TrainState.sweep` only (which owns the arrays).
+    Returns -1 when the sweep is complete; ``i >= 0`` when it stopped at
+    token ``i`` for lack of a free dish row (the caller grows the dish arrays
+    and calls again from there with a new seed); ``-(i + 2)`` when it stopped
+    at token ``i`` *before touching it* for lack of room in the table pool
+    (the caller grows the pool and calls again with ``resume`` true, which
+    continues the same chain: the generator state ``rs`` and the dish rows'
+    high-water mark ``hw_io[0]`` are kept, the dishes are not renumbered).
+    Unassigned tokens (``tok_table == -1``) are seated sequentially, which is
+    the initialisation. Called by :meth:`TrainState.sweep` only (which owns
+    the arrays).
     """
-    rs = _rng_seed(seed)
+    if not resume:
+        r0 = _rng_seed(seed)
+        for q in range(4):
+            rs[q] = r0[q]
     n_obj = obj_start.shape[0] - 1
     n_mod = dims.shape[0]
     kcap = dish_bin.shape[0]
     dA = np.empty(n_mod)
     for m in range(n_mod):
         dA[m] = dims[m] * alpha0[m]
-    _compact_dishes(obj_start, table_dish, n_tables, dish_bin, dish_mod, dish_tables,
-                    dish_list, dish_pos, n_dishes, dish_free, n_free)
+    if not resume:
+        _compact_dishes(tab_start, table_dish, n_tables, dish_bin, dish_mod, dish_tables,
+                        dish_list, dish_pos, n_dishes, dish_free, n_free)
+        hw_io[0] = n_dishes[0]
     mk = np.zeros(kcap)  # M_k as floats
     for k in range(kcap):
         mk[k] = dish_tables[k]
@@ -306,12 +318,13 @@ def gibbs_sweep(seed, start_token, obj_start, tok_bin, tok_table, bin_mod, mod_w
         nt = obj_start[jj + 1] - obj_start[jj]
         if nt > maxtok:
             maxtok = nt
-    stop = _token_moves(rs, start_token, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0, dA, dims,
-                        lam, gamma, table_n, table_ntok, table_dish, n_tables, dish_bin, dish_mod, dish_tables,
-                        mk, dish_list, dish_pos, n_dishes, dish_free, n_free, total_tables, maxtok)
-    if stop >= 0 or not do_tables:
+    stop = _token_moves(rs, hw_io, start_token, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0, dA,
+                        dims, lam, gamma, tab_start, tab_cap, pool_used, table_n, table_ntok, table_dish, n_tables,
+                        dish_bin, dish_mod, dish_tables, mk, dish_list, dish_pos, n_dishes, dish_free, n_free,
+                        total_tables, maxtok)
+    if stop != -1 or not do_tables:
         return stop
-    _table_moves(rs, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0, dA, gamma, table_ntok,
+    _table_moves(rs, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0, dA, gamma, tab_start, table_ntok,
                  table_dish, n_tables, dish_bin, dish_mod, dish_tables, mk, dish_list, dish_pos, n_dishes,
                  dish_free, n_free, total_tables, maxtok)
     return -1
@@ -321,21 +334,23 @@ def gibbs_sweep(seed, start_token, obj_start, tok_bin, tok_table, bin_mod, mod_w
 
 
 @njit(inline="always")
-def _unseat_lone(i, t, b, m, w, j, base, end, tok_table, table_n, table_ntok, table_dish, n_tables, dish_bin,
+def _unseat_lone(i, t, b, m, w, j, base, end, tbase, tok_table, table_n, table_ntok, table_dish, n_tables, dish_bin,
                  dish_mod, dish_tables, mk, dish_list, dish_pos, n_dishes, dish_free, n_free, total_tables):
     """Remove token ``i``, alone at its table ``t``, with the table (the object's last table takes its
     slot) and the dish if that was its last table."""
     k = table_dish[t]
     dish_bin[k, b] -= w
     dish_mod[k, m] -= w
-    last = base + n_tables[j] - 1
+    last = tbase + n_tables[j] - 1
     if t != last:
         table_n[t] = table_n[last]
         table_ntok[t] = table_ntok[last]
         table_dish[t] = table_dish[last]
+        rl = last - tbase
+        rt = t - tbase
         for ii in range(base, end):
-            if tok_table[ii] == last:
-                tok_table[ii] = t
+            if tok_table[ii] == rl:
+                tok_table[ii] = rt
     table_n[last] = 0.0
     table_ntok[last] = 0
     table_dish[last] = 0
@@ -377,17 +392,20 @@ def _dish_mixture(hw, kt, b, m, w, a0, da, dish_bin, dish_mod, mk, dcum):
 
 
 @njit(cache=True)
-def _token_moves(rs, start_token, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0, dA, dims, lam,
-                 gamma, table_n, table_ntok, table_dish, n_tables, dish_bin, dish_mod, dish_tables, mk, dish_list,
-                 dish_pos, n_dishes, dish_free, n_free, total_tables, maxtok):
+def _token_moves(rs, hw_io, start_token, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0, dA, dims,
+                 lam, gamma, tab_start, tab_cap, pool_used, table_n, table_ntok, table_dish, n_tables, dish_bin,
+                 dish_mod, dish_tables, mk, dish_list, dish_pos, n_dishes, dish_free, n_free, total_tables, maxtok):
     """The table moves of the tokens from ``start_token`` on (see the module docstring).
 
-    Returns the token at which it stopped for lack of a free dish row, else -1.
+    Returns the token at which it stopped for lack of a free dish row, or
+    ``-(i + 2)`` for lack of room in the table pool at token ``i`` (untouched;
+    ``hw_io[0]`` then holds the high-water mark), else -1.
     """
     n_obj = obj_start.shape[0] - 1
     n_mod = dims.shape[0]
     kcap = dish_bin.shape[0]
-    hw = n_dishes[0]  # rows >= hw are free and zero
+    pool = table_n.shape[0]
+    hw = hw_io[0]  # rows >= hw are free and zero
     cum = np.empty(maxtok + 1)
     p_hi_m = np.empty(n_mod)
     t_cached = -1
@@ -398,18 +416,43 @@ def _token_moves(rs, start_token, obj_start, tok_bin, tok_table, bin_mod, mod_we
     for j in range(j0, n_obj):
         base = obj_start[j]
         end = obj_start[j + 1]
+        tbase = tab_start[j]
         i_lo = base
         if start_token > i_lo:
             i_lo = start_token
         for i in range(i_lo, end):
+            if n_tables[j] == tab_cap[j] and tab_cap[j] < end - base:
+                # the object's tables fill its region of the pool: move them to a region twice as
+                # large at the end of the pool (a relabelling of slots; the chain is unchanged)
+                newcap = 2 * tab_cap[j]
+                if newcap > end - base:
+                    newcap = end - base
+                nb = pool_used[0]
+                if nb + newcap > pool:
+                    hw_io[0] = hw
+                    return -(i + 2)
+                for q in range(n_tables[j]):
+                    table_n[nb + q] = table_n[tbase + q]
+                    table_ntok[nb + q] = table_ntok[tbase + q]
+                    table_dish[nb + q] = table_dish[tbase + q]
+                    table_n[tbase + q] = 0.0
+                    table_ntok[tbase + q] = 0
+                    table_dish[tbase + q] = 0
+                pool_used[0] = nb + newcap
+                tab_start[j] = nb
+                tab_cap[j] = newcap
+                tbase = nb
             b = tok_bin[i]
             m = bin_mod[b]
             w = mod_weight[m]
             a0 = alpha0[m]
             da = dA[m]
-            t = tok_table[i]
+            t = -1
+            r_i = tok_table[i]
+            if r_i >= 0:
+                t = tbase + r_i
             if t >= 0 and table_ntok[t] == 1:
-                _unseat_lone(i, t, b, m, w, j, base, end, tok_table, table_n, table_ntok, table_dish, n_tables,
+                _unseat_lone(i, t, b, m, w, j, base, end, tbase, tok_table, table_n, table_ntok, table_dish, n_tables,
                              dish_bin, dish_mod, dish_tables, mk, dish_list, dish_pos, n_dishes, dish_free, n_free,
                              total_tables)
                 t = -1
@@ -420,7 +463,7 @@ def _token_moves(rs, start_token, obj_start, tok_bin, tok_table, bin_mod, mod_we
             if t >= 0:
                 kt = table_dish[t]
             nt = n_tables[j]
-            S = _existing_weights(base, nt, t, kt, b, m, w, a0, da, table_n, table_dish, dish_bin, dish_mod, cum)
+            S = _existing_weights(tbase, nt, t, kt, b, m, w, a0, da, table_n, table_dish, dish_bin, dish_mod, cum)
             if total_tables[0] != t_cached:
                 # bounds of the new-table weight, which depend on T only
                 t_cached = total_tables[0]
@@ -446,7 +489,7 @@ def _token_moves(rs, start_token, obj_start, tok_bin, tok_table, bin_mod, mod_we
                 q = 0
                 while q < nt - 1 and cum[q] <= target:
                     q += 1
-                s = base + q
+                s = tbase + q
                 if s == t:
                     continue  # back at its own table
                 k = table_dish[s]
@@ -471,7 +514,7 @@ def _token_moves(rs, start_token, obj_start, tok_bin, tok_table, bin_mod, mod_we
                         return i
                     if k >= hw:
                         hw = k + 1
-                s = base + n_tables[j]
+                s = tbase + n_tables[j]
                 n_tables[j] += 1
                 table_dish[s] = k
                 table_n[s] = 0.0
@@ -479,7 +522,7 @@ def _token_moves(rs, start_token, obj_start, tok_bin, tok_table, bin_mod, mod_we
                 dish_tables[k] += 1
                 mk[k] += 1.0
                 total_tables[0] += 1
-            tok_table[i] = s
+            tok_table[i] = s - tbase
             table_n[s] += w
             table_ntok[s] += 1
             dish_bin[k, b] += w
@@ -531,11 +574,11 @@ def _sort_by_table(base, ntok, ntab, tok_table, order, cnt):
         for q in range(ntab + 1):
             cnt[q] = 0
         for i in range(base, base + ntok):
-            cnt[tok_table[i] - base + 1] += 1
+            cnt[tok_table[i] + 1] += 1
         for q in range(ntab):
             cnt[q + 1] += cnt[q]
         for i in range(base, base + ntok):
-            r = tok_table[i] - base
+            r = tok_table[i]
             order[cnt[r]] = i
             cnt[r] += 1
 
@@ -664,7 +707,7 @@ def _draw_dish(rs, hwp, lnew, gamma, mk, PN, PD, EN, ED, wts):
 
 
 @njit(cache=True)
-def _table_moves(rs, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0, dA, gamma, table_ntok,
+def _table_moves(rs, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0, dA, gamma, tab_start, table_ntok,
                  table_dish, n_tables, dish_bin, dish_mod, dish_tables, mk, dish_list, dish_pos, n_dishes,
                  dish_free, n_free, total_tables, maxtok):
     """The dish move of every table (see the module docstring)."""
@@ -672,7 +715,7 @@ def _table_moves(rs, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0,
     n_bins = dish_bin.shape[1]
     n_mod = dA.shape[0]
     kcap = dish_bin.shape[0]
-    _compact_dishes(obj_start, table_dish, n_tables, dish_bin, dish_mod, dish_tables,
+    _compact_dishes(tab_start, table_dish, n_tables, dish_bin, dish_mod, dish_tables,
                     dish_list, dish_pos, n_dishes, dish_free, n_free)
     hw = n_dishes[0]
     for k in range(kcap):
@@ -710,8 +753,9 @@ def _table_moves(rs, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0,
         if ntab == 0:
             continue
         _sort_by_table(base, ntok, ntab, tok_table, order, cnt)
+        tbase = tab_start[j]
         for r in range(ntab):
-            s = base + r
+            s = tbase + r
             end = cnt[r]
             k_old = table_dish[s]
             ng, nmg = _group_table(end - table_ntok[s], end, order, tok_bin, bin_mod, bcnt, mcnt, gbin, gbc,
@@ -778,8 +822,19 @@ def fill_tokens(seed, counts, offset, obj_start, fill, tok_bin):
 
 
 @njit(cache=True, nogil=True)
+def _obj_mod_counts(obj_start, tok_bin, bin_mod, n_mod):
+    """Tokens per object and modality, (J, n_mod) int64."""
+    J = obj_start.shape[0] - 1
+    out = np.zeros((J, n_mod), dtype=np.int64)
+    for j in range(J):
+        for i in range(obj_start[j], obj_start[j + 1]):
+            out[j, bin_mod[tok_bin[i]]] += 1
+    return out
+
+
+@njit(cache=True, nogil=True)
 def log_joint(dish_bin, dish_list, n_dishes, dish_tables, bin_mod, mod_weight, alpha0, dims,
-              obj_start, n_tables, table_n, n_w, lam, gamma):
+              tab_start, n_tables, table_n, n_w, lam, gamma):
     """Log joint of the features, the seating and the dishes (see ``MHDP.log_likelihood_``).
 
     Features given the dishes: a Dirichlet-multinomial per dish and modality, in
@@ -825,8 +880,8 @@ def log_joint(dish_bin, dish_list, n_dishes, dish_tables, bin_mod, mod_weight, a
     # tables given lambda (weighted counts); the active tables are compact per object
     llam = math.log(lam)
     glam = math.lgamma(lam)
-    for j in range(obj_start.shape[0] - 1):
-        base = obj_start[j]
+    for j in range(n_tables.shape[0]):
+        base = tab_start[j]
         for s in range(base, base + n_tables[j]):
             ll += math.lgamma(table_n[s])
         ll += n_tables[j] * llam + glam - math.lgamma(lam + n_w[j])
@@ -847,6 +902,17 @@ class TrainState:
     :meth:`sweep` is the one driver of :func:`gibbs_sweep` (used by
     :meth:`mhdp.model.MHDP.fit`, the tests and ``bench/bench_sampler.py``).
 
+    Memory: the per-token arrays are ``tok_bin`` and ``tok_table`` in the
+    narrowest dtypes the data allows (uint8 / uint16 / int32 bins by the
+    number of bins; int16 / int32 table numbers by the most tokens of one
+    object, which bounds its tables), 3 bytes per token on the synthetic
+    recipe. The tables live in a *pool* sized by tables, not tokens: object
+    ``j`` owns ``tab_cap[j]`` slots from ``tab_start[j]``; when its tables fill
+    them the kernel moves them to a region twice as large at the end of the
+    pool (``pool_used``), and when the pool is full it stops before the token
+    and :meth:`sweep` grows the pool and resumes the same chain. Between
+    sweeps the pool is repacked when more than half of it is unused.
+
     Parameters
     ----------
     obj_start : array of int, shape (J+1,)
@@ -859,14 +925,21 @@ class TrainState:
         The modality weights w^m and Dirichlet parameters alpha0^m.
     kcap : int, default=32
         Initial number of dish rows (grown by doubling as needed).
+    obj_mod_counts : array of int, shape (J, M), optional
+        Tokens per object and modality (computed from the tokens when not given).
 
     Attributes
     ----------
-    tok_table : int32 (n_tokens,)
-        Global table slot of each token (-1 before the first sweep).
-    table_n, table_ntok, table_dish : (n_tokens,)
-        Per slot: weighted size, number of tokens, dish row. Object ``j``'s
-        tables are slots ``obj_start[j] : obj_start[j] + n_tables[j]``.
+    tok_table : int16 or int32 (n_tokens,)
+        Table of each token, numbered within its object (-1 before the first sweep).
+    tab_start, tab_cap : int64 (J,)
+        Object ``j``'s region of the table pool; its tables are slots
+        ``tab_start[j] : tab_start[j] + n_tables[j]`` (compact), the rest of
+        the region is zero.
+    table_n, table_ntok, table_dish : (pool,)
+        Per slot: weighted size (float64), number of tokens, dish row (int32).
+    pool_used : int64 (1,)
+        Slots of the pool handed out to objects.
     n_tables : int64 (J,)
     dish_bin, dish_mod : float64 (kcap, D) / (kcap, M), Fortran-ordered
         Weighted counts per dish row and global bin / modality.
@@ -879,8 +952,10 @@ class TrainState:
         Weighted number of features per object.
     """
 
-    #: Most tokens the kernels address (int32 slot ids).
+    #: Most tokens the kernels address.
     MAX_TOKENS = 2**31 - 1
+    #: Initial table slots per object (at most its tokens).
+    INITIAL_TABLES = 4
 
     @classmethod
     def check_size(cls, n_tok):
@@ -888,34 +963,47 @@ class TrainState:
         if n_tok > cls.MAX_TOKENS:
             raise InputError(f"{n_tok} features in total; the sampler supports at most {cls.MAX_TOKENS}")
 
-    def __init__(self, obj_start, tok_bin, dims, weights, alpha0, kcap=32):
+    @staticmethod
+    def bin_dtype(n_bins):
+        """Narrowest dtype of the global bin numbers."""
+        return np.uint8 if n_bins <= 2**8 else np.uint16 if n_bins <= 2**16 else np.int32
+
+    @staticmethod
+    def table_dtype(max_tokens):
+        """Narrowest dtype of the per-object table numbers (and table sizes), given the most tokens of an object."""
+        return np.int16 if max_tokens < 2**15 else np.int32
+
+    def __init__(self, obj_start, tok_bin, dims, weights, alpha0, kcap=32, obj_mod_counts=None):
         self.obj_start = np.ascontiguousarray(obj_start, dtype=np.int64)
         n_tok = int(self.obj_start[-1])
         self.check_size(n_tok)
-        self.tok_bin = np.ascontiguousarray(tok_bin, dtype=np.int32)
         self.dims = np.ascontiguousarray(dims, dtype=np.int64)
+        self.D = int(self.dims.sum())
+        self.tok_bin = np.ascontiguousarray(tok_bin, dtype=self.bin_dtype(self.D))
         self.weights = np.ascontiguousarray(weights, dtype=np.float64)
         self.alpha0 = np.ascontiguousarray(alpha0, dtype=np.float64)
         self.bin_mod = np.repeat(np.arange(self.dims.shape[0]), self.dims).astype(np.int64)
         J = self.obj_start.shape[0] - 1
-        self.n_mod, self.D = int(self.dims.shape[0]), int(self.dims.sum())
+        self.n_mod = int(self.dims.shape[0])
         # weighted features per object, summed modality after modality (as the counts would be)
-        per_mod = np.zeros((J, self.n_mod), dtype=np.int64)
-        tok_obj = np.repeat(np.arange(J), np.diff(self.obj_start))
-        np.add.at(per_mod, (tok_obj, self.bin_mod[self.tok_bin]), 1)
+        if obj_mod_counts is None:
+            obj_mod_counts = _obj_mod_counts(self.obj_start, self.tok_bin, self.bin_mod, self.n_mod)
         self.n_w = np.zeros(J)
         for m in range(self.n_mod):
-            self.n_w += self.weights[m] * per_mod[:, m]
+            self.n_w += self.weights[m] * obj_mod_counts[:, m]
+        ntok = np.diff(self.obj_start)
+        self.max_obj_tokens = int(ntok.max()) if J else 0
+        tdt = self.table_dtype(self.max_obj_tokens)
         # written here (np.full, not calloc'd lazy zero pages): page faults taken inside the
         # sampler's first sweep cost more than a sequential fill
-        self.tok_table = np.full(n_tok, -1, dtype=np.int32)
-        self.table_n = np.full(n_tok, 0.0)
-        self.table_ntok = np.full(n_tok, 0, dtype=np.int32)
-        self.table_dish = np.full(n_tok, 0, dtype=np.int32)
+        self.tok_table = np.full(n_tok, -1, dtype=tdt)
         self.n_tables = np.zeros(J, dtype=np.int64)
         self.total_tables = np.zeros(1, dtype=np.int64)
         self.n_dishes = np.zeros(1, dtype=np.int64)
         self.n_free = np.zeros(1, dtype=np.int64)
+        self.rs = np.zeros(4, dtype=np.uint64)
+        self.hw_io = np.zeros(1, dtype=np.int64)
+        self._repack(np.minimum(ntok, self.INITIAL_TABLES))
         self._alloc(kcap)
 
     @classmethod
@@ -930,19 +1018,64 @@ class TrainState:
         dims = np.array([c.shape[1] for c in counts], dtype=np.int64)
         bin_offset = np.concatenate([[0], np.cumsum(dims)]).astype(np.int64)
         J = counts[0].shape[0]
-        tot = np.zeros(J, dtype=np.int64)
-        for c in counts:
-            tot += c.sum(axis=1)
+        per_mod = np.empty((J, len(counts)), dtype=np.int64)
+        for mi, c in enumerate(counts):
+            per_mod[:, mi] = c.sum(axis=1)
+        tot = per_mod.sum(axis=1)
         obj_start = np.concatenate([[0], np.cumsum(tot)]).astype(np.int64)
         cls.check_size(int(obj_start[-1]))
-        tok_bin = np.empty(int(obj_start[-1]), dtype=np.int32)
+        tok_bin = np.empty(int(obj_start[-1]), dtype=cls.bin_dtype(int(dims.sum())))
         fill = obj_start[:-1].copy()
         for j0 in range(0, J, 4096):  # blocks of objects, so their tokens stay in cache across modalities
             j1 = min(J, j0 + 4096)
             for mi, c in enumerate(counts):
                 fill_tokens(int(rng.integers(0, _U32)), c[j0:j1], int(bin_offset[mi]),
                             obj_start[j0 : j1 + 1], fill[j0:j1], tok_bin)
-        return cls(obj_start, tok_bin, dims, weights, alpha0, kcap=kcap)
+        return cls(obj_start, tok_bin, dims, weights, alpha0, kcap=kcap, obj_mod_counts=per_mod)
+
+    # ------------------------------------------------------------ the table pool
+    def _repack(self, caps, size=None):
+        """Lay the table pool out afresh: object ``j`` gets ``caps[j]`` slots (>= its tables), in object
+        order, in a pool of ``size`` slots (default: the caps' sum plus a quarter); the tables keep their
+        numbers within their objects."""
+        caps = np.asarray(caps, dtype=np.int64)
+        start = np.zeros(caps.shape[0], dtype=np.int64)
+        np.cumsum(caps[:-1], out=start[1:])
+        used = int(caps.sum())
+        if size is None:
+            size = used + used // 4 + 16
+        tdt = self.tok_table.dtype
+        table_n = np.zeros(size)
+        table_ntok = np.zeros(size, dtype=tdt)
+        table_dish = np.zeros(size, dtype=np.int32)
+        nt = self.n_tables
+        T = int(nt.sum())
+        if T:
+            obj = np.repeat(np.arange(nt.shape[0]), nt)
+            within = np.arange(T, dtype=np.int64) - np.repeat(np.cumsum(nt) - nt, nt)
+            src = self.tab_start[obj] + within
+            dst = start[obj] + within
+            del obj, within
+            table_n[dst] = self.table_n[src]
+            table_ntok[dst] = self.table_ntok[src]
+            table_dish[dst] = self.table_dish[src]
+        self.tab_start, self.tab_cap = start, caps.copy()
+        self.table_n, self.table_ntok, self.table_dish = table_n, table_ntok, table_dish
+        self.pool_used = np.array([used], dtype=np.int64)
+
+    def _grow_pool(self):
+        """More room at the end of the pool (called when the kernel ran out of it): repacked, the
+        regions kept, the pool twice their total."""
+        caps = self.tab_cap
+        used = int(caps.sum())
+        self._repack(caps, size=2 * used + 4 * int(caps.max()) + 16)
+
+    def _shrink_pool(self):
+        """Between sweeps: repack when more than half the pool is not needed (regions of 2 x tables, >= 4)."""
+        ntok = np.diff(self.obj_start)
+        want = np.minimum(ntok, np.maximum(2 * self.n_tables, self.INITIAL_TABLES))
+        if self.table_n.shape[0] > 2 * int(want.sum()) + 1024:
+            self._repack(np.maximum(want, self.n_tables))
 
     _DISH_ARRAYS = ("dish_bin", "dish_mod", "dish_tables", "dish_list", "dish_pos", "dish_free")
 
@@ -1011,25 +1144,35 @@ class TrainState:
         rng = check_random_state(random_state)
         start = int(first_token)
         calls = 0
+        resume = False
+        seed = 0
+        self._shrink_pool()
         while True:
-            self.ensure_capacity()
-            seed = int(rng.integers(0, _U32))
+            if not resume:
+                # (a resumed call continues the chain: the dish rows must stay as they are)
+                self.ensure_capacity()
+                seed = int(rng.integers(0, _U32))
             calls += 1
             stop = gibbs_sweep(
-                seed, start, self.obj_start, self.tok_bin, self.tok_table, self.bin_mod, self.weights,
-                self.alpha0, self.dims, float(lam), float(gamma), self.table_n, self.table_ntok, self.table_dish,
-                self.n_tables, self.dish_bin, self.dish_mod, self.dish_tables, self.dish_list, self.dish_pos,
-                self.n_dishes, self.dish_free, self.n_free, self.total_tables, bool(do_tables),
+                seed, resume, self.rs, self.hw_io, start, self.obj_start, self.tok_bin, self.tok_table, self.bin_mod,
+                self.weights, self.alpha0, self.dims, float(lam), float(gamma), self.tab_start, self.tab_cap,
+                self.pool_used, self.table_n, self.table_ntok, self.table_dish, self.n_tables, self.dish_bin,
+                self.dish_mod, self.dish_tables, self.dish_list, self.dish_pos, self.n_dishes, self.dish_free,
+                self.n_free, self.total_tables, bool(do_tables),
             )
-            if stop < 0:
+            if stop == -1:
                 return calls
-            self.grow()
-            start = stop
+            if stop >= 0:  # no free dish row: grow the dish arrays, go on with a new seed
+                self.grow()
+                start, resume = stop, False
+            else:  # no room in the table pool: grow it, resume the same chain
+                self._grow_pool()
+                start, resume = -stop - 2, True
 
     def log_joint(self, lam, gamma) -> float:
         """Log joint of the features, the seating and the dishes (see ``MHDP.log_joint_``)."""
         return log_joint(self.dish_bin, self.dish_list, self.n_dishes, self.dish_tables, self.bin_mod,
-                         self.weights, self.alpha0, self.dims, self.obj_start, self.n_tables, self.table_n,
+                         self.weights, self.alpha0, self.dims, self.tab_start, self.n_tables, self.table_n,
                          self.n_w, float(lam), float(gamma))
 
     def resample_concentrations(self, rng, lam, gamma, a, b, n_rounds=5):
@@ -1043,9 +1186,15 @@ class TrainState:
         """Number of active dishes."""
         return int(self.n_dishes[0])
 
+    def token_table(self) -> np.ndarray:
+        """Global pool slot of every token's table (int64; -1 where unseated)."""
+        tok_obj = np.repeat(np.arange(self.n_tables.shape[0]), np.diff(self.obj_start))
+        r = self.tok_table.astype(np.int64)
+        return np.where(r >= 0, self.tab_start[tok_obj] + r, -1)
+
     def token_dish(self) -> np.ndarray:
         """Dish row of every token."""
-        return self.table_dish[self.tok_table]
+        return self.table_dish[self.token_table()]
 
     def categories(self):
         """The final state, categories compacted and ordered.
@@ -1054,13 +1203,17 @@ class TrainState:
         M_k and the (J, C) P(k | X_j), the categories ordered by the first
         object for which each is the argmax.
         """
-        obj_start, J = self.obj_start, self.obj_start.shape[0] - 1
+        J = self.obj_start.shape[0] - 1
         active = np.sort(self.dish_list[: self.n_dishes[0]])
-        slots = np.flatnonzero(self.table_ntok > 0)
-        slot_obj = np.searchsorted(obj_start, slots, side="right") - 1
-        post = np.zeros((J, self.dish_bin.shape[0]))
-        np.add.at(post, (slot_obj, self.table_dish[slots]), self.table_n[slots])
-        post = post[:, active] / self.n_w[:, None]
+        nt = self.n_tables
+        T = int(nt.sum())
+        slot_obj = np.repeat(np.arange(J), nt)
+        slots = self.tab_start[slot_obj] + (np.arange(T, dtype=np.int64) - np.repeat(np.cumsum(nt) - nt, nt))
+        col = np.full(self.dish_bin.shape[0], -1, dtype=np.int64)
+        col[active] = np.arange(active.shape[0])
+        post = np.zeros((J, active.shape[0]))
+        np.add.at(post, (slot_obj, col[self.table_dish[slots]]), self.table_n[slots])
+        post = post / self.n_w[:, None]
         am = np.argmax(post, axis=1)
         first = np.full(active.shape[0], J + np.arange(active.shape[0]))
         for j in range(J - 1, -1, -1):
