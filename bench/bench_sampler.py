@@ -186,6 +186,7 @@ class _KernelTimer:
         self.lj_s = 0.0
         self.first_call = None  # perf_counter of the first sweep (end of fit's setup)
         self.last_end = None  # perf_counter at the end of the last sweep / log joint (start of the final state)
+        self.state_bytes = None  # bytes of the state's arrays after the last sweep (not in a legacy tree)
 
     def __enter__(self):
         timer = self
@@ -222,6 +223,7 @@ class _KernelTimer:
                 timer.first_call = t0
             r = sweep(st, rng, lam, gamma, **kw)
             timer.last_end = time.perf_counter()
+            timer.state_bytes = sum(v.nbytes for v in vars(st).values() if hasattr(v, "nbytes"))
             timer.sweep_s.append(timer.last_end - t0)
             timer.sweep_cpu_s.append(time.process_time() - c0)
             return r
@@ -270,6 +272,7 @@ def work_mhdp(n, sweeps):
         "legacy_timer": kt.legacy,
         "n_topics": int(est.n_categories_),
         "n_tables": int(est.n_tables_),
+        "state_bytes": kt.state_bytes,
     }
     out.update(mem.peak())
     return out
@@ -404,6 +407,7 @@ def summarise(n, runs_m, runs_t, runs_b=()):
         "mhdp_peak_mb": med(r["peak_mb"] for r in runs_m),
         "mhdp_topics": runs_m[0]["n_topics"],
         "mhdp_tables": runs_m[0]["n_tables"],
+        "mhdp_state_bytes_per_feature": (runs_m[0]["state_bytes"] / f if runs_m[0].get("state_bytes") else None),
     }
     row["mhdp_bytes_per_feature"] = row["mhdp_peak_mb"] * 2**20 / f
     if runs_t:
@@ -426,6 +430,8 @@ def summarise(n, runs_m, runs_t, runs_b=()):
         row["baseline_kernel_cpu_mups"] = med(_mups(f, s, r["kernel_cpu_s"]) for r in runs_b)
         row["mhdp_kernel_cpu_mups"] = med(_mups(f, s, r["kernel_cpu_s"]) for r in runs_m)
         row["vs_baseline_kernel_cpu"] = row["mhdp_kernel_cpu_mups"] / row["baseline_kernel_cpu_mups"]
+        row["baseline_peak_mb"] = med(r["peak_mb"] for r in runs_b)
+        row["baseline_bytes_per_feature"] = row["baseline_peak_mb"] * 2**20 / f
     return row
 
 
@@ -461,7 +467,7 @@ def print_table(rows):
         print("against the baseline tree (--baseline-src), same runs interleaved; ratio = this tree / baseline")
         print("(kernel cpu: the sweeps' process CPU time, less sensitive to other load than the wall clock)")
         hdr = (f"{'objects':>8} {'fit base':>9} {'fit this':>9} {'ratio':>6} {'kern base':>9} {'kern this':>9} {'ratio':>6} "
-               f"{'cpu base':>9} {'cpu this':>9} {'ratio':>6} {'K base':>6} {'K this':>6}")
+               f"{'cpu base':>9} {'cpu this':>9} {'ratio':>6} {'K base':>6} {'K this':>6} {'B/f base':>8} {'B/f this':>8}")
         print(hdr)
         print("-" * len(hdr))
         for r in rows:
@@ -469,8 +475,14 @@ def print_table(rows):
                 f"{r['n_objects']:>8} {r['baseline_fit_mups']:>9.3f} {r['mhdp_fit_mups']:>9.3f} {r['vs_baseline_fit']:>6.3f} "
                 f"{r['baseline_kernel_mups']:>9.3f} {r['mhdp_kernel_mups']:>9.3f} {r['vs_baseline_kernel']:>6.3f} "
                 f"{r['baseline_kernel_cpu_mups']:>9.3f} {r['mhdp_kernel_cpu_mups']:>9.3f} {r['vs_baseline_kernel_cpu']:>6.3f} "
-                f"{r['baseline_topics']:>6} {r['mhdp_topics']:>6}"
+                f"{r['baseline_topics']:>6} {r['mhdp_topics']:>6} {r['baseline_bytes_per_feature']:>8.1f} "
+                f"{r['mhdp_bytes_per_feature']:>8.1f}"
             )
+    if rows and rows[0].get("mhdp_state_bytes_per_feature"):
+        print()
+        print("sampler state after the last sweep (TrainState's arrays), bytes per feature: "
+              + ", ".join(f"{r['n_objects']} objects {r['mhdp_state_bytes_per_feature']:.2f}" for r in rows
+                          if r.get("mhdp_state_bytes_per_feature")))
 
 
 def _print_profile(prof):
