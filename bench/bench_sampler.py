@@ -42,6 +42,8 @@ baseline and the kernel's peak-RSS counter is reset (``echo 5 >
 /proc/self/clear_refs``); after the run, ``VmHWM`` minus that baseline is the
 memory the library needed to fit (its copy of the data, its state, temporaries).
 The whole-process peak (``ru_maxrss``) is in the JSON as ``rss_total_mb``.
+The bytes of the sampler state's arrays after the last sweep (``state_bytes``, a
+lower bound of the peak that does not depend on the allocator) are printed per feature.
 Without ``clear_refs`` (not Linux) the peak is ``ru_maxrss`` - baseline, which
 may be inflated by the warm-up.
 

@@ -3,7 +3,8 @@
 Private module. :class:`TrainState` owns the state arrays and
 :meth:`TrainState.sweep` is the one driver of the compiled sweep
 :func:`gibbs_sweep`, used by :meth:`mhdp.model.MHDP.fit`, by the tests and by
-``bench/bench_sampler.py``. Every kernel is single-threaded and seeds its
+``bench/bench_sampler.py``. Every kernel is single-threaded, releases the GIL
+(so several chains run in threads, :class:`mhdp.model.MHDP` ``n_chains``) and seeds its
 generator at entry, so a seed gives the same chain bit for bit: the kernels
 use a xoshiro256+ generator of their own (``_rand``, several times cheaper per
 draw than numba's ``np.random``). Recognition of new objects is in
