@@ -70,7 +70,7 @@ def test_recognition_cache_resamples_each_modality_once_and_order_free(small_mod
     from mhdp.model import MHDP
 
     m = MHDP(n_iter=20, resample={"m1": 12, "m2": 7}, random_state=0).fit(small_data)
-    ap = ActivePerception(m, n_samples=200, random_state=0)
+    ap = ActivePerception(m, n_samples=200, random_state=0, calibrate=False)
     full = small_data.observation(4)
     a = ap.cache(11)
     a.add(full)
