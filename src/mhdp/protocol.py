@@ -25,6 +25,7 @@ from typing import Sequence
 
 import numpy as np
 
+from . import _parallel as _par
 from . import selection as _sel
 from ._validation import check_int, check_random_state, normalize_actions, remaining_actions, spawn_seed
 from .active import ActivePerception, AdaptiveMC, kl_divergence
@@ -434,7 +435,8 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
              n_samples: int = 5000, n_chains: int = 4, burn_in: int = 100, n_resamples: int = 1, seeds: int = 1,
              random_state=0, reference="auto", objects=None, costs=None, time_budget=None, stop_gain_below=None,
              stop_confidence_above=None, mc: AdaptiveMC | None = None, combine: str = "joint",
-             progress: bool = False) -> EvaluationResult:
+             progress: bool = False, workers: int | None = 1, backend: str = "processes", ray_address: str | None = None,
+             threads: int | None = None) -> EvaluationResult:
     """The simulated active-perception protocol of sections 5 and 6 of the paper.
 
     Methods: ``greedy`` (Algorithm 1), ``lazy`` (Algorithm 2, Minoux),
@@ -470,7 +472,26 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
     costs, time_budget, stop_gain_below, stop_confidence_above, mc, combine
         As for :class:`mhdp.session.Session` (``stop_gain``, ``stop_confidence``).
     progress : bool
-        Show a progress bar.
+        Show a progress bar (one bar across all workers).
+    workers : int or None, default=1
+        Run the tasks (one object for one seed, all its methods together) on
+        this many worker processes, or with ``backend="ray"`` this many Ray
+        tasks in flight (None: as many as the cluster's CPUs allow). 1 with
+        the processes backend runs in this process. The result is bit for
+        bit the serial one whatever ``workers`` and ``backend``: only
+        ``wall`` differs.
+    backend : {"processes", "ray"}, default="processes"
+        Local processes (``spawn``; a worker that dies has its tasks rerun
+        on a fresh pool), or Ray (``pip install 'mhdp[ray]'``; failed tasks
+        are retried). See :mod:`mhdp._parallel`.
+    ray_address : str, optional
+        The Ray cluster to use (default: the one this process has
+        initialised, else a new local one with ``workers x threads`` CPUs).
+    threads : int, optional
+        numba kernel threads per worker. Default: ``cores // workers`` for
+        processes (so that workers x threads <= cores), 1 for Ray (each task
+        asks Ray for ``threads`` CPUs); in this process (``workers=1``),
+        numba's own setting unless given.
 
     Returns
     -------
@@ -485,39 +506,89 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
     idx = list(range(test.n_objects)) if objects is None else [check_int("object index", j, 0, test.n_objects - 1) for j in objects]
     seed_runs = [spawn_seed(rng) for _ in range(seeds)]
     object_seeds = [[s + j for j in idx] for s in seed_runs]
+    workers, backend, threads = _check_execution(workers, backend, threads)
+    # every task is (position, row in ``counts``, reference, object seed, keep details); its seed is fixed above
+    counts = {m: test.counts[m][idx] for m in test.modalities}  # the evaluated objects' rows, as arrays
+    tasks = [(s * len(idx) + oi, oi, int(ref[j]), object_seeds[s][oi], s == 0) for s in range(seeds) for oi, j in enumerate(idx)]
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=seeds * len(idx), desc="evaluate", unit="object", leave=False, disable=None)
+        bar = tqdm(total=len(tasks), desc="evaluate", unit="object", leave=False, disable=None)
     t0 = _time.perf_counter()
-    runs = {m: [] for m in setup.methods}
-    full = []
     try:
-        for s in range(seeds):
-            rows = {m: [] for m in setup.methods}
-            for oi, j in enumerate(idx):
-                try:
-                    res = _object_runs(setup, test.observation(j), int(ref[j]), object_seeds[s][oi], keep_details=s == 0)
-                except InputError as exc:
-                    raise InputError(f"test object {test.object_ids[j]!r}: {exc}") from None
-                for m in setup.methods:
-                    rows[m].append(res["runs"][m])
-                if s == 0:
-                    full.append(res["full"].tolist())
-                if bar is not None:
-                    bar.update(1)
-            for m in setup.methods:
-                runs[m].append(rows[m])
+        results = _run_tasks(setup, model, counts, tasks, workers, backend, threads, ray_address, bar)
+    except _par._TaskError as exc:
+        raise InputError(f"test object {test.object_ids[idx[exc.row]]!r}: {exc.message}") from None
     finally:
         if bar is not None:
             bar.close()
+    seconds = _time.perf_counter() - t0
+    runs = {m: [[results[s * len(idx) + oi]["runs"][m] for oi in range(len(idx))] for s in range(seeds)] for m in setup.methods}
+    full = [results[oi]["full"].tolist() for oi in range(len(idx))]
+    task_s = [r["seconds"] for r in results]
+    serial = workers == 1 and backend == "processes"
+    if threads is None:
+        threads = _par.kernel_threads() if serial else _par.default_threads(workers or 1, backend)
+    wall = {"seconds": seconds, "workers": workers, "backend": "serial" if serial else backend, "threads": threads, "tasks": len(tasks), "task_seconds_total": float(sum(task_s)),
+            "task_seconds_mean": float(np.mean(task_s))}
     per_method = {m: _summarise(m, runs[m], seeds, options["costs"], setup.cand) for m in setup.methods}
     return EvaluationResult(methods=list(setup.methods), initial=list(setup.initial), candidates=list(setup.cand),
                             n_samples=setup.ap.n_samples, seeds=seeds, objects=[test.object_ids[j] for j in idx],
                             object_seeds=object_seeds, reference=[int(ref[j]) for j in idx], reference_rule=rule,
                             n_categories=model.n_categories_, full_posterior=full, per_method=per_method,
-                            wall={"seconds": _time.perf_counter() - t0})
+                            wall=wall)
+
+
+def _check_execution(workers, backend, threads):
+    if backend not in _par.BACKENDS:
+        raise InputError(f"backend must be one of {', '.join(_par.BACKENDS)}, got {backend!r}")
+    if workers is None:
+        if backend != "ray":
+            raise InputError("workers=None (as many as the cluster allows) needs backend='ray'")
+    else:
+        workers = check_int("workers", workers, minimum=1)
+    if threads is not None:
+        threads = check_int("threads", threads, minimum=1)
+    return workers, backend, threads
+
+
+def _run_tasks(setup, model, counts, tasks, workers, backend, threads, ray_address, bar) -> list:
+    """The results of the tasks in task order: in this process, or on workers (:mod:`mhdp._parallel`)."""
+    def tick(_res):
+        if bar is not None:
+            bar.update(1)
+
+    if workers == 1 and backend == "processes":
+        previous = None
+        if threads is not None:
+            import numba
+
+            previous = numba.get_num_threads()
+            _par._set_threads(threads)
+        try:
+            out = []
+            for task in tasks:
+                res = _par.run_task(setup, counts, task)
+                if "error" in res:
+                    raise _par._TaskError(res["row"], res["error"])
+                res["runs"] = {m: _Run(**d) for m, d in res["runs"].items()}
+                out.append(res)
+                tick(res)
+            return out
+        finally:
+            if previous is not None:
+                _par._set_threads(previous)
+    spec = {"initial": list(setup.initial), "methods": list(setup.methods), "cand": list(setup.cand),
+            "actions": {a: list(v) for a, v in setup.ap.actions.items()}, "n_samples": setup.ap.n_samples,
+            "n_chains": setup.ap.n_chains, "burn_in": setup.ap.burn_in, "n_resamples": setup.ap.n_resamples,
+            "options": dict(setup.options, mc=None if setup.options["mc"] is None else dataclasses.asdict(setup.options["mc"])),
+            "counts": counts}
+    out = _par.run_tasks(spec, model, tasks, workers=workers, backend=backend, threads=threads, ray_address=ray_address,
+                         on_result=tick)
+    for res in out:
+        res["runs"] = {m: _Run(**d) for m, d in res["runs"].items()}
+    return out
 
 
 def _curves_vs_time(tm, kl, acc, costs, cand):

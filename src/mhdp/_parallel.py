@@ -1,0 +1,374 @@
+"""Running the protocol's per-object tasks on worker processes or on a Ray cluster.
+
+:func:`mhdp.protocol.evaluate` splits its work into *tasks*: one test object
+for one seed, every method of that object together (they share the object's
+recognitions, which is what makes the comparison paired). Each task is a pure
+function of plain data -- the object's counts, its reference category, its
+seed (derived up front from the run's seed and the task's position, never
+from the order of completion) -- and of the run's settings, so the tasks can
+run anywhere in any order and the combined result is bit for bit the serial
+one.
+
+What crosses to a worker is plain data only: the model as the bytes or the
+path of the ``.npz`` written by :meth:`MHDP.save` (read back with
+``allow_pickle=False`` by :meth:`MHDP.load`), the settings as numbers,
+strings, lists and dicts, each object's counts as arrays. Every worker
+rebuilds the :class:`~mhdp.active.ActivePerception` and the protocol's setup
+from these once and keeps it for its later tasks. What comes back is the
+runs' arrays and lists. (The transport between processes -- multiprocessing
+queues, Ray's object store -- serialises these containers; nothing of the
+estimator's internals is pickled.)
+
+Backends
+--------
+``"processes"``
+    A :class:`concurrent.futures.ProcessPoolExecutor` with the ``spawn``
+    start method (numba's threading layer is not safe across ``fork``). A
+    worker that dies (killed, out of memory) breaks the pool: the tasks that
+    had not finished are resubmitted to a fresh pool (at most
+    ``max_restarts`` times). Workers ignore SIGINT; on Ctrl-C (or any error)
+    the parent cancels the queued tasks and terminates the workers.
+``"ray"``
+    Remote tasks on the Ray cluster at ``ray_address`` (a local one, with
+    ``workers x threads`` CPUs, when no address is given and Ray is not
+    initialised yet). Each task asks for ``threads`` CPUs; a task whose worker
+    dies is retried by Ray (``max_retries``); on Ctrl-C the tasks in flight
+    are cancelled (``ray.cancel(force=True)``). The nodes must have mhdp
+    installed (the same version).
+
+Threads
+-------
+numba's parallel kernels use every core by default, so a serial evaluation
+already keeps all cores busy. Each worker therefore runs its kernels on
+``threads`` threads (``numba.set_num_threads`` in the worker), by default
+``max(1, cores // workers)`` for processes and 1 for Ray, so that
+``workers x threads <= cores``. The kernels give the same bits whatever the
+thread count.
+
+Test hook
+---------
+The environment variable ``MHDP_TEST_CRASH_ONCE="<task index>:<marker file>"``
+makes the worker that runs that task exit abruptly (``os._exit``) when the
+marker file does not exist yet, after creating it: the task dies once, as if
+the worker were killed, and must be rerun. It is read in the worker and meant
+for the tests only.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+__all__ = ["BACKENDS", "available_cores", "default_threads", "run_tasks"]
+
+BACKENDS = ("processes", "ray")
+CRASH_HOOK = "MHDP_TEST_CRASH_ONCE"
+
+# per worker process: the setup built from the spec, keyed by the spec's digest
+_STATE: dict = {}
+
+
+def available_cores() -> int:
+    """CPU cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def kernel_threads() -> int:
+    """numba's kernel threads in this process now."""
+    import numba
+
+    return int(numba.get_num_threads())
+
+
+def default_threads(workers: int, backend: str) -> int:
+    """Kernel threads per worker by default: ``cores // workers`` for processes (at least 1), 1 for Ray."""
+    if backend == "ray":
+        return 1
+    return max(1, available_cores() // max(1, workers))
+
+
+# ---------------------------------------------------------------------------
+# Worker side
+# ---------------------------------------------------------------------------
+
+
+def _set_threads(threads) -> None:
+    if threads is None:
+        return
+    import numba
+
+    numba.set_num_threads(max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS)))
+
+
+def _build_setup(spec: dict):
+    """The protocol's setup from the plain spec (model read from its .npz, allow_pickle=False)."""
+    from .active import ActivePerception, AdaptiveMC
+    from .model import MHDP
+    from .protocol import _Setup
+
+    if spec.get("model_path") is not None:
+        model = MHDP.load(spec["model_path"])
+    else:
+        with tempfile.TemporaryDirectory(prefix="mhdp-worker-") as tmp:
+            path = Path(tmp) / "model.npz"
+            path.write_bytes(spec["model_bytes"])
+            model = MHDP.load(path)
+    opt = dict(spec["options"])
+    opt["mc"] = None if opt["mc"] is None else AdaptiveMC(**opt["mc"])
+    ap = ActivePerception(model, {a: tuple(v) for a, v in spec["actions"].items()}, n_samples=spec["n_samples"],
+                          burn_in=spec["burn_in"], n_chains=spec["n_chains"], n_resamples=spec["n_resamples"])
+    return _Setup(ap, tuple(spec["initial"]), tuple(spec["methods"]), list(spec["cand"]), opt)
+
+
+def _setup_for(spec: dict):
+    if _STATE.get("key") != spec["key"]:
+        _STATE.clear()
+        _STATE["setup"] = _build_setup(spec)
+        _STATE["counts"] = spec["counts"]
+        _STATE["key"] = spec["key"]
+    return _STATE["setup"]
+
+
+def _crash_hook(index: int) -> None:
+    """The test hook (see the module docstring): die once on the named task."""
+    hook = os.environ.get(CRASH_HOOK)
+    if not hook:
+        return
+    which, _, marker = hook.partition(":")
+    if which.strip() == str(index) and marker and not os.path.exists(marker):
+        Path(marker).write_text(str(os.getpid()))
+        os._exit(70)
+
+
+def run_task(setup, counts: dict, task: tuple) -> dict:
+    """One task ``(index, row, reference, object seed, keep details)`` on a setup: plain results.
+
+    ``counts[m][row]`` are the object's counts in modality ``m``. Returns
+    ``{"index", "runs": {method: dict of a _Run's fields}, "full": posterior, "seconds"}``,
+    or ``{"index", "row", "error": message}`` for bad input (the parent names the object).
+    """
+    from .errors import InputError
+    from .protocol import _object_runs
+
+    index, row, ref_j, seed, keep = task
+    obs = {m: c[row].copy() for m, c in counts.items()}
+    t0 = time.perf_counter()
+    try:
+        res = _object_runs(setup, obs, ref_j, seed, keep)
+    except InputError as exc:
+        return {"index": index, "row": row, "error": str(exc)}
+    return {"index": index, "runs": {m: dataclasses.asdict(r) for m, r in res["runs"].items()}, "full": res["full"],
+            "seconds": time.perf_counter() - t0}
+
+
+def _init_process_worker(spec: dict, threads) -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and terminates the workers
+    _set_threads(threads)
+    _setup_for(spec)
+
+
+def _process_task(task: tuple) -> dict:
+    _crash_hook(task[0])
+    return run_task(_STATE["setup"], _STATE["counts"], task)
+
+
+def _ray_task(spec: dict, threads, task: tuple) -> dict:
+    _set_threads(threads)
+    _crash_hook(task[0])
+    return run_task(_setup_for(spec), _STATE["counts"], task)
+
+
+# ---------------------------------------------------------------------------
+# Parent side
+# ---------------------------------------------------------------------------
+
+
+class WorkerDied(RuntimeError):
+    """Worker processes kept dying: the evaluation gave up after ``max_restarts`` fresh pools."""
+
+
+def run_tasks(spec: dict, model, tasks: list, *, workers: int | None, backend: str, threads=None, ray_address=None,
+              on_result=None, max_restarts: int = 3) -> list:
+    """Run ``tasks`` on ``workers`` workers; the results in task order.
+
+    Parameters
+    ----------
+    spec : dict
+        The setup as plain data (see :func:`_build_setup`), without the model;
+        ``counts`` holds the evaluated objects' rows (modality -> array).
+    model : MHDP
+        Written once to a temporary ``.npz`` (processes: its path is sent;
+        Ray: its bytes, put once in the object store).
+    tasks : list of tuple
+        ``(index, row, reference, object seed, keep details)``, index = position.
+    workers : int or None
+        Processes, or Ray tasks in flight (None: as many as the cluster's CPUs allow).
+    backend : {"processes", "ray"}
+    threads : int or None
+        Kernel threads per worker (default :func:`default_threads`).
+    on_result : callable, optional
+        Called with each result as it arrives (progress).
+    max_restarts : int
+        Fresh process pools after a worker died, at most (Ray: task retries).
+    """
+    with tempfile.TemporaryDirectory(prefix="mhdp-eval-") as tmp:
+        path = Path(tmp) / "model.npz"
+        model.save(path)
+        blob = path.read_bytes()
+        spec = dict(spec, key=f"{os.getpid()}-{time.time_ns()}-{hashlib.sha256(blob).hexdigest()[:16]}")
+        if backend == "ray":
+            spec["model_bytes"] = blob
+            out = _run_ray(spec, tasks, workers, threads, ray_address, on_result, max_restarts)
+        else:
+            spec["model_path"] = str(path)
+            out = _run_processes(spec, tasks, workers, threads, on_result, max_restarts)
+    return [out[i] for i in range(len(tasks))]
+
+
+@contextlib.contextmanager
+def _main_not_rerun():
+    """Start workers without re-running the caller's script in them.
+
+    ``spawn`` workers re-execute the main script (``__main__.__file__``) unless
+    it is guarded by ``if __name__ == "__main__"``; the workers need nothing of
+    it (their functions live in this module), so the path is hidden while the
+    pool starts its processes.
+    """
+    main = sys.modules.get("__main__")
+    had = main is not None and getattr(main, "__spec__", None) is None and hasattr(main, "__file__")
+    if had:
+        path = main.__file__
+        del main.__file__
+    try:
+        yield
+    finally:
+        if had:
+            main.__file__ = path
+
+
+def _run_processes(spec, tasks, workers, threads, on_result, max_restarts) -> dict:
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    workers = max(1, int(workers or 1))
+    threads = default_threads(workers, "processes") if threads is None else threads
+    ctx = multiprocessing.get_context("spawn")
+    pending = {t[0]: t for t in tasks}
+    done: dict = {}
+    deaths = 0
+    while pending:
+        pool = ProcessPoolExecutor(max_workers=min(workers, len(pending)), mp_context=ctx,
+                                   initializer=_init_process_worker, initargs=(spec, threads))
+        procs: list = []
+        broken = None
+        clean = False
+        try:
+            with _main_not_rerun():  # processes start on submit
+                futs = {pool.submit(_process_task, t): i for i, t in pending.items()}
+            procs = list((getattr(pool, "_processes", None) or {}).values())
+            waiting = set(futs)
+            while waiting:
+                finished, waiting = wait(waiting, return_when=FIRST_COMPLETED)
+                procs = list((getattr(pool, "_processes", None) or {}).values()) or procs
+                for f in finished:
+                    try:
+                        res = f.result()
+                    except BrokenProcessPool as exc:
+                        broken = exc
+                        continue
+                    _accept(res, pending, done, on_result)
+                if broken is not None:
+                    for f in waiting:  # finished before the pool broke: keep them
+                        if f.done() and not f.cancelled() and f.exception() is None:
+                            _accept(f.result(), pending, done, on_result)
+                    break
+            clean = broken is None
+        finally:
+            if clean:
+                pool.shutdown(wait=True)
+            else:  # Ctrl-C, an error, or a dead worker: stop everything now
+                pool.shutdown(wait=False, cancel_futures=True)
+                for p in procs:
+                    if p.is_alive():
+                        p.terminate()
+                for p in procs:
+                    p.join(timeout=5)
+        if broken is not None:
+            deaths += 1
+            if deaths > max_restarts:
+                raise WorkerDied(f"worker processes died {deaths} times ({len(pending)} tasks unfinished); last: {broken}") from broken
+    return done
+
+
+def _accept(res: dict, pending: dict, done: dict, on_result) -> None:
+    if "error" in res:
+        raise _TaskError(res["row"], res["error"])
+    pending.pop(res["index"], None)
+    done[res["index"]] = res
+    if on_result is not None:
+        on_result(res)
+
+
+class _TaskError(Exception):
+    """Bad input found by a worker (the parent turns it into an InputError naming the object)."""
+
+    def __init__(self, row, message):
+        super().__init__(message)
+        self.row = row
+        self.message = message
+
+
+def _run_ray(spec, tasks, workers, threads, address, on_result, max_retries) -> dict:
+    try:
+        import ray
+    except ImportError:
+        from .errors import InputError
+
+        raise InputError("backend 'ray' needs Ray: pip install 'mhdp[ray]'") from None
+    threads = default_threads(1, "ray") if threads is None else max(1, int(threads))
+    started = False
+    if not ray.is_initialized():
+        kw = {"address": address} if address else {"num_cpus": max(1, int(workers or available_cores())) * threads}
+        ray.init(include_dashboard=False, logging_level="warning", log_to_driver=False, **kw)
+        started = True
+    refs: dict = {}
+    done: dict = {}
+    try:
+        if workers is None:
+            workers = max(1, int(ray.cluster_resources().get("CPU", 1) // threads))
+        remote = ray.remote(num_cpus=threads, max_retries=max_retries)(_ray_task)
+        spec_ref = ray.put(spec)
+        queue = list(tasks)[::-1]
+        in_flight = 2 * max(1, int(workers))  # keep every CPU fed while results travel
+        pending = {t[0]: t for t in tasks}
+        while queue or refs:
+            while queue and len(refs) < in_flight:
+                t = queue.pop()
+                refs[remote.remote(spec_ref, threads, t)] = t[0]
+            ready, _ = ray.wait(list(refs), num_returns=1)
+            for r in ready:
+                refs.pop(r)
+                _accept(ray.get(r), pending, done, on_result)
+    except BaseException:
+        for r in refs:
+            try:
+                ray.cancel(r, force=True)
+            except Exception:  # noqa: BLE001 - already finished or gone
+                pass
+        raise
+    finally:
+        if started:
+            ray.shutdown()
+    return done

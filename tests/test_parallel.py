@@ -1,0 +1,185 @@
+"""Parallel and distributed evaluation: the result is bit for bit the serial one, whatever the workers and backend.
+
+Only ``wall`` (timings, backend, workers) may differ. A worker that dies mid-task has its task rerun (the
+``MHDP_TEST_CRASH_ONCE`` hook of :mod:`mhdp._parallel` makes one task exit abruptly once); Ctrl-C leaves no worker
+behind. The Ray tests skip when Ray is not installed (``pip install 'mhdp[ray]'``).
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mhdp import _parallel
+from mhdp.errors import InputError
+from mhdp.protocol import evaluate
+
+ROOT = Path(__file__).resolve().parents[1]
+OBJECTS = [0, 5, 11, 20, 33, 50]
+METHODS = ["greedy", "lazy", "random", "best"]
+KW = dict(n_samples=200, objects=OBJECTS, seeds=2, random_state=7)
+
+
+def _doc(res):
+    doc = res.to_json()
+    wall = doc.pop("wall")
+    assert set(wall) >= {"seconds", "workers", "backend"}
+    return json.dumps(doc, sort_keys=True, allow_nan=False)
+
+
+@pytest.fixture(scope="module")
+def serial(small_model, small_data):
+    return evaluate(small_model, small_data, ["m1"], METHODS, **KW)
+
+
+def test_serial_setting_threads_changes_nothing(small_model, small_data, serial):
+    one = evaluate(small_model, small_data, ["m1"], METHODS, threads=1, **KW)
+    assert _doc(one) == _doc(serial) and one.wall["threads"] == 1
+
+
+def test_processes_identical_to_serial(small_model, small_data, serial):
+    par = evaluate(small_model, small_data, ["m1"], METHODS, workers=2, **KW)
+    assert par.wall["backend"] == "processes" and par.wall["workers"] == 2 and par.wall["tasks"] == 2 * len(OBJECTS)
+    assert _doc(par) == _doc(serial)
+    # the per-seed details are really there (not an empty result compared with an empty result)
+    assert len(par["greedy"].sequences) == len(OBJECTS) and par["greedy"].kl_sd_over_seeds is not None
+
+
+def test_processes_identical_with_costs_and_adaptive_mc(small_model, small_data):
+    from mhdp.active import AdaptiveMC
+
+    kw = dict(n_samples=300, objects=OBJECTS[:4], random_state=1, costs={"m2": 3.0, "m3": 1.0, "m4": 2.0, "m5": 1.0},
+              time_budget=5.0, mc=AdaptiveMC(target_se=0.05, k_min=50))
+    a = evaluate(small_model, small_data, ["m1"], ["greedy", "lazy"], **kw)
+    b = evaluate(small_model, small_data, ["m1"], ["greedy", "lazy"], workers=3, threads=1, **kw)
+    assert _doc(a) == _doc(b)
+
+
+def test_a_killed_worker_has_its_task_rerun(small_model, small_data, serial, tmp_path, monkeypatch):
+    marker = tmp_path / "died"
+    monkeypatch.setenv(_parallel.CRASH_HOOK, f"3:{marker}")
+    par = evaluate(small_model, small_data, ["m1"], METHODS, workers=2, **KW)
+    assert marker.exists(), "the test hook did not fire: no worker died"
+    assert int(marker.read_text()) != os.getpid()  # it was a worker that died
+    assert _doc(par) == _doc(serial)
+
+
+def test_workers_that_keep_dying_give_up(tmp_path):
+    # a worker that cannot even start (its model file is gone) breaks every fresh pool: after max_restarts, give up
+    spec = {"key": "k", "model_path": str(tmp_path / "missing.npz"), "counts": {}}
+    with pytest.raises(_parallel.WorkerDied, match="2 times"):
+        _parallel._run_processes(spec, [(0, 0, 0, 0, True)], 1, 1, None, max_restarts=1)
+
+
+def test_bad_object_error_names_it_from_a_worker(small_model, small_data):
+    from mhdp.data import Dataset
+
+    counts = {m: small_data.counts[m][:3].copy() for m in small_data.modalities}
+    counts["m1"][1] = 0  # object 2 lacks the initial modality
+    data = Dataset(small_data.modalities, counts, small_data.object_ids[:3])
+    for w in (1, 2):
+        with pytest.raises(InputError, match=repr(small_data.object_ids[1])):
+            evaluate(small_model, data, ["m1"], ["random"], n_samples=100, workers=w, reference=[0, 0, 0])
+
+
+def test_execution_options_are_checked(small_model, small_data):
+    with pytest.raises(InputError, match="backend"):
+        evaluate(small_model, small_data, ["m1"], ["random"], n_samples=100, objects=[0], backend="mpi")
+    with pytest.raises(InputError, match="workers"):
+        evaluate(small_model, small_data, ["m1"], ["random"], n_samples=100, objects=[0], workers=0)
+    with pytest.raises(InputError, match="workers=None"):
+        evaluate(small_model, small_data, ["m1"], ["random"], n_samples=100, objects=[0], workers=None)
+
+
+def test_default_threads_share_the_cores():
+    cores = _parallel.available_cores()
+    for w in (1, 2, 3, 8):
+        t = _parallel.default_threads(w, "processes")
+        assert t >= 1 and (w * t <= cores or t == 1)
+    assert _parallel.default_threads(4, "ray") == 1
+
+
+_CTRL_C_SCRIPT = """
+import sys, time
+from mhdp.datasets import synthetic
+from mhdp.model import MHDP
+from mhdp.protocol import evaluate
+data = synthetic(n_modalities=5, n_bins=8, n_features=30, random_state=3)
+model = MHDP(n_iter=20, random_state=0).fit(data)
+print("start", flush=True)
+try:
+    evaluate(model, data, ["m1"], ["greedy"], n_samples=2000, seeds=50, workers=2)
+except KeyboardInterrupt:
+    print("interrupted", flush=True)
+    sys.exit(130)
+print("finished", flush=True)
+"""
+
+
+def _tagged_pids(tag):
+    pids = []
+    for p in Path("/proc").iterdir():
+        if not p.name.isdigit():
+            continue
+        try:
+            if tag.encode() in (p / "environ").read_bytes():
+                pids.append(int(p.name))
+        except OSError:
+            continue
+    return pids
+
+
+@pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="needs /proc to find the workers")
+def test_ctrl_c_stops_the_workers(tmp_path):
+    tag = f"MHDP_TEST_TAG={uuid.uuid4().hex}"
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""),
+               MHDP_TEST_TAG=tag.split("=", 1)[1])
+    script = tmp_path / "run.py"
+    script.write_text(_CTRL_C_SCRIPT)
+    proc = subprocess.Popen([sys.executable, str(script)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "start"
+        deadline = time.time() + 120
+        while len(_tagged_pids(tag)) < 3 and time.time() < deadline:  # the parent and its two workers
+            time.sleep(0.2)
+        assert len(_tagged_pids(tag)) >= 3, "the workers did not start"
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130 and "interrupted" in out, err
+    deadline = time.time() + 10
+    while _tagged_pids(tag) and time.time() < deadline:
+        time.sleep(0.2)
+    assert not _tagged_pids(tag), "worker processes survived Ctrl-C"
+
+
+# --------------------------------------------------------------------------- Ray
+
+
+def test_ray_identical_to_serial_even_when_a_worker_dies(small_model, small_data, serial, tmp_path, monkeypatch):
+    ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'mhdp[ray]')")
+    if ray.is_initialized():
+        pytest.skip("Ray is initialised already: the crash hook would not reach its workers")
+    marker = tmp_path / "died"
+    monkeypatch.setenv(_parallel.CRASH_HOOK, f"4:{marker}")  # read by the local cluster's workers
+    par = evaluate(small_model, small_data, ["m1"], METHODS, workers=2, backend="ray", **KW)
+    assert par.wall["backend"] == "ray"
+    assert marker.exists(), "the test hook did not fire: no Ray worker died"
+    assert _doc(par) == _doc(serial)
+    assert not ray.is_initialized()  # the cluster it started is shut down
+
+
+def test_ray_missing_is_a_clear_error(small_model, small_data, monkeypatch):
+    monkeypatch.setitem(sys.modules, "ray", None)  # as if not installed
+    with pytest.raises(InputError, match="pip install"):
+        evaluate(small_model, small_data, ["m1"], ["random"], n_samples=100, objects=[0], backend="ray", workers=1)
