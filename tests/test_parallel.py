@@ -183,3 +183,76 @@ def test_ray_missing_is_a_clear_error(small_model, small_data, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # as if not installed
     with pytest.raises(InputError, match="pip install"):
         evaluate(small_model, small_data, ["m1"], ["random"], n_samples=100, objects=[0], backend="ray", workers=1)
+
+
+# --------------------------------------------------------------------------- CLI and experiments
+
+
+@pytest.fixture(scope="module")
+def cli_files(tmp_path_factory, small_data):
+    from mhdp.cli import main
+
+    d = tmp_path_factory.mktemp("data")
+    for m in small_data.modalities:
+        np.savetxt(d / f"{m}.csv", small_data.counts[m], fmt="%d", delimiter=",")
+    np.savetxt(d / "labels.csv", small_data.labels, fmt="%d")
+    test = tmp_path_factory.mktemp("test")
+    for m in small_data.modalities:
+        np.savetxt(test / f"{m}.csv", small_data.counts[m][OBJECTS], fmt="%d", delimiter=",")
+    np.savetxt(test / "labels.csv", small_data.labels[OBJECTS], fmt="%d")
+    model = tmp_path_factory.mktemp("model") / "m.npz"
+    assert main(["fit", str(d), "-o", str(model), "--iterations", "40", "-q"]) == 0
+    return model, test
+
+
+def test_cli_evaluate_workers_same_json(cli_files, tmp_path):
+    from mhdp.cli import main
+
+    model, test = cli_files
+    docs = []
+    for extra in ([], ["--workers", "2"], ["--workers", "2", "--threads", "1"]):
+        out = tmp_path / f"ev{len(docs)}.json"
+        assert main(["evaluate", str(model), str(test), "--observed", "m1", "--methods", "greedy,random", "--samples", "150",
+                     "--seeds", "2", "--seed", "4", "--json", str(out), "-q", *extra]) == 0
+        doc = json.loads(out.read_text())
+        docs.append((doc.pop("wall"), doc))
+    assert docs[0][0]["backend"] == "serial" and docs[1][0]["workers"] == 2 and docs[2][0]["threads"] == 1
+    assert docs[0][1] == docs[1][1] == docs[2][1]
+    assert len(docs[0][1]["greedy"]["sequences"]) == len(OBJECTS)
+
+
+def test_cli_workers_and_ray_reach_the_experiments(monkeypatch, tmp_path):
+    from mhdp import cli, experiments
+
+    seen = {}
+
+    def fake(name):
+        def run(*args, **kw):
+            seen[name] = kw
+            return {"report": ""}
+        return run
+
+    for name in ("exp1", "exp2", "bundled"):
+        monkeypatch.setattr(experiments, name, fake(name))
+    monkeypatch.setattr(experiments, "_exp1_report", lambda res: "")
+    monkeypatch.setattr(experiments, "_exp2_report", lambda res: "")
+    assert cli.main(["reproduce", "exp2", "--out", str(tmp_path), "--workers", "3", "-q"]) == 0
+    assert seen["exp2"]["workers"] == 3 and seen["exp2"]["backend"] == "processes"
+    assert cli.main(["reproduce", "exp1", "--data", str(tmp_path), "--out", str(tmp_path), "-q"]) == 0
+    assert seen["exp1"]["workers"] == 1 and seen["exp1"]["backend"] == "processes"
+    monkeypatch.setattr(_parallel, "cluster", lambda **kw: __import__("contextlib").nullcontext())
+    assert cli.main(["reproduce", "bundled", "--out", str(tmp_path), "--ray=ray://head:10001", "--threads", "2", "-q"]) == 0
+    assert seen["bundled"] == {**seen["bundled"], "backend": "ray", "ray_address": "ray://head:10001", "workers": None,
+                               "threads": 2}
+    args = cli.build_parser().parse_args(["evaluate", "m.npz", "t", "--observed", "m1", "--ray"])
+    assert cli._execution(args) == {"workers": None, "backend": "ray", "ray_address": None, "threads": None}
+
+
+def test_exp2_with_workers_same_results(tmp_path):
+    from mhdp.experiments import exp2
+
+    kw = dict(seeds=1, n_samples=100, n_iter=15, progress=False, objects=[0, 9, 50], figures=False)
+    a = exp2(tmp_path / "a", **kw)
+    b = exp2(tmp_path / "b", workers=2, **kw)
+    assert json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+    assert (tmp_path / "a" / "results.json").read_text() == (tmp_path / "b" / "results.json").read_text()

@@ -65,7 +65,7 @@ import tempfile
 import time
 from pathlib import Path
 
-__all__ = ["BACKENDS", "available_cores", "default_threads", "run_tasks"]
+__all__ = ["BACKENDS", "available_cores", "cluster", "default_threads", "run_tasks"]
 
 BACKENDS = ("processes", "ray")
 CRASH_HOOK = "MHDP_TEST_CRASH_ONCE"
@@ -330,19 +330,48 @@ class _TaskError(Exception):
         self.message = message
 
 
-def _run_ray(spec, tasks, workers, threads, address, on_result, max_retries) -> dict:
+def _import_ray():
     try:
         import ray
     except ImportError:
         from .errors import InputError
 
         raise InputError("backend 'ray' needs Ray: pip install 'mhdp[ray]'") from None
+    return ray
+
+
+def _ray_start(ray, workers, threads, address) -> bool:
+    """Initialise Ray unless it is: the cluster at ``address``, else a local one of workers x threads CPUs."""
+    if ray.is_initialized():
+        return False
+    kw = {"address": address} if address else {"num_cpus": max(1, int(workers or available_cores())) * threads}
+    ray.init(include_dashboard=False, logging_level="warning", log_to_driver=False, **kw)
+    return True
+
+
+@contextlib.contextmanager
+def cluster(backend: str = "processes", workers=None, ray_address=None, threads=None):
+    """One Ray session around several evaluations (started here unless Ray is initialised; shut down after).
+
+    With ``backend="processes"`` it does nothing. Each :func:`mhdp.protocol.evaluate`
+    with ``backend="ray"`` otherwise starts and stops its own local cluster.
+    """
+    if backend != "ray":
+        yield
+        return
+    ray = _import_ray()
+    started = _ray_start(ray, workers, default_threads(1, "ray") if threads is None else int(threads), ray_address)
+    try:
+        yield
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _run_ray(spec, tasks, workers, threads, address, on_result, max_retries) -> dict:
+    ray = _import_ray()
     threads = default_threads(1, "ray") if threads is None else max(1, int(threads))
-    started = False
-    if not ray.is_initialized():
-        kw = {"address": address} if address else {"num_cpus": max(1, int(workers or available_cores())) * threads}
-        ray.init(include_dashboard=False, logging_level="warning", log_to_driver=False, **kw)
-        started = True
+    started = _ray_start(ray, workers, threads, address)
     refs: dict = {}
     done: dict = {}
     try:

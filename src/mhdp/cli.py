@@ -385,7 +385,7 @@ def cmd_evaluate(args):
     opts = _cost_opts(args, actions, remaining_actions(actions, initial))
     mc = None if args.adaptive_mc is None else AdaptiveMC(target_se=args.adaptive_mc)
     res = evaluate(model, test, initial, methods, actions=actions, n_samples=args.samples, seeds=args.seeds,
-                   random_state=args.seed, reference=args.reference, progress=not args.quiet, mc=mc, **opts)
+                   random_state=args.seed, reference=args.reference, progress=not args.quiet, mc=mc, **opts, **_execution(args))
     if target is not None:
         _emit_json(res.to_json(), target)
     if target != "-":
@@ -402,22 +402,30 @@ def cmd_demo(args):
 
 
 def cmd_reproduce(args):
-    from . import experiments
-
     if getattr(args, "experiment", None) is None:
         raise InputError("say which experiment: mhdp reproduce exp1 --data DIR --out OUT, exp2 --out OUT or bundled --out OUT")
+    from ._parallel import cluster
+
     log = None if args.quiet else _log
+    ex = _execution(args)
+    with cluster(**ex):  # one Ray session for all the evaluations (nothing for processes)
+        return _reproduce(args, ex, log)
+
+
+def _reproduce(args, ex, log):
+    from . import experiments
+
     if args.experiment == "exp1":
         res = experiments.exp1(args.data, args.out, seeds=args.seeds, n_samples=args.samples, n_iter=args.iterations,
-                               sd_repeats=args.sd_repeats, progress=not args.quiet, random_state=args.seed, log=log)
+                               sd_repeats=args.sd_repeats, progress=not args.quiet, random_state=args.seed, log=log, **ex)
         print(experiments._exp1_report(res))
     elif args.experiment == "exp2":
         res = experiments.exp2(args.out, seeds=args.seeds, n_samples=args.samples, n_iter=args.iterations,
-                               progress=not args.quiet, random_state=args.seed, log=log)
+                               progress=not args.quiet, random_state=args.seed, log=log, **ex)
         print(experiments._exp2_report(res))
     else:
         res = experiments.bundled(args.out, seeds=args.seeds, n_samples=args.samples, n_iter=args.iterations,
-                                  progress=not args.quiet, random_state=args.seed, log=log)
+                                  progress=not args.quiet, random_state=args.seed, log=log, **ex)
         print(res["report"])
     return 0
 
@@ -442,6 +450,24 @@ def _add_json(p):
 
 def _add_seed(p):
     p.add_argument("--seed", type=_nonneg_int, default=0, help="random seed (default 0)")
+
+
+def _add_workers(p):
+    p.add_argument("--workers", type=_pos_int, default=None, metavar="N",
+                   help="run the objects on N worker processes (default 1: in this process); with --ray, N Ray tasks "
+                        "at a time (default: as many as the cluster has CPUs). The results are the same bit for bit")
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="run on a Ray cluster (pip install 'mhdp[ray]'): the one at ADDRESS, or a local one when no "
+                        "address is given (write --ray=ADDRESS before positional arguments)")
+    p.add_argument("--threads", type=_pos_int, default=None, metavar="T",
+                   help="numba kernel threads per worker (default: cores / workers for processes, 1 for Ray)")
+
+
+def _execution(args) -> dict:
+    """The evaluate() keywords of --workers / --ray / --threads."""
+    if args.ray is None:
+        return {"workers": args.workers or 1, "backend": "processes", "threads": args.threads}
+    return {"workers": args.workers, "backend": "ray", "ray_address": args.ray or None, "threads": args.threads}
 
 
 def _add_samples(p, default):
@@ -529,6 +555,7 @@ def _parser_plan_evaluate(sub):
     _add_cost_options(e)
     e.add_argument("--adaptive-mc", type=_number("--adaptive-mc", positive=True), default=None, metavar="SE",
                    help="adaptive Monte Carlo: refine each IG only to this standard error (nats) or until its comparison is settled")
+    _add_workers(e)
     _add_json(e)
     e.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     e.set_defaults(func=cmd_evaluate)
@@ -552,6 +579,7 @@ def _parser_reproduce(sub):
         _add_samples(e, samples)
         e.add_argument("--iterations", type=_pos_int, default=200, help="Gibbs sweeps (default 200)")
         e.add_argument("--seed", type=_nonneg_int, default=0, help="first seed (default 0)")
+        _add_workers(e)
         e.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     r.set_defaults(func=cmd_reproduce)
 

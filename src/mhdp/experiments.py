@@ -62,7 +62,8 @@ def _bar(total, desc, progress):
 
 def exp1(data_dir, out, seeds: int = 5, n_samples: int = 5000, n_iter: int = 200, sd_repeats: int = 100,
          sd_ks=(10, 100, 1000, 5000), progress: bool = True, random_state: int = 0, figures: bool = True,
-         log=None) -> dict:
+         log=None, workers: int | None = 1, backend: str = "processes", ray_address: str | None = None,
+         threads: int | None = None) -> dict:
     """Section 5: the real robot data of 17 objects, vision first.
 
     Trains on ``training/`` (all four modalities, resampled to the paper's
@@ -70,6 +71,9 @@ def exp1(data_dir, out, seeds: int = 5, n_samples: int = 5000, n_iter: int = 200
     only. Repeated for ``seeds`` model seeds; figures use the first.
     ``results.json`` and ``report.md`` are written before the figures.
     ``log`` (a callable taking a string) receives progress messages.
+    ``workers``, ``backend``, ``ray_address`` and ``threads`` run the
+    protocol's objects in parallel (see :func:`mhdp.protocol.evaluate`; the
+    results do not depend on them).
     """
     from .data import PAPER_RESAMPLE, load_dataset
 
@@ -85,7 +89,8 @@ def exp1(data_dir, out, seeds: int = 5, n_samples: int = 5000, n_iter: int = 200
     t_ig = []
     for s in range(seeds):
         seed = random_state + s
-        rec, details = _exp1_seed(train, test, seed, n_samples, n_iter, PAPER_RESAMPLE, progress, log, t_ig)
+        rec, details = _exp1_seed(train, test, seed, n_samples, n_iter, PAPER_RESAMPLE, progress, log, t_ig,
+                                  dict(workers=workers, backend=backend, ray_address=ray_address, threads=threads))
         per_seed.append(rec)
         if first is None:
             first = details
@@ -103,7 +108,7 @@ def exp1(data_dir, out, seeds: int = 5, n_samples: int = 5000, n_iter: int = 200
 _EXP1_ACTIONS = ["as", "ah", "h"]
 
 
-def _exp1_seed(train, test, seed, n_samples, n_iter, resample, progress, log, t_ig):
+def _exp1_seed(train, test, seed, n_samples, n_iter, resample, progress, log, t_ig, execution):
     """One model seed of Experiment 1: the first action after vision (Table 1, figure 5) and the sequences (figure 9)."""
     from .model import MHDP
 
@@ -115,7 +120,7 @@ def _exp1_seed(train, test, seed, n_samples, n_iter, resample, progress, log, t_
     ref = np.array([model.training_argmax_[pos[o]] for o in test.object_ids])
     _say(log, f"[exp1] seed {seed}: sequential selection (greedy, lazy, random, best, worst, average)")
     ev = evaluate(model, test, ["v"], ["greedy", "lazy", "random", "best", "worst", "average"], n_samples=n_samples,
-                  random_state=seed, reference="twins", progress=progress)
+                  random_state=seed, reference="twins", progress=progress, **execution)
     ap = ActivePerception(model, n_samples=n_samples, random_state=seed)
     # the protocol's recognitions again (same object seeds, same posteriors) for the first-action analysis
     caches = []
@@ -373,11 +378,14 @@ def _exp1_report(res) -> str:
 
 
 def exp2(out, seeds: int = 1, n_samples: int = 5000, n_iter: int = 200, progress: bool = True, random_state: int = 0,
-         objects=None, figures: bool = True, methods=("greedy", "lazy", "random"), log=None) -> dict:
+         objects=None, figures: bool = True, methods=("greedy", "lazy", "random"), log=None, workers: int | None = 1,
+         backend: str = "processes", ray_address: str | None = None, threads: int | None = None) -> dict:
     """Section 6: synthetic data (21 classes, 63 objects, 20 modalities), starting from modality 1.
 
     ``results.json`` and ``report.md`` are written before the figures; ``log``
-    (a callable taking a string) receives progress messages.
+    (a callable taking a string) receives progress messages. ``workers``,
+    ``backend``, ``ray_address`` and ``threads``: as for
+    :func:`mhdp.protocol.evaluate` (the results do not depend on them).
     """
     from sklearn.metrics import adjusted_rand_score
 
@@ -397,7 +405,8 @@ def exp2(out, seeds: int = 1, n_samples: int = 5000, n_iter: int = 200, progress
         ari = adjusted_rand_score(data.labels[pure], model.training_argmax_[pure])
         _say(log, f"[exp2] seed {seed}: {len(set(model.training_argmax_.tolist()))} categories, ARI on pure objects {ari:.3f}; "
              f"selecting actions for {data.n_objects if objects is None else len(objects)} objects")
-        ev = evaluate(model, data, ["m1"], list(methods), n_samples=n_samples, random_state=seed, objects=objects, progress=progress)
+        ev = evaluate(model, data, ["m1"], list(methods), n_samples=n_samples, random_state=seed, objects=objects, progress=progress,
+                      workers=workers, backend=backend, ray_address=ray_address, threads=threads)
         rec = {
             "seed": seed,
             "n_categories": int(len(set(model.training_argmax_.tolist()))),
@@ -493,7 +502,8 @@ def _exp2_report(res) -> str:
 
 
 def bundled(out, seeds: int = 3, n_samples: int = 2000, n_iter: int = 200, progress: bool = True, random_state: int = 0,
-            figures: bool = True, log=None) -> dict:
+            figures: bool = True, log=None, workers: int | None = 1, backend: str = "processes",
+            ray_address: str | None = None, threads: int | None = None) -> dict:
     """Actions that yield two modalities each: their joint IG against treating the modalities separately.
 
     On :func:`mhdp.datasets.bundled_actions` data, greedy selection from the
@@ -501,7 +511,9 @@ def bundled(out, seeds: int = 3, n_samples: int = 2000, n_iter: int = 200, progr
     of its modalities, (b) the sum of their single IGs and (c) the largest
     single IG (the two ways of treating them as separate actions when they
     can only be had together). Reports the KL curves, the accuracy and the
-    first action chosen.
+    first action chosen. ``workers``, ``backend``, ``ray_address`` and
+    ``threads``: as for :func:`mhdp.protocol.evaluate` (the results do not
+    depend on them).
     """
     from .datasets import bundled_actions
     from .model import MHDP
@@ -518,7 +530,8 @@ def bundled(out, seeds: int = 3, n_samples: int = 2000, n_iter: int = 200, progr
         rec = {"seed": seed, "n_categories": model.n_categories_}
         for rule in rules:
             ev = evaluate(model, data, ["start"], ["greedy"], actions=data.actions, n_samples=n_samples, random_state=seed,
-                          combine=rule, progress=progress)
+                          combine=rule, progress=progress, workers=workers, backend=backend, ray_address=ray_address,
+                          threads=threads)
             g = ev["greedy"]
             rec[rule] = {"kl": g.kl, "accuracy": g.accuracy,
                          "first_action": {a: float(np.mean([q[0] == a for q in g.sequences])) for a in data.actions}}
