@@ -31,7 +31,8 @@ Backends
 ``"ray"``
     Remote tasks on the Ray cluster at ``ray_address`` (a local one, with
     ``workers x threads`` CPUs, when no address is given and Ray is not
-    initialised yet). Each task asks for ``threads`` CPUs; a task whose worker
+    initialised yet). Each task asks for ``threads`` CPUs (at most the
+    cluster's); a task whose worker
     dies is retried by Ray (``max_retries``); on Ctrl-C the tasks in flight
     are cancelled (``ray.cancel(force=True)``). The nodes must have mhdp
     installed (the same version).
@@ -377,7 +378,9 @@ def _run_ray(spec, tasks, workers, threads, address, on_result, max_retries) -> 
     try:
         if workers is None:
             workers = max(1, int(ray.cluster_resources().get("CPU", 1) // threads))
-        remote = ray.remote(num_cpus=threads, max_retries=max_retries)(_ray_task)
+        # a task asks for one CPU per kernel thread (at most what the cluster has, or it would never be scheduled)
+        cpus = max(1, min(threads, int(ray.cluster_resources().get("CPU", threads))))
+        remote = ray.remote(num_cpus=cpus, max_retries=max_retries)(_ray_task)
         spec_ref = ray.put(spec)
         queue = list(tasks)[::-1]
         in_flight = 2 * max(1, int(workers))  # keep every CPU fed while results travel
