@@ -115,7 +115,7 @@ data = synthetic(n_modalities=5, n_bins=8, n_features=30, random_state=3)
 model = MHDP(n_iter=20, random_state=0).fit(data)
 print("start", flush=True)
 try:
-    evaluate(model, data, ["m1"], ["greedy"], n_samples=2000, seeds=50, workers=2)
+    evaluate(model, data, ["m1"], ["greedy"], n_samples=2000, seeds=50, workers=2, backend=sys.argv[1])
 except KeyboardInterrupt:
     print("interrupted", flush=True)
     sys.exit(130)
@@ -137,27 +137,30 @@ def _tagged_pids(tag):
 
 
 @pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="needs /proc to find the workers")
-def test_ctrl_c_stops_the_workers(tmp_path):
+@pytest.mark.parametrize("backend", ["processes", "ray"])
+def test_ctrl_c_stops_the_workers(tmp_path, backend):
+    if backend == "ray":
+        pytest.importorskip("ray", reason="Ray is not installed (pip install 'mhdp[ray]')")
     tag = f"MHDP_TEST_TAG={uuid.uuid4().hex}"
     env = dict(os.environ, PYTHONPATH=str(ROOT / "src") + os.pathsep + os.environ.get("PYTHONPATH", ""),
                MHDP_TEST_TAG=tag.split("=", 1)[1])
     script = tmp_path / "run.py"
     script.write_text(_CTRL_C_SCRIPT)
-    proc = subprocess.Popen([sys.executable, str(script)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen([sys.executable, str(script), backend], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "start"
         deadline = time.time() + 120
-        while len(_tagged_pids(tag)) < 3 and time.time() < deadline:  # the parent and its two workers
+        while len(_tagged_pids(tag)) < 3 and time.time() < deadline:  # the parent and its two workers (Ray: and more)
             time.sleep(0.2)
         assert len(_tagged_pids(tag)) >= 3, "the workers did not start"
-        time.sleep(1.0)
+        time.sleep(1.0 if backend == "processes" else 10.0)  # Ray: let the tasks start
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 130 and "interrupted" in out, err
-    deadline = time.time() + 10
+    deadline = time.time() + 30
     while _tagged_pids(tag) and time.time() < deadline:
         time.sleep(0.2)
     assert not _tagged_pids(tag), "worker processes survived Ctrl-C"
