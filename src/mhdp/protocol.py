@@ -10,7 +10,9 @@ robot's session with the same seed makes the same choices; the exhaustive
 baselines (best, worst, average over all orders) score every set.
 
 :func:`evaluate` returns an :class:`EvaluationResult` (``to_json()``,
-``to_text()``); :func:`stopping_analysis` replays stopping rules on greedy's
+``to_text()``); with ``workers=N`` or ``backend="ray"`` its tasks (one object
+for one seed, every method) run on worker processes or a Ray cluster
+(:mod:`mhdp._parallel`) with the same result bit for bit; :func:`stopping_analysis` replays stopping rules on greedy's
 runs; :func:`compare_adaptive_mc` compares adaptive Monte Carlo with fixed K
 decision by decision; :func:`reference_categories` says which category counts
 as correct for each test object.
