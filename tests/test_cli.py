@@ -209,3 +209,21 @@ def test_cli_on_the_authors_data(tmp_path, real_data_dir, capsys):
                  "--samples", "200", "--json", "-q"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["reference_rule"] == "twins" and len(res["objects"]) == 17
+
+
+def test_cli_optimizer_names_are_the_librarys():
+    from mhdp.cli import build_parser
+    from mhdp.selection import OPTIMIZERS
+
+    plan = build_parser()._subparsers._group_actions[0].choices["plan"]
+    method = next(a for a in plan._actions if a.dest == "method")
+    assert set(method.choices) == set(OPTIMIZERS)
+
+
+def test_fit_with_chains_reports_agreement(data_dir, tmp_path, capsys):
+    p = tmp_path / "c.npz"
+    assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "10", "--chains", "2", "--jobs", "2"]) == 0
+    assert "agreement between chains" in capsys.readouterr().err
+    assert main(["info", str(p), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["n_chains"] == 2 and -1 <= doc["chain_ari"] <= 1 and len(doc["chain_log_joint"]) == 2

@@ -109,6 +109,12 @@ def spawn_seed(rng: np.random.Generator) -> int:
     return int(rng.integers(0, 2**63 - 1, dtype=np.int64))
 
 
+#: The methods of the simulated protocol (:func:`mhdp.protocol.evaluate`), here so the CLI can list them cheaply.
+EVAL_METHODS = ("greedy", "lazy", "random", "best", "worst", "average")
+#: What counts as correct in the protocol (:func:`mhdp.protocol.reference_categories`).
+REFERENCES = ("auto", "labels", "twins")
+
+
 # ---------------------------------------------------------------------------
 # Actions: names mapped to the modalities they yield
 # ---------------------------------------------------------------------------

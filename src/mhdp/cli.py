@@ -217,12 +217,16 @@ def cmd_fit(args):
     ds = load_dataset(args.data, split=args.split, layout=args.layout)
     model = MHDP(n_iter=args.iterations, lam=args.lam, gamma=args.gamma, weights=weights,
                  resample=resample, balance=balance, resample_hyper=args.resample_hyper, random_state=args.seed,
+                 n_chains=args.chains, n_jobs=args.jobs,
                  progress=not args.quiet, **({} if alpha0 is None else {"alpha0": alpha0}))
     model.fit(ds)
     model.save(args.output)
     if not args.quiet:
         _log(f"fitted {ds.n_objects} objects, {len(ds.modalities)} modalities ({', '.join(ds.modalities)}): "
              f"{model.n_categories_} categories, {model.n_tables_} tables; wrote {args.output}")
+        if model.n_chains_ > 1:
+            _log(f"{model.n_chains_} chains, kept chain {model.best_chain_} (best mean log joint over the last 10% of "
+                 f"sweeps); agreement between chains: ARI {model.chain_ari_:.3f}")
     return 0
 
 
@@ -293,9 +297,10 @@ def _info_doc(model) -> dict:
         keep = np.asarray(labels) >= 0
         doc["ari"] = float(adjusted_rand_score(np.asarray(labels)[keep], model.training_argmax_[keep]))
         doc["nmi"] = float(normalized_mutual_info_score(np.asarray(labels)[keep], model.training_argmax_[keep]))
-    for key in ("chain_ari", "n_chains_"):
-        if hasattr(model, key):
-            doc[key.rstrip("_")] = getattr(model, key)
+    if getattr(model, "n_chains_", 1) > 1:
+        doc.update(n_chains=model.n_chains_, best_chain=model.best_chain_, chain_ari=float(model.chain_ari_),
+                   chain_log_joint=[float(x) for x in model.chain_log_joint_])
+    doc["balance"] = getattr(model, "balance_", None)
     return doc
 
 
@@ -307,16 +312,22 @@ def cmd_info(args):
         _emit_json(doc, target)
         return 0
     print(f"{model.n_categories_} categories over {len(model.object_ids_)} training objects")
-    print("modality  bins  weight  alpha0  N^m")
+    print("modality  bins  weight  alpha0  resampled to  balanced to  N^m (IG)")
+    bal = getattr(model, "balance_", None) or {}
     for m in model.modalities_:
-        n = model.resample_.get(m)
-        print(f"  {_safe(m):<8s}{model.dims_[m]:5d}  {model.weights_[m]:6.3g}  {model.alpha0_[m]:6.3g}  {'-' if n is None else n}")
+        n, b = model.resample_.get(m), bal.get(m)
+        print(f"  {_safe(m):<8s}{model.dims_[m]:5d}  {model.weights_[m]:6.3g}  {model.alpha0_[m]:6.3g}  "
+              f"{'-' if n is None else n:>12}  {'-' if b is None else b:>11}  {model.n_features(m):>8}")
     if model.actions_:
         print("actions: " + "; ".join(f"{_safe(a)} = {'+'.join(map(_safe, v))}" for a, v in model.actions_.items()))
     tail = f", final log joint {doc['final_log_joint']:.1f} after {doc['n_iter']} sweeps" if doc["final_log_joint"] is not None else ""
     print(f"lambda {model.lam_:.4g}, gamma {model.gamma_:.4g}, {model.n_tables_} tables{tail}; seed {doc['seed']}")
     if "ari" in doc:
         print(f"agreement with the training labels: ARI {doc['ari']:.3f}, NMI {doc['nmi']:.3f}")
+    if "n_chains" in doc:
+        print(f"chains: {doc['n_chains']}, kept {doc['best_chain']} (best mean log joint over the last 10% of sweeps); "
+              f"agreement between chains ARI {doc['chain_ari']:.3f}; final log joint per chain "
+              + ", ".join(f"{x:.4g}" for x in doc["chain_log_joint"]))
     for k in range(model.n_categories_):
         members = [_safe(o) for o, a in zip(model.object_ids_, model.training_argmax_) if a == k]
         print(f"  category {k}: {len(members)} objects  {' '.join(members[:12])}{' ...' if len(members) > 12 else ''}")
@@ -546,6 +557,9 @@ def _parser_fit(sub):
     f.add_argument("--lam", type=_number("--lam", positive=True, maximum=1e6), default=0.1, help="table concentration lambda (default 0.1)")
     f.add_argument("--gamma", type=_number("--gamma", positive=True, maximum=1e6), default=1.0, help="category concentration gamma (default 1)")
     f.add_argument("--resample-hyper", action="store_true", help="resample lambda and gamma during sampling")
+    f.add_argument("--chains", type=_pos_int, default=1, help="independent training chains; the best by log joint is kept "
+                   "and their agreement (ARI) reported (default 1)")
+    f.add_argument("--jobs", type=_pos_int, default=None, help="chains run at a time, in threads (default: min(chains, cores))")
     f.add_argument("--split", default=None, choices=["training", "test"], help="part of the authors' layout to read (default training)")
     f.add_argument("--layout", default="auto", choices=["auto", "generic", "authors", "objects"],
                    help="data layout (default: detected; ambiguous folders are refused)")
@@ -570,8 +584,9 @@ def _parser_recognize_info(sub):
 
 
 def _parser_plan_evaluate(sub):
-    from .protocol import EVAL_METHODS, REFERENCES
-    from .selection import OPTIMIZERS
+    from ._validation import EVAL_METHODS, REFERENCES
+
+    OPTIMIZERS = ("greedy", "lazy", "random")  # mhdp.selection.OPTIMIZERS, without importing the library for --help
 
     p = sub.add_parser("plan", help="the next action(s) by information gain, from the observed modalities",
                        description="The next action(s) by information gain, from the observed modalities only.")

@@ -29,7 +29,7 @@ import numpy as np
 
 from . import _parallel as _par
 from . import selection as _sel
-from ._validation import check_int, check_random_state, normalize_actions, remaining_actions, spawn_seed
+from ._validation import EVAL_METHODS, REFERENCES, check_int, check_random_state, normalize_actions, remaining_actions, spawn_seed
 from .active import ActivePerception, AdaptiveMC, kl_divergence
 from .errors import InputError
 from .objectives import AdaptiveObjective
@@ -46,9 +46,7 @@ __all__ = [
     "compare_adaptive_mc",
 ]
 
-EVAL_METHODS = ("greedy", "lazy", "random", "best", "worst", "average")
 ADAPTIVE_METHODS = ("greedy", "lazy", "random")
-REFERENCES = ("auto", "labels", "twins")
 
 
 # ---------------------------------------------------------------------------
