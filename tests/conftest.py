@@ -50,3 +50,15 @@ def small_model(small_data):
     from mhdp.model import MHDP
 
     return MHDP(n_iter=100, random_state=0).fit(small_data)
+
+
+def write_generic(folder, ds, modalities=None, labels=True):
+    """Write ``ds`` as a generic-layout folder (one <modality>.csv per modality, labels.csv)."""
+    import numpy as np
+
+    folder.mkdir(parents=True, exist_ok=True)
+    for m in modalities or ds.modalities:
+        np.savetxt(folder / f"{m}.csv", ds.counts[m], fmt="%d", delimiter=",")
+    if labels and ds.labels is not None:
+        np.savetxt(folder / "labels.csv", ds.labels, fmt="%d")
+    return folder

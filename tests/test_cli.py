@@ -7,15 +7,13 @@ import sys
 import numpy as np
 import pytest
 
+from conftest import write_generic
 from mhdp.cli import main
 
 
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory, small_data):
-    d = tmp_path_factory.mktemp("data")
-    for m in small_data.modalities:
-        np.savetxt(d / f"{m}.csv", small_data.counts[m], fmt="%d", delimiter=",")
-    np.savetxt(d / "labels.csv", small_data.labels, fmt="%d")
+    d = write_generic(tmp_path_factory.mktemp("data"), small_data)
     (d / "modalities.toml").write_text("[m1]\nalpha0 = 2.0\n")
     return d
 

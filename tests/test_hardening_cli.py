@@ -11,15 +11,13 @@ import threading
 import numpy as np
 import pytest
 
+from conftest import write_generic
 from mhdp.cli import main
 
 
 @pytest.fixture(scope="module")
 def data_dir(tmp_path_factory, small_data):
-    d = tmp_path_factory.mktemp("hdata")
-    for m in small_data.modalities[:3]:
-        np.savetxt(d / f"{m}.csv", small_data.counts[m], fmt="%d", delimiter=",")
-    return d
+    return write_generic(tmp_path_factory.mktemp("hdata"), small_data, small_data.modalities[:3], labels=False)
 
 
 @pytest.fixture(scope="module")

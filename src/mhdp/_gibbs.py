@@ -651,7 +651,11 @@ def _table_likelihoods(hwp, ng, nmg, gbin, gbc, gmod, gmc, bin_mod, mod_weight, 
 @njit(inline="always")
 def _log_lik_new_dish(ng, nmg, gbin, gbc, gmod, gmc, bin_mod, mod_weight, alpha0, dA, lnum, lden, fnum, fden):
     """Log likelihood of a grouped table under a new dish: sums of log rising factorials,
-    tabulated per modality on demand (``lnum``/``lden`` filled up to ``fnum``/``fden``)."""
+    tabulated per modality on demand (``lnum``/``lden`` filled up to ``fnum``/``fden``).
+
+    The numerator (per bin, offsets alpha0) and denominator (per modality, offsets d alpha0) loops are a
+    deliberate pair written out: a shared helper taking the tables would cost numba reference counting per
+    call in the hottest loop of the table moves."""
     ncol = lnum.shape[1]
     lnew = 0.0
     for g in range(ng):
