@@ -406,7 +406,7 @@ def exp2(out, seeds: int = 1, n_samples: int = 5000, n_iter: int = 200, progress
         _say(log, f"[exp2] seed {seed}: {len(set(model.training_argmax_.tolist()))} categories, ARI on pure objects {ari:.3f}; "
              f"selecting actions for {data.n_objects if objects is None else len(objects)} objects")
         ev = evaluate(model, data, ["m1"], list(methods), n_samples=n_samples, random_state=seed, objects=objects,
-                      progress=progress, calibrate=False, workers=workers, backend=backend, ray_address=ray_address,
+                      progress=progress, calibrate=False, reference="twins", workers=workers, backend=backend, ray_address=ray_address,
                       threads=threads)
         rec = {
             "seed": seed,
@@ -531,7 +531,7 @@ def bundled(out, seeds: int = 3, n_samples: int = 2000, n_iter: int = 200, progr
         rec = {"seed": seed, "n_categories": model.n_categories_}
         for rule in rules:
             ev = evaluate(model, data, ["start"], ["greedy"], actions=data.actions, n_samples=n_samples, random_state=seed,
-                          combine=rule, progress=progress, calibrate=False, workers=workers, backend=backend,
+                          combine=rule, progress=progress, calibrate=False, reference="twins", workers=workers, backend=backend,
                           ray_address=ray_address, threads=threads)
             g = ev["greedy"]
             rec[rule] = {"kl": g.kl, "accuracy": g.accuracy,
