@@ -674,12 +674,10 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _show_warnings(caught) -> None:
-    from .data import MissingModalityWarning
-
-    for w in caught:
-        if issubclass(w.category, (MissingModalityWarning, UserWarning)) and not issubclass(w.category, DeprecationWarning):
-            print(f"mhdp: warning: {_safe(w.message)}", file=sys.stderr)
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Warnings for the user (missing modalities, ...) as one line each, when they happen; others are dropped."""
+    if issubclass(category, UserWarning):
+        print(f"mhdp: warning: {_safe(message)}", file=sys.stderr, flush=True)
 
 
 def main(argv=None) -> int:
@@ -693,11 +691,10 @@ def main(argv=None) -> int:
         parser.print_help(sys.stderr)
         return 2
     try:
-        with warnings.catch_warnings(record=True) as caught:
+        with warnings.catch_warnings():
             warnings.simplefilter("always")
-            code = int(args.func(args) or 0)
-        _show_warnings(caught)
-        return code
+            warnings.showwarning = _show_warning
+            return int(args.func(args) or 0)
     except InputError as exc:
         print(f"mhdp: error: {_safe(exc)}", file=sys.stderr)
         return 2
