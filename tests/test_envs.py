@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 gym = pytest.importorskip("gymnasium", reason="gymnasium is not installed (pip install 'mhdp[gym]')")
-session_mod = pytest.importorskip("mhdp.session", reason="mhdp.session (Session) is not in this tree")
+import mhdp.session as session_mod  # noqa: E402
 
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 

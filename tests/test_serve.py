@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-session_mod = pytest.importorskip("mhdp.session", reason="mhdp.session (Session) is not in this tree")
+import mhdp.session as session_mod  # noqa: E402
 
 from mhdp.serve import serve  # noqa: E402
 
