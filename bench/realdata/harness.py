@@ -12,9 +12,11 @@ import itertools
 import time
 
 import numpy as np
-from scipy.special import gammaln
+
 from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
 
+from mhdp._balance import alpha0_ml as _alpha0_ml
+from mhdp._balance import round_to_total
 from mhdp.active import ActivePerception, kl_divergence
 from mhdp.data import PAPER_RESAMPLE, Dataset
 from mhdp.model import MHDP
@@ -22,19 +24,8 @@ from mhdp.model import MHDP
 
 # ----------------------------------------------------------------------------- balancing
 def largest_remainder(row, n):
-    """Deterministic 'resampling' of one histogram to n features: largest-remainder rounding of n * h / sum(h)."""
-    row = np.asarray(row, dtype=np.int64)
-    tot = row.sum()
-    if tot == 0 or n is None:
-        return row.copy()
-    x = row * (n / tot)
-    out = np.floor(x).astype(np.int64)
-    short = int(n - out.sum())
-    if short > 0:
-        # ties broken by bin index (stable), so the result is a function of the row only
-        order = np.argsort(-(x - out), kind="stable")
-        out[order[:short]] += 1
-    return out
+    """Deterministic 'resampling' of one histogram to n features (the library's largest-remainder rounding)."""
+    return np.asarray(row, dtype=np.int64).copy() if n is None else round_to_total(row, n)
 
 
 def det_resample(counts, n):
@@ -100,25 +91,13 @@ class Fitted:
     log_joint: float = float("nan")
 
 
-def _dm_loglik(counts_k, a):
-    """Sum over categories of log DirMult(pooled counts | symmetric a)."""
-    d = counts_k.shape[1]
-    n = counts_k.sum(axis=1)
-    return float(np.sum(gammaln(d * a) - gammaln(d * a + n) + np.sum(gammaln(a + counts_k) - gammaln(a), axis=1)))
-
-
 ALPHA_GRID = np.exp(np.linspace(np.log(0.01), np.log(20.0), 25))
 
 
 def alpha0_ml(train: Dataset, assign, grid=ALPHA_GRID):
-    """Per modality, the alpha0 of the grid maximising the marginal likelihood of the categories' pooled histograms."""
-    out = {}
-    cats = np.unique(assign)
-    for m in train.modalities:
-        pooled = np.stack([train.counts[m][assign == k].sum(axis=0) for k in cats]).astype(np.float64)
-        ll = [_dm_loglik(pooled, a) for a in grid]
-        out[m] = float(grid[int(np.argmax(ll))])
-    return out
+    """Per modality, the alpha0 of the grid maximising the marginal likelihood of the categories' pooled histograms
+    (the library's :func:`mhdp._balance.alpha0_ml`, on this finer grid)."""
+    return _alpha0_ml({m: train.counts[m] for m in train.modalities}, assign, grid)
 
 
 def fit_candidate(c: Candidate, train: Dataset, n_iter: int, seed: int, authors: bool = False) -> Fitted:
