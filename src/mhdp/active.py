@@ -66,7 +66,11 @@ def effective_features(model) -> dict:
     the ratio of the observed spread of the objects' proportions around their
     category to the multinomial spread; for a Dirichlet-multinomial it is
     (N + c) / (1 + c), and N_eff = N^m / phi^m (at least 1, at most N^m).
+    Computed once per fitted state (kept on the model; a refit replaces the arrays it is keyed on).
     """
+    cached = getattr(model, "_effective_features", None)
+    if cached is not None and cached[0] is model.category_counts_:
+        return dict(cached[1])
     C = model.n_categories_
     out = {}
     for m in model.modalities_:
@@ -83,6 +87,7 @@ def effective_features(model) -> dict:
         expected = np.sum((1.0 - np.sum(theta**2, axis=1)) / tot[keep])
         phi = max(observed / expected, 1.0) if expected > 0 else 1.0
         out[m] = int(min(n_m, max(1, round(n_m / phi))))
+    model._effective_features = (model.category_counts_, dict(out))
     return out
 
 
