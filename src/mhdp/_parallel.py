@@ -34,7 +34,7 @@ Backends
     initialised yet). Each task asks for ``threads`` CPUs (at most the
     cluster's); a task whose worker
     dies is retried by Ray (``max_retries``); on Ctrl-C the tasks in flight
-    are cancelled (``ray.cancel(force=True)``). The nodes must have mhdp
+    are cancelled (``ray.cancel(force=True)``; a local cluster started here is shut down instead). The nodes must have mhdp
     installed (the same version).
 
 Threads
@@ -395,11 +395,14 @@ def _run_ray(spec, tasks, workers, threads, address, on_result, max_retries) -> 
                 refs.pop(r)
                 _accept(ray.get(r), pending, done, on_result)
     except BaseException:
-        for r in refs:
-            try:
-                ray.cancel(r, force=True)
-            except Exception:  # noqa: BLE001 - already finished or gone
-                pass
+        # on a cluster of our own, shutting it down (finally) stops every worker; cancelling tasks first
+        # trips a check in Ray's task manager now and then ("tried to complete task that was not pending")
+        if not started:
+            for r in refs:
+                try:
+                    ray.cancel(r, force=True)
+                except Exception:  # noqa: BLE001 - already finished or gone
+                    pass
         raise
     finally:
         if started:
