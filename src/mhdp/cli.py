@@ -28,17 +28,17 @@ __all__ = ["main", "build_parser"]
 # ------------------------------------------------------------------ helpers
 
 
-def _kv_list(text, cast, what: str) -> dict:
-    """Parse ``a=1,b=2``; refuse repeated keys and bad values."""
+def _kv_list(text, cast, what: str, sep: str = ",", example: str = "v=100,as=80") -> dict:
+    """Parse ``a=1,b=2`` (items split on ``sep``); refuse repeated keys and bad values."""
     out = {}
     if text is None:
         return out
-    for item in text.split(","):
+    for item in text.split(sep):
         item = item.strip()
         if not item:
             continue
         if "=" not in item:
-            raise InputError(f"{what}: expected name=value pairs like v=100,as=80, got {item!r}")
+            raise InputError(f"{what}: expected name=value pairs like {example}, got {item!r}")
         k, v = (x.strip() for x in item.split("=", 1))
         if not k:
             raise InputError(f"{what}: a name is missing in {item!r}")
@@ -130,18 +130,8 @@ def _actions_arg(text):
     """``shake=as+h;hit=ah`` -> {"shake": ("as", "h"), "hit": ("ah",)}."""
     if not text:
         return None
-    acts = {}
-    for part in text.split(";"):
-        part = part.strip()
-        if not part:
-            continue
-        if "=" not in part:
-            raise InputError(f"--actions: expected name=mod+mod;name=mod, got {part!r}")
-        name, mods = (x.strip() for x in part.split("=", 1))
-        if name in acts:
-            raise InputError(f"--actions: action {name!r} is given twice")
-        acts[name] = tuple(m.strip() for m in mods.split("+") if m.strip())
-    return acts
+    return _kv_list(text, lambda mods: tuple(m.strip() for m in mods.split("+") if m.strip()), "--actions", sep=";",
+                    example="shake=as+h;hit=ah") or None
 
 
 def _load_model(path):
