@@ -49,7 +49,8 @@ def small_data():
 def small_model(small_data):
     from mhdp.model import MHDP
 
-    return MHDP(n_iter=100, random_state=0).fit(small_data)
+    # the settings the downstream tests were written on (Gibbs moves only; the default fit is tested on its own)
+    return MHDP(n_iter=100, random_state=0, split_merge=0).fit(small_data)
 
 
 def write_generic(folder, ds, modalities=None, labels=True):

@@ -55,15 +55,20 @@ def test_alpha0_ml_recovers_the_concentration_of_planted_categories():
     assert got["peaked"] <= 0.1 and got["flat"] >= 2.0
 
 
-def _lopsided(seed=0):
-    """The Experiment 2 recipe with one uninformative modality 500 times larger than the others."""
+def _lopsided(seed=0, precision=None):
+    """The Experiment 2 recipe with one uninformative modality 500 times larger than the others (multinomial, or
+    each object's histogram drawn from a Dirichlet-multinomial of ``precision`` around the flat mean)."""
     from mhdp.data import Dataset
     from mhdp.datasets import synthetic
 
     ds = synthetic(n_modalities=5, n_features=20, random_state=seed)
     rng = np.random.default_rng(seed)
     counts = dict(ds.counts)
-    counts["big"] = rng.multinomial(10_000, np.full(10, 0.1), size=ds.n_objects)  # flat: no information at all
+    if precision is None:
+        counts["big"] = rng.multinomial(10_000, np.full(10, 0.1), size=ds.n_objects)  # flat: no information at all
+    else:
+        theta = rng.dirichlet(np.full(10, precision / 10), size=ds.n_objects)
+        counts["big"] = np.stack([rng.multinomial(10_000, t) for t in theta])
     return Dataset(ds.modalities + ("big",), counts, ds.object_ids, ds.labels, source="lopsided")
 
 
@@ -75,11 +80,11 @@ def test_auto_balance_recovers_what_a_huge_modality_hides(tmp_path):
     ds = _lopsided()
     pure = ds.labels < 14
     raw = MHDP(n_iter=100, balance=None, random_state=0).fit(ds)
-    auto = MHDP(n_iter=100, random_state=0).fit(ds)
+    auto = MHDP(n_iter=100, balance="auto", random_state=0).fit(ds)
     ari_raw = adjusted_rand_score(ds.labels[pure], raw.training_argmax_[pure])
     ari_auto = adjusted_rand_score(ds.labels[pure], auto.training_argmax_[pure])
     assert auto.balance_ == {**{m: None for m in ds.modalities}, "big": 20} and raw.balance_ == {m: None for m in ds.modalities}
-    assert ari_auto >= 0.9 and ari_raw < 0.5, (ari_auto, ari_raw)
+    assert ari_auto >= 0.9 and ari_raw <= ari_auto - 0.3, (ari_auto, ari_raw)
     assert set(auto.training_counts_["big"].sum(axis=1)) == {20}  # deterministic: every row to 20 exactly
     assert auto.n_features("m1") == 20 and auto.n_features("big") == 20  # the IG's N^m: median, capped by the total
     obs = auto.prepare_observation({"big": ds.counts["big"][0], "m1": ds.counts["m1"][0]})
@@ -105,3 +110,38 @@ def test_alpha0_ml_in_the_model(small_data):
     # the recipe: modality 1 nearly uniform (Dirichlet 10), modality 2 peaked (0.4)
     assert m.alpha0_["m1"] > m.alpha0_["m2"]
     assert m.get_params()["alpha0"] == "ml"
+
+
+def test_dm_precision_recovers_a_planted_precision():
+    from mhdp._balance import dm_precision
+
+    rng = np.random.default_rng(1)
+    assign = np.repeat(np.arange(4), 50)
+    means = rng.dirichlet(np.ones(12), size=4)
+    for c in (5.0, 50.0):
+        x = np.stack([rng.multinomial(2000, rng.dirichlet(c * means[k])) for k in assign])
+        est = dm_precision(x, assign)
+        assert 0.7 * c <= est <= 1.4 * c, (c, est)
+    x = np.stack([rng.multinomial(2000, means[k]) for k in assign])  # multinomial: no overdispersion
+    est = dm_precision(x, assign)
+    assert est > 20 * 2000, est  # worth N (1 + c) / (N + c) > 0.95 N
+
+
+def test_dispersion_balance_scales_an_overdispersed_modality_to_its_worth_and_keeps_a_multinomial_one(tmp_path):
+    from sklearn.metrics import adjusted_rand_score
+
+    from mhdp.model import MHDP
+
+    noisy = _lopsided(precision=20.0)
+    pure = noisy.labels < 14
+    m = MHDP(n_iter=100, random_state=0).fit(noisy)  # the default: balance="dispersion"
+    # worth of 10,000 features of precision 20: about 21, at least the median size 20
+    assert 20 <= m.balance_["big"] <= 30 and all(m.balance_[k] is None for k in noisy.modalities if k != "big")
+    assert adjusted_rand_score(noisy.labels[pure], m.training_argmax_[pure]) >= 0.9
+    raw = MHDP(n_iter=100, balance=None, random_state=0).fit(noisy)
+    assert adjusted_rand_score(noisy.labels[pure], raw.training_argmax_[pure]) < 0.5
+    loaded = MHDP.load(m.save(tmp_path / "m.npz"))
+    assert loaded.balance_ == m.balance_
+    # multinomial histograms (no more spread than sampling noise) are worth all their features: left whole
+    flat = MHDP(n_iter=30, random_state=0).fit(_lopsided())
+    assert flat.balance_["big"] is None

@@ -69,7 +69,7 @@ def test_chains_are_distinct_and_seeded_as_documented(small):
         st = TrainState.from_counts(mats, w, a0, rng)
         trace = []
         for _ in range(n_iter):
-            st.sweep(rng, 0.1, 1.0)
+            st.sweep(rng, 0.1, 1.0, split_merge=m.split_merge)
             trace.append(st.log_joint(0.1, 1.0))
         finals.append(trace[-1])
         scores.append(np.mean(trace[-2:]))

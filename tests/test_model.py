@@ -85,14 +85,14 @@ def make_state(objects, dims, weights, alpha0):
     return TrainState(obj_start, tok_bin, dims, weights, alpha0)
 
 
-def run_chain(objects, dims, alpha0, weights, lam, gamma, n_sweeps, seed):
+def run_chain(objects, dims, alpha0, weights, lam, gamma, n_sweeps, seed, split_merge=0):
     st = make_state(objects, dims, weights, alpha0)
     rng = np.random.default_rng(seed)
     o0, o1 = st.obj_start[0], st.obj_start[1]
     n_tok = st.tok_bin.shape[0]
     keys = []
     for s in range(n_sweeps):
-        st.sweep(rng, lam, gamma)
+        st.sweep(rng, lam, gamma, split_merge=split_merge)
         tab = st.token_table()
         d0 = st.table_dish[tab[o0]]
         d1 = st.table_dish[tab[o1]]
@@ -458,7 +458,7 @@ def test_sklearn_clone_and_params():
     bad = MHDP(lam=-1, alpha0="x")
     assert bad.lam == -1 and sklearn.base.clone(bad).alpha0 == "x"
     assert set(MHDP().get_params()) == {"n_iter", "lam", "gamma", "alpha0", "weights", "resample", "balance", "resample_hyper",
-                                        "hyper_prior", "random_state", "progress", "n_chains", "n_jobs"}
+                                        "hyper_prior", "random_state", "progress", "n_chains", "n_jobs", "split_merge"}
 
 
 @pytest.mark.parametrize("make_rs", [lambda: None, lambda: np.random.default_rng(42)], ids=["None", "Generator"])

@@ -107,7 +107,7 @@ def test_joint_ig_beats_separate_modalities_on_bundled_actions():
     tap_first = []
     for seed in range(3):
         ds = bundled_actions(random_state=seed)
-        m = MHDP(n_iter=150, random_state=seed).fit(ds)
+        m = MHDP(n_iter=150, random_state=seed, split_merge=0).fit(ds)  # the bundled experiment's setting
         for rule in kl1:
             r = evaluate(m, ds, ["start"], ["greedy"], actions=ds.actions, n_samples=400, combine=rule, random_state=seed)
             kl1[rule].append(r["greedy"].kl[1])

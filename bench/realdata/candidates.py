@@ -62,3 +62,13 @@ for _c in [
 # the library's defaults (balance="auto": sizes differing tenfold scaled down to the median size) with calibrated IG
 for _c in [Candidate("defaults-cal", defaults=True, calibrate=True)]:
     CANDIDATES[_c.name] = _c
+
+# the library's own balancing options, with split-merge moves (MHDP(split_merge=n))
+for _c in [
+    Candidate("median", defaults=True, lib=dict(balance="auto", split_merge=0)),
+    Candidate("median-sm", defaults=True, lib=dict(balance="auto", split_merge=20)),
+    Candidate("disp-sm", defaults=True, lib=dict(balance="dispersion", split_merge=20)),
+    Candidate("disp-sm-ml", defaults=True, lib=dict(balance="dispersion", split_merge=20, alpha0="ml")),
+    Candidate("median-sm-ml", defaults=True, lib=dict(balance="auto", split_merge=20, alpha0="ml")),
+]:
+    CANDIDATES[_c.name] = _c

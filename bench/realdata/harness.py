@@ -78,6 +78,7 @@ class Candidate:
     defaults: bool = False  # MHDP() with no options at all (besides n_iter / random_state)
     recog_rule: str | None = None  # N^m rule for recognition / IG (det only): fit on `rule`, recognise on this one
     calibrate: bool = False  # ActivePerception(calibrate=True): effective feature counts from the overdispersion
+    lib: dict = dataclasses.field(default_factory=dict)  # with defaults=True: MHDP(**lib) settings of the library
 
 
 @dataclasses.dataclass
@@ -103,7 +104,7 @@ def alpha0_ml(train: Dataset, assign, grid=ALPHA_GRID):
 def fit_candidate(c: Candidate, train: Dataset, n_iter: int, seed: int, authors: bool = False) -> Fitted:
     t0 = time.perf_counter()
     if c.defaults:
-        model = MHDP(n_iter=n_iter, random_state=seed).fit(train)
+        model = MHDP(n_iter=n_iter, random_state=seed, **c.lib).fit(train)
         return Fitted(c, model, lambda o: o, time.perf_counter() - t0, log_joint=float(model.log_likelihood_[-1]))
     nm = PAPER_RESAMPLE if (authors and c.paper_authors) else target_counts(train, c.rule)
     transform = lambda o: o  # noqa: E731

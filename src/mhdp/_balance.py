@@ -18,6 +18,13 @@ resampled every histogram at random to hand-set totals N^m. Here:
   object into a category of its own (measured: the planted classes of a
   lopsided recipe, ARI 1.0 when the big modality is scaled down to the
   others' 20 features, 0.24 when everything is scaled to 100);
+* :func:`dispersion_targets` is ``MHDP(balance="dispersion")``: the same
+  rule, but a big modality is scaled down only as far as the spread of its
+  histograms around their categories (a pilot fit's) says its features are
+  worth: its Dirichlet-multinomial precision ``c`` (:func:`dm_precision`)
+  gives an object of N features the information of N (1 + c) / (N + c)
+  multinomial ones; a modality whose histograms vary no more than multinomial
+  noise is left whole;
 * :func:`alpha0_ml` picks each modality's Dirichlet alpha0 by the marginal
   likelihood of the categories' pooled histograms (``MHDP(alpha0="ml")``).
 """
@@ -27,7 +34,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import gammaln
 
-__all__ = ["AUTO_RATIO", "ALPHA0_GRID", "round_to_total", "balance_targets", "alpha0_ml"]
+__all__ = ["AUTO_RATIO", "ALPHA0_GRID", "round_to_total", "balance_targets", "alpha0_ml", "dm_precision",
+           "dispersion_targets"]
 
 #: ``balance="auto"`` balances when the largest mean feature count per object is at least this many times the smallest.
 AUTO_RATIO = 10.0
@@ -111,4 +119,58 @@ def alpha0_ml(counts: dict, assign: np.ndarray, grid=ALPHA0_GRID) -> dict:
             continue
         ll = [_dm_loglik(pooled, float(a)) for a in grid]
         out[m] = float(grid[int(np.argmax(ll))])
+    return out
+
+
+def dm_precision(counts, assign) -> float:
+    """Method-of-moments precision ``c`` of a Dirichlet-multinomial spread of histograms around their categories.
+
+    ``counts`` (J, d), ``assign`` (J,) the category of each object. With
+    p_j = x_j / N_j and theta_k the pooled proportions of category k, a
+    Dirichlet-multinomial of precision c has E ||p_j - theta_k||^2 =
+    e_j (N_j + c) / (1 + c), e_j = (1 - ||theta_k||^2) / N_j (c = inf: the
+    multinomial). Solving sum_j ||p_j - theta_k||^2 = sum_j e_j (N_j + c) /
+    (1 + c) for c gives ``(A - O) / (O - E)`` with O the observed sum, A =
+    sum e_j N_j and E = sum e_j; ``inf`` when O <= E (no more spread than
+    multinomial noise), 0 when O >= A (as spread as single draws).
+    """
+    c = np.asarray(counts, dtype=np.float64)
+    assign = np.asarray(assign)
+    n = c.sum(axis=1)
+    keep = n > 0
+    c, n, assign = c[keep], n[keep], assign[keep]
+    observed = 0.0
+    e = np.zeros(n.shape[0])
+    for k in np.unique(assign):
+        idx = assign == k
+        theta = c[idx].sum(axis=0) / c[idx].sum()
+        observed += float(np.sum((c[idx] / n[idx, None] - theta) ** 2))
+        e[idx] = (1.0 - float(np.sum(theta**2))) / n[idx]
+    A = float(np.sum(e * n))
+    E = float(np.sum(e))
+    if observed <= E:
+        return float("inf")
+    if observed >= A:
+        return 0.0
+    return (A - observed) / (observed - E)
+
+
+def dispersion_targets(counts: dict, assign, base: dict) -> dict:
+    """``balance="dispersion"``: each modality of ``base`` (:func:`balance_targets`) scaled down to at most its
+    worth.
+
+    A modality of ``base`` with mean N features per object and precision c
+    (:func:`dm_precision` against ``assign``) gets the total
+    ``max(base[m], round(N (1 + c) / (N + c)))``, and is left whole (not
+    listed) when that is at least N (in particular when c is infinite).
+    """
+    out = {}
+    for m, target in base.items():
+        t = np.asarray(counts[m]).sum(axis=1)
+        mean = float(t[t > 0].mean())
+        c = dm_precision(counts[m], assign)
+        worth = mean if not np.isfinite(c) else mean * (1.0 + c) / (mean + c)
+        total = max(int(target), int(round(worth)))
+        if total < mean:
+            out[m] = total
     return out

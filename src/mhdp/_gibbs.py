@@ -1125,8 +1125,8 @@ class TrainState:
         return new
 
     # ------------------------------------------------------------ the driver
-    def sweep(self, random_state, lam, gamma, *, do_tables=True, first_token=0) -> int:
-        """One Gibbs sweep: every token's table, then every table's dish.
+    def sweep(self, random_state, lam, gamma, *, do_tables=True, first_token=0, split_merge=0) -> int:
+        """One Gibbs sweep: every token's table, then every table's dish, then split-merge proposals.
 
         Parameters
         ----------
@@ -1140,6 +1140,12 @@ class TrainState:
         first_token : int, default=0
             Move the tokens from this one on only (the ones before keep their
             tables); for tests of single moves.
+        split_merge : int, default=0
+            Split-merge proposals on the dishes after the sweep
+            (:func:`mhdp._splitmerge.split_merge`; with ``do_tables`` only). Their
+            counts accumulate in ``split_merge_stats`` (splits proposed,
+            accepted, merges proposed, accepted). With 0 no seed is drawn for
+            them, so the chain is the one without the move.
 
         Returns
         -------
@@ -1166,6 +1172,8 @@ class TrainState:
                 self.n_free, self.total_tables, bool(do_tables),
             )
             if stop == -1:
+                if split_merge and do_tables:
+                    self._split_merge(rng, gamma, int(split_merge))
                 return calls
             if stop >= 0:  # no free dish row: grow the dish arrays, go on with a new seed
                 self.grow()
@@ -1173,6 +1181,17 @@ class TrainState:
             else:  # no room in the table pool: grow it, resume the same chain
                 self._grow_pool()
                 start, resume = -stop - 2, True
+
+    def _split_merge(self, rng, gamma, n_prop):
+        from ._splitmerge import split_merge
+
+        self.ensure_capacity()
+        if not hasattr(self, "split_merge_stats"):
+            self.split_merge_stats = np.zeros(4, dtype=np.int64)
+        split_merge(int(rng.integers(0, _U32)), n_prop, self.obj_start, self.tok_bin, self.tok_table, self.bin_mod,
+                    self.weights, self.alpha0, self.dims, float(gamma), self.tab_start, self.n_tables,
+                    self.table_dish, self.dish_bin, self.dish_mod, self.dish_tables, self.dish_list, self.dish_pos,
+                    self.n_dishes, self.dish_free, self.n_free, self.split_merge_stats)
 
     def log_joint(self, lam, gamma) -> float:
         """Log joint of the features, the seating and the dishes (see ``MHDP.log_joint_``)."""

@@ -117,8 +117,8 @@ def _alpha_arg(text):
 
 def _balance_arg(text):
     t = text.strip().lower()
-    if t == "auto":
-        return "auto"
+    if t in ("auto", "dispersion"):
+        return t
     if t in ("none", "off"):
         return None
     if t.isdigit():
@@ -207,8 +207,9 @@ def cmd_fit(args):
     ds = load_dataset(args.data, split=args.split, layout=args.layout)
     model = MHDP(n_iter=args.iterations, lam=args.lam, gamma=args.gamma, weights=weights,
                  resample=resample, balance=balance, resample_hyper=args.resample_hyper, random_state=args.seed,
-                 n_chains=args.chains, n_jobs=args.jobs,
-                 progress=not args.quiet, **({} if alpha0 is None else {"alpha0": alpha0}))
+                 n_chains=args.chains, n_jobs=args.jobs, progress=not args.quiet,
+                 **({} if alpha0 is None else {"alpha0": alpha0}),
+                 **({} if args.split_merge is None else {"split_merge": args.split_merge}))
     model.fit(ds)
     model.save(args.output)
     if not args.quiet:
@@ -541,9 +542,13 @@ def _parser_fit(sub):
     f.add_argument("--weights", default=None, help="modality weights w^m: v=1,h=2")
     f.add_argument("--alpha0", default=None, help="Dirichlet alpha0: one number, v=2,h=1, or 'ml' (per modality, by the "
                    "marginal likelihood of a pilot fit's categories); default: modalities.toml, else 2")
-    f.add_argument("--balance", default="auto", help="modalities of very different sizes: 'auto' (default: when the sizes "
-                   "differ tenfold, those above the median size are scaled down to it, deterministically), 'none', "
-                   "a cap N for every modality, or v=200,h=50")
+    f.add_argument("--balance", default="dispersion", help="modalities of very different sizes: 'dispersion' (default: "
+                   "when the sizes differ tenfold, those above the median size are scaled down, deterministically, as "
+                   "far as the spread of their histograms within a pilot fit's categories says their features are "
+                   "worth), 'auto' (scaled down to the median size), 'none', a cap N for every modality, or v=200,h=50")
+    f.add_argument("--split-merge", type=_nonneg_int, default=None,
+                   help="split-merge proposals on the categories per sweep (default: MHDP's, see mhdp.MHDP; 0: Gibbs "
+                   "moves only, as the paper)")
     f.add_argument("--lam", type=_number("--lam", positive=True, maximum=1e6), default=0.1, help="table concentration lambda (default 0.1)")
     f.add_argument("--gamma", type=_number("--gamma", positive=True, maximum=1e6), default=1.0, help="category concentration gamma (default 1)")
     f.add_argument("--resample-hyper", action="store_true", help="resample lambda and gamma during sampling")

@@ -61,7 +61,7 @@ from ._gibbs import TrainState
 from ._validation import check_int, check_positive, check_random_state, check_real, is_int, is_real, normalize_actions, spawn_seed
 from ._version import __version__
 from .errors import InputError, ModelFileError
-from ._balance import alpha0_ml, balance_targets, round_to_total
+from ._balance import alpha0_ml, balance_targets, dispersion_targets, round_to_total
 from .data import Dataset, resample_counts, validate_observation
 from .util import atomic_write_bytes
 
@@ -185,6 +185,7 @@ class _FitConfig:
     alpha0_ml: bool = False
     n_chains: int = 1
     n_jobs: int = 1
+    split_merge: int = 0
 
 
 class MHDP(BaseEstimator):
@@ -242,6 +243,25 @@ class MHDP(BaseEstimator):
         Chains run at the same time, in threads (the compiled sweeps release
         the GIL). None: ``min(n_chains, os.cpu_count())``; -1: all cores.
         The result does not depend on it.
+    balance : "dispersion", "auto", int, dict or None, default="dispersion"
+        Modalities of very different sizes (those without ``resample``).
+        ``"auto"``: when the modalities' mean sizes differ tenfold, those above
+        the median size are scaled down to it (deterministic largest-remainder
+        rounding, :mod:`mhdp._balance`). ``"dispersion"``: the same, but a big
+        modality is scaled down only as far as its worth: a pilot fit (a
+        quarter of the sweeps) groups the objects, and a modality whose
+        histograms vary around their categories like a Dirichlet-multinomial
+        of precision c keeps N (1 + c) / (N + c) of its N features per object
+        (at least the median size; all of them when they vary no more than
+        multinomial noise). An int caps every modality, a dict sets a total
+        per modality, None leaves the counts alone. Scaled in training and
+        for new objects alike, never up.
+    split_merge : int, default=20
+        Split-merge proposals on the categories after each sweep (Dahl's
+        sequentially allocated split-merge, :mod:`mhdp._splitmerge`): the
+        Gibbs moves change one table at a time and cannot split a category
+        whose objects' features do not repeat within an object, nor merge two
+        big ones. 0: Gibbs moves only, as the paper (and the reproductions).
 
     lam, gamma, alpha0 and weights must be finite, positive and at most
     :data:`MAX_PARAMETER` (1e6).
@@ -313,9 +333,10 @@ class MHDP(BaseEstimator):
         hyper_prior: tuple = (1.0, 1.0),
         random_state=None,
         progress: bool = False,
-        balance="auto",
+        balance="dispersion",
         n_chains: int = 1,
         n_jobs=None,
+        split_merge: int = 20,
     ):
         self.n_iter = n_iter
         self.lam = lam
@@ -330,6 +351,7 @@ class MHDP(BaseEstimator):
         self.balance = balance
         self.n_chains = n_chains
         self.n_jobs = n_jobs
+        self.split_merge = split_merge
 
     @property
     def log_likelihood_(self):
@@ -381,6 +403,7 @@ class MHDP(BaseEstimator):
             alpha0_ml=isinstance(self.alpha0, str) and self.alpha0 == "ml",
             n_chains=check_int("n_chains", self.n_chains, minimum=1),
             n_jobs=_check_n_jobs(self.n_jobs, self.n_chains),
+            split_merge=check_int("split_merge", self.split_merge, minimum=0, maximum=10**6),
         )
 
     def _fit_rng(self):
@@ -410,7 +433,7 @@ class MHDP(BaseEstimator):
         if any(v is not None for v in cfg.resample.values()):
             counts = {m: (resample_counts(counts[m], cfg.resample[m], rng) if cfg.resample[m] is not None else counts[m])
                       for m in mods}
-        balance, features = self._balance_plan(counts, cfg)
+        balance, features = self._balance_plan(counts, cfg, rng)
         counts = {m: round_to_total(counts[m], balance[m], up=False) if balance[m] is not None else counts[m] for m in mods}
         tot = sum(counts[m].sum(axis=1) for m in mods)
         if np.any(tot == 0):
@@ -470,7 +493,7 @@ class MHDP(BaseEstimator):
         self._finish()
         return self
 
-    def _balance_plan(self, counts, cfg):
+    def _balance_plan(self, counts, cfg, rng):
         """(balance_, features_): the total each modality is rounded to (None: left alone), and N^m for the IG.
 
         ``balance`` applies to modalities without ``resample``: ``"auto"`` is
@@ -488,9 +511,12 @@ class MHDP(BaseEstimator):
         if b is None:
             target = {}
         elif isinstance(b, str):
-            if b != "auto":
-                raise InputError(f"balance must be 'auto', None, a positive integer or a per-modality dict, got {b!r}")
+            if b not in ("auto", "dispersion"):
+                raise InputError("balance must be 'auto', 'dispersion', None, a positive integer or a per-modality "
+                                 f"dict, got {b!r}")
             target = balance_targets(free)
+            if b == "dispersion" and target:
+                target = dispersion_targets(free, self._pilot_assign(counts, target, cfg, rng), target)
         elif isinstance(b, Mapping):
             unknown = set(b) - set(mods)
             if unknown:
@@ -507,6 +533,17 @@ class MHDP(BaseEstimator):
             med = int(np.median(t)) if t.size else 0
             features[m] = min(med, balance[m]) if balance[m] is not None else None
         return balance, features
+
+    def _pilot_assign(self, counts, target, cfg, rng) -> np.ndarray:
+        """``balance="dispersion"``: the categories of a pilot fit (a quarter of the sweeps, at least 20) of the
+        counts scaled down to ``target``, with the fit's other settings."""
+        mods = list(counts)
+        mats = [round_to_total(counts[m], target[m], up=False) if m in target else counts[m] for m in mods]
+        pilot = dataclasses.replace(cfg, n_iter=max(20, cfg.n_iter // 4))
+        st = TrainState.from_counts(mats, np.array([cfg.weights[m] for m in mods], dtype=np.float64),
+                                    np.array([cfg.alpha0[m] for m in mods], dtype=np.float64), rng)
+        self._run_sweeps(st, rng, pilot)
+        return np.argmax(st.categories()[2], axis=1)
 
     def _pilot_alpha0(self, counts, mods, wvec, cfg, rng) -> dict:
         """``alpha0="ml"``: a pilot fit (alpha0 2, a quarter of the sweeps), then each modality's alpha0 by
@@ -571,7 +608,7 @@ class MHDP(BaseEstimator):
             bar = tqdm(total=cfg.n_iter, desc="Gibbs sweeps", unit="sweep", leave=False, disable=None)
         try:
             for i in range(cfg.n_iter):
-                st.sweep(rng, lam, gamma)
+                st.sweep(rng, lam, gamma, split_merge=cfg.split_merge)
                 if self.resample_hyper:
                     lam, gamma = st.resample_concentrations(rng, lam, gamma, *cfg.hyper)
                 trace[i] = st.log_joint(lam, gamma)
@@ -1199,6 +1236,10 @@ def _check_chains_meta(ch):
     return out
 
 
+#: Constructor parameters added after format 1, with the value that files lacking them were fitted with.
+_PARAMS_BEFORE = {"split_merge": 0}
+
+
 def _check_params_json(params, mods):
     """The constructor parameters stored in a model file (raises InputError)."""
     if not isinstance(params, dict):
@@ -1207,13 +1248,16 @@ def _check_params_json(params, mods):
     unknown = set(params) - set(known)
     if unknown:
         raise InputError(f"unknown parameters {sorted(unknown)}")
-    p = {**known, **params}
+    # files written before a parameter existed were fitted without it: their defaults of that time
+    p = {**known, **_PARAMS_BEFORE, **params}
     check_int("params n_iter", p["n_iter"], minimum=1)
     check_positive("params lam", p["lam"], maximum=MAX_PARAMETER)
     check_positive("params gamma", p["gamma"], maximum=MAX_PARAMETER)
     b = p["balance"]
-    if not (b is None or b == "auto" or (is_int(b) and 1 <= b <= 10**7) or isinstance(b, dict)):
-        raise InputError(f"params balance must be 'auto', null, an integer or a per-modality object, got {b!r}")
+    if not (b is None or b in ("auto", "dispersion") or (is_int(b) and 1 <= b <= 10**7) or isinstance(b, dict)):
+        raise InputError(f"params balance must be 'auto', 'dispersion', null, an integer or a per-modality object, "
+                         f"got {b!r}")
+    check_int("params split_merge", p["split_merge"], minimum=0, maximum=10**6)
     for key, setting in (("alpha0", "alpha0"), ("weights", "weight"), ("resample", "resample")):
         v = p[key]
         if key == "alpha0" and v == "ml":

@@ -1,0 +1,280 @@
+"""Split-merge moves of the categories (dishes) of the MHDP sampler.
+
+Private module: :meth:`mhdp._gibbs.TrainState.sweep` calls :func:`split_merge`
+after each Gibbs sweep when ``MHDP(split_merge=n)`` asks for ``n`` proposals.
+
+Why. The Gibbs sweep moves one feature, then one table, at a time. A category
+can only be split by moving its tables one by one to a new one, and a table
+alone in a new category has the prior predictive only: where an object's
+features do not repeat within the object (one feature per variable, as in
+quantile-binned views), that is never better than a broad existing category,
+so the chain stays with two or three categories for ever (measured: ARI 0.08
+on the UCI multiple-features digits). Merging two large categories one table
+at a time has the opposite problem. A split-merge move changes many tables at
+once.
+
+What. The sequentially allocated split-merge of Dahl (2003), on the top level
+of the franchise: given the seating (tokens at tables), the tables' dishes are
+a Chinese restaurant process with concentration ``gamma`` over the tables,
+whose prior is gamma^K prod_k Gamma(M_k) Gamma(gamma) / Gamma(gamma + T), and a
+category's likelihood is the product over modalities of the Dirichlet-
+multinomial marginal of its pooled histogram. Two tables ``a``, ``b`` are drawn
+uniformly. If they share a dish, the dish's other tables are dealt, in random
+order, to the group of ``a`` or of ``b`` with probability proportional to the
+group's size times the table's predictive under the group; the split is
+accepted with probability
+
+    min(1, gamma Gamma(n_A) Gamma(n_B) / Gamma(n_A + n_B) * L(A) L(B) / L(A u B) / q(split)).
+
+If they sit at different dishes, the merge is accepted with the reciprocal
+ratio, q being the probability that the same dealing recreates the current two
+categories. The move leaves the posterior of the dishes given the seating
+invariant (detailed balance, as in Dahl's paper); with one common modality
+weight w the likelihoods are the w-scaled Polya urns of the sampler, whose
+w^c factors cancel; with weights that differ by modality the sampler has no
+joint distribution (see :mod:`mhdp.model`) and this move, like the rest, uses
+the same per-feature factors.
+
+All likelihood terms are differences of ``lgamma`` over the bins a table
+touches (with ``a_m = alpha0_m / w_m`` the per-bin offset in feature units),
+so a proposal costs the distinct bins of the tables of the one or two dishes
+involved, plus the scan of all tables for their dishes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from ._gibbs import _new_dish, _rand, _remove_dish, _reset_dish, _rng_seed
+
+
+@njit(cache=True)
+def _group_tables(obj_start, tok_bin, tok_table, bin_mod, tab_start, n_tables, n_bins, n_mod):
+    """Per active table: its slot, its distinct bins with counts (CSR) and its counts per modality."""
+    n_obj = obj_start.shape[0] - 1
+    T = 0
+    for j in range(n_obj):
+        T += n_tables[j]
+    slot = np.empty(T, dtype=np.int64)
+    first = np.empty(n_obj + 1, dtype=np.int64)  # first table index of each object
+    t = 0
+    for j in range(n_obj):
+        first[j] = t
+        for r in range(n_tables[j]):
+            slot[t] = tab_start[j] + r
+            t += 1
+    first[n_obj] = T
+    # tokens per table, then the tokens sorted by table (counting sort)
+    ntok = np.zeros(T + 1, dtype=np.int64)
+    for j in range(n_obj):
+        for i in range(obj_start[j], obj_start[j + 1]):
+            ntok[first[j] + tok_table[i] + 1] += 1
+    for q in range(T):
+        ntok[q + 1] += ntok[q]
+    order = np.empty(obj_start[n_obj], dtype=np.int64)
+    fill = ntok[:T].copy()
+    for j in range(n_obj):
+        for i in range(obj_start[j], obj_start[j + 1]):
+            q = first[j] + tok_table[i]
+            order[fill[q]] = i
+            fill[q] += 1
+    # distinct bins per table
+    bcnt = np.zeros(n_bins, dtype=np.int64)
+    ptr = np.zeros(T + 1, dtype=np.int64)
+    gb = np.empty(obj_start[n_obj], dtype=np.int64)
+    gc = np.empty(obj_start[n_obj], dtype=np.int64)
+    tmod = np.zeros((T, n_mod), dtype=np.int64)
+    n = 0
+    for q in range(T):
+        beg = n
+        for p in range(ntok[q], ntok[q + 1]):
+            b = tok_bin[order[p]]
+            if bcnt[b] == 0:
+                gb[n] = b
+                n += 1
+            bcnt[b] += 1
+        for g in range(beg, n):
+            b = gb[g]
+            gc[g] = bcnt[b]
+            bcnt[b] = 0
+            tmod[q, bin_mod[b]] += gc[g]
+        ptr[q + 1] = n
+    return slot, ptr, gb[:n].copy(), gc[:n].copy(), tmod
+
+
+@njit(inline="always")
+def _pred(q, ptr, gb, gc, tmod, bin_mod, a, da, cnt, mcnt):
+    """Log predictive of table ``q``'s features given a group's counts ``cnt`` / ``mcnt`` (feature units)."""
+    lp = 0.0
+    for g in range(ptr[q], ptr[q + 1]):
+        b = gb[g]
+        lp += _log_rising(a[bin_mod[b]] + cnt[b], gc[g])
+    for m in range(tmod.shape[1]):
+        c = tmod[q, m]
+        if c > 0:
+            lp -= _log_rising(da[m] + mcnt[m], c)
+    return lp
+
+
+@njit(inline="always")
+def _log_rising(x, c):
+    """log (x (x+1) ... (x+c-1)): a product of logs for small c, else lgamma."""
+    if c <= 4:
+        p = x
+        for r in range(1, c):
+            p *= x + r
+        return math.log(p)
+    return math.lgamma(x + c) - math.lgamma(x)
+
+
+@njit(inline="always")
+def _add(q, sign, ptr, gb, gc, tmod, cnt, mcnt):
+    for g in range(ptr[q], ptr[q + 1]):
+        cnt[gb[g]] += sign * gc[g]
+    for m in range(tmod.shape[1]):
+        mcnt[m] += sign * tmod[q, m]
+
+
+@njit(cache=True, nogil=True)
+def split_merge(seed, n_prop, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0, dims, gamma, tab_start,
+                n_tables, table_dish, dish_bin, dish_mod, dish_tables, dish_list, dish_pos, n_dishes, dish_free,
+                n_free, stats):
+    """``n_prop`` split-merge proposals on the tables' dishes (see the module docstring).
+
+    Updates the dish arrays in place (the dish rows are left uncompacted: the
+    next sweep compacts them). ``stats`` (int64, 4) accumulates the splits
+    proposed, splits accepted, merges proposed and merges accepted.
+    """
+    rs = _rng_seed(seed)
+    n_bins = dish_bin.shape[1]
+    n_mod = dims.shape[0]
+    slot, ptr, gb, gc, tmod = _group_tables(obj_start, tok_bin, tok_table, bin_mod, tab_start, n_tables, n_bins, n_mod)
+    T = slot.shape[0]
+    if T < 2:
+        return
+    a = np.empty(n_mod)
+    da = np.empty(n_mod)
+    for m in range(n_mod):
+        a[m] = alpha0[m] / mod_weight[m]
+        da[m] = dims[m] * alpha0[m] / mod_weight[m]
+    cA = np.zeros(n_bins, dtype=np.int64)
+    cB = np.zeros(n_bins, dtype=np.int64)
+    mA = np.zeros(n_mod, dtype=np.int64)
+    mB = np.zeros(n_mod, dtype=np.int64)
+    members = np.empty(T, dtype=np.int64)
+    side = np.empty(T, dtype=np.int64)  # 0: a's group, 1: b's group
+    log_gamma = math.log(gamma)
+    for _p in range(n_prop):
+        ia = int(_rand(rs) * T)
+        ib = int(_rand(rs) * (T - 1))
+        if ib >= ia:
+            ib += 1
+        ka = table_dish[slot[ia]]
+        kb = table_dish[slot[ib]]
+        split = ka == kb
+        # the other tables of the dish(es) involved, in a uniformly random order
+        n = 0
+        for q in range(T):
+            if q == ia or q == ib:
+                continue
+            k = table_dish[slot[q]]
+            if k == ka or k == kb:
+                members[n] = q
+                side[n] = 0 if k == ka else 1
+                n += 1
+        for i in range(n - 1, 0, -1):  # Fisher-Yates
+            r = int(_rand(rs) * (i + 1))
+            members[i], members[r] = members[r], members[i]
+            side[i], side[r] = side[r], side[i]
+        # deal them: log q of the dealing; log L(A), log L(B) by the chain rule
+        lq = 0.0
+        lA = _pred(ia, ptr, gb, gc, tmod, bin_mod, a, da, cA, mA)
+        _add(ia, 1, ptr, gb, gc, tmod, cA, mA)
+        lB = _pred(ib, ptr, gb, gc, tmod, bin_mod, a, da, cB, mB)
+        _add(ib, 1, ptr, gb, gc, tmod, cB, mB)
+        nA = 1
+        nB = 1
+        for i in range(n):
+            q = members[i]
+            pa = _pred(q, ptr, gb, gc, tmod, bin_mod, a, da, cA, mA)
+            pb = _pred(q, ptr, gb, gc, tmod, bin_mod, a, da, cB, mB)
+            wa = pa + math.log(nA)
+            wb = pb + math.log(nB)
+            hi = wa if wa > wb else wb
+            lse = hi + math.log(math.exp(wa - hi) + math.exp(wb - hi))
+            if split:
+                side[i] = 0 if _rand(rs) < math.exp(wa - lse) else 1
+            if side[i] == 0:
+                lq += wa - lse
+                lA += pa
+                _add(q, 1, ptr, gb, gc, tmod, cA, mA)
+                nA += 1
+            else:
+                lq += wb - lse
+                lB += pb
+                _add(q, 1, ptr, gb, gc, tmod, cB, mB)
+                nB += 1
+        # log L(A u B) = log L(A) + the chain of B's tables added to A (cA then holds A u B)
+        lU = lA + _pred(ib, ptr, gb, gc, tmod, bin_mod, a, da, cA, mA)
+        _add(ib, 1, ptr, gb, gc, tmod, cA, mA)
+        for i in range(n):
+            if side[i] == 1:
+                lU += _pred(members[i], ptr, gb, gc, tmod, bin_mod, a, da, cA, mA)
+                _add(members[i], 1, ptr, gb, gc, tmod, cA, mA)
+        # log (split / merged) target ratio
+        lr = log_gamma + math.lgamma(nA) + math.lgamma(nB) - math.lgamma(nA + nB) + lA + lB - lU
+        if split:
+            stats[0] += 1
+            accept = math.log(_rand(rs) + 1e-300) < lr - lq
+            if accept:
+                k2 = _new_dish(dish_list, dish_pos, n_dishes, dish_free, n_free)
+                if k2 < 0:
+                    accept = False
+                else:
+                    stats[1] += 1
+                    _move_group(ib, members, side, n, 1, k2, ka, ptr, gb, gc, tmod, slot, bin_mod, mod_weight,
+                                table_dish, dish_bin, dish_mod, dish_tables)
+        else:
+            stats[2] += 1
+            if math.log(_rand(rs) + 1e-300) < lq - lr:
+                stats[3] += 1
+                _move_group(ib, members, side, n, 1, ka, kb, ptr, gb, gc, tmod, slot, bin_mod, mod_weight,
+                            table_dish, dish_bin, dish_mod, dish_tables)
+                _remove_dish(kb, dish_list, dish_pos, n_dishes, dish_free, n_free)
+                _reset_dish(kb, dish_bin, dish_mod)
+        # empty the scratch groups
+        _add(ia, -1, ptr, gb, gc, tmod, cA, mA)
+        _add(ib, -1, ptr, gb, gc, tmod, cA, mA)
+        _add(ib, -1, ptr, gb, gc, tmod, cB, mB)
+        for i in range(n):
+            _add(members[i], -1, ptr, gb, gc, tmod, cA, mA)
+            if side[i] == 1:
+                _add(members[i], -1, ptr, gb, gc, tmod, cB, mB)
+
+
+@njit(inline="always")
+def _move_group(ib, members, side, n, which, k_to, k_from, ptr, gb, gc, tmod, slot, bin_mod, mod_weight, table_dish,
+                dish_bin, dish_mod, dish_tables):
+    """Move table ``ib`` and the members on side ``which`` from dish ``k_from`` to ``k_to``."""
+    for i in range(-1, n):
+        if i >= 0 and side[i] != which:
+            continue
+        q = ib if i < 0 else members[i]
+        for g in range(ptr[q], ptr[q + 1]):
+            b = gb[g]
+            x = gc[g] * mod_weight[bin_mod[b]]
+            dish_bin[k_from, b] -= x
+            dish_bin[k_to, b] += x
+        for m in range(tmod.shape[1]):
+            x = tmod[q, m] * mod_weight[m]
+            dish_mod[k_from, m] -= x
+            dish_mod[k_to, m] += x
+        table_dish[slot[q]] = k_to
+        dish_tables[k_from] -= 1
+        dish_tables[k_to] += 1
+
+
+__all__ = ["split_merge"]
