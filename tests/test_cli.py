@@ -225,3 +225,18 @@ def test_fit_with_chains_reports_agreement(data_dir, tmp_path, capsys):
     assert main(["info", str(p), "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
     assert doc["n_chains"] == 2 and -1 <= doc["chain_ari"] <= 1 and len(doc["chain_log_joint"]) == 2
+
+
+def test_fit_balance_and_split_merge_options_reach_the_model(data_dir, tmp_path):
+    from mhdp.model import MHDP
+
+    p = tmp_path / "m.npz"
+    assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "5", "--balance", "auto", "--split-merge", "0",
+                 "-q"]) == 0
+    m = MHDP.load(p)
+    assert m.get_params()["balance"] == "auto" and m.get_params()["split_merge"] == 0
+    ref = MHDP(n_iter=5, balance="auto", split_merge=0, random_state=0).fit(__import__("mhdp").load_dataset(data_dir))
+    np.testing.assert_array_equal(m.category_counts_, ref.category_counts_)
+    assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "5", "--balance", "dispersion", "-q"]) == 0
+    assert MHDP.load(p).get_params()["split_merge"] == MHDP().split_merge  # the library's default
+    assert main(["fit", str(data_dir), "-o", str(p), "--split-merge", "-1", "-q"]) == 2

@@ -383,3 +383,12 @@ def test_huge_training_set_refused(monkeypatch):
     ds = Dataset(("a",), {"a": np.array([[2 * 10**9, 5], [3, 4]])}, ["o1", "o2"])
     with pytest.raises(InputError, match="resample"):
         MHDP(n_iter=1).fit(ds)
+
+
+def test_a_file_from_before_split_merge_says_it_was_fitted_without_it(model_file, tmp_path):
+    meta, data = _read(model_file)
+    del meta["params"]["split_merge"]
+    old = MHDP.load(_write(tmp_path / "old.npz", None, data, raw_meta=json.dumps(meta)))
+    assert old.get_params()["split_merge"] == 0 and MHDP().split_merge > 0
+    np.testing.assert_array_equal(old.category_counts_, MHDP.load(model_file).category_counts_)
+    _assert_refused(_write(tmp_path / "bad.npz", None, data, raw_meta=json.dumps(_param("split_merge", -3)(meta))))
