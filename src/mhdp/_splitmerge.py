@@ -121,7 +121,9 @@ def _pred(q, ptr, gb, gc, tmod, bin_mod, a, da, cnt, mcnt):
 
 @njit(inline="always")
 def _log_rising(x, c):
-    """log (x (x+1) ... (x+c-1)): a product of logs for small c, else lgamma."""
+    """log (x (x+1) ... (x+c-1)) (0 for c = 0): the log of a product for small c, else lgamma."""
+    if c == 0:
+        return 0.0
     if c <= 4:
         p = x
         for r in range(1, c):
@@ -131,11 +133,19 @@ def _log_rising(x, c):
 
 
 @njit(inline="always")
-def _add(q, sign, ptr, gb, gc, tmod, cnt, mcnt):
+def _add(q, ptr, gb, gc, tmod, cnt, mcnt, mark, touched, nt):
+    """Add table ``q``'s counts to a group; bins seen for the first time are listed in ``touched``.
+    Returns the new length of ``touched``."""
     for g in range(ptr[q], ptr[q + 1]):
-        cnt[gb[g]] += sign * gc[g]
+        b = gb[g]
+        cnt[b] += gc[g]
+        if mark[b] == 0:
+            mark[b] = 1
+            touched[nt] = b
+            nt += 1
     for m in range(tmod.shape[1]):
-        mcnt[m] += sign * tmod[q, m]
+        mcnt[m] += tmod[q, m]
+    return nt
 
 
 @njit(cache=True, nogil=True)
@@ -164,6 +174,8 @@ def split_merge(seed, n_prop, obj_start, tok_bin, tok_table, bin_mod, mod_weight
     cB = np.zeros(n_bins, dtype=np.int64)
     mA = np.zeros(n_mod, dtype=np.int64)
     mB = np.zeros(n_mod, dtype=np.int64)
+    mark = np.zeros(n_bins, dtype=np.int8)
+    touched = np.empty(n_bins, dtype=np.int64)
     members = np.empty(T, dtype=np.int64)
     side = np.empty(T, dtype=np.int64)  # 0: a's group, 1: b's group
     log_gamma = math.log(gamma)
@@ -192,9 +204,9 @@ def split_merge(seed, n_prop, obj_start, tok_bin, tok_table, bin_mod, mod_weight
         # deal them: log q of the dealing; log L(A), log L(B) by the chain rule
         lq = 0.0
         lA = _pred(ia, ptr, gb, gc, tmod, bin_mod, a, da, cA, mA)
-        _add(ia, 1, ptr, gb, gc, tmod, cA, mA)
+        nt = _add(ia, ptr, gb, gc, tmod, cA, mA, mark, touched, 0)
         lB = _pred(ib, ptr, gb, gc, tmod, bin_mod, a, da, cB, mB)
-        _add(ib, 1, ptr, gb, gc, tmod, cB, mB)
+        nt = _add(ib, ptr, gb, gc, tmod, cB, mB, mark, touched, nt)
         nA = 1
         nB = 1
         for i in range(n):
@@ -210,20 +222,21 @@ def split_merge(seed, n_prop, obj_start, tok_bin, tok_table, bin_mod, mod_weight
             if side[i] == 0:
                 lq += wa - lse
                 lA += pa
-                _add(q, 1, ptr, gb, gc, tmod, cA, mA)
+                nt = _add(q, ptr, gb, gc, tmod, cA, mA, mark, touched, nt)
                 nA += 1
             else:
                 lq += wb - lse
                 lB += pb
-                _add(q, 1, ptr, gb, gc, tmod, cB, mB)
+                nt = _add(q, ptr, gb, gc, tmod, cB, mB, mark, touched, nt)
                 nB += 1
-        # log L(A u B) = log L(A) + the chain of B's tables added to A (cA then holds A u B)
-        lU = lA + _pred(ib, ptr, gb, gc, tmod, bin_mod, a, da, cA, mA)
-        _add(ib, 1, ptr, gb, gc, tmod, cA, mA)
-        for i in range(n):
-            if side[i] == 1:
-                lU += _pred(members[i], ptr, gb, gc, tmod, bin_mod, a, da, cA, mA)
-                _add(members[i], 1, ptr, gb, gc, tmod, cA, mA)
+        # log L(A u B): its bins are the ones the two groups touched
+        lU = 0.0
+        for t in range(nt):
+            b = touched[t]
+            x = a[bin_mod[b]]
+            lU += _log_rising(x, cA[b] + cB[b])
+        for m in range(n_mod):
+            lU -= _log_rising(da[m], mA[m] + mB[m])
         # log (split / merged) target ratio
         lr = log_gamma + math.lgamma(nA) + math.lgamma(nB) - math.lgamma(nA + nB) + lA + lB - lU
         if split:
@@ -246,13 +259,14 @@ def split_merge(seed, n_prop, obj_start, tok_bin, tok_table, bin_mod, mod_weight
                 _remove_dish(kb, dish_list, dish_pos, n_dishes, dish_free, n_free)
                 _reset_dish(kb, dish_bin, dish_mod)
         # empty the scratch groups
-        _add(ia, -1, ptr, gb, gc, tmod, cA, mA)
-        _add(ib, -1, ptr, gb, gc, tmod, cA, mA)
-        _add(ib, -1, ptr, gb, gc, tmod, cB, mB)
-        for i in range(n):
-            _add(members[i], -1, ptr, gb, gc, tmod, cA, mA)
-            if side[i] == 1:
-                _add(members[i], -1, ptr, gb, gc, tmod, cB, mB)
+        for t in range(nt):
+            b = touched[t]
+            cA[b] = 0
+            cB[b] = 0
+            mark[b] = 0
+        for m in range(n_mod):
+            mA[m] = 0
+            mB[m] = 0
 
 
 @njit(inline="always")
