@@ -10,15 +10,25 @@ Usage::
 
     PYTHONPATH=src python bench/bench_stability.py [--data DIR] [--seeds 5] [--samples 5000] [--resamples 1 4 8]
     PYTHONPATH=src python bench/bench_stability.py --fixed-model      # only the session's seed varies
+    PYTHONPATH=src python bench/bench_stability.py --defaults --calibrate --fixed-model --resamples 1 --max-draws 1
+                                                                       # one recognition per decision (before)
+
+Decisions use the library's default adaptive budget (:data:`mhdp.active.DECISION_MC`: up to 16
+recognitions for near-ties, then the tie rule) unless ``--max-draws 1`` (one recognition, the highest
+estimate wins) or other ``--max-draws`` / ``--z`` / ``--no-tie-rule`` are given. Besides agreement it
+prints the median seconds per decision (the first ``suggest()``, recognition included), the share of
+decisions that drew more than one recognition and the share where the tie rule chose.
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 from collections import Counter
 from pathlib import Path
 
+from mhdp.active import DECISION_MC, AdaptiveMC
 from mhdp.data import PAPER_RESAMPLE, load_dataset
 from mhdp.model import MHDP
 from mhdp.session import Session
@@ -26,14 +36,31 @@ from mhdp.session import Session
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "active-perception-mhdp"
 
 
-def first_actions(train, test, seeds, n_samples, n_resamples, n_iter, fixed_model=False, paper=True, calibrate=False):
+def first_actions(train, test, seeds, n_samples, n_resamples, n_iter, fixed_model=False, paper=True, calibrate=False,
+                  mc=DECISION_MC, stats=None):
+    """The first action chosen for every test object by every seed; ``stats`` (a dict) collects timings and ties."""
     kw = dict(resample=PAPER_RESAMPLE) if paper else {}
-    models = [MHDP(n_iter=n_iter, random_state=0 if fixed_model else s, **kw).fit(train) for s in seeds]
+    if fixed_model:  # one fit (the same for every seed)
+        models = [MHDP(n_iter=n_iter, random_state=0, **kw).fit(train)] * len(seeds)
+    else:
+        models = [MHDP(n_iter=n_iter, random_state=s, **kw).fit(train) for s in seeds]
+    stats = {} if stats is None else stats
+    stats.update(seconds=[], refined=0, tied=0, decisions=0)
     out = []
     for j in range(test.n_objects):
         v = test.observation(j, ["v"])
-        out.append([Session(m, v, n_samples=n_samples, n_resamples=n_resamples, random_state=s, calibrate=calibrate).suggest().action
-                    for m, s in zip(models, seeds)])
+        row = []
+        for m, s in zip(models, seeds):
+            t0 = time.perf_counter()
+            sess = Session(m, v, n_samples=n_samples, n_resamples=n_resamples, random_state=s, calibrate=calibrate, mc=mc)
+            sug = sess.suggest()
+            stats["seconds"].append(time.perf_counter() - t0)
+            decided = sess._objective.decisions
+            stats["refined"] += bool(decided) and max(decided[-1].draws.values()) > 1
+            stats["tied"] += bool(sug.tied)
+            stats["decisions"] += 1
+            row.append(sug.action)
+        out.append(row)
     return out
 
 
@@ -49,22 +76,34 @@ def main(argv=None):
     ap.add_argument("--calibrate", action="store_true", help="calibrated IG (Session(calibrate=True))")
     ap.add_argument("--fixed-model", action="store_true",
                     help="one model (seed 0) for all: only the session's seed (test resample and chains) varies")
+    ap.add_argument("--max-draws", type=int, default=DECISION_MC.max_draws,
+                    help="most recognitions a near-tie decision draws (1: one recognition, the highest estimate; "
+                         f"default {DECISION_MC.max_draws})")
+    ap.add_argument("--z", type=float, default=DECISION_MC.z, help="standard errors that separate two actions")
+    ap.add_argument("--no-tie-rule", action="store_true",
+                    help="at the cap the highest estimate wins (no cheapest-then-first rule)")
     args = ap.parse_args(argv)
+    mc = AdaptiveMC(k_min=None, z=args.z, max_draws=args.max_draws, break_ties=not args.no_tie_rule)
     train = load_dataset(args.data)
     test = load_dataset(args.data, split="test")
     seeds = list(range(args.seeds))
     what = "session seeds on one model" if args.fixed_model else "seeds of model and session"
     what += ", the library's defaults" if args.defaults else ", the paper's N^m (random resampling)"
     what += ", calibrated IG" if args.calibrate else ""
+    what += f", up to {args.max_draws} recognitions per decision (z = {args.z:g}"
+    what += ", no tie rule)" if args.no_tie_rule else ", tie rule)"
     print(f"{test.n_objects} objects, vision first, {args.seeds} {what}, K = {args.samples}")
-    print("R    all seeds agree   pairs with the majority   seconds")
+    print("R    all seeds agree   pairs with the majority   s/decision (median)   refined   tie rule   seconds")
     for r in args.resamples:
         t0 = time.perf_counter()
+        st = {}
         acts = first_actions(train, test, seeds, args.samples, r, args.iterations, args.fixed_model, not args.defaults,
-                             args.calibrate)
+                             args.calibrate, mc=mc, stats=st)
         unanimous = sum(len(set(a)) == 1 for a in acts) / len(acts)
         majority = sum(Counter(a).most_common(1)[0][1] for a in acts) / (len(acts) * len(seeds))
-        print(f"{r:<4d} {unanimous:15.0%}   {majority:23.0%}   {time.perf_counter() - t0:7.1f}")
+        n = st["decisions"]
+        print(f"{r:<4d} {unanimous:15.0%}   {majority:23.0%}   {statistics.median(st['seconds']):19.3f}   "
+              f"{st['refined'] / n:7.0%}   {st['tied'] / n:8.0%}   {time.perf_counter() - t0:7.1f}")
 
 
 if __name__ == "__main__":

@@ -35,8 +35,12 @@ def test_protocol_invariants(all_methods):
     assert r["greedy"].ig_evaluations["mean"] == 10  # 4 + 3 + 2 + 1
     assert r["lazy"].ig_evaluations["mean"] < 10
     assert r["random"].ig_evaluations["mean"] == 0
-    for seq, gains in zip(r["greedy"].sequences, r["greedy"].gains):
-        assert seq[0] == max(gains[0], key=gains[0].get)
+    for seq, gains, ties in zip(r["greedy"].sequences, r["greedy"].gains, r["greedy"].ties):
+        if 0 in ties:  # a statistical tie: the tie rule chose the first of the tied actions (no costs)
+            assert seq[0] == ties[0][0] and set(ties[0]) <= set(gains[0])
+        else:
+            assert seq[0] == max(gains[0], key=gains[0].get)
+    assert 0 <= r["greedy"].tie_rule_share <= 1
     doc = r.to_json()
     json.dumps(doc, allow_nan=False)  # strict JSON
     assert set(doc) >= {"greedy", "lazy", "best", "methods", "objects", "object_seeds", "wall"}

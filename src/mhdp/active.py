@@ -28,17 +28,19 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from . import selection as _sel
-from ._validation import check_int, check_random_state, normalize_actions, remaining_actions, spawn_seed
+from ._validation import check_int, check_random_state, is_int, normalize_actions, remaining_actions, spawn_seed
 from ._balance import round_to_total
 from .data import resample_counts
 from .errors import InputError
-from .infogain import IGEstimate, information_gain
+from .infogain import IGEstimate, _information_gain_terms, _stderr
 from .model import Recognition
 from .objectives import PlanObjective
 
 __all__ = [
     "ActivePerception",
     "AdaptiveMC",
+    "DECISION_MC",
+    "Decided",
     "RecognitionCache",
     "kl_divergence",
     "plan",
@@ -107,24 +109,117 @@ def kl_divergence(p, q, floor: float = _KL_FLOOR) -> float:
 
 @dataclasses.dataclass(frozen=True)
 class AdaptiveMC:
-    """Adaptive Monte Carlo: how many posterior samples an IG evaluation uses.
+    """Adaptive Monte Carlo: how many posterior samples an IG evaluation, and a decision, uses.
 
-    An evaluation starts on the first ``k_min`` samples (taken evenly from
-    every chain) and doubles them until its standard error is at most
-    ``target_se`` nats, or, when its result is about to be compared with a
-    known value (the best gain so far, or the next bound of lazy greedy),
-    until the comparison is settled: the value lies more than ``z`` standard
-    errors from it. It never uses more than the recognition's K samples.
+    *Per evaluation.* An evaluation starts on the first ``k_min`` samples
+    (taken evenly from every chain) and doubles them until its standard
+    error is at most ``target_se`` nats, or, when its result is about to be
+    compared with a known value (the best gain so far, or the next bound of
+    lazy greedy), until the comparison is settled: the value lies more than
+    ``z`` standard errors from it. It never uses more than the recognition's
+    K samples. ``k_min=None`` uses all K samples for every evaluation.
+
+    *Per decision* (``max_draws > 1``). Once every remaining action has been
+    evaluated, the step's choice is *settled* when the best action's gain
+    exceeds every other's by more than ``z`` standard errors of their
+    difference (the two gains come from the same posterior samples, so the
+    difference is paired: the chain's noise they share cancels). While it is
+    not (before the cap: by ``z_stop`` standard errors), further independent
+    recognitions of the object (K samples each, fresh chains and fresh
+    virtual observations, see :meth:`RecognitionCache.redraw`) are drawn for
+    the actions still in contention -- 4 draws, then 8, 16, ... up to
+    ``max_draws`` -- and each gain is the mean over its draws
+    (:meth:`ActivePerception.decide`). Clear choices
+    cost one recognition, as without it; only near-ties draw more. Actions
+    still within ``z`` standard errors of the best at the cap are a
+    statistical tie -- equally good within the estimator's error -- and with
+    ``break_ties`` the tie is broken deterministically: the cheapest action,
+    then the first in the action order (without it, the highest estimate
+    wins, as with ``max_draws=1``).
+
+    Parameters
+    ----------
+    target_se : float, default=0.02
+    k_min : int or None, default=500
+    z : float, default=2.0
+    max_draws : int, default=1
+        Most recognitions of K samples one decision may use (1: only the
+        object's own recognition; the decision is the highest estimate).
+    break_ties : bool, default=True
+        The tie rule above (only with ``max_draws > 1``).
+    z_stop : float, default=3.0
+        Before the cap a decision stops drawing only when the best action
+        leads every other by ``max(z, z_stop)`` standard errors (a stricter
+        bar for the early looks of a sequential test: a lead of 2 SE on one
+        recognition is too often a chance one); at the cap ``z`` separates.
+
+    See Also
+    --------
+    DECISION_MC : the default of :class:`mhdp.session.Session` and
+        :func:`mhdp.protocol.evaluate`.
     """
 
     target_se: float = 0.02
-    k_min: int = 500
+    k_min: int | None = 500
     z: float = 2.0
+    max_draws: int = 1
+    break_ties: bool = True
+    z_stop: float = 3.0
 
     def __post_init__(self):
-        if not (self.target_se > 0 and self.k_min >= 2 and self.z > 0):
-            raise InputError(f"adaptive Monte Carlo needs target_se > 0, k_min >= 2 and z > 0, got {self}")
+        k_ok = self.k_min is None or (is_int(self.k_min) and self.k_min >= 2)
+        d_ok = is_int(self.max_draws) and 1 <= self.max_draws <= 1024
+        if not (self.target_se > 0 and k_ok and self.z > 0 and d_ok and self.z_stop > 0):
+            raise InputError("adaptive Monte Carlo needs target_se > 0, k_min >= 2 (or None), z > 0, z_stop > 0 and "
+                             f"1 <= max_draws <= 1024, got {self}")
 
+    @property
+    def decides(self) -> bool:
+        """True when decisions draw more recognitions for near-ties (``max_draws > 1``)."""
+        return self.max_draws > 1
+
+
+#: The default of :class:`mhdp.session.Session`, :func:`mhdp.protocol.evaluate` and :func:`plan`: every
+#: evaluation uses all K samples; a step whose best two actions are not 2 standard errors apart draws up to
+#: 16 recognitions (only for the actions in contention), then breaks a remaining tie by cost, then action order.
+DECISION_MC = AdaptiveMC(k_min=None, z=2.0, max_draws=16)
+
+
+@dataclasses.dataclass(frozen=True)
+class Decided:
+    """The outcome of :meth:`ActivePerception.decide`.
+
+    Attributes
+    ----------
+    action : str
+        The chosen action.
+    estimates : dict
+        Action -> :class:`~mhdp.infogain.IGEstimate`, the mean over the
+        action's draws (``n_samples`` counts them all); the standard error is
+        the larger of the one from the within-draw errors and the spread
+        between the draws.
+    draws : dict
+        Action -> number of recognitions its gain was averaged over.
+    tied : tuple of str
+        Empty when the choice is settled; else the actions within ``z``
+        standard errors of the best at the cap (in action order), among which
+        the tie rule chose.
+    gaps : dict
+        Action -> ``(gap, stderr)``: how far its (weighted) gain lies below
+        the best estimate's, over their common draws, and the standard error
+        of that paired difference; the best action itself is left out. An
+        action is tied when ``gap <= z * stderr``.
+    best : str
+        The action of highest estimate (``action`` unless the tie rule chose
+        another).
+    """
+
+    action: str
+    estimates: dict
+    draws: dict
+    tied: tuple = ()
+    gaps: dict = dataclasses.field(default_factory=dict)
+    best: str = ""
 
 
 class ActivePerception:
@@ -248,6 +343,10 @@ class ActivePerception:
         about ``n_samples`` evenly spaced samples are used. ``modalities``
         adds modalities to those of the actions.
         """
+        return self._gain_terms(recognition, actions, random_state, n_samples, modalities)[0]
+
+    def _gain_terms(self, recognition, actions, random_state=None, n_samples=None, modalities=None):
+        """:meth:`set_gain` and ``(influence terms in chain order or None, number of batches)``."""
         mods = self.modalities_of(actions)
         if modalities:
             extra = set(modalities)
@@ -255,20 +354,112 @@ class ActivePerception:
                 if m not in self.model.emissions_:
                     raise InputError(f"unknown modality {m!r}; the model has {list(self.model.modalities_)}")
             mods = tuple(m for m in self.model.modalities_ if m in extra or m in mods)
+        n_batches = 5 * recognition.n_chains
         if not mods:
-            return IGEstimate(0.0, 0.0, 0, 0)
+            return IGEstimate(0.0, 0.0, 0, 0), (None, n_batches)
         rng = self._rng(random_state)
         em = [self.model.emissions_[m] for m in mods]
         counts = [self.features[m] for m in mods]
         # batch means over five batches per chain: long enough for the chains' autocorrelation
         with _KERNEL_LOCK:
-            return information_gain(_chain_prefix(recognition, n_samples), em, counts, n_samples=None, random_state=rng,
-                                    n_batches=5 * recognition.n_chains)
+            est, phi = _information_gain_terms(_chain_prefix(recognition, n_samples), em, counts, n_samples=None,
+                                               random_state=rng, n_batches=n_batches)
+        return est, (phi, n_batches)
+
+    def decide(self, cache: "RecognitionCache", actions: Sequence[str], mc: AdaptiveMC, *, modalities=None, costs=None,
+               first: Mapping | None = None) -> Decided:
+        """The best of ``actions`` given the observed ``modalities``, with more recognitions for near-ties.
+
+        See :class:`AdaptiveMC` (``max_draws``, ``z``, ``break_ties``). Draw
+        ``r`` is the cache's :meth:`RecognitionCache.redraw` ``(modalities,
+        r)`` (draw 0 is the cache's own recognition); the virtual
+        observations of action ``a`` in draw ``r`` are seeded
+        ``[seed, 1 + set_code(modalities), r, 1 + set_code(modalities of a)]``,
+        so the result depends neither on the order of the calls nor on the
+        other candidates. With ``costs`` the gains per unit cost are
+        compared.
+
+        Parameters
+        ----------
+        cache : RecognitionCache
+        actions : sequence of str
+            The candidates, in tie-breaking order.
+        mc : AdaptiveMC
+        modalities : iterable of str, optional
+            The observed set to condition on (default: all the cache holds).
+        costs : dict, optional
+            Action -> cost > 0.
+        first : mapping, optional
+            Action -> ``(IGEstimate, terms)`` already computed on draw 0
+            (``terms`` as kept by :class:`mhdp.objectives.AdaptiveObjective`);
+            the others are computed here.
+
+        Returns
+        -------
+        Decided
+        """
+        actions = list(actions)
+        if not actions:
+            raise InputError("decide needs at least one candidate action")
+        mods = frozenset(cache.observed if modalities is None else modalities)
+        code = 1 + set_code(self.model.modalities_, mods)
+        mcode = {a: 1 + set_code(self.model.modalities_, self.actions[a]) for a in actions}
+        w = {a: 1.0 / float(costs[a]) if costs is not None else 1.0 for a in actions}
+        draws = {a: [] for a in actions}  # action -> [(IGEstimate, phi, n_batches)] per draw
+
+        def evaluate(a, r):
+            rec = cache(mods) if r == 0 else cache.redraw(mods, r)
+            est, (phi, nb) = self._gain_terms(rec, [a], random_state=np.random.default_rng([cache.seed, code, r, mcode[a]]))
+            draws[a].append((est, phi, nb))
+
+        for a in actions:
+            got = (first or {}).get(a)
+            if got is not None and got[1][0] is not None and got[0].n_samples == cache(mods).samples.shape[0]:
+                draws[a].append((got[0], got[1][0], got[1][1]))
+            elif got is not None and got[1][0] is None and got[0].stderr == 0:
+                draws[a].append((got[0], None, got[1][1]))  # an exact value
+            else:
+                evaluate(a, 0)
+        n = 1
+
+        def result(choice, best, tied, gaps):
+            return Decided(choice, {a: _mean_estimate(d) for a, d in draws.items()}, {a: len(d) for a, d in draws.items()},
+                           tied, gaps, best)
+
+        while True:
+            last = n >= mc.max_draws
+            # before the cap a decision stops only on a clear lead (z_stop); at the cap z separates
+            best, rest, gaps = _contenders(actions, draws, w, mc.z if last else max(mc.z, mc.z_stop))
+            if not rest:
+                return result(best, best, (), gaps)
+            exact = all(d[-1][0].stderr == 0 for a, d in draws.items() if a in rest or a == best)
+            if exact:
+                best, rest, gaps = _contenders(actions, draws, w, mc.z)
+                if not rest:
+                    return result(best, best, (), gaps)
+            if last or exact:
+                break
+            # the first refinement draws three more (a spread between draws has some degrees of freedom), then doubles
+            new = min(4 if n == 1 else 2 * n, mc.max_draws)
+            group = [a for a in actions if a == best or a in rest]
+            for r in range(n, new):
+                for a in group:
+                    if len(draws[a]) == r:
+                        evaluate(a, r)
+            n = new
+        tied = tuple(a for a in actions if a == best or a in rest)
+        choice = best
+        if mc.break_ties:
+            cost = (lambda a: float(costs[a])) if costs is not None else (lambda a: 1.0)
+            choice = min(tied, key=lambda a: (cost(a), actions.index(a)))
+        return result(choice, best, tied, gaps)
 
     def adaptive_gain(self, recognition, actions: Sequence[str], mc: AdaptiveMC, threshold: float | None = None,
                       random_state=None) -> IGEstimate:
         """IG of a set of actions with as few posterior samples as the target error allows (see :class:`AdaptiveMC`)."""
         rng = self._rng(random_state)
+        if mc.k_min is None:
+            return self.set_gain(recognition, actions, random_state=rng)
         total = recognition.samples.shape[0]
         k = min(max(mc.k_min, recognition.n_chains), total)
         while True:
@@ -293,6 +484,58 @@ class ActivePerception:
         if candidates is None:
             candidates = remaining_actions(self.actions, observation)
         return {a: self.set_gain(rec, [a], random_state=rng) for a in candidates}
+
+
+def _mean_estimate(draws) -> IGEstimate:
+    """The mean of an action's gains over independent draws; the error includes their spread."""
+    ests = [d[0] for d in draws]
+    if len(ests) == 1:
+        return ests[0]
+    vals = np.array([e.value for e in ests])
+    within = math.sqrt(sum(e.stderr**2 for e in ests)) / len(ests)
+    between = float(np.std(vals, ddof=1)) / math.sqrt(len(ests))
+    return IGEstimate(float(vals.mean()), max(within, between), int(sum(e.n_samples for e in ests)),
+                      int(max(e.n_distinct for e in ests)))
+
+
+def _difference(da, db, wa, wb):
+    """Mean and standard error of ``wa * gain_a - wb * gain_b`` over their common draws (paired within each)."""
+    n = min(len(da), len(db))
+    diffs, ses = [], []
+    for (ea, pa, nb), (eb, pb, _) in zip(da[:n], db[:n]):
+        diffs.append(wa * ea.value - wb * eb.value)
+        if pa is not None and pb is not None and pa.shape == pb.shape:
+            ses.append(_stderr(wa * pa - wb * pb, True, nb))
+        elif pa is None and pb is None:
+            ses.append(0.0)
+        elif pa is None:
+            ses.append(wb * eb.stderr)
+        elif pb is None:
+            ses.append(wa * ea.stderr)
+        else:  # unpaired (different samples): conservative
+            ses.append(math.hypot(wa * ea.stderr, wb * eb.stderr))
+    se = math.sqrt(sum(x * x for x in ses)) / n
+    if n >= 2:
+        se = max(se, float(np.std(diffs, ddof=1)) / math.sqrt(n))
+    return float(np.mean(diffs)), se
+
+
+def _contenders(actions, draws, w, z):
+    """The action of highest mean (weighted) gain -- the first on exact ties -- and those not ``z`` SE below it."""
+    means = {a: w[a] * float(np.mean([d[0].value for d in draws[a]])) for a in actions}
+    best = actions[0]
+    for a in actions[1:]:
+        if means[a] > means[best]:
+            best = a
+    rest, gaps = [], {}
+    for a in actions:
+        if a == best:
+            continue
+        d, se = _difference(draws[best], draws[a], w[best], w[a])
+        gaps[a] = (d, se)
+        if not d > z * se:
+            rest.append(a)
+    return best, rest, gaps
 
 
 def _chain_prefix(recognition, n_samples):
@@ -340,6 +583,7 @@ class RecognitionCache:
         self._resampled: list = [dict() for _ in range(ap.n_resamples)]
         self.recs: dict = {}
         self.split: dict = {}  # set -> the recognitions of the R resamples
+        self._redraws: dict = {}  # (set, draw) -> further independent recognitions (near-tie decisions)
 
     def add(self, observation: Mapping) -> dict:
         """Validate and resample newly observed modalities; all-zero histograms (not observed) are skipped.
@@ -389,20 +633,38 @@ class RecognitionCache:
                 raise InputError(f"modality {missing[0]!r} has not been observed")
             if not key:
                 raise InputError("nothing observed yet: a recognition needs at least one observed modality")
-            modalities = self.ap.model.modalities_
-            rng = np.random.default_rng([self.seed, 1 + set_code(modalities, key)])
-            subs = [{m: store[m] for m in modalities if m in key} for store in self._resampled]
-            if len(subs) == 1:
-                self.recs[key] = self.ap.recognize(subs[0], random_state=rng, prepared=True)
-                self.split[key] = [self.recs[key]]
-            else:
-                recs = self.ap.recognize_many(subs, random_state=rng, prepared=True,
-                                              n_samples=self.ap.n_samples // len(subs))
-                smp = np.concatenate([r.samples for r in recs])
-                self.recs[key] = Recognition(posterior=smp.mean(axis=0), samples=smp, modalities=recs[0].modalities,
-                                             n_chains=sum(r.n_chains for r in recs))
-                self.split[key] = recs
+            rng = np.random.default_rng([self.seed, 1 + set_code(self.ap.model.modalities_, key)])
+            self.recs[key], self.split[key] = self._recognize(key, rng)
         return self.recs[key]
+
+    def _recognize(self, key, rng):
+        """(the recognition of ``key`` pooled over the R resamples, the R recognitions)."""
+        modalities = self.ap.model.modalities_
+        subs = [{m: store[m] for m in modalities if m in key} for store in self._resampled]
+        if len(subs) == 1:
+            rec = self.ap.recognize(subs[0], random_state=rng, prepared=True)
+            return rec, [rec]
+        recs = self.ap.recognize_many(subs, random_state=rng, prepared=True, n_samples=self.ap.n_samples // len(subs))
+        smp = np.concatenate([r.samples for r in recs])
+        return Recognition(posterior=smp.mean(axis=0), samples=smp, modalities=recs[0].modalities,
+                           n_chains=sum(r.n_chains for r in recs)), recs
+
+    def redraw(self, mods, draw: int) -> Recognition:
+        """Another independent recognition of the set ``mods`` (kept): fresh chains, seeded ``[seed, 1 + set code, draw]``.
+
+        ``draw = 0`` is the cache's own recognition (:meth:`__call__`); the
+        others use the same resampled observations, with new chains, as the
+        extra draws of a near-tie decision (:meth:`ActivePerception.decide`).
+        """
+        draw = check_int("draw", draw, minimum=0)
+        if draw == 0:
+            return self(mods)
+        key = (frozenset(mods), draw)
+        if key not in self._redraws:
+            self(mods)  # validates the set
+            rng = np.random.default_rng([self.seed, 1 + set_code(self.ap.model.modalities_, key[0]), draw])
+            self._redraws[key] = self._recognize(key[0], rng)[0]
+        return self._redraws[key]
 
     def per_resample(self, mods) -> list:
         """The recognitions of each resample (K / R samples each) pooled in ``self(mods)``."""
@@ -411,14 +673,18 @@ class RecognitionCache:
 
 
 def plan(ap: ActivePerception, observation: Mapping, budget: int = 1, method: str = "lazy", random_state=None, *,
-         cache: RecognitionCache | None = None, **options):
+         cache: RecognitionCache | None = None, mc: AdaptiveMC | None = DECISION_MC, **options):
     """Choose the next ``budget`` actions from the observed modalities only (no observation revealed).
 
     Returns the :class:`~mhdp.selection.SelectionResult`, the IG of every
     candidate action on its own (an :class:`~mhdp.infogain.IGEstimate` each)
     and the recognition the plan was made from. With ``cache`` (a
     :class:`RecognitionCache` holding the observation) the plan is made from
-    its recognition and ``observation`` is not used.
+    its recognition and ``observation`` is not used. With ``mc`` (default
+    :data:`DECISION_MC`; only its decision part is used) the first action's
+    near-ties draw more recognitions and a remaining tie is broken by rule
+    (:meth:`ActivePerception.decide`; the result's ``ties``); the single IGs
+    returned are then the means over the draws. ``mc=None``: one recognition.
     """
     rng = check_random_state(random_state)
     if cache is None:
@@ -428,12 +694,14 @@ def plan(ap: ActivePerception, observation: Mapping, budget: int = 1, method: st
     candidates = remaining_actions(ap.actions, cache.observed)
     if not candidates:
         raise InputError("every action's modalities are observed already: nothing to plan")
-    obj = PlanObjective(ap, rec, candidates, random_state=rng)
+    obj = PlanObjective(ap, rec, candidates, random_state=rng, cache=cache, mc=mc)
     single = {}
     for a in candidates:
         value = obj.value([a])
         single[a] = IGEstimate(value, obj.errors[frozenset([a])], ap.n_samples, 0)
     res = _sel.select(obj, method, budget, random_state=rng, **options)
+    if obj.decided is not None:
+        single.update(obj.decided.estimates)
     return res, single, rec
 
 

@@ -394,7 +394,7 @@ def cmd_plan(args):
 
 def cmd_evaluate(args):
     from ._validation import normalize_actions, remaining_actions
-    from .active import AdaptiveMC
+    from .active import DECISION_MC, AdaptiveMC
     from .data import load_dataset
     from .protocol import evaluate
 
@@ -405,7 +405,7 @@ def cmd_evaluate(args):
     initial = _names(args.observed, "--observed")
     actions = normalize_actions(_actions_arg(args.actions) or model.actions_, model.modalities_)
     opts = _cost_opts(args, actions, remaining_actions(actions, initial))
-    mc = None if args.adaptive_mc is None else AdaptiveMC(target_se=args.adaptive_mc)
+    mc = DECISION_MC if args.adaptive_mc is None else AdaptiveMC(target_se=args.adaptive_mc, max_draws=DECISION_MC.max_draws)
     res = evaluate(model, test, initial, methods, actions=actions, n_samples=args.samples, seeds=args.seeds,
                    random_state=args.seed, reference=args.reference, progress=not args.quiet, mc=mc,
                    n_resamples=args.resamples, calibrate=args.calibrate, **opts, **_execution(args))

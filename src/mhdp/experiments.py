@@ -120,7 +120,7 @@ def _exp1_seed(train, test, seed, n_samples, n_iter, resample, progress, log, t_
     ref = np.array([model.training_argmax_[pos[o]] for o in test.object_ids])
     _say(log, f"[exp1] seed {seed}: sequential selection (greedy, lazy, random, best, worst, average)")
     ev = evaluate(model, test, ["v"], ["greedy", "lazy", "random", "best", "worst", "average"], n_samples=n_samples,
-                  random_state=seed, reference="twins", progress=progress, calibrate=False, **execution)
+                  random_state=seed, reference="twins", progress=progress, calibrate=False, mc=None, **execution)
     ap = ActivePerception(model, n_samples=n_samples, random_state=seed, calibrate=False)
     # the protocol's recognitions again (same object seeds, same posteriors) for the first-action analysis
     caches = []
@@ -406,8 +406,8 @@ def exp2(out, seeds: int = 1, n_samples: int = 5000, n_iter: int = 200, progress
         _say(log, f"[exp2] seed {seed}: {len(set(model.training_argmax_.tolist()))} categories, ARI on pure objects {ari:.3f}; "
              f"selecting actions for {data.n_objects if objects is None else len(objects)} objects")
         ev = evaluate(model, data, ["m1"], list(methods), n_samples=n_samples, random_state=seed, objects=objects,
-                      progress=progress, calibrate=False, reference="twins", workers=workers, backend=backend, ray_address=ray_address,
-                      threads=threads)
+                      progress=progress, calibrate=False, mc=None, reference="twins", workers=workers, backend=backend,
+                      ray_address=ray_address, threads=threads)
         rec = {
             "seed": seed,
             "n_categories": int(len(set(model.training_argmax_.tolist()))),
@@ -531,7 +531,7 @@ def bundled(out, seeds: int = 3, n_samples: int = 2000, n_iter: int = 200, progr
         rec = {"seed": seed, "n_categories": model.n_categories_}
         for rule in rules:
             ev = evaluate(model, data, ["start"], ["greedy"], actions=data.actions, n_samples=n_samples, random_state=seed,
-                          combine=rule, progress=progress, calibrate=False, reference="twins", workers=workers, backend=backend,
+                          combine=rule, progress=progress, calibrate=False, mc=None, reference="twins", workers=workers, backend=backend,
                           ray_address=ray_address, threads=threads)
             g = ev["greedy"]
             rec[rule] = {"kl": g.kl, "accuracy": g.accuracy,

@@ -371,11 +371,22 @@ def information_gain(pi, emissions, counts, n_samples=5000, random_state=None, *
     busy with other work, waking threads can cost more than it saves;
     ``numba.set_num_threads(1)`` then helps.
     """
+    return _information_gain_terms(pi, emissions, counts, n_samples, random_state, n_batches)[0]
+
+
+def _information_gain_terms(pi, emissions, counts, n_samples=5000, random_state=None, n_batches=None):
+    """:func:`information_gain` and its K influence terms ``phi_k`` (None when the answer is exact).
+
+    With ``n_samples=None`` the terms come in the row order of ``pi`` (chain
+    order), so two estimates from the same rows can be paired: the standard
+    error of a difference of gains is that of the difference of their terms.
+    """
     dr, trivial = _prepare(pi, emissions, counts, n_samples, random_state)
     if trivial is not None:
-        return trivial
+        return trivial, None
     g, r = _ig_kernels.compute_terms(dr.x, dr.lt, dr.w, dr.own, dr.n_samples)
-    return _finish(dr, g, r, n_batches)
+    phi = g - r[dr.own]
+    return IGEstimate(float(np.mean(g)), _stderr(phi, dr.chain, n_batches), dr.n_samples, dr.n_distinct), phi
 
 
 def information_gain_numpy(pi, emissions, counts, n_samples=5000, random_state=None) -> IGEstimate:

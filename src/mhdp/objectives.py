@@ -39,6 +39,13 @@ Optional members, used when present:
     value (the best gain so far in a greedy step, the next stale bound in a
     lazy step): an adaptive Monte Carlo objective may stop refining its
     estimate once the comparison is settled.
+``settle(actions, costs) -> Decided or None``
+    Called by greedy (every step) and lazy greedy (its first step) once every
+    remaining action has been evaluated: the objective may refine the
+    near-ties of the step by more Monte Carlo draws and break a statistical
+    tie by a rule (:meth:`mhdp.active.ActivePerception.decide`); the returned
+    :class:`mhdp.active.Decided` replaces the step's gains and choice
+    (``Decision.tied``, ``SelectionResult.ties``). None leaves them as they are.
 ``confidence() -> float``
     The probability of the most probable category, for the
     ``stop_confidence_above`` stopping rule.
@@ -266,6 +273,8 @@ class AdaptiveObjective:
         self.combine = combine
         self.samples_used = []  # K of every evaluation
         self.estimates = {}  # action -> its latest IGEstimate (joint rule)
+        self._terms = {}  # action -> (IGEstimate, influence terms) of its latest full-K evaluation
+        self.decisions = []  # the Decided of every refined step (mc.max_draws > 1)
         self.history = []  # actions committed
 
     @property
@@ -283,13 +292,32 @@ class AdaptiveObjective:
     def gain_with_error(self, action: str):
         if self.combine != "joint":
             return self._separate_gain(action)
-        if self.mc is not None:
+        if self.mc is not None and self.mc.k_min is not None:
             est = self.ap.adaptive_gain(self.recognition, [action], self.mc, random_state=self.rng)
         else:
-            est = self.ap.set_gain(self.recognition, [action], random_state=self.rng)
+            est, terms = self.ap._gain_terms(self.recognition, [action], random_state=self.rng)
+            self._terms[action] = (est, terms)
         self.samples_used.append(est.n_samples)
         self.estimates[action] = est
         return est.value, est.stderr
+
+    def settle(self, actions: Sequence[str], costs: Mapping | None = None):
+        """The step's choice among ``actions`` (all just evaluated), more draws for near-ties (``mc.max_draws > 1``).
+
+        Returns a :class:`mhdp.active.Decided` (its estimates replace the
+        step's), or None when the objective does not refine decisions (no
+        ``mc``, ``mc.max_draws == 1``, or ``combine`` other than ``"joint"``).
+        """
+        if self.mc is None or not self.mc.decides or self.combine != "joint" or len(actions) < 2:
+            return None
+        first = {a: self._terms[a] for a in actions if a in self._terms and self.estimates.get(a) is self._terms[a][0]}
+        d = self.ap.decide(self.cache, actions, self.mc, modalities=self.modalities, costs=costs, first=first)
+        for a, est in d.estimates.items():
+            self.estimates[a] = est
+            if d.draws[a] > 1:  # the samples of the extra draws (the first is counted already)
+                self.samples_used.append(est.n_samples - est.n_samples // d.draws[a])
+        self.decisions.append(d)
+        return d
 
     def _separate_gain(self, action: str):
         """The action's value as if its modalities were separate actions: the sum or the max of their own IGs."""
@@ -304,7 +332,7 @@ class AdaptiveObjective:
 
     def gain_with_error_vs(self, action: str, threshold: float):
         """An evaluation about to be compared with ``threshold``: adaptive MC stops once that is settled."""
-        if self.mc is None or self.combine != "joint":
+        if self.mc is None or self.mc.k_min is None or self.combine != "joint":
             return self.gain_with_error(action)
         est = self.ap.adaptive_gain(self.recognition, [action], self.mc, threshold=threshold, random_state=self.rng)
         self.samples_used.append(est.n_samples)
@@ -336,31 +364,55 @@ class AdaptiveObjective:
             self.cache.add({m: got[m] for m in missing})
         self.modalities = self.modalities | frozenset(mods)
         self._rec = None
+        self._terms = {}
         self.history.append(action)
 
 
 class PlanObjective(SetFunctionObjective):
     """Non-adaptive planning from the observed modalities only: F(A) = IG(z; X^A | observed).
 
-    Every set's IG is estimated jointly from the same posterior samples.
+    Every set's IG is estimated jointly from the same posterior samples. With
+    ``cache`` (the object's :class:`mhdp.active.RecognitionCache`, whose
+    recognition of the observed set is ``recognition``) and ``mc`` with
+    ``max_draws > 1``, the first step's choice draws more recognitions for
+    near-ties (:meth:`settle`); later steps' marginal gains are unchanged.
     """
 
     adaptive = False
 
-    def __init__(self, ap: "ActivePerception", recognition, candidates: Sequence[str], random_state=None):
+    def __init__(self, ap: "ActivePerception", recognition, candidates: Sequence[str], random_state=None, *,
+                 cache=None, mc: "AdaptiveMC | None" = None):
         rng = check_random_state(random_state)
         self.ap = ap
         self.recognition = recognition
         self.errors = {}
+        self.cache = cache
+        self.mc = mc
+        self.decided = None
+        self._terms = {}
         seed = spawn_seed(rng)
 
         def fn(subset: frozenset) -> float:
             if not subset:
                 return 0.0
             # the same virtual-observation stream for every set: common random numbers
-            est = ap.set_gain(recognition, sorted(subset), random_state=seed)
+            est, terms = ap._gain_terms(recognition, sorted(subset), random_state=seed)
             self.errors[subset] = est.stderr
+            if len(subset) == 1:
+                self._terms[next(iter(subset))] = (est, terms)
             return est.value
 
         super().__init__(tuple(candidates), fn)
 
+    def settle(self, actions: Sequence[str], costs: Mapping | None = None):
+        """The first step's choice with more draws for near-ties (see :meth:`mhdp.active.ActivePerception.decide`).
+
+        None (the highest estimate) at later steps, without ``cache``, or
+        when ``mc`` does not refine decisions.
+        """
+        if self.cache is None or self.mc is None or not self.mc.decides or self.committed or len(actions) < 2:
+            return None
+        mods = frozenset(m for m in self.cache.observed)
+        self.decided = self.ap.decide(self.cache, actions, self.mc, modalities=mods, costs=costs,
+                                      first={a: self._terms[a] for a in actions if a in self._terms})
+        return self.decided

@@ -30,7 +30,7 @@ import numpy as np
 from . import _parallel as _par
 from . import selection as _sel
 from ._validation import EVAL_METHODS, REFERENCES, check_int, check_random_state, normalize_actions, remaining_actions, spawn_seed
-from .active import ActivePerception, AdaptiveMC, kl_divergence
+from .active import DECISION_MC, ActivePerception, AdaptiveMC, kl_divergence
 from .errors import InputError
 from .objectives import AdaptiveObjective
 from .session import Session
@@ -137,7 +137,11 @@ class MethodResult:
     ``posteriors`` the first seed's IG values seen and posteriors per step;
     ``ig_evaluations`` has ``mean``, ``sd`` and ``per_object``; with costs,
     ``time`` (mean cost spent per step) and ``vs_time``; for greedy,
-    ``stopping`` (see :func:`stopping_analysis`).
+    ``stopping`` (see :func:`stopping_analysis`). For greedy and lazy,
+    ``ties`` holds the first seed's steps per object where the tie rule of
+    ``mc`` chose (step index -> the tied actions; see
+    :class:`mhdp.active.AdaptiveMC`) and ``tie_rule_share`` the share of all
+    actions taken (every seed and object) that the tie rule chose.
     """
 
     kl: list
@@ -154,6 +158,8 @@ class MethodResult:
     time: list | None = None
     vs_time: dict | None = None
     stopping: dict | None = None
+    ties: list | None = None
+    tie_rule_share: float | None = None
 
     def __getitem__(self, key):
         return getattr(self, key)
@@ -254,6 +260,7 @@ class _Run:
     samples: int = 0
     gains: list | None = None
     posteriors: list | None = None
+    ties: dict | None = None
 
 
 @dataclasses.dataclass
@@ -326,7 +333,8 @@ def _adaptive_run(setup, meth, cache, cand, object_seed, curves, keep_details) -
     res = s.result()
     seq = list(res.sequence)
     kl, acc, spent = curves(seq, opt["costs"])
-    run = _Run(kl, acc, spent, seq, res.n_evaluations, int(sum(s._objective.samples_used)))
+    run = _Run(kl, acc, spent, seq, res.n_evaluations, int(sum(s._objective.samples_used)),
+               ties={int(k): list(v) for k, v in res.ties.items()})
     if keep_details:
         run.gains = [{a: float(v) for a, v in g.items()} for g in res.gains]
     return run
@@ -429,6 +437,10 @@ def _summarise(meth: str, runs: list, n_seeds: int, costs, cand) -> MethodResult
     )
     if meth in ADAPTIVE_METHODS:
         res.ig_samples_per_object = float(np.mean([r.samples for row in runs for r in row]))
+        if meth != "random":
+            res.ties = [r.ties for r in first]
+            taken = sum(len(r.sequence) for row in runs for r in row)
+            res.tie_rule_share = sum(len(r.ties) for row in runs for r in row) / taken if taken else 0.0
         if costs:
             tm = np.array([[r.spent for r in row] for row in runs])
             res.time = tm.mean(axis=(0, 1)).tolist()
@@ -442,7 +454,7 @@ def _summarise(meth: str, runs: list, n_seeds: int, costs, cand) -> MethodResult
 def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("greedy", "lazy", "random"), *, actions=None,
              n_samples: int = 5000, n_chains: int = 4, burn_in: int = 100, n_resamples: int = 1, seeds: int = 1,
              random_state=0, reference="auto", objects=None, costs=None, time_budget=None, stop_gain_below=None,
-             stop_confidence_above=None, mc: AdaptiveMC | None = None, combine: str = "joint",
+             stop_confidence_above=None, mc: AdaptiveMC | None = DECISION_MC, combine: str = "joint",
              calibrate: bool = True, progress: bool = False, workers: int | None = 1, backend: str = "processes",
              ray_address: str | None = None, threads: int | None = None) -> EvaluationResult:
     """The simulated active-perception protocol of sections 5 and 6 of the paper.
@@ -478,7 +490,10 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
     objects : sequence of int, optional
         Indices of the test objects to evaluate (default: all).
     costs, time_budget, stop_gain_below, stop_confidence_above, mc, combine, calibrate
-        As for :class:`mhdp.session.Session` (``stop_gain``, ``stop_confidence``).
+        As for :class:`mhdp.session.Session` (``stop_gain``, ``stop_confidence``); ``mc``
+        defaults to :data:`mhdp.active.DECISION_MC` (near-ties draw more
+        recognitions, then a tie rule; the reproductions of
+        :mod:`mhdp.experiments` pass ``mc=None``, the paper's single estimate).
     progress : bool
         Show a progress bar (one bar across all workers).
     workers : int or None, default=1

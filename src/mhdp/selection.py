@@ -115,6 +115,11 @@ class SelectionResult:
         the total gain of the cost-benefit plan (predicted from the first
         step's gains for adaptive objectives) and the gain of the best single
         affordable action that it was compared with.  Empty otherwise.
+    ties : dict
+        Index into ``sequence`` -> the actions the objective could not tell
+        apart at that step (optional objective member ``settle``, see
+        :class:`mhdp.active.AdaptiveMC`), among which its tie rule chose;
+        only the steps where the tie rule fired.
     """
 
     sequence: list
@@ -128,6 +133,7 @@ class SelectionResult:
     evaluated: list = field(default_factory=list)
     gain_errors: list = field(default_factory=list)
     alternatives: dict = field(default_factory=dict)
+    ties: dict = field(default_factory=dict)
 
     @property
     def total_gain(self) -> float:
@@ -241,6 +247,7 @@ class _Trace:
         self.spent = 0.0
         self.stopped_by = None
         self.alternatives: dict = {}
+        self.ties: dict = {}
         self._step_evals: list = []
         self._step_errors: dict = {}
 
@@ -290,6 +297,7 @@ class _Trace:
             evaluated=list(self.evaluated),
             gain_errors=list(self.errors),
             alternatives=dict(self.alternatives),
+            ties=dict(self.ties),
         )
 
 
@@ -360,6 +368,10 @@ class Decision:
     final : bool
         True when the optimizer stops after this action whatever happens (the
         best single affordable action preferred to a cost-benefit plan).
+    tied : tuple of str
+        Empty, or the actions whose gains the objective could not separate
+        (see the optional objective member ``settle``): ``action`` was chosen
+        among them by its tie rule.
     """
 
     action: str
@@ -367,6 +379,7 @@ class Decision:
     known: dict
     errors: dict
     final: bool = False
+    tied: tuple = ()
 
 
 def _steps(trace: "_Trace", opts: _Options, use_lazy: bool, single_check: bool):
@@ -428,6 +441,7 @@ def _steps(trace: "_Trace", opts: _Options, use_lazy: bool, single_check: bool):
         step += 1
         alive = set(remaining)
         final = False
+        tied: tuple = ()
         if skip_last and len(remaining) == 1:
             # Lazy greedy takes the last remaining action without evaluating
             # it: whatever its gain, it is the only choice left.
@@ -449,6 +463,13 @@ def _steps(trace: "_Trace", opts: _Options, use_lazy: bool, single_check: bool):
             for a in remaining:
                 if chosen is None or key(a, bound[a]) > key(chosen, bound[chosen]):
                     chosen = a
+            settle = getattr(trace.objective, "settle", None)
+            settled = settle(list(remaining), costs) if callable(settle) else None
+            if settled is not None:  # near-ties refined by more draws; a remaining tie broken by rule
+                chosen, tied = settled.action, tuple(settled.tied)
+                for a in remaining:
+                    bound[a] = float(settled.estimates[a].value)
+                    trace._step_errors[a] = float(settled.estimates[a].stderr)
             if use_lazy:
                 heap = [(-key(a, bound[a]), index[a], a) for a in remaining if a != chosen]
                 heapq.heapify(heap)
@@ -472,6 +493,7 @@ def _steps(trace: "_Trace", opts: _Options, use_lazy: bool, single_check: bool):
             trace.alternatives = {"cost_benefit": plan, "best_single": bound[single]}
             if bound[single] > plan + _SINGLE_MARGIN * max(1.0, abs(plan)):
                 chosen = single  # (if its gain is below stop_gain_below, so is every other)
+                tied = ()
                 final = opts.stop_gain_below is None or bound[chosen] >= opts.stop_gain_below
         if not final and opts.stop_gain_below is not None and bound[chosen] < opts.stop_gain_below:
             trace.end_step(known)
@@ -479,7 +501,9 @@ def _steps(trace: "_Trace", opts: _Options, use_lazy: bool, single_check: bool):
             break
         errors = dict(trace._step_errors)
         trace.end_step(known)
-        taken = yield Decision(chosen, bound[chosen], dict(known), errors, final)
+        if tied:
+            trace.ties[len(trace.sequence)] = tied
+        taken = yield Decision(chosen, bound[chosen], dict(known), errors, final, tied)
         take(chosen if taken is None else taken, chosen, bound[chosen])
         if final:
             trace.stopped_by = "time"

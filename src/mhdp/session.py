@@ -35,7 +35,7 @@ from typing import Mapping
 import numpy as np
 
 from ._validation import check_random_state, is_int, spawn_seed
-from .active import ActivePerception, AdaptiveMC
+from .active import DECISION_MC, ActivePerception, AdaptiveMC
 from .errors import InputError
 from .infogain import IGEstimate
 from .objectives import AdaptiveObjective
@@ -73,6 +73,11 @@ class Suggestion:
         remaining gain is below ``stop_gain``), ``"stop_confidence"`` (the top
         category passed ``stop_confidence``), ``"budget"`` (the number of
         actions or the time budget is used up) or ``"no_actions"``.
+    tied : tuple of str
+        Empty, or the actions whose gains could not be told apart within
+        ``mc.z`` standard errors even after ``mc.max_draws`` recognitions:
+        ``action`` is the tie rule's choice among them (the cheapest, then the
+        first in the action order; see :class:`mhdp.active.AdaptiveMC`).
     """
 
     action: str | None
@@ -80,10 +85,12 @@ class Suggestion:
     stderr: float | None
     gains: dict
     reason: str | None = None
+    tied: tuple = ()
 
     def to_dict(self) -> dict:
         """JSON-ready (no NaN: None where there is no value)."""
         return {"action": self.action, "gain": self.gain, "stderr": self.stderr, "reason": self.reason,
+                "tied": list(self.tied),
                 "gains": {a: {"value": e.value, "stderr": e.stderr} for a, e in self.gains.items()}}
 
 
@@ -123,8 +130,14 @@ class Session:
     n_resamples : int, default=1
         Independent resamples of each observation pooled in every
         recognition (see :class:`mhdp.active.ActivePerception`).
-    mc : AdaptiveMC, optional
-        Adaptive Monte Carlo for the IG evaluations.
+    mc : AdaptiveMC or None, default=DECISION_MC
+        Adaptive Monte Carlo (:class:`mhdp.active.AdaptiveMC`). The default,
+        :data:`mhdp.active.DECISION_MC`, evaluates every gain on all K
+        samples and, when the best two actions of a greedy step (or of lazy
+        greedy's first step) are not 2 standard errors apart, draws up to 16
+        recognitions for the actions in contention, then breaks a remaining
+        statistical tie by cost, then action order (:attr:`Suggestion.tied`).
+        None: one recognition per step, the highest estimate wins.
     combine : {"joint", "sum", "max"}, default="joint"
         The value of an action yielding several modalities.
     calibrate : bool, default=True
@@ -139,7 +152,7 @@ class Session:
 
     def __init__(self, model, observed: Mapping, *, method: str = "greedy", actions=None, costs=None, time_budget=None,
                  budget=None, stop_gain=None, stop_confidence=None, n_samples: int = 5000, n_chains: int = 4,
-                 burn_in: int = 100, n_resamples: int = 1, mc: AdaptiveMC | None = None, combine: str = "joint",
+                 burn_in: int = 100, n_resamples: int = 1, mc: AdaptiveMC | None = DECISION_MC, combine: str = "joint",
                  calibrate: bool = True, random_state=0, cache=None):
         if is_int(random_state) and int(random_state) >= 0:
             seed = int(random_state)
@@ -232,7 +245,8 @@ class Session:
         if d is None:
             return Suggestion(None, None, None, self._known_estimates({}), _REASON.get(self._engine.stopped_by, "no_actions"))
         err = d.errors.get(d.action)
-        return Suggestion(d.action, _finite_or_none(d.gain), _finite_or_none(err), self._known_estimates(d.known))
+        return Suggestion(d.action, _finite_or_none(d.gain), _finite_or_none(err), self._known_estimates(d.known),
+                          tied=tuple(d.tied))
 
     def _known_estimates(self, known: dict) -> dict:
         est = self._objective.estimates
