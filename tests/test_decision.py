@@ -1,0 +1,162 @@
+"""Decisions that do not hang on the seed: more recognitions for near-ties, paired errors, the tie rule."""
+
+import math
+from collections import Counter
+
+import numpy as np
+import pytest
+
+from mhdp.active import DECISION_MC, ActivePerception, AdaptiveMC, plan, set_code
+from mhdp.errors import InputError
+from mhdp.session import Session
+
+K = 400
+# objects of the small synthetic problem whose best first action (m3) leads the second by 2-4 standard
+# deviations of the gap of one K-sample estimate (checked in test_large_gaps_are_unanimous itself)
+CLEAR = [42, 57]
+
+
+def _obs(data, j):
+    return {"m1": data.observation(j)["m1"]}
+
+
+def test_large_gaps_are_unanimous_and_settled_at_once(small_model, small_data):
+    for j in CLEAR:
+        # the reference: the gap of single-recognition estimates over independent seeds
+        ref = [Session(small_model, _obs(small_data, j), n_samples=K, random_state=100 + s, mc=None).suggest().gains
+               for s in range(6)]
+        gap = np.array([g["m3"].value - max(e.value for a, e in g.items() if a != "m3") for g in ref])
+        assert gap.mean() > 2 * gap.std(ddof=1)
+        sugs = [Session(small_model, _obs(small_data, j), n_samples=K, random_state=s).suggest() for s in range(5)]
+        assert [s.action for s in sugs] == ["m3"] * 5
+        assert all(s.tied == () for s in sugs)
+
+
+def test_the_default_is_more_stable_than_one_recognition(small_model, small_data):
+    objects = [0, 9, 24, 36, 45, 60]  # near-ties at K = 400
+
+    def agreement(mc):
+        n = 0
+        for j in objects:
+            acts = [Session(small_model, _obs(small_data, j), n_samples=K, random_state=s, mc=mc).suggest().action
+                    for s in range(5)]
+            n += Counter(acts).most_common(1)[0][1]
+        return n / (5 * len(objects))
+
+    assert agreement(DECISION_MC) > agreement(None)
+
+
+def test_tie_rule_fires_only_within_z_standard_errors(small_model, small_data):
+    ap = ActivePerception(small_model, n_samples=K)
+    mc = DECISION_MC
+    fired = 0
+    for j in [0, 3, 9, 42]:
+        for seed in range(3):
+            cache = ap.cache(seed)
+            cache.add(_obs(small_data, j))
+            d = ap.decide(cache, ["m2", "m3", "m4", "m5"], mc)
+            assert d.best == max(d.estimates, key=lambda a: d.estimates[a].value)
+            if d.tied:
+                fired += 1
+                assert d.best in d.tied and d.action == d.tied[0]  # no costs: the first in action order
+                assert d.draws[d.best] == mc.max_draws
+                for a in d.tied:
+                    if a != d.best:
+                        gap, se = d.gaps[a]
+                        assert gap <= mc.z * se
+                for a in set(d.gaps) - set(d.tied):
+                    gap, se = d.gaps[a]
+                    assert gap > mc.z * se
+            else:
+                assert d.action == d.best
+                z = mc.z if d.draws[d.best] == mc.max_draws else mc.z_stop
+                for a, (gap, se) in d.gaps.items():
+                    assert gap > z * se
+    assert 0 < fired < 12  # both outcomes occur on these objects
+
+
+def test_identical_actions_are_a_tie_broken_by_cost_then_order(small_model, small_data):
+    actions = {"a": ["m2"], "b": ["m2"], "c": ["m5"]}
+    ap = ActivePerception(small_model, actions, n_samples=K)
+    cache = ap.cache(3)
+    cache.add(_obs(small_data, 9))
+    d = ap.decide(cache, ["a", "b", "c"], DECISION_MC)
+    # same modality, same recognitions, same virtual observations (seeded by the modalities): exactly equal
+    assert d.estimates["a"] == d.estimates["b"] and set(d.tied) >= {"a", "b"} and d.action == "a"
+    d2 = ap.decide(cache, ["b", "a", "c"], DECISION_MC, costs={"a": 2.0, "b": 2.0, "c": 5.0})
+    assert set(d2.tied) >= {"a", "b"} and d2.action == "b"  # equal costs: the first candidate
+    # equal gains at different costs are no tie: per unit cost the cheaper one leads, exactly paired
+    d3 = ap.decide(cache, ["a", "b", "c"], DECISION_MC, costs={"a": 2.0, "b": 1.0, "c": 5.0})
+    assert d3.tied == () and d3.action == "b"
+    # a band wide enough to tie everything: the cheapest is chosen, whatever its gain
+    wide = AdaptiveMC(k_min=None, max_draws=2, z=1e3, z_stop=1e3)
+    d4 = ap.decide(cache, ["a", "b", "c"], wide, costs={"a": 1.0, "b": 1.0, "c": 0.9})
+    assert d4.tied == ("a", "b", "c") and d4.best == "a" and d4.action == "c"
+    d5 = ap.decide(cache, ["c", "b", "a"], wide)
+    assert d5.tied == ("c", "b", "a") and d5.best == "b" and d5.action == "c"  # no costs: the first candidate
+    no_rule = ap.decide(cache, ["b", "a", "c"], AdaptiveMC(k_min=None, max_draws=16, break_ties=False))
+    assert no_rule.action == no_rule.best == "b"  # the first of exactly equal estimates
+    # through a session: the first draws differ (the session's own stream), the tie remains
+    s = Session(small_model, _obs(small_data, 9), actions=actions, n_samples=K, random_state=3)
+    sug = s.suggest()
+    assert set(sug.tied) >= {"a", "b"} and sug.action == "a"
+    assert s.result().ties == {0: sug.tied}
+    res, single, _ = plan(ap, {}, cache=cache, random_state=1, method="greedy")
+    assert res.ties[0][:2] == ("a", "b") and res.sequence[0] == "a" and single["a"].n_samples == DECISION_MC.max_draws * K
+
+
+def test_mean_over_draws_and_its_error_include_the_spread(small_model, small_data):
+    ap = ActivePerception(small_model, n_samples=K)
+    cache = ap.cache(0)
+    cache.add(_obs(small_data, 0))
+    d = ap.decide(cache, ["m2", "m3", "m4", "m5"], DECISION_MC)
+    refined = [a for a, n in d.draws.items() if n > 1]
+    assert refined
+    mods = frozenset(["m1"])
+    for a in refined:
+        vals, ses = [], []
+        for r in range(d.draws[a]):  # the documented seeds reproduce every draw
+            rec = cache(mods) if r == 0 else cache.redraw(mods, r)
+            rng = np.random.default_rng([0, 1 + set_code(small_model.modalities_, mods), r,
+                                         1 + set_code(small_model.modalities_, [a])])
+            e = ap.set_gain(rec, [a], random_state=rng)
+            vals.append(e.value)
+            ses.append(e.stderr)
+        n = len(vals)
+        between = np.std(vals, ddof=1) / math.sqrt(n)
+        within = math.sqrt(sum(x * x for x in ses)) / n
+        est = d.estimates[a]
+        assert est.value == pytest.approx(np.mean(vals), abs=1e-12)
+        assert est.stderr == pytest.approx(max(between, within), rel=1e-12)
+        assert est.stderr >= between and est.n_samples == n * K
+    # the draws are independent recognitions: different chains, same observation
+    assert not np.array_equal(cache.redraw(mods, 1).samples, cache(mods).samples)
+    assert cache.redraw(mods, 1) is cache.redraw(mods, 1)
+
+
+def test_same_seed_same_decision_bit_for_bit(small_model, small_data):
+    def run():
+        s = Session(small_model, _obs(small_data, 0), n_samples=K, random_state=7)
+        return s, s.suggest()
+
+    s1, a = run()
+    _, b = run()
+    assert a.to_dict() == b.to_dict()
+    replay = Session.from_json(small_model, s1.to_json())
+    assert replay.suggest().to_dict() == a.to_dict()
+
+
+def test_one_recognition_is_the_highest_estimate(small_model, small_data):
+    for mc in (None, AdaptiveMC(k_min=None)):
+        s = Session(small_model, _obs(small_data, 0), n_samples=K, random_state=2, mc=mc)
+        sug = s.suggest()
+        assert sug.tied == () and sug.action == max(sug.gains, key=lambda a: sug.gains[a].value)
+        assert all(e.n_samples == K for e in sug.gains.values())
+        assert not s._cache._redraws
+
+
+def test_adaptive_mc_validation():
+    for bad in (dict(max_draws=0), dict(max_draws=2.5), dict(k_min=1), dict(z_stop=0), dict(max_draws=True)):
+        with pytest.raises(InputError):
+            AdaptiveMC(**bad)
+    assert DECISION_MC.decides and not AdaptiveMC().decides
