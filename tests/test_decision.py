@@ -160,3 +160,25 @@ def test_adaptive_mc_validation():
         with pytest.raises(InputError):
             AdaptiveMC(**bad)
     assert DECISION_MC.decides and not AdaptiveMC().decides
+
+
+@pytest.mark.parametrize("method", ["greedy", "lazy"])
+def test_every_step_chooses_the_best_known_gain_or_a_tie_with_it(small_model, small_data, method):
+    n_refined_later = 0
+    for j in [0, 9, 60]:
+        full = small_data.observation(j)
+        s = Session(small_model, {"m1": full["m1"]}, method=method, n_samples=K, random_state=j)
+        while True:
+            sug = s.suggest()
+            if sug.action is None:
+                break
+            known = {a: e.value for a, e in sug.gains.items()}
+            if sug.gain is not None and len(known) > 1:
+                top = max(known, key=known.get)  # stale bounds (lazy) included: they are upper bounds
+                if sug.tied:
+                    assert top in sug.tied and sug.action in sug.tied
+                else:
+                    assert known[sug.action] == known[top]
+                n_refined_later += bool(s.history) and any(e.n_samples > K for e in sug.gains.values())
+            s.observe(sug.action, {m: full[m] for m in s.actions[sug.action]})
+    assert n_refined_later > 0  # later steps are refined too, not only the first

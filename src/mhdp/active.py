@@ -367,7 +367,7 @@ class ActivePerception:
         return est, (phi, n_batches)
 
     def decide(self, cache: "RecognitionCache", actions: Sequence[str], mc: AdaptiveMC, *, modalities=None, costs=None,
-               first: Mapping | None = None) -> Decided:
+               first: Mapping | None = None, memo: dict | None = None) -> Decided:
         """The best of ``actions`` given the observed ``modalities``, with more recognitions for near-ties.
 
         See :class:`AdaptiveMC` (``max_draws``, ``z``, ``break_ties``). Draw
@@ -393,6 +393,9 @@ class ActivePerception:
             Action -> ``(IGEstimate, terms)`` already computed on draw 0
             (``terms`` as kept by :class:`mhdp.objectives.AdaptiveObjective`);
             the others are computed here.
+        memo : dict, optional
+            Keeps the evaluations of the extra draws between calls (a caller
+            deciding again among a growing set of actions passes the same dict).
 
         Returns
         -------
@@ -407,10 +410,15 @@ class ActivePerception:
         w = {a: 1.0 / float(costs[a]) if costs is not None else 1.0 for a in actions}
         draws = {a: [] for a in actions}  # action -> [(IGEstimate, phi, n_batches)] per draw
 
+        memo = {} if memo is None else memo
+
         def evaluate(a, r):
-            rec = cache(mods) if r == 0 else cache.redraw(mods, r)
-            est, (phi, nb) = self._gain_terms(rec, [a], random_state=np.random.default_rng([cache.seed, code, r, mcode[a]]))
-            draws[a].append((est, phi, nb))
+            key = (cache.seed, mods, tuple(self.actions[a]), r)
+            if key not in memo:
+                rec = cache(mods) if r == 0 else cache.redraw(mods, r)
+                est, (phi, nb) = self._gain_terms(rec, [a], random_state=np.random.default_rng([cache.seed, code, r, mcode[a]]))
+                memo[key] = (est, phi, nb)
+            draws[a].append(memo[key])
 
         for a in actions:
             got = (first or {}).get(a)

@@ -40,12 +40,15 @@ Optional members, used when present:
     lazy step): an adaptive Monte Carlo objective may stop refining its
     estimate once the comparison is settled.
 ``settle(actions, costs) -> Decided or None``
-    Called by greedy (every step) and lazy greedy (its first step) once every
-    remaining action has been evaluated: the objective may refine the
-    near-ties of the step by more Monte Carlo draws and break a statistical
+    Called by greedy once every remaining action has been evaluated, and by
+    lazy greedy on the actions evaluated at the step (all of them at its
+    first step) once its choice is fresh: the objective may refine the
+    near-ties among them by more Monte Carlo draws and break a statistical
     tie by a rule (:meth:`mhdp.active.ActivePerception.decide`); the returned
-    :class:`mhdp.active.Decided` replaces the step's gains and choice
-    (``Decision.tied``, ``SelectionResult.ties``). None leaves them as they are.
+    :class:`mhdp.active.Decided` replaces their gains and the choice
+    (``Decision.tied``, ``SelectionResult.ties``). Lazy greedy accepts it
+    when the refined best is still above every stale bound, else evaluates
+    the highest stale action and asks again. None leaves the step as it is.
 ``confidence() -> float``
     The probability of the most probable category, for the
     ``stop_confidence_above`` stopping rule.
@@ -275,6 +278,7 @@ class AdaptiveObjective:
         self.estimates = {}  # action -> its latest IGEstimate (joint rule)
         self._terms = {}  # action -> (IGEstimate, influence terms) of its latest full-K evaluation
         self.decisions = []  # the Decided of every refined step (mc.max_draws > 1)
+        self._memo = {}  # the evaluations of extra draws, per set, action and draw
         self.history = []  # actions committed
 
     @property
@@ -311,7 +315,8 @@ class AdaptiveObjective:
         if self.mc is None or not self.mc.decides or self.combine != "joint" or len(actions) < 2:
             return None
         first = {a: self._terms[a] for a in actions if a in self._terms and self.estimates.get(a) is self._terms[a][0]}
-        d = self.ap.decide(self.cache, actions, self.mc, modalities=self.modalities, costs=costs, first=first)
+        d = self.ap.decide(self.cache, actions, self.mc, modalities=self.modalities, costs=costs, first=first,
+                           memo=self._memo)
         for a, est in d.estimates.items():
             self.estimates[a] = est
             if d.draws[a] > 1:  # the samples of the extra draws (the first is counted already)

@@ -474,13 +474,32 @@ def _steps(trace: "_Trace", opts: _Options, use_lazy: bool, single_check: bool):
                 heap = [(-key(a, bound[a]), index[a], a) for a in remaining if a != chosen]
                 heapq.heapify(heap)
         else:
+            settle = getattr(trace.objective, "settle", None)
             while True:
                 _, i, a = heapq.heappop(heap)
                 if a not in alive:  # taken, or no longer affordable: dropped for good
                     continue
                 if fresh[a] == step:
                     chosen = a
-                    break
+                    now = [b for b in remaining if fresh.get(b) == step]
+                    settled = settle(now, None if costs is None else {b: costs[b] for b in now}) \
+                        if callable(settle) and len(now) >= 2 else None
+                    if settled is None:
+                        break
+                    # the actions evaluated at this step, refined; the stale bounds stay upper bounds
+                    for b in now:
+                        bound[b] = float(settled.estimates[b].value)
+                        trace._step_errors[b] = float(settled.estimates[b].stderr)
+                    stale = max((key(b, bound[b]) for b in remaining if fresh.get(b) != step), default=-math.inf)
+                    if key(settled.best, bound[settled.best]) >= stale:
+                        chosen, tied = settled.action, tuple(settled.tied)
+                        heap = [(-key(b, bound[b]), index[b], b) for b in remaining if b != chosen]
+                        heapq.heapify(heap)
+                        break
+                    # a stale bound is higher than the refined gains: evaluate it next (it tops the heap)
+                    heap = [(-key(b, bound[b]), index[b], b) for b in remaining]
+                    heapq.heapify(heap)
+                    continue
                 # the decision this evaluation feeds: does it beat the next best bound?
                 against = -heap[0][0] * cost(a) if heap else None
                 bound[a] = trace.evaluate(a, against)

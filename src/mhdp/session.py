@@ -133,8 +133,9 @@ class Session:
     mc : AdaptiveMC or None, default=DECISION_MC
         Adaptive Monte Carlo (:class:`mhdp.active.AdaptiveMC`). The default,
         :data:`mhdp.active.DECISION_MC`, evaluates every gain on all K
-        samples and, when the best two actions of a greedy step (or of lazy
-        greedy's first step) are not 2 standard errors apart, draws up to 16
+        samples and, when the best two actions of a step (for lazy greedy:
+        of those evaluated at the step) are not 2 standard errors apart (3
+        before the cap), draws up to 16
         recognitions for the actions in contention, then breaks a remaining
         statistical tie by cost, then action order (:attr:`Suggestion.tied`).
         None: one recognition per step, the highest estimate wins.
