@@ -16,7 +16,7 @@ Usage::
 Decisions use the library's default adaptive budget (:data:`mhdp.active.DECISION_MC`: up to 16
 recognitions for near-ties, then the tie rule) unless ``--max-draws 1`` (one recognition, the highest
 estimate wins) or other ``--max-draws`` / ``--z`` / ``--no-tie-rule`` are given. Besides agreement it
-prints the median seconds per decision (the first ``suggest()``, recognition included), the share of
+prints the median and mean seconds per decision (the first ``suggest()``, recognition included), the share of
 decisions that drew more than one recognition and the share where the tie rule chose.
 """
 
@@ -93,7 +93,7 @@ def main(argv=None):
     what += f", up to {args.max_draws} recognitions per decision (z = {args.z:g}"
     what += ", no tie rule)" if args.no_tie_rule else ", tie rule)"
     print(f"{test.n_objects} objects, vision first, {args.seeds} {what}, K = {args.samples}")
-    print("R    all seeds agree   pairs with the majority   s/decision (median)   refined   tie rule   seconds")
+    print("R    all seeds agree   pairs with the majority   s/decision (median, mean)   refined   tie rule   seconds")
     for r in args.resamples:
         t0 = time.perf_counter()
         st = {}
@@ -102,7 +102,8 @@ def main(argv=None):
         unanimous = sum(len(set(a)) == 1 for a in acts) / len(acts)
         majority = sum(Counter(a).most_common(1)[0][1] for a in acts) / (len(acts) * len(seeds))
         n = st["decisions"]
-        print(f"{r:<4d} {unanimous:15.0%}   {majority:23.0%}   {statistics.median(st['seconds']):19.3f}   "
+        sec = st["seconds"]
+        print(f"{r:<4d} {unanimous:15.0%}   {majority:23.0%}   {statistics.median(sec):15.3f}, {statistics.mean(sec):5.3f}   "
               f"{st['refined'] / n:7.0%}   {st['tied'] / n:8.0%}   {time.perf_counter() - t0:7.1f}")
 
 

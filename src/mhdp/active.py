@@ -592,6 +592,7 @@ class RecognitionCache:
         self.recs: dict = {}
         self.split: dict = {}  # set -> the recognitions of the R resamples
         self._redraws: dict = {}  # (set, draw) -> further independent recognitions (near-tie decisions)
+        self._raw: dict = {}  # modality -> the validated counts before resampling (modalities the model resamples)
 
     def add(self, observation: Mapping) -> dict:
         """Validate and resample newly observed modalities; all-zero histograms (not observed) are skipped.
@@ -618,6 +619,8 @@ class RecognitionCache:
                     c = resample_counts(c, n, np.random.default_rng([self.seed, 0, i, r]))
                 store[m] = self.ap.temper({m: c})[m]
             self.observed[m] = self._resampled[0][m]
+            if n is not None:
+                self._raw[m] = obs[m]
         return {m: self.observed[m] for m in obs}
 
     @property
@@ -630,6 +633,7 @@ class RecognitionCache:
         new = RecognitionCache(self.ap, seed)
         new.observed = dict(self.observed)
         new._resampled = [dict(s) for s in self._resampled]
+        new._raw = dict(self._raw)
         return new
 
     def __call__(self, mods) -> Recognition:
@@ -645,10 +649,10 @@ class RecognitionCache:
             self.recs[key], self.split[key] = self._recognize(key, rng)
         return self.recs[key]
 
-    def _recognize(self, key, rng):
+    def _recognize(self, key, rng, stores=None):
         """(the recognition of ``key`` pooled over the R resamples, the R recognitions)."""
         modalities = self.ap.model.modalities_
-        subs = [{m: store[m] for m in modalities if m in key} for store in self._resampled]
+        subs = [{m: store[m] for m in modalities if m in key} for store in (stores or self._resampled)]
         if len(subs) == 1:
             rec = self.ap.recognize(subs[0], random_state=rng, prepared=True)
             return rec, [rec]
@@ -661,8 +665,11 @@ class RecognitionCache:
         """Another independent recognition of the set ``mods`` (kept): fresh chains, seeded ``[seed, 1 + set code, draw]``.
 
         ``draw = 0`` is the cache's own recognition (:meth:`__call__`); the
-        others use the same resampled observations, with new chains, as the
-        extra draws of a near-tie decision (:meth:`ActivePerception.decide`).
+        others, the extra draws of a near-tie decision
+        (:meth:`ActivePerception.decide`), use new chains and, for the
+        modalities the model resamples to N^m (``resample``), fresh resamples
+        of the observation (seeded ``[seed, 0, i, draw * R + r]``), so that a
+        decision does not hang on one random resample either.
         """
         draw = check_int("draw", draw, minimum=0)
         if draw == 0:
@@ -670,8 +677,22 @@ class RecognitionCache:
         key = (frozenset(mods), draw)
         if key not in self._redraws:
             self(mods)  # validates the set
-            rng = np.random.default_rng([self.seed, 1 + set_code(self.ap.model.modalities_, key[0]), draw])
-            self._redraws[key] = self._recognize(key[0], rng)[0]
+            model = self.ap.model
+            rng = np.random.default_rng([self.seed, 1 + set_code(model.modalities_, key[0]), draw])
+            stores = None
+            if any(m in self._raw for m in key[0]):  # fresh resamples too: the draw repeats every random step
+                R = len(self._resampled)
+                stores = []
+                for r, store in enumerate(self._resampled):
+                    fresh = dict(store)
+                    for m in key[0]:
+                        if m in self._raw:
+                            i = model.modalities_.index(m)
+                            c = resample_counts(self._raw[m], model.resample_[m],
+                                                np.random.default_rng([self.seed, 0, i, draw * R + r]))
+                            fresh[m] = self.ap.temper({m: c})[m]
+                    stores.append(fresh)
+            self._redraws[key] = self._recognize(key[0], rng, stores)[0]
         return self._redraws[key]
 
     def per_resample(self, mods) -> list:
