@@ -55,8 +55,7 @@ def first_actions(train, test, seeds, n_samples, n_resamples, n_iter, fixed_mode
             sess = Session(m, v, n_samples=n_samples, n_resamples=n_resamples, random_state=s, calibrate=calibrate, mc=mc)
             sug = sess.suggest()
             stats["seconds"].append(time.perf_counter() - t0)
-            decided = sess._objective.decisions
-            stats["refined"] += bool(decided) and max(decided[-1].draws.values()) > 1
+            stats["refined"] += any(e.n_samples > n_samples for e in sug.gains.values())  # more than one recognition
             stats["tied"] += bool(sug.tied)
             stats["decisions"] += 1
             row.append(sug.action)

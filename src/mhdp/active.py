@@ -11,7 +11,20 @@ it yields (one modality each in the paper).
   resampled once on arrival, and its recognitions per set of modalities,
   seeded per set (the same set gives the same posterior whoever asks);
 * :func:`plan` -- the next actions from the observed modalities only;
-* :class:`AdaptiveMC` -- how many posterior samples an IG evaluation uses.
+* :class:`AdaptiveMC` -- how many posterior samples an IG evaluation, and a
+  decision, uses; :meth:`ActivePerception.decide` draws more recognitions
+  only while the best two actions are not separated (:data:`DECISION_MC`,
+  the default of sessions, the protocol and :func:`plan`), then breaks a
+  remaining statistical tie by a documented rule.
+
+Why: on the authors' Experiment 1 data the first action after vision changed
+with the session's seed for 2-3 of 17 objects. Those were near-ties: the best
+two gains within 1-2 standard errors of their *paired* difference (the chain
+noise they share cancels in it; what is left is about 0.01 nats at K = 5,000,
+much of it from the virtual observations). 10-50 chains at the same K or a
+longer burn-in shrank it by 0-30%, not enough; four times the samples halve
+it, so more samples are spent, but only where the choice is not yet clear
+(``bench/bench_stability.py``).
 
 The objectives built on it are in :mod:`mhdp.objectives`, the optimizers in
 :mod:`mhdp.selection`, the robot's ask/tell loop in :mod:`mhdp.session` and
