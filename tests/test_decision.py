@@ -182,3 +182,15 @@ def test_every_step_chooses_the_best_known_gain_or_a_tie_with_it(small_model, sm
                 n_refined_later += bool(s.history) and any(e.n_samples > K for e in sug.gains.values())
             s.observe(sug.action, {m: full[m] for m in s.actions[sug.action]})
     assert n_refined_later > 0  # later steps are refined too, not only the first
+
+
+def test_plan_with_costs_refines_its_first_step_too(small_model, small_data):
+    actions = {"a": ["m2"], "b": ["m2"], "c": ["m5"]}
+    ap = ActivePerception(small_model, actions, n_samples=K)
+    cache = ap.cache(3)
+    cache.add(_obs(small_data, 9))
+    res, single, _ = plan(ap, {}, cache=cache, random_state=1, method="greedy", costs={"a": 1.0, "b": 1.0, "c": 1.0})
+    assert res.ties[0][:2] == ("a", "b") and res.sequence[0] == "a"
+    assert single["a"].n_samples == DECISION_MC.max_draws * K
+    res0, single0, _ = plan(ap, {}, cache=cache, random_state=1, method="greedy", mc=None)
+    assert res0.ties == {} and all(e.n_samples == K for e in single0.values())

@@ -132,8 +132,9 @@ class AdaptiveMC:
     ``z`` standard errors from it. It never uses more than the recognition's
     K samples. ``k_min=None`` uses all K samples for every evaluation.
 
-    *Per decision* (``max_draws > 1``). Once every remaining action has been
-    evaluated, the step's choice is *settled* when the best action's gain
+    *Per decision* (``max_draws > 1``). Once the actions of a step have been
+    evaluated (every remaining one for greedy; for lazy greedy those it
+    evaluated at the step), the step's choice is *settled* when the best action's gain
     exceeds every other's by more than ``z`` standard errors of their
     difference (the two gains come from the same posterior samples, so the
     difference is paired: the chain's noise they share cancels). While it is
@@ -193,8 +194,10 @@ class AdaptiveMC:
 
 
 #: The default of :class:`mhdp.session.Session`, :func:`mhdp.protocol.evaluate` and :func:`plan`: every
-#: evaluation uses all K samples; a step whose best two actions are not 2 standard errors apart draws up to
-#: 16 recognitions (only for the actions in contention), then breaks a remaining tie by cost, then action order.
+#: evaluation uses all K samples; a step whose best action does not lead the others by 3 standard errors of
+#: the paired difference draws 4, 8, then 16 recognitions (only for the actions in contention); at 16 the
+#: actions within 2 standard errors of the best are a tie, broken by cost, then action order. The paper's
+#: reproductions (:mod:`mhdp.experiments`) pass ``mc=None``.
 DECISION_MC = AdaptiveMC(k_min=None, z=2.0, max_draws=16)
 
 

@@ -393,7 +393,7 @@ class PlanObjective(SetFunctionObjective):
         self.errors = {}
         self.cache = cache
         self.mc = mc
-        self.decided = None
+        self._decided = [None]  # shared with copies (the dry run of the cost-aware optimizer)
         self._terms = {}
         seed = spawn_seed(rng)
 
@@ -418,6 +418,17 @@ class PlanObjective(SetFunctionObjective):
         if self.cache is None or self.mc is None or not self.mc.decides or self.committed or len(actions) < 2:
             return None
         mods = frozenset(m for m in self.cache.observed)
-        self.decided = self.ap.decide(self.cache, actions, self.mc, modalities=mods, costs=costs,
-                                      first={a: self._terms[a] for a in actions if a in self._terms})
-        return self.decided
+        self._decided[0] = self.ap.decide(self.cache, actions, self.mc, modalities=mods, costs=costs,
+                                          first={a: self._terms[a] for a in actions if a in self._terms})
+        return self._decided[0]
+
+    @property
+    def decided(self):
+        """The :class:`mhdp.active.Decided` of the first step, or None when it was not refined."""
+        return self._decided[0]
+
+    def copy(self) -> "PlanObjective":
+        """An independent copy (same committed set; values, errors and the first step's decision shared)."""
+        new = object.__new__(PlanObjective)
+        new.__dict__.update(self.__dict__)
+        return new
