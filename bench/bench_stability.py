@@ -15,7 +15,7 @@ Usage::
 
 Decisions use the library's default adaptive budget (:data:`mhdp.active.DECISION_MC`: up to 16
 recognitions for near-ties, then the tie rule) unless ``--max-draws 1`` (one recognition, the highest
-estimate wins) or other ``--max-draws`` / ``--z`` / ``--no-tie-rule`` are given. Besides agreement it
+estimate wins) or other ``--max-draws`` / ``--z`` / ``--z-stop`` / ``--no-tie-rule`` are given. Besides agreement it
 prints the median and mean seconds per decision (the first ``suggest()``, recognition included), the share of
 decisions that drew more than one recognition and the share where the tie rule chose.
 """
@@ -79,17 +79,19 @@ def main(argv=None):
                     help="most recognitions a near-tie decision draws (1: one recognition, the highest estimate; "
                          f"default {DECISION_MC.max_draws})")
     ap.add_argument("--z", type=float, default=DECISION_MC.z, help="standard errors that separate two actions")
+    ap.add_argument("--z-stop", type=float, default=DECISION_MC.z_stop,
+                    help="standard errors a lead needs before the cap to stop drawing")
     ap.add_argument("--no-tie-rule", action="store_true",
                     help="at the cap the highest estimate wins (no cheapest-then-first rule)")
     args = ap.parse_args(argv)
-    mc = AdaptiveMC(k_min=None, z=args.z, max_draws=args.max_draws, break_ties=not args.no_tie_rule)
+    mc = AdaptiveMC(k_min=None, z=args.z, max_draws=args.max_draws, break_ties=not args.no_tie_rule, z_stop=args.z_stop)
     train = load_dataset(args.data)
     test = load_dataset(args.data, split="test")
     seeds = list(range(args.seeds))
     what = "session seeds on one model" if args.fixed_model else "seeds of model and session"
     what += ", the library's defaults" if args.defaults else ", the paper's N^m (random resampling)"
     what += ", calibrated IG" if args.calibrate else ""
-    what += f", up to {args.max_draws} recognitions per decision (z = {args.z:g}"
+    what += f", up to {args.max_draws} recognitions per decision (z = {args.z:g}, z_stop = {args.z_stop:g}"
     what += ", no tie rule)" if args.no_tie_rule else ", tie rule)"
     print(f"{test.n_objects} objects, vision first, {args.seeds} {what}, K = {args.samples}")
     print("R    all seeds agree   pairs with the majority   s/decision (median, mean)   refined   tie rule   seconds")
