@@ -237,6 +237,9 @@ def test_fit_balance_and_split_merge_options_reach_the_model(data_dir, tmp_path)
     assert m.get_params()["balance"] == "auto" and m.get_params()["split_merge"] == 0
     ref = MHDP(n_iter=5, balance="auto", split_merge=0, random_state=0).fit(__import__("mhdp").load_dataset(data_dir))
     np.testing.assert_array_equal(m.category_counts_, ref.category_counts_)
+    assert main(["info", str(p), "--json", str(tmp_path / "i.json")]) == 0
+    info = json.loads((tmp_path / "i.json").read_text())
+    assert info["split_merge"] == 0 and info["balance_rule"] == "auto"
     assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "5", "--balance", "dispersion", "-q"]) == 0
     assert MHDP.load(p).get_params()["split_merge"] == MHDP().split_merge  # the library's default
     assert main(["fit", str(data_dir), "-o", str(p), "--split-merge", "-1", "-q"]) == 2

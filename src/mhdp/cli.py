@@ -292,6 +292,9 @@ def _info_doc(model) -> dict:
         doc.update(n_chains=model.n_chains_, best_chain=model.best_chain_, chain_ari=float(model.chain_ari_),
                    chain_log_joint=[float(x) for x in model.chain_log_joint_])
     doc["balance"] = getattr(model, "balance_", None)
+    params = model.get_params()
+    doc["balance_rule"] = params["balance"] if isinstance(params["balance"], str) or params["balance"] is None else "totals"
+    doc["split_merge"] = int(params["split_merge"])
     return doc
 
 
@@ -313,6 +316,7 @@ def cmd_info(args):
         print("actions: " + "; ".join(f"{_safe(a)} = {'+'.join(map(_safe, v))}" for a, v in model.actions_.items()))
     tail = f", final log joint {doc['final_log_joint']:.1f} after {doc['n_iter']} sweeps" if doc["final_log_joint"] is not None else ""
     print(f"lambda {model.lam_:.4g}, gamma {model.gamma_:.4g}, {model.n_tables_} tables{tail}; seed {doc['seed']}")
+    print(f"balance {doc['balance_rule'] or 'none'}; split-merge proposals per sweep {doc['split_merge']}")
     if "ari" in doc:
         print(f"agreement with the training labels: ARI {doc['ari']:.3f}, NMI {doc['nmi']:.3f}")
     if "n_chains" in doc:
