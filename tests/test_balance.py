@@ -145,3 +145,25 @@ def test_dispersion_balance_scales_an_overdispersed_modality_to_its_worth_and_ke
     # multinomial histograms (no more spread than sampling noise) are worth all their features: left whole
     flat = MHDP(n_iter=30, random_state=0).fit(_lopsided())
     assert flat.balance_["big"] is None
+
+
+def test_worth_balance_tempers_every_overdispersed_modality_and_only_those():
+    from mhdp.data import Dataset
+    from mhdp.datasets import synthetic
+    from mhdp.model import MHDP
+
+    ds = synthetic(n_modalities=4, n_features=200, random_state=2)
+    rng = np.random.default_rng(2)
+    counts = dict(ds.counts)
+    # m2's histograms vary around the objects' classes like a Dirichlet-multinomial of precision 10
+    lab = ds.labels
+    cls_mean = {c: counts["m2"][lab == c].sum(axis=0) + 1.0 for c in np.unique(lab)}
+    counts["m2"] = np.stack([rng.multinomial(200, rng.dirichlet(10 * cls_mean[c] / cls_mean[c].sum())) for c in lab])
+    ds = Dataset(ds.modalities, counts, ds.object_ids, lab, source="overdispersed m2")
+    worth = MHDP(n_iter=40, balance="worth", random_state=0).fit(ds)
+    # N (1 + c) / (N + c) at N = 200, c = 10: about 10 features of m2 are worth keeping. The pilot splits
+    # overdispersed objects finer than the classes, so the spread around its categories is smaller and c comes out
+    # larger (here about 40 features): a known upward bias, hence the bound of a third of N
+    assert 5 <= worth.balance_["m2"] <= 200 // 3, worth.balance_
+    assert all(worth.balance_[m] is None for m in ds.modalities if m != "m2")
+    assert MHDP(n_iter=5, random_state=0).fit(ds).balance_ == {m: None for m in ds.modalities}  # sizes comparable

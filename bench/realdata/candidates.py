@@ -69,6 +69,7 @@ for _c in [
     Candidate("median-sm", defaults=True, lib=dict(balance="auto", split_merge=20)),
     Candidate("disp-sm", defaults=True, lib=dict(balance="dispersion", split_merge=20)),
     Candidate("disp-sm10", defaults=True, lib=dict(balance="dispersion", split_merge=10)),
+    Candidate("worth-sm", defaults=True, lib=dict(balance="worth", split_merge=20)),
     Candidate("disp-sm-ml", defaults=True, lib=dict(balance="dispersion", split_merge=20, alpha0="ml")),
     Candidate("median-sm-ml", defaults=True, lib=dict(balance="auto", split_merge=20, alpha0="ml")),
 ]:

@@ -155,7 +155,7 @@ def dm_precision(counts, assign) -> float:
     return (A - observed) / (observed - E)
 
 
-def dispersion_targets(counts: dict, assign, base: dict) -> dict:
+def dispersion_targets(counts: dict, assign, base: dict, every: bool = False) -> dict:
     """``balance="dispersion"``: each modality of ``base`` (:func:`balance_targets`) scaled down to at most its
     worth.
 
@@ -163,10 +163,15 @@ def dispersion_targets(counts: dict, assign, base: dict) -> dict:
     (:func:`dm_precision` against ``assign``) gets the total
     ``max(base[m], round(N (1 + c) / (N + c)))``, and is left whole (not
     listed) when that is at least N (in particular when c is infinite).
+    With ``every`` (``balance="worth"``) every modality of ``counts`` is scaled
+    to its worth, with no floor but one feature.
     """
     out = {}
-    for m, target in base.items():
+    items = {m: (1 if every else base[m]) for m in (counts if every else base)}
+    for m, target in items.items():
         t = np.asarray(counts[m]).sum(axis=1)
+        if not np.any(t > 0):
+            continue
         mean = float(t[t > 0].mean())
         c = dm_precision(counts[m], assign)
         worth = mean if not np.isfinite(c) else mean * (1.0 + c) / (mean + c)

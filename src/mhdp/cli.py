@@ -117,7 +117,7 @@ def _alpha_arg(text):
 
 def _balance_arg(text):
     t = text.strip().lower()
-    if t in ("auto", "dispersion"):
+    if t in ("auto", "dispersion", "worth"):
         return t
     if t in ("none", "off"):
         return None
@@ -549,7 +549,8 @@ def _parser_fit(sub):
     f.add_argument("--balance", default="dispersion", help="modalities of very different sizes: 'dispersion' (default: "
                    "when the sizes differ tenfold, those above the median size are scaled down, deterministically, as "
                    "far as the spread of their histograms within a pilot fit's categories says their features are "
-                   "worth), 'auto' (scaled down to the median size), 'none', a cap N for every modality, or v=200,h=50")
+                   "worth), 'worth' (every modality, big or small, scaled to its worth), 'auto' (big modalities scaled down to "
+                   "the median size), 'none', a cap N for every modality, or v=200,h=50")
     f.add_argument("--split-merge", type=_nonneg_int, default=None,
                    help="split-merge proposals on the categories per sweep (default: MHDP's, see mhdp.MHDP; 0: Gibbs "
                    "moves only, as the paper)")

@@ -253,7 +253,8 @@ class MHDP(BaseEstimator):
         histograms vary around their categories like a Dirichlet-multinomial
         of precision c keeps N (1 + c) / (N + c) of its N features per object
         (at least the median size; all of them when they vary no more than
-        multinomial noise). An int caps every modality, a dict sets a total
+        multinomial noise). ``"worth"``: every modality, small ones too, scaled
+        to its worth (no floor). An int caps every modality, a dict sets a total
         per modality, None leaves the counts alone. Scaled in training and
         for new objects alike, never up.
     split_merge : int, default=20
@@ -511,12 +512,13 @@ class MHDP(BaseEstimator):
         if b is None:
             target = {}
         elif isinstance(b, str):
-            if b not in ("auto", "dispersion"):
-                raise InputError("balance must be 'auto', 'dispersion', None, a positive integer or a per-modality "
-                                 f"dict, got {b!r}")
+            if b not in ("auto", "dispersion", "worth"):
+                raise InputError("balance must be 'auto', 'dispersion', 'worth', None, a positive integer or a "
+                                 f"per-modality dict, got {b!r}")
             target = balance_targets(free)
-            if b == "dispersion" and target:
-                target = dispersion_targets(free, self._pilot_assign(counts, target, cfg, rng), target)
+            if (b == "dispersion" and target) or (b == "worth" and free):
+                target = dispersion_targets(free, self._pilot_assign(counts, target, cfg, rng), target,
+                                            every=b == "worth")
         elif isinstance(b, Mapping):
             unknown = set(b) - set(mods)
             if unknown:
@@ -1254,7 +1256,7 @@ def _check_params_json(params, mods):
     check_positive("params lam", p["lam"], maximum=MAX_PARAMETER)
     check_positive("params gamma", p["gamma"], maximum=MAX_PARAMETER)
     b = p["balance"]
-    if not (b is None or b in ("auto", "dispersion") or (is_int(b) and 1 <= b <= 10**7) or isinstance(b, dict)):
+    if not (b is None or b in ("auto", "dispersion", "worth") or (is_int(b) and 1 <= b <= 10**7) or isinstance(b, dict)):
         raise InputError(f"params balance must be 'auto', 'dispersion', null, an integer or a per-modality object, "
                          f"got {b!r}")
     check_int("params split_merge", p["split_merge"], minimum=0, maximum=10**6)
