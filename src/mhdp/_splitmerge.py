@@ -36,9 +36,14 @@ joint distribution (see :mod:`mhdp.model`) and this move, like the rest, uses
 the same per-feature factors.
 
 All likelihood terms are differences of ``lgamma`` over the bins a table
-touches (with ``a_m = alpha0_m / w_m`` the per-bin offset in feature units),
-so a proposal costs the distinct bins of the tables of the one or two dishes
-involved, plus the scan of all tables for their dishes.
+touches (with ``a_m = alpha0_m / w_m`` the per-bin offset in feature units).
+Cost: a merge whose target ratio already rules it out (log u >= -lr, as
+log q <= 0) is rejected from the two dish rows alone, before any dealing --
+most merges of well-separated categories; the others and every split deal the
+tables of the dish(es) involved, each table grouped by bin the first time a
+proposal needs it (the objects' tokens are scanned only for those tables).
+Measured at 630 objects of the Experiment 2 recipe: 20 proposals take about a
+tenth of a Gibbs sweep.
 """
 
 from __future__ import annotations
@@ -52,64 +57,64 @@ from ._gibbs import _new_dish, _rand, _remove_dish, _reset_dish, _rng_seed
 
 
 @njit(cache=True)
-def _group_tables(obj_start, tok_bin, tok_table, bin_mod, tab_start, n_tables, n_bins, n_mod):
-    """Per active table: its slot, its distinct bins with counts (CSR) and its counts per modality."""
+def _table_index(obj_start, tab_start, n_tables):
+    """Per active table: its pool slot and its object; per object its first table (the tables numbered 0..T-1)."""
     n_obj = obj_start.shape[0] - 1
     T = 0
     for j in range(n_obj):
         T += n_tables[j]
     slot = np.empty(T, dtype=np.int64)
-    first = np.empty(n_obj + 1, dtype=np.int64)  # first table index of each object
+    tobj = np.empty(T, dtype=np.int64)
+    first = np.empty(n_obj + 1, dtype=np.int64)
     t = 0
     for j in range(n_obj):
         first[j] = t
         for r in range(n_tables[j]):
             slot[t] = tab_start[j] + r
+            tobj[t] = j
             t += 1
     first[n_obj] = T
-    # tokens per table, then the tokens sorted by table (counting sort)
-    ntok = np.zeros(T + 1, dtype=np.int64)
-    for j in range(n_obj):
-        for i in range(obj_start[j], obj_start[j + 1]):
-            ntok[first[j] + tok_table[i] + 1] += 1
-    for q in range(T):
-        ntok[q + 1] += ntok[q]
-    order = np.empty(obj_start[n_obj], dtype=np.int64)
-    fill = ntok[:T].copy()
-    for j in range(n_obj):
-        for i in range(obj_start[j], obj_start[j + 1]):
-            q = first[j] + tok_table[i]
-            order[fill[q]] = i
-            fill[q] += 1
-    # distinct bins per table
-    bcnt = np.zeros(n_bins, dtype=np.int64)
-    ptr = np.zeros(T + 1, dtype=np.int64)
-    gb = np.empty(obj_start[n_obj], dtype=np.int64)
-    gc = np.empty(obj_start[n_obj], dtype=np.int64)
-    tmod = np.zeros((T, n_mod), dtype=np.int64)
-    n = 0
-    for q in range(T):
-        beg = n
-        for p in range(ntok[q], ntok[q + 1]):
-            b = tok_bin[order[p]]
-            if bcnt[b] == 0:
-                gb[n] = b
-                n += 1
-            bcnt[b] += 1
-        for g in range(beg, n):
-            b = gb[g]
-            gc[g] = bcnt[b]
-            bcnt[b] = 0
-            tmod[q, bin_mod[b]] += gc[g]
-        ptr[q + 1] = n
-    return slot, ptr, gb[:n].copy(), gc[:n].copy(), tmod
+    return slot, tobj, first
 
 
 @njit(inline="always")
-def _pred(q, ptr, gb, gc, tmod, bin_mod, a, da, cnt, mcnt):
+def _group_object(j, first, obj_start, tok_bin, tok_table, bin_mod, bcnt, gb, gc, gs, ge, tmod, fill):
+    """Group the features of every table of object ``j`` by bin (appended to ``gb``/``gc`` from ``fill[0]``; table
+    ``q`` owns ``gs[q]:ge[q]``) and by modality (``tmod[q]``). Tables are grouped on first use only: a sweep's
+    proposals touch the tables of a few categories."""
+    for q in range(first[j], first[j + 1]):
+        r = q - first[j]
+        beg = fill[0]
+        n = beg
+        for i in range(obj_start[j], obj_start[j + 1]):
+            if tok_table[i] != r:
+                continue
+            bb = tok_bin[i]
+            if bcnt[bb] == 0:
+                gb[n] = bb
+                n += 1
+            bcnt[bb] += 1
+        for g in range(beg, n):
+            bb = gb[g]
+            gc[g] = bcnt[bb]
+            bcnt[bb] = 0
+            tmod[q, bin_mod[bb]] += gc[g]
+        gs[q] = beg
+        ge[q] = n
+        fill[0] = n
+
+
+@njit(inline="always")
+def _need(q, tobj, first, obj_start, tok_bin, tok_table, bin_mod, bcnt, gb, gc, gs, ge, tmod, fill):
+    if gs[q] < 0:
+        _group_object(tobj[q], first, obj_start, tok_bin, tok_table, bin_mod, bcnt, gb, gc, gs, ge, tmod, fill)
+
+
+@njit(inline="always")
+def _pred(q, gs, ge, gb, gc, tmod, bin_mod, a, da, cnt, mcnt):
     """Log predictive of table ``q``'s features given a group's counts ``cnt`` / ``mcnt`` (feature units)."""
     lp = 0.0
-    for g in range(ptr[q], ptr[q + 1]):
+    for g in range(gs[q], ge[q]):
         b = gb[g]
         lp += _log_rising(a[bin_mod[b]] + cnt[b], gc[g])
     for m in range(tmod.shape[1]):
@@ -133,10 +138,10 @@ def _log_rising(x, c):
 
 
 @njit(inline="always")
-def _add(q, ptr, gb, gc, tmod, cnt, mcnt, mark, touched, nt):
+def _add(q, gs, ge, gb, gc, tmod, cnt, mcnt, mark, touched, nt):
     """Add table ``q``'s counts to a group; bins seen for the first time are listed in ``touched``.
     Returns the new length of ``touched``."""
-    for g in range(ptr[q], ptr[q + 1]):
+    for g in range(gs[q], ge[q]):
         b = gb[g]
         cnt[b] += gc[g]
         if mark[b] == 0:
@@ -150,7 +155,7 @@ def _add(q, ptr, gb, gc, tmod, cnt, mcnt, mark, touched, nt):
 
 @njit(cache=True, nogil=True)
 def split_merge(seed, n_prop, obj_start, tok_bin, tok_table, bin_mod, mod_weight, alpha0, dims, gamma, tab_start,
-                n_tables, table_dish, dish_bin, dish_mod, dish_tables, dish_list, dish_pos, n_dishes, dish_free,
+                n_tables, table_ntok, table_dish, dish_bin, dish_mod, dish_tables, dish_list, dish_pos, n_dishes, dish_free,
                 n_free, stats):
     """``n_prop`` split-merge proposals on the tables' dishes (see the module docstring).
 
@@ -161,10 +166,17 @@ def split_merge(seed, n_prop, obj_start, tok_bin, tok_table, bin_mod, mod_weight
     rs = _rng_seed(seed)
     n_bins = dish_bin.shape[1]
     n_mod = dims.shape[0]
-    slot, ptr, gb, gc, tmod = _group_tables(obj_start, tok_bin, tok_table, bin_mod, tab_start, n_tables, n_bins, n_mod)
+    slot, tobj, first = _table_index(obj_start, tab_start, n_tables)
     T = slot.shape[0]
     if T < 2:
         return
+    gs = np.full(T, -1, dtype=np.int64)
+    ge = np.full(T, -1, dtype=np.int64)
+    tmod = np.zeros((T, n_mod), dtype=np.int64)
+    gb = np.empty(obj_start[obj_start.shape[0] - 1], dtype=np.int64)
+    gc = np.empty(gb.shape[0], dtype=np.int64)
+    bcnt = np.zeros(n_bins, dtype=np.int64)
+    fill = np.zeros(1, dtype=np.int64)
     a = np.empty(n_mod)
     da = np.empty(n_mod)
     for m in range(n_mod):
@@ -189,6 +201,7 @@ def split_merge(seed, n_prop, obj_start, tok_bin, tok_table, bin_mod, mod_weight
         split = ka == kb
         # the other tables of the dish(es) involved, in a uniformly random order
         n = 0
+        work = table_ntok[slot[ia]] + table_ntok[slot[ib]]
         for q in range(T):
             if q == ia or q == ib:
                 continue
@@ -197,22 +210,40 @@ def split_merge(seed, n_prop, obj_start, tok_bin, tok_table, bin_mod, mod_weight
                 members[n] = q
                 side[n] = 0 if k == ka else 1
                 n += 1
+                work += table_ntok[slot[q]]
+        u_merge = 0.0
+        if not split:
+            # A merge is accepted when log u < log q(split) - lr, and log q <= 0: when the target ratio lr of the
+            # two categories as they are (their dish rows) already rules it out, reject before dealing. Exact; done
+            # when a pass over the bins costs less than the dealing.
+            u_merge = math.log(_rand(rs) + 1e-300)
+            if n_bins < 2 * work:
+                lr0 = log_gamma + math.lgamma(dish_tables[ka]) + math.lgamma(dish_tables[kb]) \
+                    - math.lgamma(dish_tables[ka] + dish_tables[kb])
+                lr0 += _row_ratio(ka, kb, dish_bin, dish_mod, bin_mod, mod_weight, a, da)
+                if u_merge >= -lr0:
+                    stats[2] += 1
+                    continue
+        _need(ia, tobj, first, obj_start, tok_bin, tok_table, bin_mod, bcnt, gb, gc, gs, ge, tmod, fill)
+        _need(ib, tobj, first, obj_start, tok_bin, tok_table, bin_mod, bcnt, gb, gc, gs, ge, tmod, fill)
+        for i in range(n):
+            _need(members[i], tobj, first, obj_start, tok_bin, tok_table, bin_mod, bcnt, gb, gc, gs, ge, tmod, fill)
         for i in range(n - 1, 0, -1):  # Fisher-Yates
             r = int(_rand(rs) * (i + 1))
             members[i], members[r] = members[r], members[i]
             side[i], side[r] = side[r], side[i]
         # deal them: log q of the dealing; log L(A), log L(B) by the chain rule
         lq = 0.0
-        lA = _pred(ia, ptr, gb, gc, tmod, bin_mod, a, da, cA, mA)
-        nt = _add(ia, ptr, gb, gc, tmod, cA, mA, mark, touched, 0)
-        lB = _pred(ib, ptr, gb, gc, tmod, bin_mod, a, da, cB, mB)
-        nt = _add(ib, ptr, gb, gc, tmod, cB, mB, mark, touched, nt)
+        lA = _pred(ia, gs, ge, gb, gc, tmod, bin_mod, a, da, cA, mA)
+        nt = _add(ia, gs, ge, gb, gc, tmod, cA, mA, mark, touched, 0)
+        lB = _pred(ib, gs, ge, gb, gc, tmod, bin_mod, a, da, cB, mB)
+        nt = _add(ib, gs, ge, gb, gc, tmod, cB, mB, mark, touched, nt)
         nA = 1
         nB = 1
         for i in range(n):
             q = members[i]
-            pa = _pred(q, ptr, gb, gc, tmod, bin_mod, a, da, cA, mA)
-            pb = _pred(q, ptr, gb, gc, tmod, bin_mod, a, da, cB, mB)
+            pa = _pred(q, gs, ge, gb, gc, tmod, bin_mod, a, da, cA, mA)
+            pb = _pred(q, gs, ge, gb, gc, tmod, bin_mod, a, da, cB, mB)
             wa = pa + math.log(nA)
             wb = pb + math.log(nB)
             hi = wa if wa > wb else wb
@@ -222,12 +253,12 @@ def split_merge(seed, n_prop, obj_start, tok_bin, tok_table, bin_mod, mod_weight
             if side[i] == 0:
                 lq += wa - lse
                 lA += pa
-                nt = _add(q, ptr, gb, gc, tmod, cA, mA, mark, touched, nt)
+                nt = _add(q, gs, ge, gb, gc, tmod, cA, mA, mark, touched, nt)
                 nA += 1
             else:
                 lq += wb - lse
                 lB += pb
-                nt = _add(q, ptr, gb, gc, tmod, cB, mB, mark, touched, nt)
+                nt = _add(q, gs, ge, gb, gc, tmod, cB, mB, mark, touched, nt)
                 nB += 1
         # log L(A u B): its bins are the ones the two groups touched
         lU = 0.0
@@ -248,13 +279,13 @@ def split_merge(seed, n_prop, obj_start, tok_bin, tok_table, bin_mod, mod_weight
                     accept = False
                 else:
                     stats[1] += 1
-                    _move_group(ib, members, side, n, 1, k2, ka, ptr, gb, gc, tmod, slot, bin_mod, mod_weight,
+                    _move_group(ib, members, side, n, 1, k2, ka, gs, ge, gb, gc, tmod, slot, bin_mod, mod_weight,
                                 table_dish, dish_bin, dish_mod, dish_tables)
         else:
             stats[2] += 1
-            if math.log(_rand(rs) + 1e-300) < lq - lr:
+            if u_merge < lq - lr:
                 stats[3] += 1
-                _move_group(ib, members, side, n, 1, ka, kb, ptr, gb, gc, tmod, slot, bin_mod, mod_weight,
+                _move_group(ib, members, side, n, 1, ka, kb, gs, ge, gb, gc, tmod, slot, bin_mod, mod_weight,
                             table_dish, dish_bin, dish_mod, dish_tables)
                 _remove_dish(kb, dish_list, dish_pos, n_dishes, dish_free, n_free)
                 _reset_dish(kb, dish_bin, dish_mod)
@@ -270,14 +301,32 @@ def split_merge(seed, n_prop, obj_start, tok_bin, tok_table, bin_mod, mod_weight
 
 
 @njit(inline="always")
-def _move_group(ib, members, side, n, which, k_to, k_from, ptr, gb, gc, tmod, slot, bin_mod, mod_weight, table_dish,
+def _row_ratio(ka, kb, dish_bin, dish_mod, bin_mod, mod_weight, a, da):
+    """log L(A) + log L(B) - log L(A u B) of dish rows ``ka`` and ``kb`` (weighted counts back in feature units)."""
+    r = 0.0
+    for b in range(dish_bin.shape[1]):
+        w = mod_weight[bin_mod[b]]
+        ca = int(dish_bin[ka, b] / w + 0.5)
+        cb = int(dish_bin[kb, b] / w + 0.5)
+        if ca > 0 and cb > 0:
+            x = a[bin_mod[b]]
+            r += _log_rising(x, ca) + _log_rising(x, cb) - _log_rising(x, ca + cb)
+    for m in range(dish_mod.shape[1]):
+        ca = int(dish_mod[ka, m] / mod_weight[m] + 0.5)
+        cb = int(dish_mod[kb, m] / mod_weight[m] + 0.5)
+        r -= _log_rising(da[m], ca) + _log_rising(da[m], cb) - _log_rising(da[m], ca + cb)
+    return r
+
+
+@njit(inline="always")
+def _move_group(ib, members, side, n, which, k_to, k_from, gs, ge, gb, gc, tmod, slot, bin_mod, mod_weight, table_dish,
                 dish_bin, dish_mod, dish_tables):
     """Move table ``ib`` and the members on side ``which`` from dish ``k_from`` to ``k_to``."""
     for i in range(-1, n):
         if i >= 0 and side[i] != which:
             continue
         q = ib if i < 0 else members[i]
-        for g in range(ptr[q], ptr[q + 1]):
+        for g in range(gs[q], ge[q]):
             b = gb[g]
             x = gc[g] * mod_weight[bin_mod[b]]
             dish_bin[k_from, b] -= x
