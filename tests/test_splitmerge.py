@@ -123,3 +123,34 @@ def test_split_merge_is_reproducible_and_off_means_the_old_chain(small_data):
     off = MHDP(n_iter=10, split_merge=0, random_state=4).fit(small_data)
     st_rng_draws_differ = not np.array_equal(off.log_joint_, a.log_joint_)
     assert st_rng_draws_differ  # the proposals change the chain (the test can fail)
+
+
+@pytest.mark.parametrize("weights", [[1.0, 1.0, 1.0], [1.0, 2.5, 0.4]])
+def test_split_merge_keeps_the_state_consistent(weights):
+    """Many tables per object, modality weights, dish rows growing: after every sweep with many proposals the dish
+    counts, table counts and the free-row bookkeeping match the tokens' seats."""
+    from mhdp._gibbs import TrainState
+
+    rng = np.random.default_rng(5)
+    counts = [rng.poisson(lam, size=(30, d)) + (np.arange(30)[:, None] % 3 == np.arange(d) % 3) for lam, d in
+              ((2.0, 6), (0.5, 9), (3.0, 4))]
+    st = TrainState.from_counts(counts, np.asarray(weights), np.array([0.5, 1.0, 2.0]), rng, kcap=2)
+    w_tok = np.asarray(weights)[st.bin_mod[st.tok_bin]]
+    for _ in range(40):
+        st.sweep(rng, 3.0, 2.0, split_merge=50)
+        active = np.sort(st.dish_list[: st.n_dishes[0]])
+        assert len(set(active)) == active.size and np.all(st.dish_pos[active] >= 0)
+        free = st.dish_free[: st.n_free[0]]
+        assert not set(free) & set(active) and active.size + free.size == st.dish_bin.shape[0]
+        dish = st.token_dish()
+        want = np.zeros_like(st.dish_bin)
+        np.add.at(want, (dish, st.tok_bin.astype(np.int64)), w_tok)
+        np.testing.assert_allclose(st.dish_bin[active], want[active], atol=1e-9)
+        np.testing.assert_allclose(st.dish_bin[free], 0.0, atol=1e-9)
+        want_mod = np.zeros_like(st.dish_mod)
+        np.add.at(want_mod, (dish, st.bin_mod[st.tok_bin]), w_tok)
+        np.testing.assert_allclose(st.dish_mod[active], want_mod[active], atol=1e-9)
+        tab = st.token_table()
+        slots = np.unique(tab)
+        np.testing.assert_array_equal(st.dish_tables[active], [np.sum(st.table_dish[slots] == k) for k in active])
+    assert st.split_merge_stats[1] > 0 and st.split_merge_stats[3] > 0
