@@ -9,7 +9,7 @@ resampled every histogram at random to hand-set totals N^m. Here:
   largest-remainder rounding of ``n * h / sum(h)`` -- the expected histogram of
   the paper's resampling, with no randomness and no data discarded at random
   (ties broken by bin index);
-* :func:`balance_targets` is the default rule (``MHDP(balance="auto")``): when
+* :func:`balance_targets` is the median rule (``MHDP(balance="auto")``, the default before ``"dispersion"``): when
   the modalities' mean feature counts per object differ by a factor of
   :data:`AUTO_RATIO` or more, every modality larger than the median of the
   modalities' mean sizes is scaled *down* to that median; smaller ones are
