@@ -123,6 +123,8 @@ def _balance_arg(text):
         return None
     if t.isdigit():
         return int(t)
+    if "=" not in t:
+        raise InputError(f"--balance: {text!r} is none of dispersion, worth, auto, none, a number, or v=200,h=50")
     return _kv_list(text, int, "--balance")
 
 
