@@ -111,8 +111,9 @@ def batch_se(x, n_batches=50):
     return means.std(ddof=1) / math.sqrt(n_batches)
 
 
-def _mismatches(keys, exact):
-    """The (key, estimate, exact, se) whose estimate is more than 5 batch-means standard errors off."""
+def key_mismatches(keys, exact):
+    """The (key, estimate, exact, se) of the keys of ``exact`` (probability >= 0.01) whose frequency in the chain's
+    ``keys`` is more than 5 batch-means standard errors off."""
     bad = []
     for key, p in exact.items():
         if p < 0.01:
@@ -121,6 +122,13 @@ def _mismatches(keys, exact):
         se = batch_se(ind)
         if abs(ind.mean() - p) >= 5 * se + 1e-3:
             bad.append((key, ind.mean(), p, se))
+    return bad
+
+
+def _mismatches(keys, exact):
+    """:func:`key_mismatches` of the (number of categories, shared category) keys, and of their marginal number of
+    categories."""
+    bad = key_mismatches(keys, exact)
     # marginal number of categories
     for K in {k for k, _ in exact}:
         p = sum(v for (kk, _), v in exact.items() if kk == K)

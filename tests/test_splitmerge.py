@@ -6,7 +6,8 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from test_model import EXACT_PROBLEM, _mismatches, batch_se, exact_posterior, log_crp, make_state, run_chain, set_partitions
+from test_model import (EXACT_PROBLEM, _mismatches, exact_posterior, key_mismatches, log_crp, make_state, run_chain,
+                        set_partitions)
 
 
 def _tables(st):
@@ -64,19 +65,10 @@ def test_split_merge_alone_samples_the_exact_posterior_of_the_dishes():
     for k in st.dish_list[: st.n_dishes[0]]:
         bins = [b for s in slots if st.table_dish[s] == k for b in tables[s]]
         np.testing.assert_allclose(st.dish_bin[k], np.bincount(bins, minlength=st.D))
-    bad = []
-    for key, p in exact.items():
-        if p < 0.01:
-            continue
-        ind = np.array([s == key for s in seen], dtype=np.float64)
-        se = batch_se(ind)
-        if abs(ind.mean() - p) >= 5 * se + 1e-3:
-            bad.append((sorted(map(sorted, key)), ind.mean(), p, se))
-    assert not bad
+    assert not key_mismatches(seen, exact)
     # the test can fail: the prior alone (every table likelihood ignored) is rejected by the same comparison
     prior = _exact_dish_partitions(tables, st.bin_mod, dims, [1e6, 1e6], gamma)
-    assert any(abs(np.mean([s == k for s in seen]) - p) >= 5 * batch_se(np.array([s == k for s in seen], float)) + 1e-3
-               for k, p in prior.items() if p >= 0.01)
+    assert key_mismatches(seen, prior)
     assert st.split_merge_stats[1] > 0 and st.split_merge_stats[3] > 0  # splits and merges were accepted
 
 

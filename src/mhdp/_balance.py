@@ -34,9 +34,11 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import gammaln
 
-__all__ = ["AUTO_RATIO", "ALPHA0_GRID", "round_to_total", "balance_targets", "alpha0_ml", "dm_precision",
+__all__ = ["BALANCE_RULES", "AUTO_RATIO", "ALPHA0_GRID", "round_to_total", "balance_targets", "alpha0_ml", "dm_precision",
            "dispersion_targets"]
 
+#: The named balancing rules of ``MHDP(balance=...)`` (the default first).
+BALANCE_RULES = ("dispersion", "worth", "auto")
 #: ``balance="auto"`` balances when the largest mean feature count per object is at least this many times the smallest.
 AUTO_RATIO = 10.0
 #: The grid :func:`alpha0_ml` searches.

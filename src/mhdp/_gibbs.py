@@ -1190,8 +1190,8 @@ class TrainState:
             self.split_merge_stats = np.zeros(4, dtype=np.int64)
         split_merge(int(rng.integers(0, _U32)), n_prop, self.obj_start, self.tok_bin, self.tok_table, self.bin_mod,
                     self.weights, self.alpha0, self.dims, float(gamma), self.tab_start, self.n_tables,
-                    self.table_ntok, self.table_dish, self.dish_bin, self.dish_mod, self.dish_tables, self.dish_list, self.dish_pos,
-                    self.n_dishes, self.dish_free, self.n_free, self.split_merge_stats)
+                    self.table_ntok, self.table_dish, self.dish_bin, self.dish_mod, self.dish_tables,
+                    self.dish_list, self.dish_pos, self.n_dishes, self.dish_free, self.n_free, self.split_merge_stats)
 
     def log_joint(self, lam, gamma) -> float:
         """Log joint of the features, the seating and the dishes (see ``MHDP.log_joint_``)."""

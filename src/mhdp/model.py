@@ -61,7 +61,7 @@ from ._gibbs import TrainState
 from ._validation import check_int, check_positive, check_random_state, check_real, is_int, is_real, normalize_actions, spawn_seed
 from ._version import __version__
 from .errors import InputError, ModelFileError
-from ._balance import alpha0_ml, balance_targets, dispersion_targets, round_to_total
+from ._balance import BALANCE_RULES, alpha0_ml, balance_targets, dispersion_targets, round_to_total
 from .data import Dataset, resample_counts, validate_observation
 from .util import atomic_write_bytes
 
@@ -452,7 +452,7 @@ class MHDP(BaseEstimator):
                 f"{' or run fewer chains at a time (n_jobs)' if n_jobs > 1 else ''}")
         wvec = np.array([cfg.weights[m] for m in mods], dtype=np.float64)
         if cfg.alpha0_ml:
-            cfg = dataclasses.replace(cfg, alpha0=self._pilot_alpha0(counts, mods, wvec, cfg, rng))
+            cfg = dataclasses.replace(cfg, alpha0=self._pilot_alpha0(counts, mods, cfg, rng))
         avec = np.array([cfg.alpha0[m] for m in mods], dtype=np.float64)
         mats = [counts[m] for m in mods]
         if n_chains == 1:
@@ -500,8 +500,9 @@ class MHDP(BaseEstimator):
         ``balance`` applies to modalities without ``resample``: ``"auto"`` is
         :func:`mhdp._balance.balance_targets` (when the modalities' sizes
         differ tenfold or more, those above the median size are scaled down to
-        it), an int a cap for every modality, a dict per modality, None
-        nothing. Histograms are only ever scaled *down* (largest-remainder
+        it), ``"dispersion"`` / ``"worth"`` refine it by a pilot fit
+        (:func:`mhdp._balance.dispersion_targets`), an int a cap for every
+        modality, a dict per modality, None nothing. Histograms are only ever scaled *down* (largest-remainder
         rounding, deterministic), in training and for new objects alike; the
         IG's virtual observations have the median features a training object
         had, capped by the total.
@@ -512,9 +513,9 @@ class MHDP(BaseEstimator):
         if b is None:
             target = {}
         elif isinstance(b, str):
-            if b not in ("auto", "dispersion", "worth"):
-                raise InputError("balance must be 'auto', 'dispersion', 'worth', None, a positive integer or a "
-                                 f"per-modality dict, got {b!r}")
+            if b not in BALANCE_RULES:
+                raise InputError(f"balance must be one of {', '.join(map(repr, BALANCE_RULES))}, None, a positive "
+                                 f"integer or a per-modality dict, got {b!r}")
             target = balance_targets(free)
             if (b == "dispersion" and target) or (b == "worth" and free):
                 target = dispersion_targets(free, self._pilot_assign(counts, target, cfg, rng), target,
@@ -536,24 +537,25 @@ class MHDP(BaseEstimator):
             features[m] = min(med, balance[m]) if balance[m] is not None else None
         return balance, features
 
-    def _pilot_assign(self, counts, target, cfg, rng) -> np.ndarray:
-        """``balance="dispersion"``: the categories of a pilot fit (a quarter of the sweeps, at least 20) of the
-        counts scaled down to ``target``, with the fit's other settings."""
-        mods = list(counts)
-        mats = [round_to_total(counts[m], target[m], up=False) if m in target else counts[m] for m in mods]
+    def _pilot_categories(self, mats, mods, alpha0, cfg, rng) -> np.ndarray:
+        """The training argmax of a pilot fit (a quarter of the sweeps, at least 20) of the (J, d_m) count
+        matrices ``mats`` of modalities ``mods``, Dirichlet parameters ``alpha0``, the fit's other settings."""
         pilot = dataclasses.replace(cfg, n_iter=max(20, cfg.n_iter // 4))
         st = TrainState.from_counts(mats, np.array([cfg.weights[m] for m in mods], dtype=np.float64),
-                                    np.array([cfg.alpha0[m] for m in mods], dtype=np.float64), rng)
+                                    np.asarray(alpha0, dtype=np.float64), rng)
         self._run_sweeps(st, rng, pilot)
         return np.argmax(st.categories()[2], axis=1)
 
-    def _pilot_alpha0(self, counts, mods, wvec, cfg, rng) -> dict:
-        """``alpha0="ml"``: a pilot fit (alpha0 2, a quarter of the sweeps), then each modality's alpha0 by
-        the marginal likelihood of the pilot categories' pooled histograms (:func:`mhdp._balance.alpha0_ml`)."""
-        pilot = dataclasses.replace(cfg, n_iter=max(20, cfg.n_iter // 4), alpha0_ml=False)
-        st = TrainState.from_counts([counts[m] for m in mods], wvec, np.full(len(mods), 2.0), rng)
-        self._run_sweeps(st, rng, pilot)
-        assign = np.argmax(st.categories()[2], axis=1)
+    def _pilot_assign(self, counts, target, cfg, rng) -> np.ndarray:
+        """``balance="dispersion"`` / ``"worth"``: the pilot categories of the counts scaled down to ``target``."""
+        mods = list(counts)
+        mats = [round_to_total(counts[m], target[m], up=False) if m in target else counts[m] for m in mods]
+        return self._pilot_categories(mats, mods, [cfg.alpha0[m] for m in mods], cfg, rng)
+
+    def _pilot_alpha0(self, counts, mods, cfg, rng) -> dict:
+        """``alpha0="ml"``: a pilot fit with alpha0 2, then each modality's alpha0 by the marginal likelihood of
+        the pilot categories' pooled histograms (:func:`mhdp._balance.alpha0_ml`)."""
+        assign = self._pilot_categories([counts[m] for m in mods], mods, np.full(len(mods), 2.0), cfg, rng)
         return alpha0_ml(counts, assign)
 
     def _run_chains(self, seed, mats, wvec, avec, cfg, n_jobs):
@@ -1256,9 +1258,9 @@ def _check_params_json(params, mods):
     check_positive("params lam", p["lam"], maximum=MAX_PARAMETER)
     check_positive("params gamma", p["gamma"], maximum=MAX_PARAMETER)
     b = p["balance"]
-    if not (b is None or b in ("auto", "dispersion", "worth") or (is_int(b) and 1 <= b <= 10**7) or isinstance(b, dict)):
-        raise InputError(f"params balance must be 'auto', 'dispersion', null, an integer or a per-modality object, "
-                         f"got {b!r}")
+    if not (b is None or b in BALANCE_RULES or (is_int(b) and 1 <= b <= 10**7) or isinstance(b, dict)):
+        raise InputError(f"params balance must be one of {', '.join(map(repr, BALANCE_RULES))}, null, an integer or "
+                         f"a per-modality object, got {b!r}")
     check_int("params split_merge", p["split_merge"], minimum=0, maximum=10**6)
     for key, setting in (("alpha0", "alpha0"), ("weights", "weight"), ("resample", "resample")):
         v = p[key]
