@@ -108,15 +108,19 @@ def main(argv=None):
             r["seconds"] = time.perf_counter() - t0
             res["ap"][cn] = r
             print(f"-- active perception, {cn}: {r['n']} test objects, first = {B.first}, K = {K} ({r['seconds']:.0f} s)")
-            print(f"   accuracy  first only {r['acc0']:.3f}  full {r['acc_full']:.3f}")
+            print(f"   accuracy  first only {r['acc0']:.3f}  full {r['acc_full']:.3f}   label accuracy first only "
+                  f"{r['lacc0']:.3f}  full {r['lacc_full']:.3f}")
             for step in (1, 2):
                 print(f"   after {step}: acc greedy {r[f'g_acc{step}']:.3f} random {r[f'r_acc{step}']:.3f} "
-                      f"oracle {r[f'o_acc{step}']:.3f} | KL greedy {r[f'g_kl{step}']:.3f} random {r[f'r_kl{step}']:.3f} "
-                      f"oracle {r[f'o_kl{step}']:.3f}")
+                      f"oracle {r[f'o_acc{step}']:.3f} | label acc greedy {r[f'g_lacc{step}']:.3f} random "
+                      f"{r[f'r_lacc{step}']:.3f} oracle {r[f'o_lacc{step}']:.3f} | KL greedy {r[f'g_kl{step}']:.3f} "
+                      f"random {r[f'r_kl{step}']:.3f} oracle {r[f'o_kl{step}']:.3f}")
             print("   greedy first choice: " + ", ".join(f"{m} {v:.2f}" for m, v in r["greedy_choice"].items()))
-            print("   calibration (one view after the first): modality pred IG / realised KL / ratio | top prob / acc")
+            print("   calibration (one view after the first): modality pred IG / realised KL / ratio | top prob / acc "
+                  "/ label acc")
             for m, v in r["calibration"].items():
-                print(f"     {m:<6} {v['pred']:.3f} / {v['real']:.3f} / {v['ratio']:.2f} | {v['top']:.3f} / {v['acc']:.3f}")
+                print(f"     {m:<6} {v['pred']:.3f} / {v['real']:.3f} / {v['ratio']:.2f} | {v['top']:.3f} / {v['acc']:.3f}"
+                      f" / {v['lacc']:.3f}")
             sys.stdout.flush()
         if bname == "authors":
             res["agreement"] = {}

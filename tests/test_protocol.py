@@ -213,3 +213,24 @@ def test_labels_are_kept_and_map_test_labels_to_categories(small_model, small_da
     assert ref[0] == small_model.n_categories_ and ref[1] == -1  # unseen label -> not-yet-seen; no label -> never right
     r = evaluate(loaded, test, ["m1"], ["greedy"], n_samples=200, random_state=0)
     assert r.reference_rule == "labels" and r.reference == reference_categories(loaded, test)[0].tolist()
+
+
+def test_label_posterior_reference_scores_the_most_probable_label(small_model, small_data):
+    from mhdp.labels import label_table
+
+    idx = [0, 4, 10, 33, 50, 61]
+    test = _test_set(small_data, idx, ids=[f"t{j}" for j in idx])
+    ref, rule = reference_categories(small_model, test, "label-posterior")
+    table = label_table(small_model)
+    assert rule == "label-posterior" and list(table.labels[ref]) == list(small_data.labels[idx])
+    odd = Dataset(test.modalities, test.counts, test.object_ids, np.array([99, -1, 0, 1, 2, 3]), source="t")
+    assert list(reference_categories(small_model, odd, "label-posterior")[0][:2]) == [-1, -1]
+    r = evaluate(small_model, test, ["m1"], ["greedy", "random"], n_samples=200, random_state=0,
+                 reference="label-posterior", mc=None)
+    # every action taken at the end: the accuracy is that of the full posterior's most probable label
+    want = np.mean([np.argmax(np.asarray(p) @ table.prob) == k for p, k in zip(r.full_posterior, ref)])
+    assert r["greedy"].accuracy[-1] == pytest.approx(want)
+    assert r["random"].accuracy[-1] == pytest.approx(want)
+    assert r.reference == ref.tolist() and "label-posterior" in r.to_text()
+    cat = evaluate(small_model, test, ["m1"], ["greedy"], n_samples=200, random_state=0, mc=None)
+    assert cat["greedy"].kl == r["greedy"].kl  # the reference changes the score, never the decisions

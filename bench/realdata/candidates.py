@@ -59,7 +59,7 @@ for _c in [
 ]:
     CANDIDATES[_c.name] = _c
 
-# the library's defaults (balance="auto": sizes differing tenfold scaled down to the median size) with calibrated IG
+# calibrated IG with the library's defaults: since calibrate=None follows the library (True), the same as "defaults"
 for _c in [Candidate("defaults-cal", defaults=True, calibrate=True)]:
     CANDIDATES[_c.name] = _c
 
@@ -72,5 +72,13 @@ for _c in [
     Candidate("worth-sm", defaults=True, lib=dict(balance="worth", split_merge=20)),
     Candidate("disp-sm-ml", defaults=True, lib=dict(balance="dispersion", split_merge=20, alpha0="ml")),
     Candidate("median-sm-ml", defaults=True, lib=dict(balance="auto", split_merge=20, alpha0="ml")),
+]:
+    CANDIDATES[_c.name] = _c
+
+# information gain about the label instead of the category (ActivePerception(target="labels"))
+for _c in [
+    Candidate("defaults-labels", defaults=True, target="labels"),
+    Candidate("paper-labels", balance="resample", rule="cap200", paper_authors=True, target="labels"),
+    Candidate("worth-labels", defaults=True, lib=dict(balance="worth"), target="labels"),
 ]:
     CANDIDATES[_c.name] = _c

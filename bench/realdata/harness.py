@@ -19,6 +19,7 @@ from mhdp._balance import alpha0_ml as _alpha0_ml
 from mhdp._balance import round_to_total
 from mhdp.active import ActivePerception, kl_divergence
 from mhdp.data import PAPER_RESAMPLE, Dataset
+from mhdp.labels import label_table
 from mhdp.model import MHDP
 
 
@@ -77,7 +78,9 @@ class Candidate:
     paper_authors: bool = False  # on the authors' data use PAPER_RESAMPLE instead of the rule
     defaults: bool = False  # MHDP() with no options at all (besides n_iter / random_state)
     recog_rule: str | None = None  # N^m rule for recognition / IG (det only): fit on `rule`, recognise on this one
-    calibrate: bool = False  # ActivePerception(calibrate=True): effective feature counts from the overdispersion
+    calibrate: bool | None = None  # ActivePerception(calibrate=...): effective feature counts from the overdispersion;
+    # None: the library's default (True) for defaults=True, else False (the paper's estimator)
+    target: str = "category"  # ActivePerception(target=...): IG about the category (the paper) or the label
     lib: dict = dataclasses.field(default_factory=dict)  # with defaults=True: MHDP(**lib) settings of the library
 
 
@@ -185,13 +188,17 @@ def tomotopy_scores(train: Dataset, seed: int, balance_n=None, initial_k=20, alp
 def active_perception(fitted: Fitted, train_labels, test: Dataset, first: str, n_objects: int, n_samples: int, seed: int):
     """Greedy IG vs random vs per-object oracle, after one and two actions (one action per modality).
 
-    Accuracy: argmax of the posterior == the category of the object's label (label_to_category).
+    Accuracy (acc): argmax of the posterior == the category of the object's label (label_to_category).
+    Label accuracy (lacc): the most probable label P(l | X) = sum_k P(k | X) P(l | k) (mhdp.labels.label_table)
+    == the object's label; it does not punish a label spread over several categories.
     KL: KL(full-information posterior || posterior after the actions). Oracle: per object, the
     best action (set) for each score separately (any correct one for accuracy, least KL for KL). Calibration per modality:
     predicted IG of the first action vs realised KL(after || before), top probability vs accuracy.
     """
     model = fitted.model
-    ap = ActivePerception(model, n_samples=n_samples, random_state=seed, calibrate=fitted.cand.calibrate)
+    cal = fitted.cand.defaults if fitted.cand.calibrate is None else fitted.cand.calibrate
+    ap = ActivePerception(model, n_samples=n_samples, random_state=seed, calibrate=cal, target=fitted.cand.target)
+    table = label_table(model, np.asarray(train_labels))
     rng = np.random.default_rng(seed)
     lab2cat = label_to_category(model, train_labels)
     cands = [m for m in model.modalities_ if m != first]
@@ -218,15 +225,22 @@ def active_perception(fitted: Fitted, train_labels, test: Dataset, first: str, n
     def kl(s, i):
         return kl_divergence(full[i].posterior, recs[s][i].posterior)
 
-    out = {k: [] for k in ("acc0", "kl0", "g_acc1", "g_kl1", "r_acc1", "r_kl1", "o_acc1", "o_kl1",
-                           "g_acc2", "g_kl2", "r_acc2", "r_kl2", "o_acc2", "o_kl2", "acc_full")}
-    cal = {a: {"pred": [], "real": [], "top": [], "acc": []} for a in cands}
+    def lacc(s, i):
+        return float(table.predict(recs[s][i]) == test.labels[idx[i]])
+
+    scores = {"acc": acc, "lacc": lacc}
+    out = {k: [] for k in ("kl0", "g_kl1", "r_kl1", "o_kl1", "g_kl2", "r_kl2", "o_kl2")}
+    for sc in scores:
+        out.update({k.replace("acc", sc): [] for k in ("acc0", "g_acc1", "r_acc1", "o_acc1", "g_acc2", "r_acc2",
+                                                      "o_acc2", "acc_full")})
+    cal = {a: {"pred": [], "real": [], "top": [], "acc": [], "lacc": []} for a in cands}
     chosen = []
     for i in range(n):
         r0 = recs[(first,)][i]
-        out["acc0"].append(acc((first,), i))
+        for sc, f in scores.items():
+            out[f"{sc}0"].append(f((first,), i))
+            out[f"{sc}_full"].append(f(tuple(model.modalities_), i))
         out["kl0"].append(kl((first,), i))
-        out["acc_full"].append(acc(tuple(model.modalities_), i))
         ig = {a: ap.set_gain(r0, [a], random_state=rng).value for a in cands}
         for a in cands:
             r1 = recs[key1[a]][i]
@@ -234,14 +248,16 @@ def active_perception(fitted: Fitted, train_labels, test: Dataset, first: str, n
             cal[a]["real"].append(kl_divergence(r1.posterior, r0.posterior))
             cal[a]["top"].append(float(r1.posterior.max()))
             cal[a]["acc"].append(acc(key1[a], i))
+            cal[a]["lacc"].append(lacc(key1[a], i))
         g1 = max(cands, key=lambda a: ig[a])
         chosen.append(g1)
-        out["g_acc1"].append(acc(key1[g1], i))
+        for sc, f in scores.items():
+            out[f"g_{sc}1"].append(f(key1[g1], i))
+            out[f"r_{sc}1"].append(np.mean([f(key1[a], i) for a in cands]))
+            out[f"o_{sc}1"].append(max(f(key1[a], i) for a in cands))
         out["g_kl1"].append(kl(key1[g1], i))
-        out["r_acc1"].append(np.mean([acc(key1[a], i) for a in cands]))
         out["r_kl1"].append(np.mean([kl(key1[a], i) for a in cands]))
         o1 = min(cands, key=lambda a: kl(key1[a], i))
-        out["o_acc1"].append(max(acc(key1[a], i) for a in cands))
         out["o_kl1"].append(kl(key1[o1], i))
         if len(cands) >= 2:
             r1 = recs[key1[g1]][i]
@@ -249,12 +265,13 @@ def active_perception(fitted: Fitted, train_labels, test: Dataset, first: str, n
             ig2 = {a: ap.set_gain(r1, [a], random_state=rng).value for a in rest}
             g2 = max(rest, key=lambda a: ig2[a])
             pk = lambda a, b: key2[tuple(x for x in cands if x in (a, b))]  # noqa: E731
-            out["g_acc2"].append(acc(pk(g1, g2), i))
+            for sc, f in scores.items():
+                out[f"g_{sc}2"].append(f(pk(g1, g2), i))
+                out[f"r_{sc}2"].append(np.mean([f(s, i) for s in key2.values()]))
+                out[f"o_{sc}2"].append(max(f(s, i) for s in key2.values()))
             out["g_kl2"].append(kl(pk(g1, g2), i))
-            out["r_acc2"].append(np.mean([acc(s, i) for s in key2.values()]))
             out["r_kl2"].append(np.mean([kl(s, i) for s in key2.values()]))
             o2 = min(key2.values(), key=lambda s: kl(s, i))
-            out["o_acc2"].append(max(acc(s, i) for s in key2.values()))
             out["o_kl2"].append(kl(o2, i))
     res = {k: float(np.mean(v)) if v else float("nan") for k, v in out.items()}
     res["n"] = n
@@ -262,7 +279,7 @@ def active_perception(fitted: Fitted, train_labels, test: Dataset, first: str, n
     res["calibration"] = {
         a: {"pred": float(np.mean(v["pred"])), "real": float(np.mean(v["real"])),
             "ratio": float(np.mean(v["real"]) / max(np.mean(v["pred"]), 1e-12)),
-            "top": float(np.mean(v["top"])), "acc": float(np.mean(v["acc"]))}
+            "top": float(np.mean(v["top"])), "acc": float(np.mean(v["acc"])), "lacc": float(np.mean(v["lacc"]))}
         for a, v in cal.items()}
     return res
 

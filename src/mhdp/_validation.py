@@ -112,7 +112,7 @@ def spawn_seed(rng: np.random.Generator) -> int:
 #: The methods of the simulated protocol (:func:`mhdp.protocol.evaluate`), here so the CLI can list them cheaply.
 EVAL_METHODS = ("greedy", "lazy", "random", "best", "worst", "average")
 #: What counts as correct in the protocol (:func:`mhdp.protocol.reference_categories`).
-REFERENCES = ("auto", "labels", "twins")
+REFERENCES = ("auto", "labels", "twins", "label-posterior")
 
 
 # ---------------------------------------------------------------------------

@@ -45,7 +45,8 @@ from ._validation import check_int, check_random_state, is_int, normalize_action
 from ._balance import round_to_total
 from .data import resample_counts
 from .errors import InputError
-from .infogain import IGEstimate, _information_gain_terms, _stderr
+from .infogain import IGEstimate, _information_gain_terms, _label_information_gain_terms, _stderr
+from .labels import TARGETS, label_table
 from .model import Recognition
 from .objectives import PlanObjective
 
@@ -277,14 +278,27 @@ class ActivePerception:
         N_eff^m is close to N^m and little changes. False is the paper's
         estimator (the reproductions use it).
     random_state : None, int or numpy.random.Generator
+    target : {"category", "labels"}, default="category"
+        What the information gain is about. ``"category"`` is the paper's
+        ``I(z; X^A)``. ``"labels"`` needs the training labels
+        (``model.training_labels_``) and uses ``I(L; X^A)`` with
+        ``P(L | category)`` from :func:`mhdp.labels.label_table`
+        (:func:`mhdp.infogain.label_information_gain`): when the categories
+        are finer than the labels, an action that only tells two categories
+        of one label apart gains nothing.
     """
 
     #: Largest K accepted (the samples are a K x (C+1) float array).
     MAX_SAMPLES = 1_000_000
 
     def __init__(self, model, actions=None, n_samples: int = 5000, burn_in: int = 100, n_chains: int = 4,
-                 random_state=None, n_resamples: int = 1, calibrate: bool = True):
+                 random_state=None, n_resamples: int = 1, calibrate: bool = True, target: str = "category"):
         model._check_fitted()
+        if target not in TARGETS:
+            raise InputError(f"target must be one of {', '.join(TARGETS)}, got {target!r}")
+        self.target = target
+        #: P(label | category) when ``target="labels"``, else None
+        self.label_table = label_table(model) if target == "labels" else None
         self.model = model
         if actions is None:
             actions = getattr(model, "actions_", None)
@@ -378,8 +392,12 @@ class ActivePerception:
         counts = [self.features[m] for m in mods]
         # batch means over five batches per chain: long enough for the chains' autocorrelation
         with _KERNEL_LOCK:
-            est, phi = _information_gain_terms(_chain_prefix(recognition, n_samples), em, counts, n_samples=None,
-                                               random_state=rng, n_batches=n_batches)
+            pi = _chain_prefix(recognition, n_samples)
+            if self.label_table is None:
+                est, phi = _information_gain_terms(pi, em, counts, n_samples=None, random_state=rng, n_batches=n_batches)
+            else:
+                est, phi = _label_information_gain_terms(pi, self.label_table.prob, em, counts, n_samples=None,
+                                                         random_state=rng, n_batches=n_batches)
         return est, (phi, n_batches)
 
     def decide(self, cache: "RecognitionCache", actions: Sequence[str], mc: AdaptiveMC, *, modalities=None, costs=None,

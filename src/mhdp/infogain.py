@@ -55,6 +55,8 @@ __all__ = [
     "information_gain",
     "information_gain_numpy",
     "exact_information_gain",
+    "label_information_gain",
+    "exact_label_information_gain",
     "n_outcomes",
     "ROW_SUM_TOL",
     "DEFAULT_MAX_OUTCOMES",
@@ -226,6 +228,7 @@ class _Draws:
     n_samples: int
     n_distinct: int
     chain: bool
+    theta: np.ndarray | None = None  # (U, C) the distinct used rows of pi, normalised
 
 
 def _prepare(pi, emissions, counts, n_samples, random_state):
@@ -273,7 +276,7 @@ def _prepare(pi, emissions, counts, n_samples, random_state):
         logp[p <= 0.0] = _ig_kernels.LOG_ZERO
         lt[off : off + d] = logp.T
         off += d
-    return _Draws(x, lt, w, own, k, int(n_u), chain), None
+    return _Draws(x, lt, w, own, k, int(n_u), chain, theta), None
 
 
 def _stderr(phi: np.ndarray, chain: bool, n_batches: int | None = None) -> float:
@@ -537,3 +540,167 @@ def exact_information_gain(pi, emissions, counts, max_outcomes=DEFAULT_MAX_OUTCO
             term = np.exp(logp) * (logp - log_px[None, :])
             parts.append(float(np.sum(w @ term)))
     return float(math.fsum(parts))
+
+
+# ---------------------------------------------------------------------------
+# Information gain about a label
+# ---------------------------------------------------------------------------
+
+#: Rows of ``x`` handled at a time by :func:`label_information_gain` (bounds the (rows, U) temporaries).
+LABEL_BLOCK_ROWS = 256
+
+
+def _as_label_prob(label_prob, n_categories: int) -> np.ndarray:
+    try:
+        q = np.asarray(label_prob, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"label_prob must be a 2-D array of floats: {exc}") from None
+    if q.ndim != 2 or q.shape[0] != n_categories or q.shape[1] < 1:
+        raise InputError(f"label_prob must be a (C, L) array with C = {n_categories} (the columns of pi), "
+                         f"got shape {q.shape}")
+    _check_stochastic_rows(q, "label_prob")
+    return _normalise_rows(q)
+
+
+def _label_terms(dr: _Draws, q: np.ndarray):
+    """Values ``h_k`` and influence terms ``phi_k`` of the label estimator (see :func:`label_information_gain`)."""
+    from scipy import sparse
+
+    k = dr.n_samples
+    qu = _normalise_rows(dr.theta @ q)  # (U, L): P(l | row u)
+    w = dr.w
+    pl = w @ qu  # (L,) P(l) under the draws' rows
+    keep = pl > 0.0  # a label no drawn row can have takes no part
+    qu, pl = qu[:, keep], pl[keep]
+    wq = w[:, None] * qu
+    with np.errstate(divide="ignore"):
+        log_q, log_pl = np.log(qu), np.log(pl)
+    xs = sparse.csr_matrix(dr.x[:k])
+    h = np.empty(k)
+    r = np.zeros(dr.n_distinct)
+    for s in range(0, k, LABEL_BLOCK_ROWS):
+        e = min(k, s + LABEL_BLOCK_ROWS)
+        la = np.asarray(xs[s:e] @ dr.lt)  # (b, U) log P(X_i | u) up to the multinomial coefficient
+        mx = la.max(axis=1, keepdims=True)
+        a = np.exp(la - mx)  # every shift cancels below (sum_l q_il = 1)
+        d = a @ w  # (b,) >= w of the maximising row
+        n = a @ wq  # (b, L)
+        qi = qu[dr.own[s:e]]
+        pos = qi > 0.0
+        with np.errstate(divide="ignore"):
+            log_n = np.log(n)
+        # N_il underflowed where the label's rows are all far below the best row: redo those rows in log space
+        for i in np.flatnonzero(np.any(pos & (n < 1e-280), axis=1)):
+            log_n[i] = logsumexp(la[i][:, None] - mx[i] + log_q, axis=0, b=w[:, None])
+        with np.errstate(invalid="ignore"):  # 0 * -inf where q_il = 0, masked
+            h[s:e] = np.sum(np.where(pos, qi * (log_n - log_pl), 0.0), axis=1) - np.log(d)
+        # derivative of the inner means with respect to the weight of row u, summed over these draws:
+        # sum_i [sum_l q_il q_ul A_iu / N_il - sum_l q_il q_ul / P_l - A_iu / D_i]
+        with np.errstate(under="ignore", over="ignore", invalid="ignore"):
+            ratio = np.where(pos, qi * np.exp(-log_n), 0.0)  # q_il / N_il (shifted), 0 where q_il = 0
+            big = ~np.isfinite(ratio).all(axis=1) | (np.where(pos, -log_n, 0.0).max(axis=1) > 600.0)
+            ok = ~big
+            r += np.sum(a[ok] * (ratio[ok] @ qu.T), axis=0)
+            for i in np.flatnonzero(big):  # the same in log space
+                t = np.where(pos[i], np.log(np.where(pos[i], qi[i], 1.0)) - log_n[i], -np.inf)
+                r += np.exp(logsumexp(la[i][:, None] - mx[i] + log_q + t[None, :], axis=1))
+        r -= (qi.sum(axis=0) / pl) @ qu.T + (a / d[:, None]).sum(axis=0)
+    r /= k
+    return h, h + r[dr.own]
+
+
+def label_information_gain(pi, label_prob, emissions, counts, n_samples=5000, random_state=None, *,
+                           n_batches=None) -> IGEstimate:
+    """Monte Carlo estimate of ``I(L; X^A)``, the information gain about a label (nats).
+
+    The label ``L`` of the object depends on its category distribution only:
+    ``P(L = l | s) = (pi[s] @ label_prob)[l]``, and ``X^A`` is drawn from
+    ``pi[s]`` as in :func:`information_gain`; so ``L`` and ``X^A`` are
+    independent given ``s`` and ``I(L; X^A) <= I(s; X^A)``. This is the
+    objective of a user whose categories are finer than the labels (one
+    label spread over several categories): information that only tells two
+    categories of the same label apart is worth nothing here.
+
+    Parameters
+    ----------
+    pi, emissions, counts, n_samples, random_state, n_batches
+        As in :func:`information_gain`; the same seed draws the same
+        ``(z_k, X_k)`` pairs, so the two estimates can be compared draw by draw.
+    label_prob : array_like, shape (C, L)
+        ``P(l | category k)``, rows summing to 1 (see
+        :func:`mhdp.labels.label_table`).
+
+    Returns
+    -------
+    IGEstimate
+
+    Notes
+    -----
+    With ``A_iu = P(X_i | u)`` over the U distinct rows of the draws (weights
+    ``w_u``), ``q_ul = P(l | u)``, ``D_i = sum_u w_u A_iu``,
+    ``N_il = sum_u w_u q_ul A_iu`` and ``P_l = sum_u w_u q_ul``, the estimate
+    is the mean of ``h_i = sum_l q_{u_i l} (log N_il - log P_l) - log D_i``:
+    the paper's estimator with ``P(X | l)`` estimated from the same draws,
+    Rao-Blackwellised over the label of each draw. The standard error is that
+    of the influence terms ``h_i + r_{u_i}`` with ``r_u`` the derivative of
+    the inner means with respect to ``w_u`` (iid draws: ``sd / sqrt(K)``;
+    chain order: batch means). When every row of ``pi`` is one-hot and
+    ``label_prob`` is the identity, it equals :func:`information_gain`. The work is K x U x (features + L) in numpy,
+    in blocks of :data:`LABEL_BLOCK_ROWS` draws.
+    """
+    return _label_information_gain_terms(pi, label_prob, emissions, counts, n_samples, random_state, n_batches)[0]
+
+
+def _label_information_gain_terms(pi, label_prob, emissions, counts, n_samples=5000, random_state=None,
+                                  n_batches=None):
+    """:func:`label_information_gain` and its influence terms (None when exact); cf. :func:`_information_gain_terms`."""
+    q = _as_label_prob(label_prob, _as_pi(pi).shape[1])
+    dr, trivial = _prepare(pi, emissions, counts, n_samples, random_state)
+    if trivial is not None:
+        return trivial, None
+    h, phi = _label_terms(dr, q)
+    return IGEstimate(float(np.mean(h)), _stderr(phi, dr.chain, n_batches), dr.n_samples, dr.n_distinct), phi
+
+
+def exact_label_information_gain(pi, label_prob, emissions, counts, max_outcomes=DEFAULT_MAX_OUTCOMES) -> float:
+    """Exact ``I(L; X^A)`` (nats) by enumerating every outcome (cf. :func:`exact_information_gain`).
+
+    ``sum_x sum_s (1/S) P(x|s) sum_l P(l|s) log(P(x|l) / P(x))`` with
+    ``P(x|l) = sum_s P(s|l) P(x|s)``.
+    """
+    pi, ems, cts = _validate(pi, emissions, counts)
+    q = _as_label_prob(label_prob, pi.shape[1])
+    if not _is_int(max_outcomes) or max_outcomes < 1:
+        raise InputError(f"max_outcomes must be a positive int, got {max_outcomes!r}")
+    total = n_outcomes(cts, [e.shape[1] for e in ems])
+    if total > max_outcomes:
+        raise InputError(f"exact_label_information_gain would enumerate {total} joint outcomes, more than "
+                         f"max_outcomes={max_outcomes}")
+    rows, inv = _distinct_rows(pi)
+    w = np.bincount(inv, minlength=rows.shape[0]) / pi.shape[0]
+    active = [(e, n) for e, n in zip(ems, cts) if n > 0]
+    if rows.shape[0] == 1 or not active:
+        return 0.0
+    theta = _normalise_rows(rows)
+    qu = _normalise_rows(theta @ q)
+    pl = w @ qu
+    qu, pl = qu[:, pl > 0], pl[pl > 0]
+    tables = [_log_pmf_table(n, _normalise_rows(theta @ _normalise_rows(e))) for e, n in active]
+    shape = tuple(t.shape[1] for t in tables)
+    total_ix = int(np.prod(shape))
+    idx = np.unravel_index(np.arange(total_ix), shape)
+    logp = tables[0][:, idx[0]]
+    for t, ix in zip(tables[1:], idx[1:]):
+        logp = logp + t[:, ix]
+    with np.errstate(under="ignore"):
+        px_u = np.exp(logp)  # (U, X)
+        px = w @ px_u
+        px_l = ((w[:, None] * qu) / pl).T @ px_u  # (L, X): P(x | l)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            # where P(x|u) q_ul > 0, P(x|l) >= P(u|l) P(x|u) > 0
+            ratio = np.log(px_l[:, None, :]) - np.log(px[None, None, :])
+            live = (px_u[None, :, :] > 0) & (qu.T[:, :, None] > 0)
+            ratio = np.where(live, ratio, 0.0)
+        # sum_u w_u sum_l q_ul sum_x P(x|u) log(P(x|l)/P(x))
+        term = np.einsum("u,ul,ux,lux->", w, qu, px_u, ratio)
+    return float(term)

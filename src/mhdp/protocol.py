@@ -32,6 +32,7 @@ from . import selection as _sel
 from ._validation import EVAL_METHODS, REFERENCES, check_int, check_random_state, normalize_actions, remaining_actions, spawn_seed
 from .active import DECISION_MC, ActivePerception, AdaptiveMC, kl_divergence
 from .errors import InputError
+from .labels import label_table
 from .objectives import AdaptiveObjective
 from .session import Session
 
@@ -61,7 +62,7 @@ def reference_categories(model, test, reference="auto", *, train_labels=None) ->
     ----------
     model : MHDP
     test : Dataset
-    reference : {"auto", "labels", "twins"} or array of int
+    reference : {"auto", "labels", "twins", "label-posterior"} or array of int
         ``"labels"``: each test object's label is mapped to the category
         holding most training objects of that label (a label no training
         object has maps to the not-yet-seen category, index C; an object
@@ -70,7 +71,14 @@ def reference_categories(model, test, reference="auto", *, train_labels=None) ->
         ``"twins"``: the training object with the same id (never by position).
         ``"auto"``: labels when both sides have them, else twins when every
         test id is a training id, else an error. An array gives the
-        categories directly.
+        categories directly. ``"label-posterior"`` (labels on both sides)
+        does not map labels to categories: an object counts as recognised
+        when its most probable label, ``argmax_l sum_k P(k | X) P(l | k)``
+        with ``P(l | k)`` from :func:`mhdp.labels.label_table`, is its
+        label; the returned array then holds each test label's index in
+        ``label_table(model).labels`` (-1: no training object has it, or no
+        label). Unlike ``"labels"`` it does not count a label spread over
+        several categories as wrong everywhere but in its largest one.
     train_labels : array of int, optional
         The training objects' labels, in place of ``model.training_labels_``.
 
@@ -93,10 +101,14 @@ def reference_categories(model, test, reference="auto", *, train_labels=None) ->
         raise InputError(f"train_labels must hold one integer label per training object ({len(model.object_ids_)})")
     has_labels = train_labels is not None and test.labels is not None
     ids = list(model.object_ids_)
-    if reference == "labels" or (reference == "auto" and has_labels):
+    if reference in ("labels", "label-posterior") or (reference == "auto" and has_labels):
         if not has_labels:
             side = "the model's training data" if train_labels is None else "the test data"
-            raise InputError(f"reference 'labels' needs labels on both sides, and {side} has none (labels.csv)")
+            raise InputError(f"reference {reference!r} needs labels on both sides, and {side} has none (labels.csv)")
+        if reference == "label-posterior":
+            values = label_table(model, np.asarray(train_labels)).labels
+            pos = {int(v): i for i, v in enumerate(values)}
+            return np.array([pos.get(int(lab), -1) for lab in test.labels], dtype=np.int64), "label-posterior"
         return _label_categories(model, np.asarray(train_labels), test.labels), "labels"
     missing = [o for o in test.object_ids if o not in ids]
     if not missing:
@@ -291,9 +303,13 @@ def _object_runs(setup: _Setup, full_obs: dict, ref_j: int, object_seed: int, ke
     def state(taken) -> frozenset:
         return init | frozenset(m for a in taken for m in ap.actions[a])
 
+    label_prob = setup.options.get("label_prob")
+    label_prob = None if label_prob is None else np.asarray(label_prob, dtype=np.float64)
+
     def score(mods):
         rec = cache(mods)
-        return kl_divergence(p_full, rec.posterior), float(np.argmax(rec.posterior) == ref_j)
+        guess = np.argmax(rec.posterior if label_prob is None else rec.posterior @ label_prob)
+        return kl_divergence(p_full, rec.posterior), float(guess == ref_j)
 
     def curves(path, costs):
         """KL, correctness and cost after each step of ``path`` (held after the last action)."""
@@ -485,8 +501,10 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
         Seed s of the run gives object j the seed ``object_seeds[s][j]``: a
         :class:`mhdp.session.Session` with ``random_state=object_seeds[s][j]``
         fed that object's observations makes the same choices.
-    reference : {"auto", "labels", "twins"} or array
-        See :func:`reference_categories`.
+    reference : {"auto", "labels", "twins", "label-posterior"} or array
+        See :func:`reference_categories`. With ``"label-posterior"``,
+        ``accuracy`` is the share of objects whose most probable label is
+        their label.
     objects : sequence of int, optional
         Indices of the test objects to evaluate (default: all).
     costs, time_budget, stop_gain_below, stop_confidence_above, mc, combine, calibrate
@@ -523,9 +541,11 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
     rng = check_random_state(random_state)
     seeds = check_int("seeds", seeds, minimum=1)
     options = {"costs": None if costs is None else dict(costs), "time_budget": time_budget, "stop_gain_below": stop_gain_below,
-               "stop_confidence_above": stop_confidence_above, "mc": mc, "combine": combine}
+               "stop_confidence_above": stop_confidence_above, "mc": mc, "combine": combine, "label_prob": None}
     setup = _setup(model, test, initial, methods, actions, n_samples, n_chains, burn_in, n_resamples, options, calibrate)
     ref, rule = reference_categories(model, test, reference)
+    if rule == "label-posterior":  # accuracy by the most probable label (plain data: it travels to the workers)
+        setup.options["label_prob"] = label_table(model).prob.tolist()
     idx = list(range(test.n_objects)) if objects is None else [check_int("object index", j, 0, test.n_objects - 1) for j in objects]
     seed_runs = [spawn_seed(rng) for _ in range(seeds)]
     object_seeds = [[s + j for j in idx] for s in seed_runs]

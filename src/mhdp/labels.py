@@ -1,0 +1,111 @@
+"""Labels of the training objects, seen through the model's categories.
+
+The MHDP forms categories without labels, and they need not match the labels
+one to one: a label whose objects vary (several hands writing one digit) may be
+spread over several categories, and similar labels may share one. When the
+training data has labels (``labels.csv``, kept in ``model.training_labels_``),
+:func:`label_table` estimates ``P(label | category)`` from the training objects'
+category posteriors; then
+
+- ``LabelTable.posterior(recognition)`` is a new object's label posterior
+  ``P(l | X) = sum_k P(k | X) P(l | k)``, and ``predict`` its most probable label;
+- ``ActivePerception(model, target="labels")`` ranks actions by the information
+  they are expected to give about the label (:func:`mhdp.infogain.label_information_gain`)
+  instead of about the category.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ._validation import check_real
+from .errors import InputError
+
+__all__ = ["LabelTable", "label_table", "TARGETS"]
+
+#: What the information gain is about: the object's category (the paper) or its label.
+TARGETS = ("category", "labels")
+
+
+@dataclass(frozen=True)
+class LabelTable:
+    """``P(label | category)`` of a fitted model.
+
+    Attributes
+    ----------
+    labels : ndarray of shape (L,)
+        The label values, sorted.
+    prob : ndarray of shape (C+1, L)
+        Row k: ``P(l | category k)``; the last row (a new category) is the
+        labels' overall frequencies among the training objects.
+    """
+
+    labels: np.ndarray
+    prob: np.ndarray
+
+    def posterior(self, recognition) -> np.ndarray:
+        """Label posterior ``P(l | X)`` of a :class:`~mhdp.model.Recognition` (or of a category posterior array)."""
+        p = np.asarray(getattr(recognition, "posterior", recognition), dtype=np.float64)
+        if p.ndim != 1 or p.shape[0] != self.prob.shape[0]:
+            raise InputError(f"a category posterior of length {self.prob.shape[0]} (C+1) is needed, got shape {p.shape}")
+        out = p @ self.prob
+        return out / out.sum()
+
+    def predict(self, recognition) -> int:
+        """The most probable label of a recognised object."""
+        return int(self.labels[int(np.argmax(self.posterior(recognition)))])
+
+
+def label_table(model, labels=None, smoothing: float = 1.0) -> LabelTable:
+    """Estimate ``P(label | category)`` from the training objects.
+
+    Parameters
+    ----------
+    model : MHDP
+        A fitted model.
+    labels : array_like of int, shape (J,), optional
+        The training objects' labels (-1: none); default
+        ``model.training_labels_``.
+    smoothing : float, default=1.0
+        Pseudo-objects per category, spread as the labels' overall
+        frequencies: ``P(l | k) = (sum_j P(k | j) [l_j = l] + s f_l) /
+        (sum_j P(k | j) [l_j >= 0] + s)``, with ``P(k | j)`` the training
+        object's category posterior (``model.category_posterior_``). A
+        category with few labelled objects falls back towards the overall
+        frequencies.
+
+    Returns
+    -------
+    LabelTable
+
+    Raises
+    ------
+    InputError
+        When there are no labels, or they do not match the training objects.
+    """
+    model._check_fitted()
+    smoothing = check_real("smoothing", smoothing, minimum=0.0)
+    if labels is None:
+        labels = getattr(model, "training_labels_", None)
+        if labels is None:
+            raise InputError("the model has no training labels (its training data had no labels.csv); "
+                             "give labels=, or use the category as the target")
+    lab = np.asarray(labels)
+    j = model.category_posterior_.shape[0]
+    if lab.shape != (j,) or not np.issubdtype(lab.dtype, np.integer):
+        raise InputError(f"labels must hold one integer label per training object ({j}), got shape {lab.shape}")
+    known = lab >= 0
+    if not known.any():
+        raise InputError("no training object has a label (all are -1)")
+    values, inv = np.unique(lab[known], return_inverse=True)
+    onehot = np.zeros((int(known.sum()), values.size))
+    onehot[np.arange(inv.size), inv] = 1.0
+    freq = onehot.mean(axis=0)
+    counts = model.category_posterior_[known].T @ onehot  # (C, L)
+    counts = counts + smoothing * freq[None, :]
+    total = counts.sum(axis=1, keepdims=True)
+    prob = np.where(total > 0, counts / np.where(total > 0, total, 1.0), freq[None, :])
+    prob = np.vstack([prob, freq[None, :]])
+    return LabelTable(values.astype(np.int64), prob)
