@@ -34,6 +34,8 @@ def main(argv=None):
     p.add_argument("--n-iter", type=int, default=None)
     p.add_argument("--samples", type=int, default=None, help="K for recognition / IG (default 1000, quick 300)")
     p.add_argument("--ap-objects", type=int, default=None, help="test objects in the active-perception loop")
+    p.add_argument("--n-test", type=int, default=None,
+                   help="test objects per class (digits, mfeat; default 10; at most 70 for digits, 80 for mfeat)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fit-seeds", default=None,
                    help="e.g. 0,1,2: only the category table, mean (min) ARI / NMI over these fit seeds")
@@ -48,7 +50,7 @@ def main(argv=None):
     results = {"n_iter": n_iter, "K": K, "part": a.part, "bench": {}}
     t_all = time.perf_counter()
     for bname in a.bench.split(","):
-        B = BUILDERS[bname](a.part)
+        B = BUILDERS[bname](a.part, n_test=a.n_test) if a.n_test and bname != "authors" else BUILDERS[bname](a.part)
         res = results["bench"][bname] = {"fits": {}, "ap": {}}
         means = {m: round(float(B.train.counts[m].sum(1).mean()), 1) for m in B.train.modalities}
         print(f"\n=== {bname} (part {B.part}): {B.train.n_objects} train / {B.test.n_objects} test objects, "
@@ -115,6 +117,10 @@ def main(argv=None):
                       f"oracle {r[f'o_acc{step}']:.3f} | label acc greedy {r[f'g_lacc{step}']:.3f} random "
                       f"{r[f'r_lacc{step}']:.3f} oracle {r[f'o_lacc{step}']:.3f} | KL greedy {r[f'g_kl{step}']:.3f} "
                       f"random {r[f'r_kl{step}']:.3f} oracle {r[f'o_kl{step}']:.3f}")
+            print(f"   after 1, greedy - random (paired SE): acc {r['g_acc1'] - r['r_acc1']:+.3f} ({r['se_diff_acc1']:.3f}) "
+                  f"label acc {r['g_lacc1'] - r['r_lacc1']:+.3f} ({r['se_diff_lacc1']:.3f}) KL "
+                  f"{r['g_kl1'] - r['r_kl1']:+.3f} ({r['se_diff_kl1']:.3f}); best single view: acc {r['b_acc1']:.3f} "
+                  f"label acc {r['b_lacc1']:.3f}")
             print("   greedy first choice: " + ", ".join(f"{m} {v:.2f}" for m, v in r["greedy_choice"].items()))
             print("   calibration (one view after the first): modality pred IG / realised KL / ratio | top prob / acc "
                   "/ label acc")

@@ -245,3 +245,18 @@ def test_fit_balance_and_split_merge_options_reach_the_model(data_dir, tmp_path)
     assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "5", "--balance", "dispersion", "-q"]) == 0
     assert MHDP.load(p).get_params()["split_merge"] == MHDP().split_merge  # the library's default
     assert main(["fit", str(data_dir), "-o", str(p), "--split-merge", "-1", "-q"]) == 2
+
+
+def test_plan_and_evaluate_with_the_label_target(model_file, data_dir, object_dir, capsys):
+    assert main(["plan", str(model_file), str(object_dir), "--observed", "m1", "--samples", "200", "--target", "labels",
+                 "--json"]) == 0
+    lab = json.loads(capsys.readouterr().out)
+    assert main(["plan", str(model_file), str(object_dir), "--observed", "m1", "--samples", "200", "--json"]) == 0
+    cat = json.loads(capsys.readouterr().out)
+    assert lab["target"] == "labels" and cat["target"] == "category"
+    assert all(lab["information_gain"][a]["value"] < cat["information_gain"][a]["value"] for a in cat["information_gain"])
+    assert main(["evaluate", str(model_file), str(data_dir), "--observed", "m1", "--methods", "greedy", "--samples", "100",
+                 "--target", "labels", "--reference", "label-posterior", "--json", "-q"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["reference_rule"] == "label-posterior" and len(res["greedy"]["accuracy"]) == 5
+    assert main(["plan", str(model_file), str(object_dir), "--observed", "m1", "--target", "label"]) == 2

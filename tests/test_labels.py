@@ -190,3 +190,23 @@ def test_label_target_needs_labels(small_model):
     m.training_labels_ = None
     with pytest.raises(InputError, match="labels.csv"):
         ActivePerception(m, target="labels")
+
+
+def test_label_target_through_session_and_evaluate(small_model, small_data):
+    from mhdp.protocol import evaluate
+    from mhdp.session import Session
+
+    obs = small_data.observation(5, ["m1"])
+    lab = Session(small_model, obs, n_samples=400, random_state=2, target="labels", mc=None).suggest()
+    cat = Session(small_model, obs, n_samples=400, random_state=2, mc=None).suggest()
+    for a in cat.gains:  # 21 labels seen through 17 categories: less to learn about the label than the category
+        assert lab.gains[a].value < cat.gains[a].value
+    s = Session(small_model, obs, n_samples=200, random_state=2, target="labels", mc=None)
+    s.suggest()
+    back = Session.from_json(small_model, s.to_json())
+    assert back._ap.target == "labels"
+    assert {a: e.value for a, e in back.suggest().gains.items()} == {a: e.value for a, e in s.suggest().gains.items()}
+    r1 = evaluate(small_model, small_data, ["m1"], ["greedy"], n_samples=200, objects=[0, 7], target="labels", mc=None)
+    r0 = evaluate(small_model, small_data, ["m1"], ["greedy"], n_samples=200, objects=[0, 7], mc=None)
+    for g1, g0 in zip(r1["greedy"].gains, r0["greedy"].gains):  # the first step's gains, per object
+        assert all(g1[0][a] < g0[0][a] for a in g0[0])

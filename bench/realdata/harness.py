@@ -275,6 +275,11 @@ def active_perception(fitted: Fitted, train_labels, test: Dataset, first: str, n
             out["o_kl2"].append(kl(o2, i))
     res = {k: float(np.mean(v)) if v else float("nan") for k, v in out.items()}
     res["n"] = n
+    for sc in ("acc", "lacc", "kl"):  # paired standard error of greedy - random after one action
+        d = np.asarray(out[f"g_{sc}1"]) - np.asarray(out[f"r_{sc}1"])
+        res[f"se_diff_{sc}1"] = float(d.std(ddof=1) / np.sqrt(n)) if n > 1 else float("nan")
+    for sc in ("acc", "lacc"):  # the best single view in hindsight (the same view for every object)
+        res[f"b_{sc}1"] = float(max(np.mean(cal[a][sc]) for a in cands))
     res["greedy_choice"] = {a: chosen.count(a) / n for a in cands}
     res["calibration"] = {
         a: {"pred": float(np.mean(v["pred"])), "real": float(np.mean(v["real"])),

@@ -127,7 +127,7 @@ def _build_setup(spec: dict):
     opt["mc"] = None if opt["mc"] is None else AdaptiveMC(**opt["mc"])
     ap = ActivePerception(model, {a: tuple(v) for a, v in spec["actions"].items()}, n_samples=spec["n_samples"],
                           burn_in=spec["burn_in"], n_chains=spec["n_chains"], n_resamples=spec["n_resamples"],
-                          calibrate=spec["calibrate"])
+                          calibrate=spec["calibrate"], target=spec.get("target", "category"))
     return _Setup(ap, tuple(spec["initial"]), tuple(spec["methods"]), list(spec["cand"]), opt)
 
 

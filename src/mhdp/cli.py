@@ -370,7 +370,7 @@ def cmd_plan(args):
     if opts["stop_confidence_above"] is not None:
         raise InputError("--stop-confidence needs observations revealed as actions are taken: use mhdp evaluate or mhdp serve")
     ap = ActivePerception(model, actions, n_samples=args.samples, random_state=args.seed, n_resamples=args.resamples,
-                          calibrate=args.calibrate)
+                          calibrate=args.calibrate, target=args.target)
     budget = None if opts["time_budget"] is not None else args.budget
     cache = ap.cache(args.seed)
     cache.add(obs)
@@ -382,6 +382,7 @@ def cmd_plan(args):
            "information_gain": {a: {"value": e.value, "stderr": e.stderr} for a, e in single.items()},
            "ig_evaluations": res.n_evaluations, "stopped_by": res.stopped_by, "stop": stop,
            "cost_spent": res.cost_spent, "posterior": rec.posterior.tolist(), "resamples": args.resamples,
+           "target": args.target,
            "first_action_best_in_resamples": agree}
     if target is not None:
         _emit_json(doc, target)
@@ -415,7 +416,7 @@ def cmd_evaluate(args):
     mc = DECISION_MC if args.adaptive_mc is None else AdaptiveMC(target_se=args.adaptive_mc, max_draws=DECISION_MC.max_draws)
     res = evaluate(model, test, initial, methods, actions=actions, n_samples=args.samples, seeds=args.seeds,
                    random_state=args.seed, reference=args.reference, progress=not args.quiet, mc=mc,
-                   n_resamples=args.resamples, calibrate=args.calibrate, **opts, **_execution(args))
+                   n_resamples=args.resamples, calibrate=args.calibrate, target=args.target, **opts, **_execution(args))
     if target is not None:
         _emit_json(res.to_json(), target)
     if target != "-":
@@ -585,6 +586,12 @@ def _parser_recognize_info(sub):
     i.set_defaults(func=cmd_info)
 
 
+def _add_target(p):
+    p.add_argument("--target", default="category", choices=("category", "labels"),
+                   help="what the information gain is about: the category (the paper; default) or the label, with "
+                        "P(label | category) from the model's training labels (labels.csv)")
+
+
 def _parser_plan_evaluate(sub):
     from ._validation import EVAL_METHODS, REFERENCES
 
@@ -600,6 +607,7 @@ def _parser_plan_evaluate(sub):
     _add_samples(p, 5000)
     _add_resamples(p)
     _add_calibrate(p)
+    _add_target(p)
     _add_seed(p)
     _add_cost_options(p)
     _add_json(p)
@@ -614,11 +622,13 @@ def _parser_plan_evaluate(sub):
     _add_samples(e, 5000)
     _add_resamples(e)
     _add_calibrate(e)
+    _add_target(e)
     e.add_argument("--seeds", type=_pos_int, default=1, help="repeat the protocol with this many seeds (default 1)")
     _add_seed(e)
     e.add_argument("--reference", default="auto", choices=REFERENCES,
                    help="what counts as correct: labels (test label -> category holding most training objects of it), "
-                        "twins (training object of the same id), auto (labels when both sides have them, else twins)")
+                        "twins (training object of the same id), auto (labels when both sides have them, else twins), "
+                        "label-posterior (the most probable label, sum_k P(k|X) P(label|k), is the object's label)")
     _add_cost_options(e)
     e.add_argument("--adaptive-mc", type=_number("--adaptive-mc", positive=True), default=None, metavar="SE",
                    help="adaptive Monte Carlo: refine each IG only to this standard error (nats) or until its comparison is settled")

@@ -340,7 +340,8 @@ def _adaptive_run(setup, meth, cache, cand, object_seed, curves, keep_details) -
                 costs=opt["costs"], time_budget=opt["time_budget"], stop_gain=opt["stop_gain_below"],
                 stop_confidence=opt["stop_confidence_above"], n_samples=setup.ap.n_samples,
                 n_chains=setup.ap.n_chains, burn_in=setup.ap.burn_in, n_resamples=setup.ap.n_resamples,
-                mc=opt["mc"], combine=opt["combine"], calibrate=setup.ap.calibrate, random_state=object_seed, cache=cache)
+                mc=opt["mc"], combine=opt["combine"], calibrate=setup.ap.calibrate, random_state=object_seed, cache=cache,
+                target=setup.ap.target)
     while True:
         sug = s.suggest()
         if sug.action is None:
@@ -399,7 +400,7 @@ def _check_methods(methods) -> tuple:
 
 
 def _setup(model, test, initial, methods, actions, n_samples, n_chains, burn_in, n_resamples, options,
-           calibrate=True) -> _Setup:
+           calibrate=True, target="category") -> _Setup:
     model._check_fitted()
     methods = _check_methods(methods)
     initial = tuple(initial)
@@ -415,7 +416,7 @@ def _setup(model, test, initial, methods, actions, n_samples, n_chains, burn_in,
     if wrong:
         raise InputError(f"the test data's modality {wrong[0]!r} has {test.dims[wrong[0]]} bins, the model {model.dims_[wrong[0]]}")
     ap = ActivePerception(model, actions, n_samples=n_samples, burn_in=burn_in, n_chains=n_chains, n_resamples=n_resamples,
-                          calibrate=calibrate)
+                          calibrate=calibrate, target=target)
     cand = remaining_actions(ap.actions, initial)
     if not cand:
         raise InputError(f"nothing to choose: the initial modalities {list(initial)} are all that the actions yield")
@@ -471,7 +472,7 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
              n_samples: int = 5000, n_chains: int = 4, burn_in: int = 100, n_resamples: int = 1, seeds: int = 1,
              random_state=0, reference="auto", objects=None, costs=None, time_budget=None, stop_gain_below=None,
              stop_confidence_above=None, mc: AdaptiveMC | None = DECISION_MC, combine: str = "joint",
-             calibrate: bool = True, progress: bool = False, workers: int | None = 1, backend: str = "processes",
+             calibrate: bool = True, target: str = "category", progress: bool = False, workers: int | None = 1, backend: str = "processes",
              ray_address: str | None = None, threads: int | None = None) -> EvaluationResult:
     """The simulated active-perception protocol of sections 5 and 6 of the paper.
 
@@ -507,7 +508,7 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
         their label.
     objects : sequence of int, optional
         Indices of the test objects to evaluate (default: all).
-    costs, time_budget, stop_gain_below, stop_confidence_above, mc, combine, calibrate
+    costs, time_budget, stop_gain_below, stop_confidence_above, mc, combine, calibrate, target
         As for :class:`mhdp.session.Session` (``stop_gain``, ``stop_confidence``); ``mc``
         defaults to :data:`mhdp.active.DECISION_MC` (near-ties draw more
         recognitions, then a tie rule; the reproductions of
@@ -542,7 +543,8 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
     seeds = check_int("seeds", seeds, minimum=1)
     options = {"costs": None if costs is None else dict(costs), "time_budget": time_budget, "stop_gain_below": stop_gain_below,
                "stop_confidence_above": stop_confidence_above, "mc": mc, "combine": combine, "label_prob": None}
-    setup = _setup(model, test, initial, methods, actions, n_samples, n_chains, burn_in, n_resamples, options, calibrate)
+    setup = _setup(model, test, initial, methods, actions, n_samples, n_chains, burn_in, n_resamples, options, calibrate,
+                   target)
     ref, rule = reference_categories(model, test, reference)
     if rule == "label-posterior":  # accuracy by the most probable label (plain data: it travels to the workers)
         setup.options["label_prob"] = label_table(model).prob.tolist()
@@ -625,7 +627,7 @@ def _run_tasks(setup, model, counts, tasks, workers, backend, threads, ray_addre
     spec = {"initial": list(setup.initial), "methods": list(setup.methods), "cand": list(setup.cand),
             "actions": {a: list(v) for a, v in setup.ap.actions.items()}, "n_samples": setup.ap.n_samples,
             "n_chains": setup.ap.n_chains, "burn_in": setup.ap.burn_in, "n_resamples": setup.ap.n_resamples,
-            "calibrate": setup.ap.calibrate, "options": dict(setup.options, mc=None if setup.options["mc"] is None else dataclasses.asdict(setup.options["mc"])),
+            "calibrate": setup.ap.calibrate, "target": setup.ap.target, "options": dict(setup.options, mc=None if setup.options["mc"] is None else dataclasses.asdict(setup.options["mc"])),
             "counts": counts}
     out = _par.run_tasks(spec, model, tasks, workers=workers, backend=backend, threads=threads, ray_address=ray_address,
                          on_result=tick)

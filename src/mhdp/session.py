@@ -149,12 +149,16 @@ class Session:
     cache : RecognitionCache, optional
         Share an object's recognitions with other sessions (the simulated
         protocol does); ``observed`` then names modalities the cache holds.
+    target : {"category", "labels"}, default="category"
+        What the information gain is about (see
+        :class:`mhdp.active.ActivePerception`); ``"labels"`` needs the model's
+        training labels.
     """
 
     def __init__(self, model, observed: Mapping, *, method: str = "greedy", actions=None, costs=None, time_budget=None,
                  budget=None, stop_gain=None, stop_confidence=None, n_samples: int = 5000, n_chains: int = 4,
                  burn_in: int = 100, n_resamples: int = 1, mc: AdaptiveMC | None = DECISION_MC, combine: str = "joint",
-                 calibrate: bool = True, random_state=0, cache=None):
+                 calibrate: bool = True, random_state=0, cache=None, target: str = "category"):
         if is_int(random_state) and int(random_state) >= 0:
             seed = int(random_state)
         else:
@@ -162,12 +166,12 @@ class Session:
         self.seed = seed
         self.model = model
         self._ap = ActivePerception(model, actions, n_samples=n_samples, burn_in=burn_in, n_chains=n_chains,
-                                    n_resamples=n_resamples, calibrate=calibrate)
+                                    n_resamples=n_resamples, calibrate=calibrate, target=target)
         self._params = {"method": method, "actions": {a: list(v) for a, v in self._ap.actions.items()}, "costs": costs,
                         "time_budget": time_budget, "budget": budget, "stop_gain": stop_gain,
                         "stop_confidence": stop_confidence, "n_samples": n_samples, "n_chains": n_chains,
                         "burn_in": burn_in, "n_resamples": n_resamples, "combine": combine, "calibrate": bool(calibrate),
-                        "mc": None if mc is None else dataclasses.asdict(mc)}
+                        "target": target, "mc": None if mc is None else dataclasses.asdict(mc)}
         self._log: list = []  # what happened, for to_json: ["observe", action|None, counts] and ["suggest"]
         if cache is None:
             cache = self._ap.cache(seed)
