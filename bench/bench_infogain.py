@@ -11,7 +11,10 @@ a Gibbs chain -- and times :func:`mhdp.infogain.information_gain` against
   K = 5000 (K draws with replacement), and in chain mode (``n_samples=None``,
   every row once, K = S, as the model passes its samples);
 * a whole decision over 3 candidate actions (d=25, N=80; d=25, N=130;
-  d=5, N=30).
+  d=5, N=30);
+* the information about a label (:func:`mhdp.infogain.label_information_gain`,
+  ``--labels L`` labels, a random P(label | category)) against the compiled
+  category estimator on the one-action instance.
 
 ``make_instance`` and ``run`` are importable, so that ``run`` can be called on
 a real model's posterior samples::
@@ -37,7 +40,7 @@ except ImportError:  # running from a source checkout
 
 import numba
 
-from mhdp.infogain import information_gain, information_gain_numpy
+from mhdp.infogain import information_gain, information_gain_numpy, label_information_gain
 
 #: The three candidate actions of the decision benchmark: (bins, features).
 DECISION_ACTIONS = ((25, 80), (25, 130), (5, 30))
@@ -204,6 +207,7 @@ def main(argv=None):
     parser.add_argument("--distinct", type=int, default=1000, help="distinct rows among the 5000 samples")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None, help="numba threads (default: numba's default)")
+    parser.add_argument("--labels", type=int, default=10, help="labels of the label-IG comparison (default 10)")
     args = parser.parse_args(argv)
     if args.threads is not None:
         numba.set_num_threads(args.threads)
@@ -215,6 +219,20 @@ def main(argv=None):
     print("== a decision over 3 candidate actions (d=25,N=80; d=25,N=130; d=5,N=30) ==")
     pi, em, ct = make_instance(actions=DECISION_ACTIONS, n_distinct=args.distinct, seed=args.seed)
     run(pi, em, ct, repeats=args.repeats, n_samples_list=(1000, 5000, None), seed=args.seed)
+    print()
+    print(f"== information about a label ({args.labels} labels) against the category, one action (d=25, N=130) ==")
+    pi, em, ct = make_instance(actions=((25, 130),), n_distinct=args.distinct, seed=args.seed)
+    q = np.random.default_rng(args.seed).dirichlet(np.full(args.labels, 0.3), size=pi.shape[1])
+    label_information_gain(pi[:64], q, em[0], ct[0], n_samples=64, random_state=0)
+    print(f"{'mode':<6} {'K':>6} {'category ms':>12} {'label ms':>10} {'ratio':>7} {'IG cat':>8} {'IG label':>9}")
+    for k in (1000, 5000, None):
+        t_c = _median_ms(lambda: information_gain(pi, em[0], ct[0], n_samples=k, random_state=args.seed), args.repeats)
+        t_l = _median_ms(lambda: label_information_gain(pi, q, em[0], ct[0], n_samples=k, random_state=args.seed),
+                         args.repeats)
+        vc = information_gain(pi, em[0], ct[0], n_samples=k, random_state=args.seed).value
+        vl = label_information_gain(pi, q, em[0], ct[0], n_samples=k, random_state=args.seed).value
+        print(f"{'chain' if k is None else 'iid':<6} {k or pi.shape[0]:>6} {t_c:>12.2f} {t_l:>10.2f} {t_l / t_c:>7.1f} "
+              f"{vc:>8.4f} {vl:>9.4f}")
 
 
 if __name__ == "__main__":

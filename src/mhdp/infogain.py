@@ -575,14 +575,19 @@ def _label_terms(dr: _Draws, q: np.ndarray):
     wq = w[:, None] * qu
     with np.errstate(divide="ignore"):
         log_q, log_pl = np.log(qu), np.log(pl)
-    xs = sparse.csr_matrix(dr.x[:k])
+    x = dr.x[:k]
+    nnz = np.count_nonzero(x)
+    if x.shape[1] > 4 * max(1.0, nnz / max(k, 1)):  # sparse rows (few of many bins): sparse products
+        x = sparse.csr_matrix(x)
     h = np.empty(k)
     r = np.zeros(dr.n_distinct)
     for s in range(0, k, LABEL_BLOCK_ROWS):
         e = min(k, s + LABEL_BLOCK_ROWS)
-        la = np.asarray(xs[s:e] @ dr.lt)  # (b, U) log P(X_i | u) up to the multinomial coefficient
+        la = np.asarray(x[s:e] @ dr.lt)  # (b, U) log P(X_i | u) up to the multinomial coefficient
         mx = la.max(axis=1, keepdims=True)
-        a = np.exp(la - mx)  # every shift cancels below (sum_l q_il = 1)
+        a = la - mx  # every shift cancels below (sum_l q_il = 1)
+        a[a < _ig_kernels._EXP_MIN] = -np.inf  # exactly 0, as in the kernel: subnormals would slow every pass
+        np.exp(a, out=a)
         d = a @ w  # (b,) >= w of the maximising row
         n = a @ wq  # (b, L)
         qi = qu[dr.own[s:e]]
@@ -599,12 +604,14 @@ def _label_terms(dr: _Draws, q: np.ndarray):
         with np.errstate(under="ignore", over="ignore", invalid="ignore"):
             ratio = np.where(pos, qi * np.exp(-log_n), 0.0)  # q_il / N_il (shifted), 0 where q_il = 0
             big = ~np.isfinite(ratio).all(axis=1) | (np.where(pos, -log_n, 0.0).max(axis=1) > 600.0)
-            ok = ~big
-            r += np.sum(a[ok] * (ratio[ok] @ qu.T), axis=0)
-            for i in np.flatnonzero(big):  # the same in log space
+        ok = ~big
+        # sum_i A_iu sum_l ratio_il q_ul = sum_l q_ul (A^T ratio)_ul: a (U, L) product, not a (b, U) one
+        r += np.sum(qu * (a[ok].T @ ratio[ok]), axis=1)
+        for i in np.flatnonzero(big):  # the same in log space
+            with np.errstate(divide="ignore"):
                 t = np.where(pos[i], np.log(np.where(pos[i], qi[i], 1.0)) - log_n[i], -np.inf)
-                r += np.exp(logsumexp(la[i][:, None] - mx[i] + log_q + t[None, :], axis=1))
-        r -= (qi.sum(axis=0) / pl) @ qu.T + (a / d[:, None]).sum(axis=0)
+            r += np.exp(logsumexp(la[i][:, None] - mx[i] + log_q + t[None, :], axis=1))
+        r -= (qi.sum(axis=0) / pl) @ qu.T + a.T @ (1.0 / d)
     r /= k
     return h, h + r[dr.own]
 
@@ -658,7 +665,10 @@ def _label_information_gain_terms(pi, label_prob, emissions, counts, n_samples=5
     dr, trivial = _prepare(pi, emissions, counts, n_samples, random_state)
     if trivial is not None:
         return trivial, None
-    h, phi = _label_terms(dr, q)
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):  # BLAS threads would change the rounding of the products
+        h, phi = _label_terms(dr, q)
     return IGEstimate(float(np.mean(h)), _stderr(phi, dr.chain, n_batches), dr.n_samples, dr.n_distinct), phi
 
 
