@@ -210,3 +210,19 @@ def test_label_target_through_session_and_evaluate(small_model, small_data):
     r0 = evaluate(small_model, small_data, ["m1"], ["greedy"], n_samples=200, objects=[0, 7], mc=None)
     for g1, g0 in zip(r1["greedy"].gains, r0["greedy"].gains):  # the first step's gains, per object
         assert all(g1[0][a] < g0[0][a] for a in g0[0])
+
+
+def test_estimates_do_not_depend_on_the_blas_thread_count():
+    from threadpoolctl import threadpool_limits
+
+    rng = np.random.default_rng(0)
+    rows = rng.dirichlet(np.full(8, 0.5), size=1000)
+    pi = np.repeat(rows, 5, axis=0)
+    ems = [rng.dirichlet(np.full(300, 0.5), size=8)]
+    q = rng.dirichlet(np.full(10, 0.3), size=8)
+    runs = []
+    for n_threads in (1, 2):
+        with threadpool_limits(limits=n_threads, user_api="blas"):
+            runs.append((label_information_gain(pi, q, ems, [50], n_samples=None, random_state=0),
+                         information_gain(pi, ems, [50], n_samples=None, random_state=0)))
+    assert runs[0] == runs[1]  # bit for bit (the mixture products' rounding changed with BLAS threads)

@@ -49,6 +49,7 @@ from scipy.special import gammaln, logsumexp
 from . import _ig_kernels
 from ._validation import check_random_state
 from .errors import InputError
+from .util import one_blas_thread
 
 __all__ = [
     "IGEstimate",
@@ -267,7 +268,8 @@ def _prepare(pi, emissions, counts, n_samples, random_state):
     lt = np.empty((d_tot, n_u))
     off = 0
     for (e, n), d in zip(active, dims):
-        p = _normalise_rows(theta @ _normalise_rows(e))
+        with one_blas_thread():  # the same mixture probabilities whatever BLAS's thread count
+            p = _normalise_rows(theta @ _normalise_rows(e))
         prob, alias = _ig_kernels.alias_tables(p)
         uniforms = rng.random(k * n)
         _ig_kernels.draw_counts(prob, alias, own, n, uniforms, x, off)
@@ -665,9 +667,7 @@ def _label_information_gain_terms(pi, label_prob, emissions, counts, n_samples=5
     dr, trivial = _prepare(pi, emissions, counts, n_samples, random_state)
     if trivial is not None:
         return trivial, None
-    from threadpoolctl import threadpool_limits
-
-    with threadpool_limits(limits=1, user_api="blas"):  # BLAS threads would change the rounding of the products
+    with one_blas_thread():  # BLAS threads would change the rounding of the products
         h, phi = _label_terms(dr, q)
     return IGEstimate(float(np.mean(h)), _stderr(phi, dr.chain, n_batches), dr.n_samples, dr.n_distinct), phi
 

@@ -20,7 +20,27 @@ from pathlib import Path
 
 from .errors import InputError
 
-__all__ = ["atomic_write_text", "atomic_write_bytes", "check_output_file", "prepare_output_dir", "dumps_strict"]
+__all__ = ["atomic_write_text", "atomic_write_bytes", "check_output_file", "prepare_output_dir", "dumps_strict",
+           "one_blas_thread"]
+
+_BLAS = {"controller": None}
+_BLAS_LOCK = threading.Lock()
+
+
+def one_blas_thread():
+    """A context in which numpy's and scipy's BLAS run on one thread.
+
+    A product computed by a threaded BLAS may round differently with another
+    number of threads; code whose result must be bit for bit the same on any
+    machine setting (the Monte Carlo estimators) runs its products in here.
+    The controller is made once (about 0.1 ms per use after that).
+    """
+    with _BLAS_LOCK:
+        if _BLAS["controller"] is None:
+            from threadpoolctl import ThreadpoolController
+
+            _BLAS["controller"] = ThreadpoolController()
+    return _BLAS["controller"].limit(limits=1, user_api="blas")
 
 _UMASK_LOCK = threading.Lock()
 
