@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 from realdata import BUILDERS  # noqa: E402
 from realdata.candidates import CANDIDATES  # noqa: E402
 from realdata.harness import (active_perception, category_scores, first_action_agreement, fit_candidate,  # noqa: E402
-                              target_counts, tomotopy_scores)
+                              reference_clusterings, target_counts, tomotopy_scores)
 
 
 def main(argv=None):
@@ -86,6 +86,10 @@ def main(argv=None):
             ca = "" if f.chain_ari is None else f"{f.chain_ari:.3f}"
             print(f"{cn:<18}{sc['ari']:7.3f}{sc['nmi']:7.3f}{sc['C']:5d}{f.seconds:8.1f}  {ca:>10}  {nm}{extra}",
                   flush=True)
+        for tag, sc in reference_clusterings(B.train).items():  # told the number of classes: a reference, no peer
+            res["fits"][tag] = sc
+            print(f"{tag:<18}{sc['ari']:7.3f}{sc['nmi']:7.3f}{sc['C']:5d}{sc['seconds']:8.1f}  (mean of 3 seeds; "
+                  "standardised sqrt proportions)", flush=True)
         if not a.no_tomotopy:
             # grid on the balanced input (cheap); the raw input (up to ~10^7 tokens) with the grid's best setting
             bal = target_counts(B.train, "eq100")

@@ -159,6 +159,33 @@ def label_to_category(model, labels):
     return {int(l): int(np.bincount(z[labels == l]).argmax()) for l in np.unique(labels)}
 
 
+# ----------------------------------------------------------------------------- clustering references
+def reference_clusterings(train: Dataset, seeds=(0, 1, 2)):
+    """How separable the classes are without labels: k-means and spectral clustering told the true number of
+    classes, on the views' standardised square-root proportions concatenated (mean ARI / NMI over seeds)."""
+    from sklearn.cluster import KMeans, SpectralClustering
+    from sklearn.preprocessing import StandardScaler
+
+    lab = train.labels
+    k = len(np.unique(lab))
+    props = []
+    for m in train.modalities:
+        c = train.counts[m].astype(np.float64)
+        tot = c.sum(axis=1, keepdims=True)
+        props.append(np.sqrt(c / np.where(tot > 0, tot, 1.0)))
+    x = StandardScaler().fit_transform(np.hstack(props))
+    out = {}
+    for name, make in (("k-means, true k", lambda s: KMeans(k, n_init=10, random_state=s)),
+                       ("spectral, true k", lambda s: SpectralClustering(k, random_state=s, affinity="nearest_neighbors",
+                                                                         n_neighbors=10))):
+        t0 = time.perf_counter()
+        z = [make(s).fit_predict(x) for s in seeds]
+        out[name] = {"ari": float(np.mean([adjusted_rand_score(lab, zi) for zi in z])),
+                     "nmi": float(np.mean([normalized_mutual_info_score(lab, zi) for zi in z])), "C": k,
+                     "seconds": (time.perf_counter() - t0) / len(seeds)}
+    return out
+
+
 # ----------------------------------------------------------------------------- tomotopy
 def tomotopy_scores(train: Dataset, seed: int, balance_n=None, initial_k=20, alpha=0.1, eta=0.01, gamma=1.0,
                     iters=500):
