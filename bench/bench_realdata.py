@@ -126,11 +126,11 @@ def main(argv=None):
                   f"{r['g_kl1'] - r['r_kl1']:+.3f} ({r['se_diff_kl1']:.3f}); best single view: acc {r['b_acc1']:.3f} "
                   f"label acc {r['b_lacc1']:.3f}")
             print("   greedy first choice: " + ", ".join(f"{m} {v:.2f}" for m, v in r["greedy_choice"].items()))
-            print("   calibration (one view after the first): modality pred IG / realised KL / ratio | top prob / acc "
-                  "/ label acc")
+            print("   calibration (one view after the first): modality pred IG / realised KL / ratio / realised label KL "
+                  "/ ratio to the target's KL | top prob / acc / label acc")
             for m, v in r["calibration"].items():
-                print(f"     {m:<6} {v['pred']:.3f} / {v['real']:.3f} / {v['ratio']:.2f} | {v['top']:.3f} / {v['acc']:.3f}"
-                      f" / {v['lacc']:.3f}")
+                print(f"     {m:<6} {v['pred']:.3f} / {v['real']:.3f} / {v['ratio']:.2f} / {v['real_label']:.3f} / "
+                      f"{v['ratio_target']:.2f} | {v['top']:.3f} / {v['acc']:.3f} / {v['lacc']:.3f}")
             sys.stdout.flush()
         if bname == "authors":
             res["agreement"] = {}

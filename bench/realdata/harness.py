@@ -220,7 +220,8 @@ def active_perception(fitted: Fitted, train_labels, test: Dataset, first: str, n
     == the object's label; it does not punish a label spread over several categories.
     KL: KL(full-information posterior || posterior after the actions). Oracle: per object, the
     best action (set) for each score separately (any correct one for accuracy, least KL for KL). Calibration per modality:
-    predicted IG of the first action vs realised KL(after || before), top probability vs accuracy.
+    predicted IG of the first action vs realised KL(after || before) of the category posterior (and of the label
+    posterior: what target="labels" predicts), top probability vs accuracy.
     """
     model = fitted.model
     cal = fitted.cand.defaults if fitted.cand.calibrate is None else fitted.cand.calibrate
@@ -260,7 +261,7 @@ def active_perception(fitted: Fitted, train_labels, test: Dataset, first: str, n
     for sc in scores:
         out.update({k.replace("acc", sc): [] for k in ("acc0", "g_acc1", "r_acc1", "o_acc1", "g_acc2", "r_acc2",
                                                       "o_acc2", "acc_full")})
-    cal = {a: {"pred": [], "real": [], "top": [], "acc": [], "lacc": []} for a in cands}
+    cal = {a: {"pred": [], "real": [], "real_label": [], "top": [], "acc": [], "lacc": []} for a in cands}
     chosen = []
     for i in range(n):
         r0 = recs[(first,)][i]
@@ -273,6 +274,7 @@ def active_perception(fitted: Fitted, train_labels, test: Dataset, first: str, n
             r1 = recs[key1[a]][i]
             cal[a]["pred"].append(ig[a])
             cal[a]["real"].append(kl_divergence(r1.posterior, r0.posterior))
+            cal[a]["real_label"].append(kl_divergence(table.posterior(r1), table.posterior(r0)))
             cal[a]["top"].append(float(r1.posterior.max()))
             cal[a]["acc"].append(acc(key1[a], i))
             cal[a]["lacc"].append(lacc(key1[a], i))
@@ -311,6 +313,10 @@ def active_perception(fitted: Fitted, train_labels, test: Dataset, first: str, n
     res["calibration"] = {
         a: {"pred": float(np.mean(v["pred"])), "real": float(np.mean(v["real"])),
             "ratio": float(np.mean(v["real"]) / max(np.mean(v["pred"]), 1e-12)),
+            "real_label": float(np.mean(v["real_label"])),
+            # against what the objective predicts: the category's KL, or the label posterior's for target="labels"
+            "ratio_target": float(np.mean(v["real_label" if fitted.cand.target == "labels" else "real"])
+                                  / max(np.mean(v["pred"]), 1e-12)),
             "top": float(np.mean(v["top"])), "acc": float(np.mean(v["acc"])), "lacc": float(np.mean(v["lacc"]))}
         for a, v in cal.items()}
     return res
