@@ -36,6 +36,7 @@ import numpy as np
 
 from ._validation import check_random_state, is_int, spawn_seed
 from .active import DECISION_MC, ActivePerception, AdaptiveMC
+from .ensemble import EnsembleObjective, check_ensemble, ensemble_seeds
 from .errors import InputError
 from .infogain import IGEstimate
 from .objectives import AdaptiveObjective
@@ -103,8 +104,22 @@ class Session:
 
     Parameters
     ----------
-    model : MHDP
-        A fitted model.
+    model : MHDP or sequence of MHDP
+        A fitted model, or an ensemble: several models fitted independently
+        on the same data (:func:`mhdp.ensemble.fit_ensemble`; the same
+        modalities, bins and actions, else :class:`~mhdp.errors.InputError`).
+        An ensemble ranks actions by the information gain averaged over its
+        models, IG_bar(a) = mean_c IG_c(a), with standard error
+        sqrt(sum_c se_c^2) / C (adaptive refinement and the tie rule apply to
+        the averaged gains: :func:`mhdp.ensemble.decide_ensemble`). Model
+        ``c`` recognises the object with its own seed (:attr:`seeds`; the
+        first is the session's), so its gains are those of
+        ``Session(models[c], ..., random_state=seeds[c])``. Categories are not
+        aligned across models: :attr:`posterior`, :attr:`category` and
+        :attr:`recognition` are the first model's, :attr:`posteriors` every
+        model's, and ``stop_confidence`` compares the mean over the models of
+        their top category's probability. A sequence of one model is that
+        model (the same session bit for bit).
     observed : mapping
         Modality -> (d_m,) counts observed before the session starts (at
         least one modality).
@@ -149,6 +164,18 @@ class Session:
     cache : RecognitionCache, optional
         Share an object's recognitions with other sessions (the simulated
         protocol does); ``observed`` then names modalities the cache holds.
+        A single model only.
+
+    Attributes
+    ----------
+    model : MHDP
+        The (first) model.
+    models : tuple of MHDP
+        Every model of the session (one unless it is an ensemble).
+    seed : int
+    seeds : tuple of int
+        The recognition seed of each model (:func:`mhdp.ensemble.ensemble_seeds`
+        of :attr:`seed`; the first is :attr:`seed`).
     """
 
     def __init__(self, model, observed: Mapping, *, method: str = "greedy", actions=None, costs=None, time_budget=None,
@@ -160,9 +187,16 @@ class Session:
         else:
             seed = spawn_seed(check_random_state(random_state))
         self.seed = seed
-        self.model = model
-        self._ap = ActivePerception(model, actions, n_samples=n_samples, burn_in=burn_in, n_chains=n_chains,
-                                    n_resamples=n_resamples, calibrate=calibrate)
+        if isinstance(model, (list, tuple)):
+            models = check_ensemble(model)
+        else:
+            models = (model,)
+        self.models = models
+        self.model = models[0]
+        self.seeds = tuple(ensemble_seeds(len(models), seed))
+        ap_kw = dict(n_samples=n_samples, burn_in=burn_in, n_chains=n_chains, n_resamples=n_resamples, calibrate=calibrate)
+        self._ap = ActivePerception(self.model, actions, **ap_kw)
+        aps = [self._ap] + [ActivePerception(m, actions, **ap_kw) for m in models[1:]]
         self._params = {"method": method, "actions": {a: list(v) for a, v in self._ap.actions.items()}, "costs": costs,
                         "time_budget": time_budget, "budget": budget, "stop_gain": stop_gain,
                         "stop_confidence": stop_confidence, "n_samples": n_samples, "n_chains": n_chains,
@@ -170,20 +204,27 @@ class Session:
                         "mc": None if mc is None else dataclasses.asdict(mc)}
         self._log: list = []  # what happened, for to_json: ["observe", action|None, counts] and ["suggest"]
         if cache is None:
-            cache = self._ap.cache(seed)
+            caches = [ap.cache(s) for ap, s in zip(aps, self.seeds)]
+            cache = caches[0]
             if not isinstance(observed, Mapping):
                 raise InputError("observed must map modality names to count vectors")
-            added = cache.add(observed)
+            added = {}
+            for c in caches:
+                added = c.add(observed)
             if not added:
                 raise InputError("a session starts from at least one observed modality with counts")
             self._log.append(["observe", None, {m: np.asarray(c).tolist() for m, c in observed.items()}])
             initial = list(added)
         else:
+            if len(models) > 1:
+                raise InputError("a shared recognition cache (cache=) is for a session on a single model")
+            caches = [cache]
             initial = list(observed)
         self._cache = cache
         self._pending_obs: Mapping | None = None
-        self._objective = AdaptiveObjective(self._ap, initial, self._reveal, random_state=np.random.default_rng([seed, 17]),
-                                            mc=mc, combine=combine, cache=cache)
+        objectives = [AdaptiveObjective(ap, initial, self._reveal, random_state=np.random.default_rng([s, 17]),
+                                        mc=mc, combine=combine, cache=c) for ap, s, c in zip(aps, self.seeds, caches)]
+        self._objective = objectives[0] if len(objectives) == 1 else EnsembleObjective(objectives)
         costs_in = None if costs is None else {a: costs[a] for a in self._objective.actions if a in costs}
         if costs is not None:
             unknown = [a for a in costs if a not in self._ap.actions]
@@ -222,6 +263,12 @@ class Session:
     def posterior(self) -> np.ndarray:
         """P(k | everything observed), (C+1,); the last entry is a not-yet-seen category."""
         return self.recognition.posterior.copy()
+
+    @property
+    def posteriors(self) -> list:
+        """Every model's P(k | everything observed) (one array per model; categories not aligned across models)."""
+        objs = getattr(self._objective, "objectives", [self._objective])
+        return [o.recognition.posterior.copy() for o in objs]
 
     @property
     def category(self) -> int:
@@ -301,10 +348,10 @@ class Session:
 
     # ------------------------------------------------------------ persistence
     def _fingerprint(self) -> str:
-        m = self.model
         h = hashlib.sha256()
-        h.update(json.dumps([list(m.modalities_), m.dims_], sort_keys=True).encode())
-        h.update(np.ascontiguousarray(m.category_counts_, dtype=np.float64).tobytes())
+        for m in self.models:  # one model: as before ensembles
+            h.update(json.dumps([list(m.modalities_), m.dims_], sort_keys=True).encode())
+            h.update(np.ascontiguousarray(m.category_counts_, dtype=np.float64).tobytes())
         return h.hexdigest()[:16]
 
     def to_json(self) -> str:
@@ -317,7 +364,10 @@ class Session:
 
     @classmethod
     def from_json(cls, model, text: str) -> "Session":
-        """Resume a session written by :meth:`to_json` on the same model (same posterior, same history)."""
+        """Resume a session written by :meth:`to_json` on the same model (same posterior, same history).
+
+        ``model`` is the session's model, or the sequence of models of an ensemble session.
+        """
         try:
             doc = json.loads(text)
             if not isinstance(doc, dict) or doc.get("format") != "mhdp-session":
