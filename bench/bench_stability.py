@@ -12,6 +12,14 @@ Usage::
     PYTHONPATH=src python bench/bench_stability.py --fixed-model      # only the session's seed varies
     PYTHONPATH=src python bench/bench_stability.py --defaults --calibrate --fixed-model --resamples 1 --max-draws 1
                                                                        # one recognition per decision (before)
+    PYTHONPATH=src python bench/bench_stability.py --defaults --calibrate --resamples 1 --ensemble 1 2 4
+                                                                       # decisions averaged over C fitted models
+
+With ``--ensemble C [C ...]`` seed s fits the models of :func:`mhdp.ensemble.fit_ensemble` ``(train, max C,
+random_state=s)`` (the first is the model of seed s, the others seeded from [s, 43, c]; the C models of a
+smaller ensemble are the first C of a larger one) and each decision is ``Session(models[:C], ...)``: the action
+maximising the information gain averaged over the C models. The last column is the median decision time
+relative to C = 1 in the same run.
 
 Decisions use the library's default adaptive budget (:data:`mhdp.active.DECISION_MC`: up to 16
 recognitions for near-ties, then the tie rule) unless ``--max-draws 1`` (one recognition, the highest
@@ -30,36 +38,44 @@ from pathlib import Path
 
 from mhdp.active import DECISION_MC, AdaptiveMC
 from mhdp.data import PAPER_RESAMPLE, load_dataset
-from mhdp.model import MHDP
+from mhdp.ensemble import fit_ensemble
 from mhdp.session import Session
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "active-perception-mhdp"
 
 
 def first_actions(train, test, seeds, n_samples, n_resamples, n_iter, fixed_model=False, paper=True, calibrate=False,
-                  mc=DECISION_MC, stats=None):
-    """The first action chosen for every test object by every seed; ``stats`` (a dict) collects timings and ties."""
+                  mc=DECISION_MC, stats=None, ensemble=(1,)):
+    """The first action chosen for every test object by every seed, per ensemble size: ``{C: [[action per seed]
+    per object]}``; ``stats`` (a dict) collects, per C, timings and ties."""
     kw = dict(resample=PAPER_RESAMPLE) if paper else {}
+    sizes = list(ensemble)
+    most = max(sizes)
     if fixed_model:  # one fit (the same for every seed)
-        models = [MHDP(n_iter=n_iter, random_state=0, **kw).fit(train)] * len(seeds)
+        models = [fit_ensemble(train, most, random_state=0, n_iter=n_iter, **kw)] * len(seeds)
     else:
-        models = [MHDP(n_iter=n_iter, random_state=s, **kw).fit(train) for s in seeds]
+        models = [fit_ensemble(train, most, random_state=s, n_iter=n_iter, **kw) for s in seeds]
     stats = {} if stats is None else stats
-    stats.update(seconds=[], refined=0, tied=0, decisions=0)
-    out = []
+    for c in sizes:
+        stats[c] = dict(seconds=[], refined=0, tied=0, decisions=0)
+    out = {c: [] for c in sizes}
     for j in range(test.n_objects):
         v = test.observation(j, ["v"])
-        row = []
-        for m, s in zip(models, seeds):
-            t0 = time.perf_counter()
-            sess = Session(m, v, n_samples=n_samples, n_resamples=n_resamples, random_state=s, calibrate=calibrate, mc=mc)
-            sug = sess.suggest()
-            stats["seconds"].append(time.perf_counter() - t0)
-            stats["refined"] += any(e.n_samples > n_samples for e in sug.gains.values())  # more than one recognition
-            stats["tied"] += bool(sug.tied)
-            stats["decisions"] += 1
-            row.append(sug.action)
-        out.append(row)
+        rows = {c: [] for c in sizes}
+        for ms, s in zip(models, seeds):
+            for c in sizes:
+                st = stats[c]
+                t0 = time.perf_counter()
+                sess = Session(ms[0] if c == 1 else ms[:c], v, n_samples=n_samples, n_resamples=n_resamples,
+                               random_state=s, calibrate=calibrate, mc=mc)
+                sug = sess.suggest()
+                st["seconds"].append(time.perf_counter() - t0)
+                st["refined"] += any(e.n_samples > c * n_samples for e in sug.gains.values())  # more than one recognition
+                st["tied"] += bool(sug.tied)
+                st["decisions"] += 1
+                rows[c].append(sug.action)
+        for c in sizes:
+            out[c].append(rows[c])
     return out
 
 
@@ -83,6 +99,9 @@ def main(argv=None):
                     help="standard errors a lead needs before the cap to stop drawing")
     ap.add_argument("--no-tie-rule", action="store_true",
                     help="at the cap the highest estimate wins (no cheapest-then-first rule)")
+    ap.add_argument("--ensemble", type=int, nargs="+", default=[1], metavar="C",
+                    help="decide by the IG averaged over C models fitted with seeds derived from the seed "
+                         "(several values: each, on the same fits; default 1)")
     args = ap.parse_args(argv)
     mc = AdaptiveMC(k_min=None, z=args.z, max_draws=args.max_draws, break_ties=not args.no_tie_rule, z_stop=args.z_stop)
     train = load_dataset(args.data)
@@ -94,18 +113,24 @@ def main(argv=None):
     what += f", up to {args.max_draws} recognitions per decision (z = {args.z:g}, z_stop = {args.z_stop:g}"
     what += ", no tie rule)" if args.no_tie_rule else ", tie rule)"
     print(f"{test.n_objects} objects, vision first, {args.seeds} {what}, K = {args.samples}")
-    print("R    all seeds agree   pairs with the majority   s/decision (median, mean)   refined   tie rule   seconds")
+    print("R    C    all seeds agree   pairs with the majority   s/decision (median, mean)   refined   tie rule"
+          "   seconds   time vs C=1")
     for r in args.resamples:
         t0 = time.perf_counter()
         st = {}
         acts = first_actions(train, test, seeds, args.samples, r, args.iterations, args.fixed_model, not args.defaults,
-                             args.calibrate, mc=mc, stats=st)
-        unanimous = sum(len(set(a)) == 1 for a in acts) / len(acts)
-        majority = sum(Counter(a).most_common(1)[0][1] for a in acts) / (len(acts) * len(seeds))
-        n = st["decisions"]
-        sec = st["seconds"]
-        print(f"{r:<4d} {unanimous:15.0%}   {majority:23.0%}   {statistics.median(sec):15.3f}, {statistics.mean(sec):5.3f}   "
-              f"{st['refined'] / n:7.0%}   {st['tied'] / n:8.0%}   {time.perf_counter() - t0:7.1f}")
+                             args.calibrate, mc=mc, stats=st, ensemble=args.ensemble)
+        elapsed = time.perf_counter() - t0
+        base = statistics.median(st[min(args.ensemble)]["seconds"])
+        for c in args.ensemble:
+            a_c, s_c = acts[c], st[c]
+            unanimous = sum(len(set(a)) == 1 for a in a_c) / len(a_c)
+            majority = sum(Counter(a).most_common(1)[0][1] for a in a_c) / (len(a_c) * len(seeds))
+            n = s_c["decisions"]
+            sec = s_c["seconds"]
+            print(f"{r:<4d} {c:<4d} {unanimous:15.0%}   {majority:23.0%}   {statistics.median(sec):15.3f}, "
+                  f"{statistics.mean(sec):5.3f}   {s_c['refined'] / n:7.0%}   {s_c['tied'] / n:8.0%}   {elapsed:7.1f}"
+                  f"   {statistics.median(sec) / base:11.2f}")
 
 
 if __name__ == "__main__":
