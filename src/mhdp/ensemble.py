@@ -89,8 +89,6 @@ def fit_ensemble(dataset, n_models: int, random_state=None, **mhdp_params) -> li
     """
     from .model import MHDP
 
-    if "random_state" in mhdp_params:
-        raise InputError("fit_ensemble takes random_state itself; it seeds every model (see ensemble_seeds)")
     seeds = ensemble_seeds(n_models, random_state)
     return [MHDP(random_state=s, **mhdp_params).fit(dataset) for s in seeds]
 

@@ -1,0 +1,191 @@
+"""Decisions averaged over several fitted models: mhdp.ensemble and Session(models, ...)."""
+
+import math
+
+import numpy as np
+import pytest
+
+from mhdp.active import DECISION_MC, ActivePerception, set_code
+from mhdp.ensemble import EnsembleObjective, check_ensemble, decide_ensemble, ensemble_seeds, fit_ensemble
+from mhdp.errors import InputError
+from mhdp.model import MHDP
+from mhdp.objectives import AdaptiveObjective
+from mhdp.selection import Engine
+from mhdp.session import Session
+
+OBJ = 9
+K = 300
+# the settings of the conftest's small_model: the first model of fit_ensemble(..., random_state=0) is that model
+FIT = dict(n_iter=100, split_merge=0)
+
+
+@pytest.fixture(scope="module")
+def models(small_data, small_model):
+    second = MHDP(random_state=ensemble_seeds(2, 0)[1], **FIT).fit(small_data)
+    return [small_model, second]
+
+
+def first_view(small_data, j=OBJ):
+    full = small_data.observation(j)
+    return full, {"m1": full["m1"]}
+
+
+def test_fit_ensemble_is_reproducible_and_starts_with_the_seeds_model(small_data):
+    kw = dict(n_iter=10, split_merge=0)
+    a = fit_ensemble(small_data, 2, random_state=7, **kw)
+    b = fit_ensemble(small_data, 2, random_state=7, **kw)
+    single = MHDP(random_state=7, **kw).fit(small_data)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x.category_counts_, y.category_counts_)
+        for m in x.modalities_:
+            np.testing.assert_array_equal(x.emissions_[m], y.emissions_[m])
+    for m in single.modalities_:
+        np.testing.assert_array_equal(a[0].emissions_[m], single.emissions_[m])
+    assert a[1].random_state == ensemble_seeds(2, 7)[1] != 7
+    assert any(not np.array_equal(a[0].emissions_[m], a[1].emissions_[m]) for m in a[0].modalities_)
+
+
+def test_ensemble_seeds():
+    s0, s1 = ensemble_seeds(4, 0), ensemble_seeds(4, 1)
+    assert s0[0] == 0 and s1[0] == 1 and len(set(s0) | set(s1)) == 8  # no model shared between seeds
+    assert ensemble_seeds(2, 0) == s0[:2]  # a smaller ensemble is the start of a larger one
+    g1, g2 = ensemble_seeds(3, np.random.default_rng(5)), ensemble_seeds(3, np.random.default_rng(5))
+    assert g1 == g2 and len(set(g1)) == 3
+    for bad in (0, -1, 1.5):
+        with pytest.raises(InputError):
+            ensemble_seeds(bad, 0)
+
+
+def test_an_ensemble_of_one_is_the_single_model(small_model, small_data):
+    full, v = first_view(small_data)
+    a = Session(small_model, v, n_samples=K, random_state=5)
+    b = Session([small_model], v, n_samples=K, random_state=5)
+    for _ in range(2):
+        sa, sb = a.suggest(), b.suggest()
+        assert sa == sb
+        a.observe(sa.action, {m: full[m] for m in a.actions[sa.action]})
+        b.observe(sb.action, {m: full[m] for m in b.actions[sb.action]})
+    np.testing.assert_array_equal(a.posterior, b.posterior)
+    assert a.to_json() == b.to_json()
+
+
+def test_ensemble_machinery_with_one_model_matches_the_single_path(small_model, small_data):
+    """EnsembleObjective and decide_ensemble over one model reproduce AdaptiveObjective and ActivePerception.decide."""
+    _, v = first_view(small_data)
+
+    def objective(seed):
+        ap = ActivePerception(small_model, n_samples=K)
+        cache = ap.cache(seed)
+        cache.add(v)
+        return AdaptiveObjective(ap, list(v), None, random_state=np.random.default_rng([seed, 17]), mc=DECISION_MC,
+                                 cache=cache)
+
+    single, ens = objective(5), EnsembleObjective([objective(5)])
+    da = Engine(single, "greedy").next_decision()
+    db = Engine(ens, "greedy").next_decision()
+    assert (da.action, da.gain, da.known, da.errors, da.tied) == (db.action, db.gain, db.known, db.errors, db.tied)
+    assert len(single.decisions) == len(ens.decisions) == 1
+    assert single.decisions[0] == ens.decisions[0]
+    assert max(single.decisions[0].draws.values()) > 1  # the near-tie path was exercised
+    # decide_ensemble on one model from scratch (no draw 0 given) is ActivePerception.decide
+    o1, o2 = objective(11), objective(11)
+    acts = list(o1.actions)
+    assert o1.ap.decide(o1.cache, acts, DECISION_MC) == decide_ensemble([o2.ap], [o2.cache], acts, DECISION_MC)
+
+
+def test_gains_are_the_mean_over_the_models(models, small_data):
+    _, v = first_view(small_data)
+    s = Session(models, v, n_samples=K, random_state=5, mc=None)
+    assert s.seeds == tuple(ensemble_seeds(2, 5)) and s.models == tuple(models) and s.model is models[0]
+    sug = s.suggest()
+    per = [Session(m, v, n_samples=K, random_state=seed, mc=None).suggest() for m, seed in zip(models, s.seeds)]
+    for a, est in sug.gains.items():
+        vals = [p.gains[a].value for p in per]
+        ses = [p.gains[a].stderr for p in per]
+        assert est.value == pytest.approx(np.mean(vals), rel=1e-13, abs=1e-15)
+        assert est.stderr == pytest.approx(math.sqrt(ses[0] ** 2 + ses[1] ** 2) / 2, rel=1e-13)
+    means = {a: np.mean([p.gains[a].value for p in per]) for a in sug.gains}
+    assert sug.action == max(means, key=means.get)
+    # the per-model gains differ (else the test could not tell a mean from one model's value)
+    assert all(per[0].gains[a].value != per[1].gains[a].value for a in sug.gains)
+
+
+def test_refined_decisions_average_every_draw_of_every_model(models, small_data):
+    """With near-ties refined, each action's gain is the mean over its draws of the mean over the models,
+    recomputed here from the documented seeds of every draw."""
+    found = None
+    for j in range(small_data.n_objects):
+        _, v = first_view(small_data, j)
+        s = Session(models, v, n_samples=K, random_state=3)
+        s.suggest()
+        d = s._objective.decisions[0]
+        if max(d.draws.values()) > 1:
+            found = (v, s, d)
+            break
+    assert found is not None, "no object of the small problem had a near-tie"
+    v, s, d = found
+    singles = [Session(m, v, n_samples=K, random_state=seed, mc=None).suggest() for m, seed in zip(models, s.seeds)]
+    mods = frozenset(v)
+    for a, n in d.draws.items():
+        per_draw = []
+        for r in range(n):
+            vals = []
+            for c, (m, seed) in enumerate(zip(models, s.seeds)):
+                if r == 0:
+                    vals.append(singles[c].gains[a].value)
+                    continue
+                ap = ActivePerception(m, n_samples=K)
+                cache = ap.cache(seed)
+                cache.add(v)
+                rng = np.random.default_rng([seed, 1 + set_code(m.modalities_, mods), r,
+                                             1 + set_code(m.modalities_, ap.actions[a])])
+                vals.append(ap.set_gain(cache.redraw(mods, r), [a], random_state=rng).value)
+            per_draw.append(np.mean(vals))
+        assert d.estimates[a].value == pytest.approx(np.mean(per_draw), rel=1e-12, abs=1e-14)
+    sug = s.suggest()
+    assert sug.action == d.action and all(sug.gains[a] == d.estimates[a] for a in d.estimates)
+
+
+def test_observations_reach_every_model(models, small_data):
+    full, v = first_view(small_data)
+    s = Session(models, v, n_samples=K, random_state=5, method="lazy")
+    sug = s.suggest()
+    s.observe(sug.action, {m: full[m] for m in s.actions[sug.action]})
+    for c, (m, seed) in enumerate(zip(models, s.seeds)):
+        t = Session(m, v, n_samples=K, random_state=seed, method="lazy")
+        t.suggest()
+        t.observe(sug.action, {k: full[k] for k in t.actions[sug.action]})
+        np.testing.assert_array_equal(s.posteriors[c], t.posterior)
+    np.testing.assert_array_equal(s.posterior, s.posteriors[0])
+    assert s._objective.confidence() == pytest.approx(np.mean([p.max() for p in s.posteriors]), rel=1e-15)
+    assert s.suggest().action in s.remaining
+    # persistence: the ensemble resumes on the same models, and refuses others
+    t = Session.from_json(models, s.to_json())
+    assert t.suggest() == s.suggest()
+    for p, q in zip(t.posteriors, s.posteriors):
+        np.testing.assert_array_equal(p, q)
+    with pytest.raises(InputError, match="another model"):
+        Session.from_json(models[:1], s.to_json())
+
+
+def test_the_same_seed_gives_the_same_ensemble_session(models, small_data):
+    _, v = first_view(small_data)
+    a = Session(models, v, n_samples=K, random_state=8).suggest()
+    b = Session(models, v, n_samples=K, random_state=8).suggest()
+    c = Session(models, v, n_samples=K, random_state=9).suggest()
+    assert a == b and a.gains != c.gains
+
+
+def test_mismatched_models_raise(models, small_data):
+    _, v = first_view(small_data)
+    fewer = MHDP(n_iter=5, split_merge=0, random_state=0).fit(small_data.subset(modalities=["m1", "m2", "m3"]))
+    with pytest.raises(InputError, match="model 1 of the ensemble has modalities"):
+        Session([models[0], fewer], v, n_samples=K)
+    with pytest.raises(InputError, match="modalities"):
+        check_ensemble([models[0], fewer])
+    with pytest.raises(InputError, match="at least one"):
+        Session([], v, n_samples=K)
+    with pytest.raises(InputError, match="not an MHDP"):
+        check_ensemble([models[0], "model"])
+    with pytest.raises(InputError, match="single model"):
+        Session(models, ["m1"], n_samples=K, cache=ActivePerception(models[0], n_samples=K).cache(0))
