@@ -20,6 +20,13 @@ simulated protocol (:func:`mhdp.protocol.evaluate`, whose adaptive runs *are*
 sessions). Costs, time budgets, stopping rules, actions yielding several
 modalities and adaptive Monte Carlo all work as there.
 
+A session on a sequence of fitted models (:func:`mhdp.ensemble.fit_ensemble`)
+ranks actions by the information gain averaged over them, so that decisions
+do not hang on one state of the training chain (:mod:`mhdp.ensemble`)::
+
+    models = fit_ensemble(train, 4, random_state=0)
+    s = Session(models, {"v": counts_v}, random_state=0)
+
 Separate sessions may run in separate threads on one model: the compiled
 parallel kernels are entered one call at a time (a lock in
 :mod:`mhdp.active`), so threads interleave between kernel calls.
