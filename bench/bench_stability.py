@@ -19,7 +19,8 @@ With ``--ensemble C [C ...]`` seed s fits the models of :func:`mhdp.ensemble.fit
 random_state=s)`` (the first is the model of seed s, the others seeded from [s, 43, c]; the C models of a
 smaller ensemble are the first C of a larger one) and each decision is ``Session(models[:C], ...)``: the action
 maximising the information gain averaged over the C models. The last column is the median decision time
-relative to C = 1 in the same run.
+relative to C = 1 in the same run. ``--regret M`` adds the mean (and largest) regret of the choices: the gain
+lost against the best action under a reference, the gain averaged over M further fits (seeds of their own).
 
 Decisions use the library's default adaptive budget (:data:`mhdp.active.DECISION_MC`: up to 16
 recognitions for near-ties, then the tie rule) unless ``--max-draws 1`` (one recognition, the highest
@@ -79,6 +80,23 @@ def first_actions(train, test, seeds, n_samples, n_resamples, n_iter, fixed_mode
     return out
 
 
+def reference_gains(train, test, n_models, n_samples, n_iter, paper=True, calibrate=False):
+    """Per test object, action -> the information gain averaged over ``n_models`` further fits (mc=None each).
+
+    Their seeds (:func:`mhdp.ensemble.ensemble_seeds` of 1,000,003) are not those of the decisions' models: the
+    reference is the posterior-mean gain of a Bayesian average over training states, measured out of sample.
+    """
+    kw = dict(resample=PAPER_RESAMPLE) if paper else {}
+    models = fit_ensemble(train, n_models, random_state=1_000_003, n_iter=n_iter, **kw)
+    out = []
+    for j in range(test.n_objects):
+        v = test.observation(j, ["v"])
+        per = [Session(m, v, n_samples=n_samples, random_state=m.random_state, calibrate=calibrate, mc=None).suggest()
+               for m in models]
+        out.append({a: statistics.fmean(p.gains[a].value for p in per) for a in per[0].gains})
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(DATA))
@@ -102,6 +120,9 @@ def main(argv=None):
     ap.add_argument("--ensemble", type=int, nargs="+", default=[1], metavar="C",
                     help="decide by the IG averaged over C models fitted with seeds derived from the seed "
                          "(several values: each, on the same fits; default 1)")
+    ap.add_argument("--regret", type=int, default=0, metavar="M",
+                    help="also the mean regret of the choices: the reference gain (averaged over M further fits) of "
+                         "the reference's best action minus that of the chosen one")
     args = ap.parse_args(argv)
     mc = AdaptiveMC(k_min=None, z=args.z, max_draws=args.max_draws, break_ties=not args.no_tie_rule, z_stop=args.z_stop)
     train = load_dataset(args.data)
@@ -113,8 +134,11 @@ def main(argv=None):
     what += f", up to {args.max_draws} recognitions per decision (z = {args.z:g}, z_stop = {args.z_stop:g}"
     what += ", no tie rule)" if args.no_tie_rule else ", tie rule)"
     print(f"{test.n_objects} objects, vision first, {args.seeds} {what}, K = {args.samples}")
+    ref = None
+    if args.regret:
+        ref = reference_gains(train, test, args.regret, args.samples, args.iterations, not args.defaults, args.calibrate)
     print("R    C    all seeds agree   pairs with the majority   s/decision (median, mean)   refined   tie rule"
-          "   seconds   time vs C=1")
+          "   seconds   time vs C=1" + ("   regret (mean, max nats)" if ref else ""))
     for r in args.resamples:
         t0 = time.perf_counter()
         st = {}
@@ -130,7 +154,13 @@ def main(argv=None):
             sec = s_c["seconds"]
             print(f"{r:<4d} {c:<4d} {unanimous:15.0%}   {majority:23.0%}   {statistics.median(sec):15.3f}, "
                   f"{statistics.mean(sec):5.3f}   {s_c['refined'] / n:7.0%}   {s_c['tied'] / n:8.0%}   {elapsed:7.1f}"
-                  f"   {statistics.median(sec) / base:11.2f}")
+                  f"   {statistics.median(sec) / base:11.2f}" + (_regret(ref, a_c) if ref else ""))
+
+
+def _regret(ref, acts):
+    """Mean and max over (object, seed) of the reference gain of the reference's best action minus the chosen one's."""
+    reg = [max(g.values()) - g[a] for g, row in zip(ref, acts) for a in row]
+    return f"   {statistics.fmean(reg):8.4f}, {max(reg):.3f}"
 
 
 if __name__ == "__main__":
