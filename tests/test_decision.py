@@ -194,3 +194,39 @@ def test_plan_with_costs_refines_its_first_step_too(small_model, small_data):
     assert single["a"].n_samples == DECISION_MC.max_draws * K
     res0, single0, _ = plan(ap, {}, cache=cache, random_state=1, method="greedy", mc=None)
     assert res0.ties == {} and all(e.n_samples == K for e in single0.values())
+
+
+def test_indifference_ties_close_gains_without_more_draws(small_model, small_data):
+    import dataclasses
+
+    ap = ActivePerception(small_model, n_samples=K)
+    acts = ["m5", "m4", "m3", "m2"]  # m3 is best for the CLEAR objects: the order puts it third
+    for j in CLEAR:
+        cache = ap.cache(1)
+        cache.add(_obs(small_data, j))
+        d0 = ap.decide(cache, acts, DECISION_MC)
+        zero = ap.decide(cache, acts, dataclasses.replace(DECISION_MC, indifference=0.0))
+        assert zero == d0  # the default margin changes nothing
+        assert d0.action == "m3" and d0.tied == ()
+        gaps = sorted(g for g, _ in d0.gaps.values())
+        # a margin between the nearest and the next gap: the best and the nearest runner-up are tied, the first
+        # of them in the action order is taken, and no more recognitions are drawn
+        eps = 0.5 * (gaps[0] + gaps[1])
+        d1 = ap.decide(cache, acts, dataclasses.replace(DECISION_MC, indifference=eps))
+        near = min(d0.gaps, key=lambda a: d0.gaps[a][0])
+        assert set(d1.tied) == {"m3", near} and d1.action == min(d1.tied, key=acts.index)
+        assert d1.draws == d0.draws and d1.best == "m3"
+        # with costs the cheaper of the tied actions is taken; a margin above every gap ties them all
+        costs = {a: 1.0 for a in acts}
+        costs[acts[-1]] = 0.5
+        d2 = ap.decide(cache, acts, dataclasses.replace(DECISION_MC, indifference=10.0))
+        assert d2.tied == tuple(acts) and d2.action == "m5"
+        d2c = ap.decide(cache, acts, dataclasses.replace(DECISION_MC, indifference=10.0), costs=costs)
+        assert d2c.tied == tuple(acts) and d2c.action == "m2"
+        # no tie rule, no practical ties
+        d3 = ap.decide(cache, acts, dataclasses.replace(DECISION_MC, indifference=10.0, break_ties=False))
+        assert d3.action == "m3" and d3.tied == ()
+    with pytest.raises(InputError, match="indifference"):
+        AdaptiveMC(indifference=-0.1)
+    with pytest.raises(InputError, match="indifference"):
+        AdaptiveMC(indifference=float("nan"))

@@ -41,7 +41,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from . import selection as _sel
-from ._validation import check_int, check_random_state, is_int, normalize_actions, remaining_actions, spawn_seed
+from ._validation import check_int, check_random_state, is_int, is_real, normalize_actions, remaining_actions, spawn_seed
 from ._balance import round_to_total
 from .data import resample_counts
 from .errors import InputError
@@ -150,7 +150,10 @@ class AdaptiveMC:
     statistical tie -- equally good within the estimator's error -- and with
     ``break_ties`` the tie is broken deterministically: the cheapest action,
     then the first in the action order (without it, the highest estimate
-    wins, as with ``max_draws=1``).
+    wins, as with ``max_draws=1``). Actions whose gain lies less than
+    ``indifference`` nats below the best are tied too (a practical tie:
+    whichever is taken, at most that much is lost), whether or not the
+    estimator can tell them apart; they draw no extra recognitions.
 
     Parameters
     ----------
@@ -180,13 +183,15 @@ class AdaptiveMC:
     max_draws: int = 1
     break_ties: bool = True
     z_stop: float = 3.0
+    indifference: float = 0.0
 
     def __post_init__(self):
         k_ok = self.k_min is None or (is_int(self.k_min) and self.k_min >= 2)
         d_ok = is_int(self.max_draws) and 1 <= self.max_draws <= 1024
-        if not (self.target_se > 0 and k_ok and self.z > 0 and d_ok and self.z_stop > 0):
-            raise InputError("adaptive Monte Carlo needs target_se > 0, k_min >= 2 (or None), z > 0, z_stop > 0 and "
-                             f"1 <= max_draws <= 1024, got {self}")
+        i_ok = is_real(self.indifference) and math.isfinite(self.indifference) and self.indifference >= 0
+        if not (self.target_se > 0 and k_ok and self.z > 0 and d_ok and self.z_stop > 0 and i_ok):
+            raise InputError("adaptive Monte Carlo needs target_se > 0, k_min >= 2 (or None), z > 0, z_stop > 0, "
+                             f"1 <= max_draws <= 1024 and indifference >= 0, got {self}")
 
     @property
     def decides(self) -> bool:
@@ -219,7 +224,8 @@ class Decided:
         Action -> number of recognitions its gain was averaged over.
     tied : tuple of str
         Empty when the choice is settled; else the actions within ``z``
-        standard errors of the best at the cap (in action order), among which
+        standard errors of the best at the cap, or less than
+        ``AdaptiveMC.indifference`` below it (in action order), among which
         the tie rule chose.
     gaps : dict
         Action -> ``(gap, stderr)``: how far its (weighted) gain lies below
@@ -462,39 +468,16 @@ class ActivePerception:
                 draws[a].append((got[0], None, got[1][1]))  # an exact value
             else:
                 evaluate(a, 0)
-        n = 1
 
         def result(choice, best, tied, gaps):
             return Decided(choice, {a: _mean_estimate(d) for a, d in draws.items()}, {a: len(d) for a, d in draws.items()},
                            tied, gaps, best)
 
-        while True:
-            last = n >= mc.max_draws
-            # before the cap a decision stops only on a clear lead (z_stop); at the cap z separates
-            best, rest, gaps = _contenders(actions, draws, w, mc.z if last else max(mc.z, mc.z_stop))
-            if not rest:
-                return result(best, best, (), gaps)
-            exact = all(d[-1][0].stderr == 0 for a, d in draws.items() if a in rest or a == best)
-            if exact:
-                best, rest, gaps = _contenders(actions, draws, w, mc.z)
-                if not rest:
-                    return result(best, best, (), gaps)
-            if last or exact:
-                break
-            # the first refinement draws three more (a spread between draws has some degrees of freedom), then doubles
-            new = min(4 if n == 1 else 2 * n, mc.max_draws)
-            group = [a for a in actions if a == best or a in rest]
-            for r in range(n, new):
-                for a in group:
-                    if len(draws[a]) == r:
-                        evaluate(a, r)
-            n = new
-        tied = tuple(a for a in actions if a == best or a in rest)
-        choice = best
-        if mc.break_ties:
-            cost = (lambda a: float(costs[a])) if costs is not None else (lambda a: 1.0)
-            choice = min(tied, key=lambda a: (cost(a), actions.index(a)))
-        return result(choice, best, tied, gaps)
+        def exact(group):
+            return all(draws[a][-1][0].stderr == 0 for a in group)
+
+        return decision_loop(actions, mc, costs, draws, evaluate, lambda z: _contenders(actions, draws, w, z), exact,
+                             result)
 
     def adaptive_gain(self, recognition, actions: Sequence[str], mc: AdaptiveMC, threshold: float | None = None,
                       random_state=None) -> IGEstimate:
@@ -562,9 +545,15 @@ def _difference(da, db, wa, wb):
     return float(np.mean(diffs)), se
 
 
-def _contenders(actions, draws, w, z):
-    """The action of highest mean (weighted) gain -- the first on exact ties -- and those not ``z`` SE below it."""
-    means = {a: w[a] * float(np.mean([d[0].value for d in draws[a]])) for a in actions}
+def _contenders(actions, draws, w, z, value=lambda d: d[0].value, difference=None):
+    """The action of highest mean (weighted) gain -- the first on exact ties -- and those not ``z`` SE below it.
+
+    ``value(draw)`` is a draw's gain and ``difference(da, db, wa, wb)`` the
+    mean and SE of a weighted difference over common draws (default
+    :func:`_difference`); an ensemble passes its own.
+    """
+    difference = _difference if difference is None else difference
+    means = {a: w[a] * float(np.mean([value(d) for d in draws[a]])) for a in actions}
     best = actions[0]
     for a in actions[1:]:
         if means[a] > means[best]:
@@ -573,11 +562,52 @@ def _contenders(actions, draws, w, z):
     for a in actions:
         if a == best:
             continue
-        d, se = _difference(draws[best], draws[a], w[best], w[a])
+        d, se = difference(draws[best], draws[a], w[best], w[a])
         gaps[a] = (d, se)
         if not d > z * se:
             rest.append(a)
     return best, rest, gaps
+
+
+def decision_loop(actions, mc: AdaptiveMC, costs, draws, evaluate, contenders, exact, result):
+    """The refinement loop of a decision (:meth:`ActivePerception.decide`, :func:`mhdp.ensemble.decide_ensemble`).
+
+    ``draws`` maps each action to its draws so far (one each to start);
+    ``evaluate(a, r)`` appends draw ``r`` of action ``a``; ``contenders(z)``
+    returns ``(best, rest, gaps)`` (see :func:`_contenders`); ``exact(group)``
+    says whether the last draws of those actions are exact values;
+    ``result(choice, best, tied, gaps)`` builds the answer.
+    """
+    n = 1
+    while True:
+        last = n >= mc.max_draws
+        # before the cap a decision stops only on a clear lead (z_stop); at the cap z separates
+        best, rest, gaps = contenders(mc.z if last else max(mc.z, mc.z_stop))
+        if not rest:
+            break
+        done = exact([a for a in actions if a == best or a in rest])
+        if done:
+            best, rest, gaps = contenders(mc.z)
+            if not rest:
+                break
+        if last or done:
+            break
+        # the first refinement draws three more (a spread between draws has some degrees of freedom), then doubles
+        new = min(4 if n == 1 else 2 * n, mc.max_draws)
+        group = [a for a in actions if a == best or a in rest]
+        for r in range(n, new):
+            for a in group:
+                if len(draws[a]) == r:
+                    evaluate(a, r)
+        n = new
+    if not mc.break_ties:
+        return result(best, best, tuple(a for a in actions if a == best or a in rest) if rest else (), gaps)
+    # statistical ties (within z SE at the end), and practical ones (less than ``indifference`` below the best)
+    tied = tuple(a for a in actions if a == best or a in rest or (a in gaps and gaps[a][0] < mc.indifference))
+    if len(tied) < 2:
+        return result(best, best, (), gaps)
+    cost = (lambda a: float(costs[a])) if costs is not None else (lambda a: 1.0)
+    return result(min(tied, key=lambda a: (cost(a), actions.index(a))), best, tied, gaps)
 
 
 def _chain_prefix(recognition, n_samples):

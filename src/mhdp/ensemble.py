@@ -39,7 +39,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from ._validation import check_int, check_random_state, is_int, spawn_seed
-from .active import Decided, _difference, _mean_estimate, set_code
+from .active import Decided, _contenders, _difference, _mean_estimate, decision_loop, set_code
 from .errors import InputError
 from .infogain import IGEstimate
 
@@ -166,24 +166,6 @@ def _draw_value(entry) -> float:
     return sum(e[0].value for e in entry) / len(entry)
 
 
-def _contenders(actions, draws, w, z):
-    """The action of highest mean (weighted) averaged gain -- the first on exact ties -- and those not ``z`` SE below."""
-    means = {a: w[a] * float(np.mean([_draw_value(d) for d in draws[a]])) for a in actions}
-    best = actions[0]
-    for a in actions[1:]:
-        if means[a] > means[best]:
-            best = a
-    rest, gaps = [], {}
-    for a in actions:
-        if a == best:
-            continue
-        d, se = _ensemble_difference(draws[best], draws[a], w[best], w[a])
-        gaps[a] = (d, se)
-        if not d > z * se:
-            rest.append(a)
-    return best, rest, gaps
-
-
 def decide_ensemble(aps: Sequence, caches: Sequence, actions: Sequence[str], mc, *, modalities=None, costs=None,
                     first: Sequence | None = None, memos: Sequence | None = None) -> Decided:
     """:meth:`mhdp.active.ActivePerception.decide` over C models: the best action by the gain averaged over them.
@@ -264,37 +246,18 @@ def decide_ensemble(aps: Sequence, caches: Sequence, actions: Sequence[str], mc,
 
     for a in actions:
         evaluate(a, 0)
-    n = 1
 
     def result(choice, best, tied, gaps):
         est = {a: _mean_estimate([(_combine([e[0] for e in entry]),) for entry in d]) for a, d in draws.items()}
         return Decided(choice, est, {a: len(d) for a, d in draws.items()}, tied, gaps, best)
 
-    while True:
-        last = n >= mc.max_draws
-        best, rest, gaps = _contenders(actions, draws, w, mc.z if last else max(mc.z, mc.z_stop))
-        if not rest:
-            return result(best, best, (), gaps)
-        exact = all(e[0].stderr == 0 for a, d in draws.items() if a in rest or a == best for e in d[-1])
-        if exact:
-            best, rest, gaps = _contenders(actions, draws, w, mc.z)
-            if not rest:
-                return result(best, best, (), gaps)
-        if last or exact:
-            break
-        new = min(4 if n == 1 else 2 * n, mc.max_draws)
-        group = [a for a in actions if a == best or a in rest]
-        for r in range(n, new):
-            for a in group:
-                if len(draws[a]) == r:
-                    evaluate(a, r)
-        n = new
-    tied = tuple(a for a in actions if a == best or a in rest)
-    choice = best
-    if mc.break_ties:
-        cost = (lambda a: float(costs[a])) if costs is not None else (lambda a: 1.0)
-        choice = min(tied, key=lambda a: (cost(a), actions.index(a)))
-    return result(choice, best, tied, gaps)
+    def exact(group):
+        return all(e[0].stderr == 0 for a in group for e in draws[a][-1])
+
+    def contenders(z):
+        return _contenders(actions, draws, w, z, value=_draw_value, difference=_ensemble_difference)
+
+    return decision_loop(actions, mc, costs, draws, evaluate, contenders, exact, result)
 
 
 class EnsembleObjective:
