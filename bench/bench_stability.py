@@ -117,6 +117,9 @@ def main(argv=None):
                     help="standard errors a lead needs before the cap to stop drawing")
     ap.add_argument("--no-tie-rule", action="store_true",
                     help="at the cap the highest estimate wins (no cheapest-then-first rule)")
+    ap.add_argument("--indifference", type=float, default=DECISION_MC.indifference,
+                    help="gains closer to the best than this share of it are a tie for the tie rule "
+                         f"(AdaptiveMC(indifference=...); default {DECISION_MC.indifference:g})")
     ap.add_argument("--ensemble", type=int, nargs="+", default=[1], metavar="C",
                     help="decide by the IG averaged over C models fitted with seeds derived from the seed "
                          "(several values: each, on the same fits; default 1)")
@@ -124,14 +127,16 @@ def main(argv=None):
                     help="also the mean regret of the choices: the reference gain (averaged over M further fits) of "
                          "the reference's best action minus that of the chosen one")
     args = ap.parse_args(argv)
-    mc = AdaptiveMC(k_min=None, z=args.z, max_draws=args.max_draws, break_ties=not args.no_tie_rule, z_stop=args.z_stop)
+    mc = AdaptiveMC(k_min=None, z=args.z, max_draws=args.max_draws, break_ties=not args.no_tie_rule, z_stop=args.z_stop,
+                    indifference=args.indifference)
     train = load_dataset(args.data)
     test = load_dataset(args.data, split="test")
     seeds = list(range(args.seeds))
     what = "session seeds on one model" if args.fixed_model else "seeds of model and session"
     what += ", the library's defaults" if args.defaults else ", the paper's N^m (random resampling)"
     what += ", calibrated IG" if args.calibrate else ""
-    what += f", up to {args.max_draws} recognitions per decision (z = {args.z:g}, z_stop = {args.z_stop:g}"
+    what += (f", up to {args.max_draws} recognitions per decision (z = {args.z:g}, z_stop = {args.z_stop:g}, "
+             f"indifference = {args.indifference:g}")
     what += ", no tie rule)" if args.no_tie_rule else ", tie rule)"
     print(f"{test.n_objects} objects, vision first, {args.seeds} {what}, K = {args.samples}")
     ref = None

@@ -211,22 +211,24 @@ def test_indifference_ties_close_gains_without_more_draws(small_model, small_dat
         gaps = sorted(g for g, _ in d0.gaps.values())
         # a margin between the nearest and the next gap: the best and the nearest runner-up are tied, the first
         # of them in the action order is taken, and no more recognitions are drawn
-        eps = 0.5 * (gaps[0] + gaps[1])
+        eps = 0.5 * (gaps[0] + gaps[1]) / d0.estimates["m3"].value  # a share of the best gain
         d1 = ap.decide(cache, acts, dataclasses.replace(DECISION_MC, indifference=eps))
         near = min(d0.gaps, key=lambda a: d0.gaps[a][0])
         assert set(d1.tied) == {"m3", near} and d1.action == min(d1.tied, key=acts.index)
         assert d1.draws == d0.draws and d1.best == "m3"
-        # with costs the cheaper of the tied actions is taken; a margin above every gap ties them all
+        # a margin above every gap ties them all; with costs the cheapest of the tied actions is taken
         costs = {a: 1.0 for a in acts}
         costs[acts[-1]] = 0.5
-        d2 = ap.decide(cache, acts, dataclasses.replace(DECISION_MC, indifference=10.0))
+        d2 = ap.decide(cache, acts, dataclasses.replace(DECISION_MC, indifference=0.999))
         assert d2.tied == tuple(acts) and d2.action == "m5"
-        d2c = ap.decide(cache, acts, dataclasses.replace(DECISION_MC, indifference=10.0), costs=costs)
+        d2c = ap.decide(cache, acts, dataclasses.replace(DECISION_MC, indifference=0.999), costs=costs)
         assert d2c.tied == tuple(acts) and d2c.action == "m2"
         # no tie rule, no practical ties
-        d3 = ap.decide(cache, acts, dataclasses.replace(DECISION_MC, indifference=10.0, break_ties=False))
+        d3 = ap.decide(cache, acts, dataclasses.replace(DECISION_MC, indifference=0.999, break_ties=False))
         assert d3.action == "m3" and d3.tied == ()
     with pytest.raises(InputError, match="indifference"):
         AdaptiveMC(indifference=-0.1)
     with pytest.raises(InputError, match="indifference"):
         AdaptiveMC(indifference=float("nan"))
+    with pytest.raises(InputError, match="indifference"):
+        AdaptiveMC(indifference=1.0)

@@ -150,10 +150,11 @@ class AdaptiveMC:
     statistical tie -- equally good within the estimator's error -- and with
     ``break_ties`` the tie is broken deterministically: the cheapest action,
     then the first in the action order (without it, the highest estimate
-    wins, as with ``max_draws=1``). Actions whose gain lies less than
-    ``indifference`` nats below the best are tied too (a practical tie:
-    whichever is taken, at most that much is lost), whether or not the
-    estimator can tell them apart; they draw no extra recognitions.
+    wins, as with ``max_draws=1``). Actions whose gain falls short of the
+    best by less than the share ``indifference`` of the best gain are tied
+    too (a practical tie: whichever is taken, at most that share is lost),
+    whether or not the estimator can tell them apart; they draw no extra
+    recognitions.
 
     Parameters
     ----------
@@ -188,10 +189,10 @@ class AdaptiveMC:
     def __post_init__(self):
         k_ok = self.k_min is None or (is_int(self.k_min) and self.k_min >= 2)
         d_ok = is_int(self.max_draws) and 1 <= self.max_draws <= 1024
-        i_ok = is_real(self.indifference) and math.isfinite(self.indifference) and self.indifference >= 0
+        i_ok = is_real(self.indifference) and math.isfinite(self.indifference) and 0 <= self.indifference < 1
         if not (self.target_se > 0 and k_ok and self.z > 0 and d_ok and self.z_stop > 0 and i_ok):
             raise InputError("adaptive Monte Carlo needs target_se > 0, k_min >= 2 (or None), z > 0, z_stop > 0, "
-                             f"1 <= max_draws <= 1024 and indifference >= 0, got {self}")
+                             f"1 <= max_draws <= 1024 and 0 <= indifference < 1, got {self}")
 
     @property
     def decides(self) -> bool:
@@ -224,8 +225,8 @@ class Decided:
         Action -> number of recognitions its gain was averaged over.
     tied : tuple of str
         Empty when the choice is settled; else the actions within ``z``
-        standard errors of the best at the cap, or less than
-        ``AdaptiveMC.indifference`` below it (in action order), among which
+        standard errors of the best at the cap, or closer to it than the share
+        ``AdaptiveMC.indifference`` of its gain (in action order), among which
         the tie rule chose.
     gaps : dict
         Action -> ``(gap, stderr)``: how far its (weighted) gain lies below
@@ -566,7 +567,7 @@ def _contenders(actions, draws, w, z, value=lambda d: d[0].value, difference=Non
         gaps[a] = (d, se)
         if not d > z * se:
             rest.append(a)
-    return best, rest, gaps
+    return best, rest, gaps, means[best]
 
 
 def decision_loop(actions, mc: AdaptiveMC, costs, draws, evaluate, contenders, exact, result):
@@ -574,7 +575,7 @@ def decision_loop(actions, mc: AdaptiveMC, costs, draws, evaluate, contenders, e
 
     ``draws`` maps each action to its draws so far (one each to start);
     ``evaluate(a, r)`` appends draw ``r`` of action ``a``; ``contenders(z)``
-    returns ``(best, rest, gaps)`` (see :func:`_contenders`); ``exact(group)``
+    returns ``(best, rest, gaps, best's mean)`` (see :func:`_contenders`); ``exact(group)``
     says whether the last draws of those actions are exact values;
     ``result(choice, best, tied, gaps)`` builds the answer.
     """
@@ -582,12 +583,12 @@ def decision_loop(actions, mc: AdaptiveMC, costs, draws, evaluate, contenders, e
     while True:
         last = n >= mc.max_draws
         # before the cap a decision stops only on a clear lead (z_stop); at the cap z separates
-        best, rest, gaps = contenders(mc.z if last else max(mc.z, mc.z_stop))
+        best, rest, gaps, top = contenders(mc.z if last else max(mc.z, mc.z_stop))
         if not rest:
             break
         done = exact([a for a in actions if a == best or a in rest])
         if done:
-            best, rest, gaps = contenders(mc.z)
+            best, rest, gaps, top = contenders(mc.z)
             if not rest:
                 break
         if last or done:
@@ -602,8 +603,10 @@ def decision_loop(actions, mc: AdaptiveMC, costs, draws, evaluate, contenders, e
         n = new
     if not mc.break_ties:
         return result(best, best, tuple(a for a in actions if a == best or a in rest) if rest else (), gaps)
-    # statistical ties (within z SE at the end), and practical ones (less than ``indifference`` below the best)
-    tied = tuple(a for a in actions if a == best or a in rest or (a in gaps and gaps[a][0] < mc.indifference))
+    # statistical ties (within z SE at the end), and practical ones (less than a share ``indifference`` of the
+    # best gain below it)
+    margin = mc.indifference * top
+    tied = tuple(a for a in actions if a == best or a in rest or (a in gaps and gaps[a][0] < margin))
     if len(tied) < 2:
         return result(best, best, (), gaps)
     cost = (lambda a: float(costs[a])) if costs is not None else (lambda a: 1.0)
