@@ -226,3 +226,19 @@ def test_estimates_do_not_depend_on_the_blas_thread_count():
             runs.append((label_information_gain(pi, q, ems, [50], n_samples=None, random_state=0),
                          information_gain(pi, ems, [50], n_samples=None, random_state=0)))
     assert runs[0] == runs[1]  # bit for bit (the mixture products' rounding changed with BLAS threads)
+
+
+def test_session_label_posterior(small_model, small_data):
+    from mhdp.ensemble import fit_ensemble
+    from mhdp.session import Session
+
+    obs = small_data.observation(9)
+    s = Session(small_model, obs, n_samples=200, random_state=0, mc=None)
+    lp = s.label_posterior
+    table = label_table(small_model)
+    assert list(lp) == list(table.labels) and sum(lp.values()) == pytest.approx(1.0)
+    assert np.allclose(list(lp.values()), table.posterior(s.recognition))
+    models = fit_ensemble(small_data, 2, random_state=0, n_iter=30, split_merge=0)
+    e = Session(models, obs, n_samples=200, random_state=0, mc=None)
+    each = [label_table(m).posterior(p) for m, p in zip(models, e.posteriors)]
+    assert np.allclose(list(e.label_posterior.values()), np.mean(each, axis=0))

@@ -46,6 +46,7 @@ from .active import DECISION_MC, ActivePerception, AdaptiveMC
 from .ensemble import EnsembleObjective, check_ensemble, ensemble_seeds
 from .errors import InputError
 from .infogain import IGEstimate
+from .labels import label_table
 from .objectives import AdaptiveObjective
 from .selection import Engine
 
@@ -233,6 +234,7 @@ class Session:
             caches = [cache]
             initial = list(observed)
         self._cache = cache
+        self._label_tables = None
         self._pending_obs: Mapping | None = None
         objectives = [AdaptiveObjective(ap, initial, self._reveal, random_state=np.random.default_rng([s, 17]),
                                         mc=mc, combine=combine, cache=c) for ap, s, c in zip(aps, self.seeds, caches)]
@@ -286,6 +288,23 @@ class Session:
     def category(self) -> int:
         """The most probable category (``C`` = not yet seen)."""
         return int(np.argmax(self.recognition.posterior))
+
+    @property
+    def label_posterior(self) -> dict:
+        """Label -> P(label | everything observed), ``sum_k P(k | X) P(label | k)`` (:func:`mhdp.labels.label_table`).
+
+        Needs the model's training labels. An ensemble averages its models' label posteriors: labels, unlike
+        categories, are shared by the models.
+        """
+        if self._label_tables is None:
+            self._label_tables = [self._ap.label_table or label_table(self.model)] + [label_table(m) for m in self.models[1:]]
+        objs = getattr(self._objective, "objectives", [self._objective])
+        probs = [t.posterior(o.recognition) for t, o in zip(self._label_tables, objs)]
+        values = self._label_tables[0].labels
+        if any(not np.array_equal(t.labels, values) for t in self._label_tables[1:]):
+            raise InputError("the models of the ensemble were fitted on different labels")
+        mean = np.mean(probs, axis=0)
+        return {int(v): float(p) for v, p in zip(values, mean)}
 
     @property
     def n_evaluations(self) -> int:
