@@ -54,6 +54,7 @@ __all__ = [
     "ActivePerception",
     "AdaptiveMC",
     "DECISION_MC",
+    "STABLE_MC",
     "Decided",
     "RecognitionCache",
     "kl_divergence",
@@ -206,6 +207,12 @@ class AdaptiveMC:
 #: actions within 2 standard errors of the best are a tie, broken by cost, then action order. The paper's
 #: reproductions (:mod:`mhdp.experiments`) pass ``mc=None``.
 DECISION_MC = AdaptiveMC(k_min=None, z=2.0, max_draws=16)
+
+#: :data:`DECISION_MC` that also treats gains within 5% of the best as a tie (broken by cost, then action order):
+#: for decisions that must be reproducible across training seeds, with an ensemble of fitted models
+#: (``Session(fit_ensemble(data, 4), ..., mc=STABLE_MC)``; ``bench/README.md``, ``bench_stability.py``). Each
+#: decision gives up at most 5% of the best expected gain.
+STABLE_MC = AdaptiveMC(k_min=None, z=2.0, max_draws=16, indifference=0.05)
 
 
 @dataclasses.dataclass(frozen=True)
