@@ -260,3 +260,15 @@ def test_plan_and_evaluate_with_the_label_target(model_file, data_dir, object_di
     res = json.loads(capsys.readouterr().out)
     assert res["reference_rule"] == "label-posterior" and len(res["greedy"]["accuracy"]) == 5
     assert main(["plan", str(model_file), str(object_dir), "--observed", "m1", "--target", "label"]) == 2
+
+
+def test_indifference_option(model_file, data_dir, object_dir, capsys):
+    base = ["plan", str(model_file), str(object_dir), "--observed", "m1", "--samples", "200", "--json"]
+    assert main(base + ["--indifference", "0.99"]) == 0  # every action within 99% of the best: the first is taken
+    assert json.loads(capsys.readouterr().out)["plan"] == ["m2"]
+    assert main(base + ["--indifference", "-0.1"]) == 2
+    assert "indifference" in capsys.readouterr().err
+    assert main(["evaluate", str(model_file), str(data_dir), "--observed", "m1", "--methods", "greedy", "--samples",
+                 "100", "--indifference", "0.99", "--json", "-q"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert all(seq[0] == "m2" for seq in res["greedy"]["sequences"])

@@ -11,6 +11,7 @@ output when no file (or ``-``) is given. ``--seed`` defaults to 0 everywhere.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import warnings
@@ -352,7 +353,7 @@ def _cost_opts(args, actions, candidates) -> dict:
 
 def cmd_plan(args):
     from ._validation import normalize_actions, remaining_actions
-    from .active import ActivePerception, plan, resample_agreement
+    from .active import DECISION_MC, ActivePerception, plan, resample_agreement
 
     target = _json_target(args.json)
     model = _load_model(args.model)
@@ -374,7 +375,8 @@ def cmd_plan(args):
     budget = None if opts["time_budget"] is not None else args.budget
     cache = ap.cache(args.seed)
     cache.add(obs)
-    res, single, rec = plan(ap, obs, budget=budget, method=args.method, random_state=args.seed, cache=cache, **opts)
+    mc = dataclasses.replace(DECISION_MC, indifference=args.indifference)
+    res, single, rec = plan(ap, obs, budget=budget, method=args.method, random_state=args.seed, cache=cache, mc=mc, **opts)
     agree = resample_agreement(ap, cache, res.sequence[0], cand, random_state=args.seed) if res.sequence else None
     stop = {"gain": "stop_gain", "time": "budget", "budget": None, "exhausted": None, None: None}.get(res.stopped_by)
     doc = {"object": name, "observed": observed, "method": args.method, "plan": list(res.sequence),
@@ -414,6 +416,7 @@ def cmd_evaluate(args):
     actions = normalize_actions(_actions_arg(args.actions) or model.actions_, model.modalities_)
     opts = _cost_opts(args, actions, remaining_actions(actions, initial))
     mc = DECISION_MC if args.adaptive_mc is None else AdaptiveMC(target_se=args.adaptive_mc, max_draws=DECISION_MC.max_draws)
+    mc = dataclasses.replace(mc, indifference=args.indifference)
     res = evaluate(model, test, initial, methods, actions=actions, n_samples=args.samples, seeds=args.seeds,
                    random_state=args.seed, reference=args.reference, progress=not args.quiet, mc=mc,
                    n_resamples=args.resamples, calibrate=args.calibrate, target=args.target, **opts, **_execution(args))
@@ -586,6 +589,12 @@ def _parser_recognize_info(sub):
     i.set_defaults(func=cmd_info)
 
 
+def _add_indifference(p):
+    p.add_argument("--indifference", type=_number("--indifference", maximum=0.99), default=0.0, metavar="F",
+                   help="actions whose gain falls short of the best by less than this share of it are a tie, broken "
+                        "by cost, then action order (default 0; 0.05 is STABLE_MC)")
+
+
 def _add_target(p):
     p.add_argument("--target", default="category", choices=("category", "labels"),
                    help="what the information gain is about: the category (the paper; default) or the label, with "
@@ -608,6 +617,7 @@ def _parser_plan_evaluate(sub):
     _add_resamples(p)
     _add_calibrate(p)
     _add_target(p)
+    _add_indifference(p)
     _add_seed(p)
     _add_cost_options(p)
     _add_json(p)
@@ -623,6 +633,7 @@ def _parser_plan_evaluate(sub):
     _add_resamples(e)
     _add_calibrate(e)
     _add_target(e)
+    _add_indifference(e)
     e.add_argument("--seeds", type=_pos_int, default=1, help="repeat the protocol with this many seeds (default 1)")
     _add_seed(e)
     e.add_argument("--reference", default="auto", choices=REFERENCES,
