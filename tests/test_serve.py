@@ -178,3 +178,18 @@ def test_each_answer_flushed_in_order_and_blank_lines_skipped(model, synthetic_s
     assert out.flushed_at[:3] == [1, 2, 3]
     ans = _strict(out.getvalue())
     assert [a["ok"] for a in ans] == [True, True, False]
+
+
+def test_label_target(model, synthetic_small):
+    from mhdp.session import Session
+
+    obs = {"m1": counts(synthetic_small, 4, "m1")}
+    a = run(model, [{"op": "start", "id": 1, "observe": obs, "target": "labels", "n_samples": K},
+                    {"op": "suggest", "id": 1},
+                    {"op": "start", "id": 2, "observe": obs, "target": "label"}])
+    s = Session(model, {"m1": np.array(obs["m1"])}, n_samples=K, random_state=0, target="labels")
+    want = s.label_posterior
+    assert a[0]["ok"] and a[0]["label_posterior"] == pytest.approx({str(k): v for k, v in want.items()})
+    assert a[1]["action"] == s.suggest().action
+    assert not a[2]["ok"] and "target" in a[2]["error"]
+    assert "label_posterior" not in run(model, [{"op": "start", "id": 1, "observe": obs, "n_samples": K}])[0]

@@ -5,7 +5,7 @@ order, each flushed at once. Many sessions live side by side, keyed by their
 ``id`` (a string or an integer, chosen by the client). Requests::
 
     {"op": "start", "id": "a", "observe": {"v": [3, 0, 5]}}    # optional keys: method, costs,
-        # time_budget, stop_gain, stop_confidence, n_samples, seed; or "state" (from "save") to resume
+        # time_budget, stop_gain, stop_confidence, n_samples, seed, target; or "state" (from "save") to resume
     {"op": "suggest", "id": "a"}
     {"op": "observe", "id": "a", "action": "ah", "counts": {"ah": [1, 2, 0]}}
     {"op": "posterior", "id": "a"}
@@ -44,7 +44,7 @@ __all__ = ["serve", "handle", "SessionServer", "OPS", "START_OPTIONS"]
 #: The operations a request may name.
 OPS = ("start", "suggest", "observe", "posterior", "save", "end")
 #: Optional keys of a ``start`` request (``seed`` is the session's ``random_state``).
-START_OPTIONS = ("method", "costs", "time_budget", "stop_gain", "stop_confidence", "n_samples", "seed")
+START_OPTIONS = ("method", "costs", "time_budget", "stop_gain", "stop_confidence", "n_samples", "seed", "target")
 
 _KEYS = {
     "start": {"op", "id", "observe", "state", *START_OPTIONS},
@@ -88,6 +88,10 @@ def _start_option(key: str, value):
         if value not in ("greedy", "lazy", "random"):
             raise InputError(f"start: method must be 'greedy', 'lazy' or 'random', got {value!r}")
         return value
+    if key == "target":
+        if value not in ("category", "labels"):
+            raise InputError(f"start: target must be 'category' or 'labels', got {value!r}")
+        return value
     if value is None:
         if key in ("method", "n_samples", "seed"):
             raise InputError(f"start: {key} cannot be null")
@@ -104,13 +108,16 @@ def _start_option(key: str, value):
 
 
 def _state(s) -> dict:
-    return {
+    out = {
         "posterior": [_num(p) for p in np.asarray(s.posterior, dtype=np.float64)],
         "category": int(s.category),
         "history": list(s.history),
         "spent": _num(s.spent),
         "remaining": list(s.remaining),
     }
+    if s._ap.target == "labels":
+        out["label_posterior"] = {str(k): _num(v) for k, v in s.label_posterior.items()}
+    return out
 
 
 class SessionServer:
