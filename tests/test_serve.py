@@ -193,3 +193,34 @@ def test_label_target(model, synthetic_small):
     assert a[1]["action"] == s.suggest().action
     assert not a[2]["ok"] and "target" in a[2]["error"]
     assert "label_posterior" not in run(model, [{"op": "start", "id": 1, "observe": obs, "n_samples": K}])[0]
+
+
+def test_an_ensemble_behind_the_server(synthetic_small, tmp_path, capsys, monkeypatch):
+    from mhdp.cli import main
+    from mhdp.ensemble import fit_ensemble
+    from mhdp.session import Session
+
+    models = fit_ensemble(synthetic_small, 2, random_state=0, n_iter=20, split_merge=0)
+    obs = {"m1": counts(synthetic_small, 7, "m1")}
+    reqs = [{"op": "start", "id": "e", "observe": obs, "n_samples": K, "seed": 3}, {"op": "suggest", "id": "e"},
+            {"op": "save", "id": "e"}]
+    a = run(models, reqs)
+    s = Session(models, {"m1": np.array(obs["m1"])}, n_samples=K, random_state=3)
+    sug = s.suggest()
+    assert a[1]["action"] == sug.action and a[1]["gain"] == pytest.approx(sug.gain)
+    resumed = run(models, [{"op": "start", "id": "r", "state": a[2]["state"]}, {"op": "suggest", "id": "r"}])
+    assert resumed[1]["action"] == sug.action
+    # the command line: several model files are an ensemble
+    files = [str(m.save(tmp_path / f"m{c}.npz")) for c, m in enumerate(models)]
+    monkeypatch.setattr("sys.stdin", io.StringIO("\n".join(json.dumps(r) for r in reqs[:2]) + "\n"))
+    assert main(["serve", *files, "--samples", str(K)]) == 0
+    out = _strict(capsys.readouterr().out)
+    assert out[1]["action"] == sug.action and out[1]["gain"] == pytest.approx(sug.gain)
+    from mhdp.datasets import synthetic
+    from mhdp.model import MHDP
+
+    other = MHDP(n_iter=5, split_merge=0, random_state=0).fit(synthetic(n_modalities=2, random_state=1))
+    bad = other.save(tmp_path / "bad.npz")
+    monkeypatch.setattr("sys.stdin", io.StringIO(""))
+    assert main(["serve", files[0], str(bad)]) == 2  # not an ensemble: other modalities
+    assert "modalities" in capsys.readouterr().err

@@ -467,8 +467,11 @@ def _reproduce(args, ex, log):
 def cmd_serve(args):
     from .serve import serve
 
-    model = _load_model(args.model)
-    serve(model, sys.stdin, sys.stdout, n_samples=args.samples)
+    from .active import DECISION_MC
+
+    models = [_load_model(m) for m in args.model]
+    mc = dataclasses.replace(DECISION_MC, indifference=args.indifference)
+    serve(models[0] if len(models) == 1 else models, sys.stdin, sys.stdout, n_samples=args.samples, mc=mc)
     return 0
 
 
@@ -691,8 +694,11 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("serve", help="active-perception sessions over JSON lines on stdin/stdout",
                        description="Active-perception sessions for a controller in any language: JSON lines on standard "
                                    "input, one answer per request on standard output (see the README).")
-    s.add_argument("model", help="model file (.npz)")
+    s.add_argument("model", nargs="+", metavar="MODEL",
+                   help="model file (.npz); several (fitted on the same data with different --seed): an ensemble, "
+                        "actions ranked by the information gain averaged over them")
     _add_samples(s, 5000)
+    _add_indifference(s)
     s.set_defaults(func=cmd_serve)
     return p
 

@@ -125,8 +125,11 @@ class SessionServer:
 
     Parameters
     ----------
-    model : MHDP
-        A fitted model, shared by every session.
+    model : MHDP or sequence of MHDP
+        A fitted model, shared by every session, or an ensemble (several
+        models fitted on the same data with different seeds): every session
+        then ranks actions by the gain averaged over them (see
+        :class:`mhdp.session.Session`).
     **session_defaults
         Keyword arguments of :class:`mhdp.session.Session` used when a
         ``start`` request does not set them (a request's ``seed`` is its
@@ -136,7 +139,13 @@ class SessionServer:
     def __init__(self, model, **session_defaults):
         from .session import Session
 
-        model._check_fitted()
+        if isinstance(model, (list, tuple)):
+            from .ensemble import check_ensemble
+
+            model = check_ensemble(model)
+            model = model[0] if len(model) == 1 else list(model)
+        else:
+            model._check_fitted()
         self._Session = Session
         self.model = model
         self.session_defaults = dict(session_defaults)
@@ -248,8 +257,8 @@ def serve(model, infile, outfile, **session_defaults) -> int:
 
     Parameters
     ----------
-    model : MHDP
-        A fitted model.
+    model : MHDP or sequence of MHDP
+        A fitted model, or an ensemble (see :class:`SessionServer`).
     infile, outfile : text file objects
         E.g. ``sys.stdin`` and ``sys.stdout``, or :class:`io.StringIO`.
     **session_defaults
