@@ -272,3 +272,16 @@ def test_indifference_option(model_file, data_dir, object_dir, capsys):
                  "100", "--indifference", "0.99", "--json", "-q"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert all(seq[0] == "m2" for seq in res["greedy"]["sequences"])
+
+
+def test_info_reports_the_labels_of_each_category(model_file, small_data, capsys):
+    assert main(["info", str(model_file), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    am = np.asarray(info["training_argmax"])
+    assert len(info["category_labels"]) == info["n_categories"]
+    for k, counts in enumerate(info["category_labels"]):
+        want = np.bincount(small_data.labels[am == k], minlength=small_data.labels.max() + 1)
+        assert {int(v): c for v, c in counts.items()} == {v: int(c) for v, c in enumerate(want) if c}
+        assert list(counts.values()) == sorted(counts.values(), reverse=True)
+    assert main(["info", str(model_file)]) == 0
+    assert "labels " in capsys.readouterr().out

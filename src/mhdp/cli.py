@@ -291,6 +291,12 @@ def _info_doc(model) -> dict:
         keep = np.asarray(labels) >= 0
         doc["ari"] = float(adjusted_rand_score(np.asarray(labels)[keep], model.training_argmax_[keep]))
         doc["nmi"] = float(normalized_mutual_info_score(np.asarray(labels)[keep], model.training_argmax_[keep]))
+        lab, am = np.asarray(labels), model.training_argmax_
+        # per category: how many of its training objects carry each label (most frequent first)
+        doc["category_labels"] = [
+            {str(v): int(c) for v, c in sorted(zip(*np.unique(lab[(am == k) & keep], return_counts=True)),
+                                               key=lambda vc: (-vc[1], vc[0]))}
+            for k in range(model.n_categories_)]
     if getattr(model, "n_chains_", 1) > 1:
         doc.update(n_chains=model.n_chains_, best_chain=model.best_chain_, chain_ari=float(model.chain_ari_),
                    chain_log_joint=[float(x) for x in model.chain_log_joint_])
@@ -328,7 +334,11 @@ def cmd_info(args):
               + ", ".join(f"{x:.4g}" for x in doc["chain_log_joint"]))
     for k in range(model.n_categories_):
         members = [_safe(o) for o, a in zip(model.object_ids_, model.training_argmax_) if a == k]
-        print(f"  category {k}: {len(members)} objects  {' '.join(members[:12])}{' ...' if len(members) > 12 else ''}")
+        labs = ""
+        if "category_labels" in doc and doc["category_labels"][k]:
+            labs = "  labels " + ", ".join(f"{_safe(v)}: {c}" for v, c in list(doc["category_labels"][k].items())[:5])
+        print(f"  category {k}: {len(members)} objects  {' '.join(members[:12])}{' ...' if len(members) > 12 else ''}"
+              f"{labs}")
     return 0
 
 
