@@ -285,3 +285,24 @@ def test_info_reports_the_labels_of_each_category(model_file, small_data, capsys
         assert list(counts.values()) == sorted(counts.values(), reverse=True)
     assert main(["info", str(model_file)]) == 0
     assert "labels " in capsys.readouterr().out
+
+
+def test_plan_with_an_ensemble(model_file, data_dir, object_dir, tmp_path, capsys):
+    from mhdp.model import MHDP
+    from mhdp.session import Session
+
+    other = tmp_path / "m1.npz"
+    assert main(["fit", str(data_dir), "-o", str(other), "--seed", "1", "--iterations", "30", "-q"]) == 0
+    capsys.readouterr()
+    assert main(["plan", str(model_file), str(object_dir), "--observed", "m1", "--samples", "200", "--method", "greedy",
+                 "--ensemble", str(other), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    models = [MHDP.load(model_file), MHDP.load(other)]
+    obs = {"m1": np.loadtxt(object_dir / "m1.csv", delimiter=",", dtype=np.int64).ravel()}
+    sug = Session(models, obs, method="greedy", n_samples=200, random_state=0).suggest()
+    assert doc["ensemble"] == 2 and doc["plan"] == [sug.action]
+    assert {a: v["value"] for a, v in doc["information_gain"].items()} == pytest.approx(
+        {a: e.value for a, e in sug.gains.items()})
+    assert main(["plan", str(model_file), str(object_dir), "--observed", "m1", "--ensemble", str(other),
+                 "--budget", "2"]) == 2
+    assert "next action only" in capsys.readouterr().err

@@ -380,12 +380,14 @@ def cmd_plan(args):
     opts = _cost_opts(args, actions, cand)
     if opts["stop_confidence_above"] is not None:
         raise InputError("--stop-confidence needs observations revealed as actions are taken: use mhdp evaluate or mhdp serve")
+    mc = dataclasses.replace(DECISION_MC, indifference=args.indifference)
+    if args.ensemble:
+        return _plan_ensemble(args, model, name, obs, observed, actions, opts, mc, target)
     ap = ActivePerception(model, actions, n_samples=args.samples, random_state=args.seed, n_resamples=args.resamples,
                           calibrate=args.calibrate, target=args.target)
     budget = None if opts["time_budget"] is not None else args.budget
     cache = ap.cache(args.seed)
     cache.add(obs)
-    mc = dataclasses.replace(DECISION_MC, indifference=args.indifference)
     res, single, rec = plan(ap, obs, budget=budget, method=args.method, random_state=args.seed, cache=cache, mc=mc, **opts)
     agree = resample_agreement(ap, cache, res.sequence[0], cand, random_state=args.seed) if res.sequence else None
     stop = {"gain": "stop_gain", "time": "budget", "budget": None, "exhausted": None, None: None}.get(res.stopped_by)
@@ -409,6 +411,36 @@ def cmd_plan(args):
             print(f"  {_safe(res.sequence[0])} has the highest IG in {agree:.0%} of {args.resamples} resamples of the object")
     if stop is not None:
         print(f"stop: {stop}")
+    return 0
+
+
+def _plan_ensemble(args, model, name, obs, observed, actions, opts, mc, target):
+    """``mhdp plan --ensemble``: the next action by the gain averaged over several models (a Session's first step)."""
+    from .session import Session
+
+    if args.budget != 1 or opts["time_budget"] is not None:
+        raise InputError("--ensemble plans the next action only: leave out --budget and --time-budget")
+    models = [model] + [_load_model(f) for f in _names(args.ensemble, "--ensemble")]
+    s = Session(models, obs, method=args.method, actions=actions, costs=opts["costs"], stop_gain=opts["stop_gain_below"],
+                n_samples=args.samples, n_resamples=args.resamples, calibrate=args.calibrate, target=args.target, mc=mc,
+                random_state=args.seed)
+    sug = s.suggest()
+    doc = {"object": name, "observed": observed, "method": args.method, "plan": [] if sug.action is None else [sug.action],
+           "gains": [] if sug.action is None or sug.gain is None else [float(sug.gain)],
+           "information_gain": {a: {"value": e.value, "stderr": e.stderr} for a, e in sug.gains.items()},
+           "stop": sug.reason, "posterior": s.posterior.tolist(), "posteriors": [p.tolist() for p in s.posteriors],
+           "ensemble": len(models), "tied": list(sug.tied), "resamples": args.resamples, "target": args.target}
+    if target is not None:
+        _emit_json(doc, target)
+        return 0
+    print(f"{_safe(name)}: observed {','.join(observed)}; an ensemble of {len(models)} models (the first model's "
+          f"category {s.category}, p = {s.posterior.max():.3f})")
+    for a, e in sorted(sug.gains.items(), key=lambda kv: -kv[1].value):
+        print(f"  IG({_safe(a)}) = {e.value:.4f} ± {e.stderr:.4f} nats (mean over the models)")
+    if sug.action is not None:
+        print(f"next: {_safe(sug.action)}" + (f"  (tied: {', '.join(map(_safe, sug.tied))}; the tie rule chose)" if sug.tied else ""))
+    else:
+        print(f"stop: {sug.reason}")
     return 0
 
 
@@ -631,6 +663,9 @@ def _parser_plan_evaluate(sub):
     _add_calibrate(p)
     _add_target(p)
     _add_indifference(p)
+    p.add_argument("--ensemble", default=None, metavar="MODELS",
+                   help="comma list of further model files (fitted on the same data with other seeds): the next "
+                        "action by the information gain averaged over all the models (budget 1)")
     _add_seed(p)
     _add_cost_options(p)
     _add_json(p)
