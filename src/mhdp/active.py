@@ -593,7 +593,8 @@ def decision_loop(actions, mc: AdaptiveMC, costs, draws, evaluate, contenders, e
         best, rest, gaps, top = contenders(mc.z if last else max(mc.z, mc.z_stop))
         if not rest:
             break
-        done = exact([a for a in actions if a == best or a in rest])
+        group = [a for a in actions if a == best or a in rest]
+        done = exact(group)
         if done:
             best, rest, gaps, top = contenders(mc.z)
             if not rest:
@@ -602,7 +603,6 @@ def decision_loop(actions, mc: AdaptiveMC, costs, draws, evaluate, contenders, e
             break
         # the first refinement draws three more (a spread between draws has some degrees of freedom), then doubles
         new = min(4 if n == 1 else 2 * n, mc.max_draws)
-        group = [a for a in actions if a == best or a in rest]
         for r in range(n, new):
             for a in group:
                 if len(draws[a]) == r:
@@ -631,8 +631,6 @@ def _chain_prefix(recognition, n_samples):
         return smp
     stride = max(1, smp.shape[0] // max(int(n_samples), 1))
     return smp[::stride]
-
-
 
 
 def set_code(modalities: Sequence[str], key) -> int:

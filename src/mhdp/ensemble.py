@@ -42,6 +42,7 @@ from ._validation import check_int, check_random_state, is_int, spawn_seed
 from .active import Decided, _contenders, _difference, _mean_estimate, decision_loop, set_code
 from .errors import InputError
 from .infogain import IGEstimate
+from .objectives import record_decision
 
 __all__ = ["fit_ensemble", "ensemble_seeds", "check_ensemble", "EnsembleObjective", "decide_ensemble"]
 
@@ -362,12 +363,7 @@ class EnsembleObjective:
                  for o in self.objectives]
         d = decide_ensemble([o.ap for o in self.objectives], [o.cache for o in self.objectives], actions, o0.mc,
                             modalities=o0.modalities, costs=costs, first=first, memos=self._memos)
-        for a, est in d.estimates.items():
-            self.estimates[a] = est
-            if d.draws[a] > 1:  # the samples of the extra draws (the first is counted already)
-                o0.samples_used.append(est.n_samples - est.n_samples // d.draws[a])
-        self.decisions.append(d)
-        return d
+        return record_decision(d, self.estimates, o0.samples_used, self.decisions)
 
     def confidence(self) -> float:
         """The mean over the models of the probability of their posterior's top category."""

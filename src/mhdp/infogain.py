@@ -484,6 +484,32 @@ def _log_pmf_table(n: int, p: np.ndarray) -> np.ndarray:
     return logp @ xs.T + log_coef[None, :]
 
 
+def _exact_setup(pi, emissions, counts, max_outcomes, name):
+    """The common part of the exact estimators.
+
+    Returns ``(w, theta, tables, total)`` -- the distinct rows' weights, the
+    normalised distinct rows, each active modality's log pmf table (U, n_x)
+    and the number of joint outcomes -- or None when the answer is exactly 0.
+    """
+    pi, ems, cts = _validate(pi, emissions, counts)
+    if not _is_int(max_outcomes) or max_outcomes < 1:
+        raise InputError(f"max_outcomes must be a positive int, got {max_outcomes!r}")
+    total = n_outcomes(cts, [e.shape[1] for e in ems])
+    if total > max_outcomes:
+        raise InputError(
+            f"{name} would enumerate {total} joint outcomes, more than max_outcomes={max_outcomes}; "
+            "raise max_outcomes or use the Monte Carlo estimator"
+        )
+    rows, inv = _distinct_rows(pi)
+    w = np.bincount(inv, minlength=rows.shape[0]) / pi.shape[0]
+    active = [(e, n) for e, n in zip(ems, cts) if n > 0]
+    if rows.shape[0] == 1 or not active:
+        return None
+    theta = _normalise_rows(rows)
+    tables = [_log_pmf_table(n, _normalise_rows(theta @ _normalise_rows(e))) for e, n in active]
+    return w, theta, tables, total
+
+
 def exact_information_gain(pi, emissions, counts, max_outcomes=DEFAULT_MAX_OUTCOMES) -> float:
     """Exact ``I(s; X^A)`` (nats) by enumerating every outcome.
 
@@ -510,25 +536,13 @@ def exact_information_gain(pi, emissions, counts, max_outcomes=DEFAULT_MAX_OUTCO
         On bad input, or if the instance has more than ``max_outcomes`` joint
         outcomes.
     """
-    pi, ems, cts = _validate(pi, emissions, counts)
-    if not _is_int(max_outcomes) or max_outcomes < 1:
-        raise InputError(f"max_outcomes must be a positive int, got {max_outcomes!r}")
-    total = n_outcomes(cts, [e.shape[1] for e in ems])
-    if total > max_outcomes:
-        raise InputError(
-            f"exact_information_gain would enumerate {total} joint outcomes, more than max_outcomes={max_outcomes}; "
-            "raise max_outcomes or use information_gain (Monte Carlo)"
-        )
-    rows, inv = _distinct_rows(pi)
-    w = np.bincount(inv, minlength=rows.shape[0]) / pi.shape[0]
-    active = [(e, n) for e, n in zip(ems, cts) if n > 0]
-    if rows.shape[0] == 1 or not active:
+    setup = _exact_setup(pi, emissions, counts, max_outcomes, "exact_information_gain")
+    if setup is None:
         return 0.0
-    theta = _normalise_rows(rows)
-    tables = [_log_pmf_table(n, _normalise_rows(theta @ _normalise_rows(e))) for e, n in active]
+    w, theta, tables, total = setup
     shape = tuple(t.shape[1] for t in tables)
     log_w = np.log(w)[:, None]
-    n_u = rows.shape[0]
+    n_u = w.shape[0]
     chunk = max(1, (1 << 20) // n_u)
     parts = []
     with np.errstate(under="ignore"):
@@ -678,27 +692,16 @@ def exact_label_information_gain(pi, label_prob, emissions, counts, max_outcomes
     ``sum_x sum_s (1/S) P(x|s) sum_l P(l|s) log(P(x|l) / P(x))`` with
     ``P(x|l) = sum_s P(s|l) P(x|s)``.
     """
-    pi, ems, cts = _validate(pi, emissions, counts)
-    q = _as_label_prob(label_prob, pi.shape[1])
-    if not _is_int(max_outcomes) or max_outcomes < 1:
-        raise InputError(f"max_outcomes must be a positive int, got {max_outcomes!r}")
-    total = n_outcomes(cts, [e.shape[1] for e in ems])
-    if total > max_outcomes:
-        raise InputError(f"exact_label_information_gain would enumerate {total} joint outcomes, more than "
-                         f"max_outcomes={max_outcomes}")
-    rows, inv = _distinct_rows(pi)
-    w = np.bincount(inv, minlength=rows.shape[0]) / pi.shape[0]
-    active = [(e, n) for e, n in zip(ems, cts) if n > 0]
-    if rows.shape[0] == 1 or not active:
+    q = _as_label_prob(label_prob, _as_pi(pi).shape[1])
+    setup = _exact_setup(pi, emissions, counts, max_outcomes, "exact_label_information_gain")
+    if setup is None:
         return 0.0
-    theta = _normalise_rows(rows)
+    w, theta, tables, total = setup
     qu = _normalise_rows(theta @ q)
     pl = w @ qu
     qu, pl = qu[:, pl > 0], pl[pl > 0]
-    tables = [_log_pmf_table(n, _normalise_rows(theta @ _normalise_rows(e))) for e, n in active]
     shape = tuple(t.shape[1] for t in tables)
-    total_ix = int(np.prod(shape))
-    idx = np.unravel_index(np.arange(total_ix), shape)
+    idx = np.unravel_index(np.arange(total), shape)
     logp = tables[0][:, idx[0]]
     for t, ix in zip(tables[1:], idx[1:]):
         logp = logp + t[:, ix]

@@ -317,12 +317,7 @@ class AdaptiveObjective:
         first = {a: self._terms[a] for a in actions if a in self._terms and self.estimates.get(a) is self._terms[a][0]}
         d = self.ap.decide(self.cache, actions, self.mc, modalities=self.modalities, costs=costs, first=first,
                            memo=self._memo)
-        for a, est in d.estimates.items():
-            self.estimates[a] = est
-            if d.draws[a] > 1:  # the samples of the extra draws (the first is counted already)
-                self.samples_used.append(est.n_samples - est.n_samples // d.draws[a])
-        self.decisions.append(d)
-        return d
+        return record_decision(d, self.estimates, self.samples_used, self.decisions)
 
     def _separate_gain(self, action: str):
         """The action's value as if its modalities were separate actions: the sum or the max of their own IGs."""
@@ -371,6 +366,16 @@ class AdaptiveObjective:
         self._rec = None
         self._terms = {}
         self.history.append(action)
+
+
+def record_decision(d, estimates: dict, samples_used: list, decisions: list):
+    """Keep a :class:`mhdp.active.Decided`: its estimates replace the step's, its extra samples are counted."""
+    for a, est in d.estimates.items():
+        estimates[a] = est
+        if d.draws[a] > 1:  # the samples of the extra draws (the first is counted already)
+            samples_used.append(est.n_samples - est.n_samples // d.draws[a])
+    decisions.append(d)
+    return d
 
 
 class PlanObjective(SetFunctionObjective):

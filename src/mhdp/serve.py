@@ -38,6 +38,7 @@ import numpy as np
 
 from ._validation import check_int, check_real, is_int, is_real
 from .errors import InputError
+from .labels import TARGETS
 
 __all__ = ["serve", "handle", "SessionServer", "OPS", "START_OPTIONS"]
 
@@ -89,8 +90,8 @@ def _start_option(key: str, value):
             raise InputError(f"start: method must be 'greedy', 'lazy' or 'random', got {value!r}")
         return value
     if key == "target":
-        if value not in ("category", "labels"):
-            raise InputError(f"start: target must be 'category' or 'labels', got {value!r}")
+        if value not in TARGETS:
+            raise InputError(f"start: target must be one of {', '.join(map(repr, TARGETS))}, got {value!r}")
         return value
     if value is None:
         if key in ("method", "n_samples", "seed"):
