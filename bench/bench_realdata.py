@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -15,10 +16,27 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import numpy as np  # noqa: E402
 
+from mhdp.data import Dataset  # noqa: E402
 from realdata import BUILDERS  # noqa: E402
 from realdata.candidates import CANDIDATES  # noqa: E402
 from realdata.harness import (active_perception, category_scores, first_action_agreement, fit_candidate,  # noqa: E402
                               reference_clusterings, target_counts, tomotopy_scores)
+
+
+def drop_views(bench, views):
+    """The benchmark without the modalities ``views`` (those it has); its first view must stay."""
+    gone = [v for v in views if v in bench.train.modalities]
+    if not gone:
+        return bench
+    if bench.first in gone:
+        raise SystemExit(f"--drop-views: {bench.first!r} is {bench.name}'s first view")
+
+    def without(ds):
+        keep = tuple(m for m in ds.modalities if m not in gone)
+        return Dataset(keep, {m: ds.counts[m] for m in keep}, list(ds.object_ids), labels=ds.labels)
+
+    return dataclasses.replace(bench, train=without(bench.train), test=without(bench.test),
+                               note=f"{bench.note}; without {','.join(gone)}")
 
 
 def main(argv=None):
@@ -39,6 +57,8 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fit-seeds", default=None,
                    help="e.g. 0,1,2: only the category table, mean (min) ARI / NMI over these fit seeds")
+    p.add_argument("--drop-views", default="", metavar="V1,V2",
+                   help="leave these modalities out of every benchmark that has them (e.g. fac: which view decides?)")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     n_iter = a.n_iter or (30 if a.quick else 100)
@@ -51,6 +71,7 @@ def main(argv=None):
     t_all = time.perf_counter()
     for bname in a.bench.split(","):
         B = BUILDERS[bname](a.part, n_test=a.n_test) if a.n_test and bname != "authors" else BUILDERS[bname](a.part)
+        B = drop_views(B, [v for v in a.drop_views.split(",") if v])
         res = results["bench"][bname] = {"fits": {}, "ap": {}}
         means = {m: round(float(B.train.counts[m].sum(1).mean()), 1) for m in B.train.modalities}
         print(f"\n=== {bname} (part {B.part}): {B.train.n_objects} train / {B.test.n_objects} test objects, "

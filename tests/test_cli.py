@@ -229,6 +229,31 @@ def test_fit_with_chains_reports_agreement(data_dir, tmp_path, capsys):
     assert doc["n_chains"] == 2 and -1 <= doc["chain_ari"] <= 1 and len(doc["chain_log_joint"]) == 2
 
 
+def test_fit_an_ensemble_writes_the_models_of_fit_ensemble(data_dir, tmp_path, capsys):
+    from mhdp import load_dataset
+    from mhdp.ensemble import fit_ensemble
+    from mhdp.model import MHDP
+
+    p = tmp_path / "e.npz"
+    assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "8", "--seed", "3", "--ensemble", "3"]) == 0
+    err = capsys.readouterr().err
+    files = [p, tmp_path / "e-1.npz", tmp_path / "e-2.npz"]
+    assert all(f.is_file() for f in files) and not (tmp_path / "e-3.npz").exists()
+    assert "an ensemble of 3 models" in err and "agreement between the models: ARI" in err
+    ref = fit_ensemble(load_dataset(data_dir), 3, 3, n_iter=8)
+    for f, r in zip(files, ref):
+        m = MHDP.load(f)
+        assert m.random_state == r.random_state
+        np.testing.assert_array_equal(m.category_counts_, r.category_counts_)
+    # the first is --seed's own model: the same file a plain fit writes
+    assert main(["fit", str(data_dir), "-o", str(tmp_path / "one.npz"), "--iterations", "8", "--seed", "3", "-q"]) == 0
+    np.testing.assert_array_equal(MHDP.load(tmp_path / "one.npz").category_counts_, MHDP.load(p).category_counts_)
+    # an unwritable sibling is refused before anything is fitted or written
+    (tmp_path / "x-1.npz").mkdir()
+    assert main(["fit", str(data_dir), "-o", str(tmp_path / "x.npz"), "--ensemble", "2", "-q"]) == 2
+    assert "is a directory" in capsys.readouterr().err and not (tmp_path / "x.npz").exists()
+
+
 def test_fit_balance_and_split_merge_options_reach_the_model(data_dir, tmp_path):
     from mhdp.model import MHDP
 

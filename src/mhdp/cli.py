@@ -197,30 +197,50 @@ def _load_new_objects(paths, dims):
 # ---------------------------------------------------------------- commands
 
 
+def _ensemble_outputs(output, n_models: int) -> list:
+    """``mhdp fit -o M.npz --ensemble C``: M.npz (the seed's own model), then M-1.npz ... M-(C-1).npz."""
+    from pathlib import Path
+
+    out = Path(output)
+    return [out] + [out.with_name(f"{out.stem}-{c}{out.suffix or '.npz'}") for c in range(1, n_models)]
+
+
 def cmd_fit(args):
     from .data import load_dataset
-    from .model import MHDP
+    from .ensemble import fit_ensemble
     from .util import check_output_file
 
-    check_output_file(args.output)
+    outputs = _ensemble_outputs(args.output, args.ensemble)
+    for path in outputs:
+        check_output_file(path)
     weights = _kv_list(args.weights, float, "--weights") or None
     resample = _resample_arg(args.resample)
     alpha0 = _alpha_arg(args.alpha0)
     balance = _balance_arg(args.balance)
     ds = load_dataset(args.data, split=args.split, layout=args.layout)
-    model = MHDP(n_iter=args.iterations, lam=args.lam, gamma=args.gamma, weights=weights,
-                 resample=resample, balance=balance, resample_hyper=args.resample_hyper, random_state=args.seed,
-                 n_chains=args.chains, n_jobs=args.jobs, progress=not args.quiet,
-                 **({} if alpha0 is None else {"alpha0": alpha0}),
-                 **({} if args.split_merge is None else {"split_merge": args.split_merge}))
-    model.fit(ds)
-    model.save(args.output)
+    params = dict(n_iter=args.iterations, lam=args.lam, gamma=args.gamma, weights=weights, resample=resample,
+                  balance=balance, resample_hyper=args.resample_hyper, n_chains=args.chains, n_jobs=args.jobs,
+                  progress=not args.quiet, **({} if alpha0 is None else {"alpha0": alpha0}),
+                  **({} if args.split_merge is None else {"split_merge": args.split_merge}))
+    models = fit_ensemble(ds, args.ensemble, args.seed, **params)  # every model fitted before any is written
+    for model, path in zip(models, outputs):
+        model.save(path)
     if not args.quiet:
-        _log(f"fitted {ds.n_objects} objects, {len(ds.modalities)} modalities ({', '.join(ds.modalities)}): "
-             f"{model.n_categories_} categories, {model.n_tables_} tables; wrote {args.output}")
-        if model.n_chains_ > 1:
-            _log(f"{model.n_chains_} chains, kept chain {model.best_chain_} (best mean log joint over the last 10% of "
-                 f"sweeps); agreement between chains: ARI {model.chain_ari_:.3f}")
+        for model, path in zip(models, outputs):
+            _log(f"fitted {ds.n_objects} objects, {len(ds.modalities)} modalities ({', '.join(ds.modalities)}): "
+                 f"{model.n_categories_} categories, {model.n_tables_} tables; wrote {path}")
+            if model.n_chains_ > 1:
+                _log(f"{model.n_chains_} chains, kept chain {model.best_chain_} (best mean log joint over the last 10% of "
+                     f"sweeps); agreement between chains: ARI {model.chain_ari_:.3f}")
+        if len(models) > 1:
+            from sklearn.metrics import adjusted_rand_score
+
+            aris = [adjusted_rand_score(a.training_argmax_, b.training_argmax_)
+                    for i, a in enumerate(models) for b in models[i + 1:]]
+            _log(f"an ensemble of {len(models)} models (seeds {', '.join(str(m.random_state) for m in models)}); "
+                 f"agreement between the models: ARI {np.mean(aris):.3f}. Use them together: mhdp serve "
+                 f"{' '.join(str(p) for p in outputs)}, or mhdp plan {outputs[0]} OBJECT --ensemble "
+                 f"{','.join(str(p) for p in outputs[1:])}")
     return 0
 
 
@@ -611,6 +631,10 @@ def _parser_fit(sub):
     f.add_argument("--chains", type=_pos_int, default=1, help="independent training chains; the best by log joint is kept "
                    "and their agreement (ARI) reported (default 1)")
     f.add_argument("--jobs", type=_pos_int, default=None, help="chains run at a time, in threads (default: min(chains, cores))")
+    f.add_argument("--ensemble", type=_pos_int, default=1, metavar="C",
+                   help="fit C models with seeds derived from --seed (mhdp.ensemble.fit_ensemble; the first is --seed's "
+                   "own model) and write them to OUTPUT, OUTPUT-1, ..., OUTPUT-(C-1): decisions averaged over them "
+                   "(mhdp serve, plan --ensemble) do not hang on one training state (default 1)")
     f.add_argument("--split", default=None, choices=["training", "test"], help="part of the authors' layout to read (default training)")
     f.add_argument("--layout", default="auto", choices=["auto", "generic", "authors", "objects"],
                    help="data layout (default: detected; ambiguous folders are refused)")
