@@ -11,7 +11,7 @@ from mhdp.active import ActivePerception
 from mhdp.errors import InputError
 from mhdp.infogain import (_prepare, exact_information_gain, exact_label_information_gain, information_gain,
                            label_information_gain)
-from mhdp.labels import label_table
+from mhdp.labels import label_table, loo_label_scores, SMOOTHING_GRID
 
 
 def _instance(seed, c=4, n_rows=6, conc=0.3):
@@ -242,3 +242,32 @@ def test_session_label_posterior(small_model, small_data):
     e = Session(models, obs, n_samples=200, random_state=0, mc=None)
     each = [label_table(m).posterior(p) for m, p in zip(models, e.posteriors)]
     assert np.allclose(list(e.label_posterior.values()), np.mean(each, axis=0))
+
+
+def test_loo_label_scores_match_tables_built_without_each_object(small_model, small_data):
+    # the reference: for each object, label_table with that object's label hidden (-1), read at its own label
+    lab = np.asarray(small_data.labels).copy()
+    lab[::5] = -1  # some unlabelled objects, which take no part
+    lab[1] = 99  # a label held by one object: without it, its cell is empty
+    post = small_model.category_posterior_
+    grid = (0.0, 0.1, 1.0, 10.0)
+    got = loo_label_scores(small_model, lab, grid=grid)
+    for i, s in enumerate(grid):
+        want = 0.0
+        for j in np.flatnonzero(lab >= 0):
+            hidden = lab.copy()
+            hidden[j] = -1
+            t = label_table(small_model, hidden, smoothing=s)
+            cell = np.flatnonzero(t.labels == lab[j])
+            p = float(post[j] @ t.prob[:-1, cell[0]]) if cell.size else 0.0
+            want += np.log(max(p, 1e-300))
+        assert got[i] == pytest.approx(want, rel=1e-9, abs=1e-9)
+
+
+def test_label_table_loo_picks_the_best_smoothing(small_model, small_data):
+    scores = loo_label_scores(small_model)
+    t = label_table(small_model)  # the default: "loo"
+    assert t.smoothing == SMOOTHING_GRID[int(np.argmax(scores))]
+    assert np.allclose(t.prob, label_table(small_model, smoothing=t.smoothing).prob)
+    with pytest.raises(InputError, match="'loo'"):
+        label_table(small_model, smoothing="best")

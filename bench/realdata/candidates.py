@@ -80,5 +80,7 @@ for _c in [
     Candidate("defaults-labels", defaults=True, target="labels"),
     Candidate("paper-labels", balance="resample", rule="cap200", paper_authors=True, target="labels"),
     Candidate("worth-labels", defaults=True, lib=dict(balance="worth"), target="labels"),
+    # the label table's smoothing before leave-one-out became the default: one pseudo-object per category
+    Candidate("defaults-labels-s1", defaults=True, target="labels", label_smoothing=1.0),
 ]:
     CANDIDATES[_c.name] = _c

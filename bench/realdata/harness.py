@@ -82,6 +82,7 @@ class Candidate:
     # None: the library's default (True) for defaults=True, else False (the paper's estimator)
     target: str = "category"  # ActivePerception(target=...): IG about the category (the paper) or the label
     lib: dict = dataclasses.field(default_factory=dict)  # with defaults=True: MHDP(**lib) settings of the library
+    label_smoothing: object = "loo"  # mhdp.labels.label_table(smoothing=...): for lacc, the label KL and target="labels"
 
 
 @dataclasses.dataclass
@@ -226,7 +227,9 @@ def active_perception(fitted: Fitted, train_labels, test: Dataset, first: str, n
     model = fitted.model
     cal = fitted.cand.defaults if fitted.cand.calibrate is None else fitted.cand.calibrate
     ap = ActivePerception(model, n_samples=n_samples, random_state=seed, calibrate=cal, target=fitted.cand.target)
-    table = label_table(model, np.asarray(train_labels))
+    table = label_table(model, np.asarray(train_labels), smoothing=fitted.cand.label_smoothing)
+    if ap.label_table is not None:  # target="labels": the objective's table is the one scored
+        ap.label_table = table
     rng = np.random.default_rng(seed)
     lab2cat = label_to_category(model, train_labels)
     cands = [m for m in model.modalities_ if m != first]

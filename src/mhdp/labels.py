@@ -23,10 +23,12 @@ import numpy as np
 from ._validation import check_real
 from .errors import InputError
 
-__all__ = ["LabelTable", "label_table", "TARGETS"]
+__all__ = ["LabelTable", "label_table", "loo_label_scores", "TARGETS", "SMOOTHING_GRID"]
 
 #: What the information gain is about: the object's category (the paper) or its label.
 TARGETS = ("category", "labels")
+#: The smoothings ``label_table(smoothing="loo")`` chooses from (pseudo-objects per category).
+SMOOTHING_GRID = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
 
 
 @dataclass(frozen=True)
@@ -40,10 +42,14 @@ class LabelTable:
     prob : ndarray of shape (C+1, L)
         Row k: ``P(l | category k)``; the last row (a new category) is the
         labels' overall frequencies among the training objects.
+    smoothing : float
+        The pseudo-objects per category used (chosen by leave-one-out with
+        ``smoothing="loo"``).
     """
 
     labels: np.ndarray
     prob: np.ndarray
+    smoothing: float = 1.0
 
     def posterior(self, recognition) -> np.ndarray:
         """Label posterior ``P(l | X)`` of a :class:`~mhdp.model.Recognition` (or of a category posterior array)."""
@@ -58,35 +64,8 @@ class LabelTable:
         return int(self.labels[int(np.argmax(self.posterior(recognition)))])
 
 
-def label_table(model, labels=None, smoothing: float = 1.0) -> LabelTable:
-    """Estimate ``P(label | category)`` from the training objects.
-
-    Parameters
-    ----------
-    model : MHDP
-        A fitted model.
-    labels : array_like of int, shape (J,), optional
-        The training objects' labels (-1: none); default
-        ``model.training_labels_``.
-    smoothing : float, default=1.0
-        Pseudo-objects per category, spread as the labels' overall
-        frequencies: ``P(l | k) = (sum_j P(k | j) [l_j = l] + s f_l) /
-        (sum_j P(k | j) [l_j >= 0] + s)``, with ``P(k | j)`` the training
-        object's category posterior (``model.category_posterior_``). A
-        category with few labelled objects falls back towards the overall
-        frequencies.
-
-    Returns
-    -------
-    LabelTable
-
-    Raises
-    ------
-    InputError
-        When there are no labels, or they do not match the training objects.
-    """
-    model._check_fitted()
-    smoothing = check_real("smoothing", smoothing, minimum=0.0)
+def _label_onehot(model, labels):
+    """The labelled training objects' category posteriors (n, C), one-hot labels (n, L), label values, frequencies."""
     if labels is None:
         labels = getattr(model, "training_labels_", None)
         if labels is None:
@@ -102,10 +81,80 @@ def label_table(model, labels=None, smoothing: float = 1.0) -> LabelTable:
     values, inv = np.unique(lab[known], return_inverse=True)
     onehot = np.zeros((int(known.sum()), values.size))
     onehot[np.arange(inv.size), inv] = 1.0
-    freq = onehot.mean(axis=0)
-    counts = model.category_posterior_[known].T @ onehot  # (C, L)
+    return model.category_posterior_[known], onehot, values, onehot.mean(axis=0)
+
+
+def loo_label_scores(model, labels=None, grid=SMOOTHING_GRID) -> np.ndarray:
+    """Leave-one-out log score of the training labels for each smoothing of ``grid``.
+
+    Entry ``i`` is ``sum_j log sum_k P(k | j) P_{-j}(l_j | k)``, where
+    ``P_{-j}`` is :func:`label_table` with smoothing ``grid[i]`` built
+    without object ``j`` (a category holding only ``j`` falls back to the
+    labels' overall frequencies, also without ``j``). The categories'
+    posteriors are the fitted model's: only the label table leaves ``j``
+    out, not the fit.
+    """
+    model._check_fitted()
+    post, onehot, _, _ = _label_onehot(model, labels)
+    inv = np.argmax(onehot, axis=1)
+    n = inv.size
+    # without object j: its label's frequency, its own share of every row, and its label's cell
+    freq_own = (onehot.sum(axis=0)[inv] - 1.0) / max(n - 1, 1)  # (n,)
+    counts = post.T @ onehot  # (C, L)
+    total = post.sum(axis=0)  # (C,)
+    out = np.empty(len(grid))
+    for i, s in enumerate(grid):
+        s = check_real("smoothing", s, minimum=0.0)
+        num = counts[:, inv].T - post + s * freq_own[:, None]  # (n, C): object j, category k
+        den = total[None, :] - post + s
+        fallback = np.broadcast_to(freq_own[:, None], num.shape)
+        p = np.where(den > 1e-9, np.clip(num, 0.0, None) / np.maximum(den, 1e-9), fallback)
+        out[i] = float(np.sum(np.log(np.maximum(np.sum(post * p, axis=1), 1e-300))))
+    return out
+
+
+def label_table(model, labels=None, smoothing="loo") -> LabelTable:
+    """Estimate ``P(label | category)`` from the training objects.
+
+    Parameters
+    ----------
+    model : MHDP
+        A fitted model.
+    labels : array_like of int, shape (J,), optional
+        The training objects' labels (-1: none); default
+        ``model.training_labels_``.
+    smoothing : float or "loo", default="loo"
+        Pseudo-objects per category, spread as the labels' overall
+        frequencies: ``P(l | k) = (sum_j P(k | j) [l_j = l] + s f_l) /
+        (sum_j P(k | j) [l_j >= 0] + s)``, with ``P(k | j)`` the training
+        object's category posterior (``model.category_posterior_``). A
+        category with few labelled objects falls back towards the overall
+        frequencies. ``"loo"``: the value of :data:`SMOOTHING_GRID` with the
+        best leave-one-out log score of the training labels
+        (:func:`loo_label_scores`; the first of equal ones). On the
+        benchmarks of ``bench/bench_realdata.py`` it chose 0.01-0.3: one
+        pseudo-object per category over-smoothed, most where categories hold
+        1-3 objects.
+
+    Returns
+    -------
+    LabelTable
+
+    Raises
+    ------
+    InputError
+        When there are no labels, or they do not match the training objects.
+    """
+    model._check_fitted()
+    if isinstance(smoothing, str):
+        if smoothing != "loo":
+            raise InputError(f"smoothing must be a number >= 0 or 'loo', got {smoothing!r}")
+        smoothing = float(SMOOTHING_GRID[int(np.argmax(loo_label_scores(model, labels)))])
+    smoothing = check_real("smoothing", smoothing, minimum=0.0)
+    post, onehot, values, freq = _label_onehot(model, labels)
+    counts = post.T @ onehot  # (C, L)
     counts = counts + smoothing * freq[None, :]
     total = counts.sum(axis=1, keepdims=True)
     prob = np.where(total > 0, counts / np.where(total > 0, total, 1.0), freq[None, :])
     prob = np.vstack([prob, freq[None, :]])
-    return LabelTable(values.astype(np.int64), prob)
+    return LabelTable(values.astype(np.int64), prob, float(smoothing))
