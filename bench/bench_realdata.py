@@ -20,7 +20,7 @@ from mhdp.data import Dataset  # noqa: E402
 from realdata import BUILDERS  # noqa: E402
 from realdata.candidates import CANDIDATES  # noqa: E402
 from realdata.harness import (active_perception, category_scores, first_action_agreement, fit_candidate,  # noqa: E402
-                              reference_clusterings, target_counts, tomotopy_scores)
+                              partition_preference, reference_clusterings, target_counts, tomotopy_scores)
 
 
 def drop_views(bench, views):
@@ -57,6 +57,8 @@ def main(argv=None):
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--fit-seeds", default=None,
                    help="e.g. 0,1,2: only the category table, mean (min) ARI / NMI over these fit seeds")
+    p.add_argument("--preference", action="store_true",
+                   help="per view: log marginal likelihood of the labels' partition minus the fitted one's")
     p.add_argument("--drop-views", default="", metavar="V1,V2",
                    help="leave these modalities out of every benchmark that has them (e.g. fac: which view decides?)")
     p.add_argument("--json", default=None)
@@ -107,6 +109,11 @@ def main(argv=None):
             ca = "" if f.chain_ari is None else f"{f.chain_ari:.3f}"
             print(f"{cn:<18}{sc['ari']:7.3f}{sc['nmi']:7.3f}{sc['C']:5d}{f.seconds:8.1f}  {ca:>10}  {nm}{extra}",
                   flush=True)
+            if a.preference:
+                pref = partition_preference(f.model, B.train, B.train.labels)
+                res["fits"][cn]["preference"] = pref
+                print(f"{'':<18}labels' partition - fitted, log ML per view (nats): "
+                      + ", ".join(f"{m} {v:+.0f}" for m, v in pref.items()) + f"; sum {sum(pref.values()):+.0f}")
         for tag, sc in reference_clusterings(B.train).items():  # told the number of classes: a reference, no peer
             res["fits"][tag] = sc
             print(f"{tag:<18}{sc['ari']:7.3f}{sc['nmi']:7.3f}{sc['C']:5d}{sc['seconds']:8.1f}  (mean of 3 seeds; "
