@@ -187,5 +187,127 @@ def test_mismatched_models_raise(models, small_data):
         Session([], v, n_samples=K)
     with pytest.raises(InputError, match="not an MHDP"):
         check_ensemble([models[0], "model"])
-    with pytest.raises(InputError, match="single model"):
+    with pytest.raises(InputError, match="one recognition cache per model"):
         Session(models, ["m1"], n_samples=K, cache=ActivePerception(models[0], n_samples=K).cache(0))
+    with pytest.raises(InputError, match="cache 1 is not one of model 1"):
+        Session(models, ["m1"], n_samples=K, cache=[ActivePerception(models[0], n_samples=K).cache(c) for c in range(2)])
+
+
+# ---------------------------------------------------------------------------
+# The evaluation protocol on an ensemble (mhdp.protocol.evaluate(models, ...))
+# ---------------------------------------------------------------------------
+
+EVAL_OBJECTS = [2, OBJ]
+EVAL_KW = dict(n_samples=200, objects=EVAL_OBJECTS, random_state=4)
+
+
+def _doc(res):
+    import json
+
+    doc = res.to_json()
+    doc.pop("wall")
+    return json.dumps(doc, sort_keys=True, allow_nan=False)
+
+
+@pytest.fixture(scope="module")
+def ensemble_eval(models, small_data):
+    from mhdp.protocol import evaluate
+
+    return evaluate(models, small_data, ["m1"], ["greedy", "lazy", "random", "best"], **EVAL_KW)
+
+
+def test_evaluate_on_an_ensemble_of_one_is_the_single_model(small_model, small_data):
+    from mhdp.protocol import evaluate
+
+    methods = ["greedy", "lazy", "random", "average"]
+    one = evaluate([small_model], small_data, ["m1"], methods, **EVAL_KW)
+    single = evaluate(small_model, small_data, ["m1"], methods, **EVAL_KW)
+    assert one.n_models == single.n_models == 1 and _doc(one) == _doc(single)
+    assert "ensemble" not in single.to_text()
+
+
+def test_evaluate_decides_as_an_ensemble_session(models, small_data, ensemble_eval):
+    r = ensemble_eval
+    assert r.n_models == 2 and r.to_json()["n_models"] == 2 and "an ensemble of 2 models" in r.to_text()
+    for oi, j in enumerate(EVAL_OBJECTS):
+        full = small_data.observation(j)
+        for method in ("greedy", "lazy"):
+            s = Session(models, {"m1": full["m1"]}, method=method, n_samples=200, random_state=r.object_seeds[0][oi])
+            seq = []
+            while (sug := s.suggest()).action is not None:
+                s.observe(sug.action, {m: full[m] for m in s.actions[sug.action]})
+                seq.append(sug.action)
+            assert seq == r[method].sequences[oi]
+            assert s.n_evaluations == r[method].ig_evaluations["per_object"][oi]
+        # scored on the first model: its full-information posterior, from the cache the session's first model uses
+        np.testing.assert_array_equal(s.posterior, r.full_posterior[oi])
+        assert r["greedy"].posteriors[oi][-1] == s.posteriors[0].tolist()
+
+
+def test_evaluate_ensemble_decisions_differ_from_the_first_models(models, small_data, ensemble_eval):
+    """The decisions are the ensemble's, not the first model's (else this test could not tell them apart)."""
+    from mhdp.protocol import evaluate
+
+    first = evaluate(models[0], small_data, ["m1"], ["greedy"], **EVAL_KW)
+    gains_e = ensemble_eval["greedy"].gains[0][0]
+    gains_1 = first["greedy"].gains[0][0]
+    assert set(gains_e) == set(gains_1) and all(gains_e[a] != gains_1[a] for a in gains_e)
+    # the exhaustive baselines score the first model's sets: the same with or without the other models
+    assert first.full_posterior == ensemble_eval.full_posterior
+
+
+def test_evaluate_ensemble_on_workers_is_the_serial_result(models, small_data, ensemble_eval):
+    from mhdp.protocol import evaluate
+
+    par = evaluate(models, small_data, ["m1"], ["greedy", "lazy", "random", "best"], workers=2, threads=1, **EVAL_KW)
+    assert par.wall["workers"] == 2 and par.n_models == 2
+    assert _doc(par) == _doc(ensemble_eval)
+
+
+def test_evaluate_ensemble_on_ray_is_the_serial_result(models, small_data, ensemble_eval):
+    ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'mhdp[ray]')")
+    from mhdp.protocol import evaluate
+
+    if ray.is_initialized():
+        pytest.skip("Ray is initialised already by another test")
+    par = evaluate(models, small_data, ["m1"], ["greedy", "lazy", "random", "best"], workers=2, backend="ray",
+                   **EVAL_KW)
+    assert _doc(par) == _doc(ensemble_eval)
+
+
+def test_evaluate_ensemble_label_posterior_is_the_averaged_one(models, small_data):
+    """With reference="label-posterior" an ensemble is right when the argmax of its averaged label posterior is."""
+    from mhdp.labels import label_table
+    from mhdp.protocol import evaluate
+
+    objects = [0, 4, 10, 33, 50, 61]
+    r = evaluate(models, small_data, ["m1"], ["greedy"], n_samples=200, objects=objects, random_state=1,
+                 reference="label-posterior", mc=None)
+    values = label_table(models[0]).labels
+    mismatch = 0
+    for oi, j in enumerate(objects):
+        full = small_data.observation(j)
+        s = Session(models, {"m1": full["m1"]}, n_samples=200, random_state=r.object_seeds[0][oi], mc=None)
+        want = []
+        while True:
+            lp = s.label_posterior
+            want.append(float(max(lp, key=lp.get) == small_data.labels[j]))
+            first = label_table(models[0]).posterior(s.posteriors[0])
+            mismatch += values[int(np.argmax(first))] != max(lp, key=lp.get)  # the first model alone would say
+            sug = s.suggest()
+            if sug.action is None:
+                break
+            s.observe(sug.action, {m: full[m] for m in s.actions[sug.action]})
+        assert r["greedy"].accuracy_per_object[oi] == want
+        assert values[r.reference[oi]] == small_data.labels[j]
+    assert mismatch > 0  # somewhere the first model's label posterior alone says otherwise: the test tells them apart
+
+
+def test_evaluate_refuses_mismatched_ensembles(models, small_data):
+    from mhdp.protocol import evaluate
+
+    fewer = MHDP(n_iter=5, split_merge=0, random_state=0).fit(small_data.subset(modalities=["m1", "m2", "m3"]))
+    with pytest.raises(InputError, match="model 1 of the ensemble has modalities"):
+        evaluate([models[0], fewer], small_data, ["m1"], ["greedy"], n_samples=100, objects=[0])
+    with pytest.raises(InputError, match="at least one"):
+        evaluate([], small_data, ["m1"], ["greedy"], n_samples=100, objects=[0])

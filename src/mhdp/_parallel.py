@@ -9,8 +9,8 @@ from the order of completion) -- and of the run's settings, so the tasks can
 run anywhere in any order and the combined result is bit for bit the serial
 one.
 
-What crosses to a worker is plain data only: the model as the bytes or the
-path of the ``.npz`` written by :meth:`MHDP.save` (read back with
+What crosses to a worker is plain data only: the model (every model of an
+ensemble) as the bytes or the path of the ``.npz`` written by :meth:`MHDP.save` (read back with
 ``allow_pickle=False`` by :meth:`MHDP.load`), the settings as numbers,
 strings, lists and dicts, each object's counts as arrays. Every worker
 rebuilds the :class:`~mhdp.active.ActivePerception` and the protocol's setup
@@ -111,24 +111,26 @@ def _set_threads(threads) -> None:
 
 
 def _build_setup(spec: dict):
-    """The protocol's setup from the plain spec (model read from its .npz, allow_pickle=False)."""
-    from .active import ActivePerception, AdaptiveMC
+    """The protocol's setup from the plain spec (the models read from their .npz, allow_pickle=False)."""
+    from .active import AdaptiveMC
     from .model import MHDP
-    from .protocol import _Setup
+    from .protocol import _perceivers, _Setup
 
-    if spec.get("model_path") is not None:
-        model = MHDP.load(spec["model_path"])
+    if spec.get("model_paths") is not None:
+        models = [MHDP.load(p) for p in spec["model_paths"]]
     else:
+        models = []
         with tempfile.TemporaryDirectory(prefix="mhdp-worker-") as tmp:
-            path = Path(tmp) / "model.npz"
-            path.write_bytes(spec["model_bytes"])
-            model = MHDP.load(path)
+            for c, blob in enumerate(spec["model_bytes"]):
+                path = Path(tmp) / f"model{c}.npz"
+                path.write_bytes(blob)
+                models.append(MHDP.load(path))
     opt = dict(spec["options"])
     opt["mc"] = None if opt["mc"] is None else AdaptiveMC(**opt["mc"])
-    ap = ActivePerception(model, {a: tuple(v) for a, v in spec["actions"].items()}, n_samples=spec["n_samples"],
-                          burn_in=spec["burn_in"], n_chains=spec["n_chains"], n_resamples=spec["n_resamples"],
-                          calibrate=spec["calibrate"], target=spec.get("target", "category"))
-    return _Setup(ap, tuple(spec["initial"]), tuple(spec["methods"]), list(spec["cand"]), opt)
+    aps = _perceivers(models, {a: tuple(v) for a, v in spec["actions"].items()}, n_samples=spec["n_samples"],
+                      burn_in=spec["burn_in"], n_chains=spec["n_chains"], n_resamples=spec["n_resamples"],
+                      calibrate=spec["calibrate"], target=spec.get("target", "category"))
+    return _Setup(aps, tuple(spec["initial"]), tuple(spec["methods"]), list(spec["cand"]), opt)
 
 
 def _setup_for(spec: dict):
@@ -200,7 +202,7 @@ class WorkerDied(RuntimeError):
     """Worker processes kept dying: the evaluation gave up after ``max_restarts`` fresh pools."""
 
 
-def run_tasks(spec: dict, model, tasks: list, *, workers: int | None, backend: str, threads=None, ray_address=None,
+def run_tasks(spec: dict, models, tasks: list, *, workers: int | None, backend: str, threads=None, ray_address=None,
               on_result=None, max_restarts: int = 3) -> list:
     """Run ``tasks`` on ``workers`` workers; the results in task order.
 
@@ -209,9 +211,10 @@ def run_tasks(spec: dict, model, tasks: list, *, workers: int | None, backend: s
     spec : dict
         The setup as plain data (see :func:`_build_setup`), without the model;
         ``counts`` holds the evaluated objects' rows (modality -> array).
-    model : MHDP
-        Written once to a temporary ``.npz`` (processes: its path is sent;
-        Ray: its bytes, put once in the object store).
+    models : sequence of MHDP
+        The model, or every model of an ensemble: each written once to a
+        temporary ``.npz`` (processes: their paths are sent; Ray: their bytes,
+        put once in the object store).
     tasks : list of tuple
         ``(index, row, reference, object seed, keep details)``, index = position.
     workers : int or None
@@ -225,15 +228,17 @@ def run_tasks(spec: dict, model, tasks: list, *, workers: int | None, backend: s
         Fresh process pools after a worker died, at most (Ray: task retries).
     """
     with tempfile.TemporaryDirectory(prefix="mhdp-eval-") as tmp:
-        path = Path(tmp) / "model.npz"
-        model.save(path)
-        blob = path.read_bytes()
-        spec = dict(spec, key=f"{os.getpid()}-{time.time_ns()}-{hashlib.sha256(blob).hexdigest()[:16]}")
+        paths = [Path(tmp) / f"model{c}.npz" for c in range(len(models))]
+        digest = hashlib.sha256()
+        for m, path in zip(models, paths):
+            m.save(path)
+            digest.update(path.read_bytes())
+        spec = dict(spec, key=f"{os.getpid()}-{time.time_ns()}-{digest.hexdigest()[:16]}")
         if backend == "ray":
-            spec["model_bytes"] = blob
+            spec["model_bytes"] = [p.read_bytes() for p in paths]
             out = _run_ray(spec, tasks, workers, threads, ray_address, on_result, max_restarts)
         else:
-            spec["model_path"] = str(path)
+            spec["model_paths"] = [str(p) for p in paths]
             out = _run_processes(spec, tasks, workers, threads, on_result, max_restarts)
     return [out[i] for i in range(len(tasks))]
 

@@ -44,7 +44,7 @@ from .errors import InputError
 from .infogain import IGEstimate
 from .objectives import record_decision
 
-__all__ = ["fit_ensemble", "ensemble_seeds", "check_ensemble", "EnsembleObjective", "decide_ensemble"]
+__all__ = ["fit_ensemble", "ensemble_seeds", "check_ensemble", "as_models", "EnsembleObjective", "decide_ensemble"]
 
 #: The most models an ensemble may hold.
 MAX_MODELS = 256
@@ -129,6 +129,13 @@ def check_ensemble(models) -> tuple:
         if norm(acts) != norm(acts0):
             raise InputError(f"model {c} of the ensemble has actions {norm(acts)}, model 0 has {norm(acts0)}")
     return models
+
+
+def as_models(model) -> tuple:
+    """``model`` as the tuple of an ensemble's models: a list or tuple is checked (:func:`check_ensemble`), one model is ``(model,)``."""
+    if isinstance(model, (list, tuple)):
+        return check_ensemble(model)
+    return (model,)
 
 
 def _combine(ests) -> IGEstimate:

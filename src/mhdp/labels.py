@@ -23,7 +23,7 @@ import numpy as np
 from ._validation import check_real
 from .errors import InputError
 
-__all__ = ["LabelTable", "label_table", "TARGETS"]
+__all__ = ["LabelTable", "label_table", "mean_label_posterior", "TARGETS"]
 
 #: What the information gain is about: the object's category (the paper) or its label.
 TARGETS = ("category", "labels")
@@ -109,3 +109,43 @@ def label_table(model, labels=None, smoothing: float = 1.0) -> LabelTable:
     prob = np.where(total > 0, counts / np.where(total > 0, total, 1.0), freq[None, :])
     prob = np.vstack([prob, freq[None, :]])
     return LabelTable(values.astype(np.int64), prob)
+
+
+def mean_label_posterior(tables, recognitions) -> np.ndarray:
+    """The label posterior of an ensemble: the mean over its models of ``tables[c].posterior(recognitions[c])``.
+
+    Labels, unlike categories, are shared by models fitted on the same data,
+    so their posteriors can be averaged.
+
+    Parameters
+    ----------
+    tables : sequence of LabelTable
+        One per model (:func:`label_table`), on the same label values.
+    recognitions : sequence of Recognition or array
+        One per model: its recognition of the object (or its category posterior).
+
+    Returns
+    -------
+    ndarray of shape (L,)
+        ``P(l | X)`` for ``l`` in ``tables[0].labels``.
+
+    Raises
+    ------
+    InputError
+        When the tables are on different labels, or their number differs from the recognitions'.
+    """
+    tables, recognitions = check_label_tables(tables), list(recognitions)
+    if len(tables) != len(recognitions):
+        raise InputError(f"one label table per recognition is needed, got {len(tables)} and {len(recognitions)}")
+    return np.mean([t.posterior(r) for t, r in zip(tables, recognitions)], axis=0)
+
+
+def check_label_tables(tables) -> list:
+    """The label tables of an ensemble's models as a list, checked: at least one, all on the same label values."""
+    tables = list(tables)
+    if not tables:
+        raise InputError("at least one label table is needed")
+    values = tables[0].labels
+    if any(not np.array_equal(t.labels, values) for t in tables[1:]):
+        raise InputError("the models of the ensemble were fitted on different labels")
+    return tables

@@ -31,8 +31,9 @@ from . import _parallel as _par
 from . import selection as _sel
 from ._validation import EVAL_METHODS, REFERENCES, check_int, check_random_state, normalize_actions, remaining_actions, spawn_seed
 from .active import DECISION_MC, ActivePerception, AdaptiveMC, kl_divergence
+from .ensemble import as_models, ensemble_seeds
 from .errors import InputError
-from .labels import label_table
+from .labels import LabelTable, check_label_tables, label_table, mean_label_posterior
 from .objectives import AdaptiveObjective
 from .session import Session
 
@@ -194,6 +195,8 @@ class EvaluationResult:
     full_posterior: list
     per_method: dict
     wall: dict = dataclasses.field(default_factory=dict)
+    #: models of the ensemble whose averaged gains made greedy's and lazy's decisions (1: a single model)
+    n_models: int = 1
 
     def __getitem__(self, method: str) -> MethodResult:
         try:
@@ -213,8 +216,9 @@ class EvaluationResult:
 
     def to_text(self) -> str:
         """A plain-text table."""
+        ens = f"; an ensemble of {self.n_models} models (scored on the first)" if self.n_models > 1 else ""
         lines = [f"initial {','.join(self.initial)}; {len(self.objects)} objects; K = {self.n_samples}; seeds {self.seeds}; "
-                 f"reference: {self.reference_rule}"]
+                 f"reference: {self.reference_rule}{ens}"]
         n_steps = len(self.candidates) + 1
         lines.append("method    " + "".join(f"  KL@{s:<3d}" for s in range(n_steps)) + "   acc@0  acc@1  acc@end  IG evals (sd)")
         for m in self.methods:
@@ -277,20 +281,38 @@ class _Run:
 
 @dataclasses.dataclass
 class _Setup:
-    """What every object's runs share."""
+    """What every object's runs share: one ActivePerception per model (the first scores)."""
 
-    ap: ActivePerception
+    aps: tuple
     initial: tuple
     methods: tuple
     cand: list
     options: dict
 
+    @property
+    def ap(self) -> ActivePerception:
+        """The first model's (the one that scores)."""
+        return self.aps[0]
+
+
+def _perceivers(models, actions, **settings) -> tuple:
+    """One :class:`~mhdp.active.ActivePerception` per model, on the same actions and recognition settings."""
+    return tuple(ActivePerception(m, actions, **settings) for m in models)
+
+
+def _object_caches(aps, full_obs: dict, object_seed: int) -> list:
+    """The object's recognition caches, one per model, seeded as a :class:`~mhdp.session.Session` of ``object_seed`` seeds its own."""
+    caches = [ap.cache(s) for ap, s in zip(aps, ensemble_seeds(len(aps), object_seed))]
+    for c in caches:
+        c.add(full_obs)
+    return caches
+
 
 def _object_runs(setup: _Setup, full_obs: dict, ref_j: int, object_seed: int, keep_details: bool) -> dict:
-    """Every method on one object (paired: they share its recognitions)."""
+    """Every method on one object (paired: they share its recognitions, one cache per model)."""
     ap = setup.ap
-    cache = ap.cache(object_seed)
-    cache.add(full_obs)
+    caches = _object_caches(setup.aps, full_obs, object_seed)
+    cache = caches[0]
     present = set(cache.observed)
     lacking = [m for m in setup.initial if m not in present]
     if lacking:
@@ -303,12 +325,16 @@ def _object_runs(setup: _Setup, full_obs: dict, ref_j: int, object_seed: int, ke
     def state(taken) -> frozenset:
         return init | frozenset(m for a in taken for m in ap.actions[a])
 
-    label_prob = setup.options.get("label_prob")
-    label_prob = None if label_prob is None else np.asarray(label_prob, dtype=np.float64)
+    tables = setup.options.get("label_tables")
+    if tables is not None:
+        tables = [LabelTable(np.asarray(t["labels"], dtype=np.int64), np.asarray(t["prob"], dtype=np.float64)) for t in tables]
 
     def score(mods):
         rec = cache(mods)
-        guess = np.argmax(rec.posterior if label_prob is None else rec.posterior @ label_prob)
+        if tables is None:
+            guess = np.argmax(rec.posterior)
+        else:  # the ensemble's label posterior (labels are shared by the models)
+            guess = np.argmax(mean_label_posterior(tables, [rec] + [k(mods) for k in caches[1:]]))
         return kl_divergence(p_full, rec.posterior), float(guess == ref_j)
 
     def curves(path, costs):
@@ -325,7 +351,7 @@ def _object_runs(setup: _Setup, full_obs: dict, ref_j: int, object_seed: int, ke
     out = {}
     for meth in setup.methods:
         if meth in ADAPTIVE_METHODS:
-            out[meth] = _adaptive_run(setup, meth, cache, cand, object_seed, curves, keep_details)
+            out[meth] = _adaptive_run(setup, meth, caches, cand, object_seed, curves, keep_details)
             if keep_details:
                 seq = out[meth].sequence
                 out[meth].posteriors = [cache(state(seq[:step])).posterior.tolist() for step in range(n_steps + 1)]
@@ -334,13 +360,13 @@ def _object_runs(setup: _Setup, full_obs: dict, ref_j: int, object_seed: int, ke
     return {"runs": out, "full": p_full}
 
 
-def _adaptive_run(setup, meth, cache, cand, object_seed, curves, keep_details) -> _Run:
+def _adaptive_run(setup, meth, caches, cand, object_seed, curves, keep_details) -> _Run:
     opt = setup.options
-    s = Session(setup.ap.model, list(setup.initial), method=meth, actions={a: setup.ap.actions[a] for a in cand},
+    s = Session([ap.model for ap in setup.aps], list(setup.initial), method=meth, actions={a: setup.ap.actions[a] for a in cand},
                 costs=opt["costs"], time_budget=opt["time_budget"], stop_gain=opt["stop_gain_below"],
                 stop_confidence=opt["stop_confidence_above"], n_samples=setup.ap.n_samples,
                 n_chains=setup.ap.n_chains, burn_in=setup.ap.burn_in, n_resamples=setup.ap.n_resamples,
-                mc=opt["mc"], combine=opt["combine"], calibrate=setup.ap.calibrate, random_state=object_seed, cache=cache,
+                mc=opt["mc"], combine=opt["combine"], calibrate=setup.ap.calibrate, random_state=object_seed, cache=caches,
                 target=setup.ap.target)
     while True:
         sug = s.suggest()
@@ -399,8 +425,9 @@ def _check_methods(methods) -> tuple:
     return methods
 
 
-def _setup(model, test, initial, methods, actions, n_samples, n_chains, burn_in, n_resamples, options,
+def _setup(models, test, initial, methods, actions, n_samples, n_chains, burn_in, n_resamples, options,
            calibrate=True, target="category") -> _Setup:
+    model = models[0]  # the models are checked alike (check_ensemble)
     model._check_fitted()
     methods = _check_methods(methods)
     initial = tuple(initial)
@@ -415,8 +442,9 @@ def _setup(model, test, initial, methods, actions, n_samples, n_chains, burn_in,
     wrong = [m for m in test.modalities if test.dims[m] != model.dims_[m]]
     if wrong:
         raise InputError(f"the test data's modality {wrong[0]!r} has {test.dims[wrong[0]]} bins, the model {model.dims_[wrong[0]]}")
-    ap = ActivePerception(model, actions, n_samples=n_samples, burn_in=burn_in, n_chains=n_chains, n_resamples=n_resamples,
-                          calibrate=calibrate, target=target)
+    aps = _perceivers(models, actions, n_samples=n_samples, burn_in=burn_in, n_chains=n_chains, n_resamples=n_resamples,
+                      calibrate=calibrate, target=target)
+    ap = aps[0]
     cand = remaining_actions(ap.actions, initial)
     if not cand:
         raise InputError(f"nothing to choose: the initial modalities {list(initial)} are all that the actions yield")
@@ -430,7 +458,7 @@ def _setup(model, test, initial, methods, actions, n_samples, n_chains, burn_in,
         missing = [a for a in cand if a not in costs]
         if missing:
             raise InputError(f"no cost given for action {missing[0]!r}")
-    return _Setup(ap, initial, methods, cand, options)
+    return _Setup(aps, initial, methods, cand, options)
 
 
 def _summarise(meth: str, runs: list, n_seeds: int, costs, cand) -> MethodResult:
@@ -485,7 +513,24 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
 
     Parameters
     ----------
-    model : MHDP
+    model : MHDP or sequence of MHDP
+        A fitted model, or an ensemble (a list or tuple of models fitted on
+        the same data with different seeds, :func:`mhdp.ensemble.fit_ensemble`;
+        checked by :func:`mhdp.ensemble.check_ensemble`). With an ensemble,
+        greedy and lazy decide by the information gain averaged over the
+        models, as ``Session(models, ...)`` does: model ``c`` recognises each
+        object from its own cache seeded ``ensemble_seeds(C, object_seed)[c]``,
+        so a session ``Session(models, ..., random_state=object_seeds[s][j])``
+        fed the object's observations makes the same choices. Scoring stays on
+        the first model -- the KL to its full-information posterior, accuracy
+        by its categories, the best / worst / average sets by its KL -- since
+        categories are not aligned across models; except that with
+        ``reference="label-posterior"`` the most probable label is that of
+        the ensemble's averaged label posterior
+        (:func:`mhdp.labels.mean_label_posterior`, what
+        :attr:`mhdp.session.Session.label_posterior` reports): labels are shared
+        by the models, so that is the ensemble's answer. An ensemble of one
+        model gives the single model's result bit for bit.
     test : Dataset
         The test objects; a modality an object lacks (all-zero row) is
         simply never revealed: its final state is what it has.
@@ -538,16 +583,20 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
     Returns
     -------
     EvaluationResult
+        ``n_models`` is the ensemble's size (1 for one model).
     """
+    models = as_models(model)
+    model = models[0]
     rng = check_random_state(random_state)
     seeds = check_int("seeds", seeds, minimum=1)
     options = {"costs": None if costs is None else dict(costs), "time_budget": time_budget, "stop_gain_below": stop_gain_below,
-               "stop_confidence_above": stop_confidence_above, "mc": mc, "combine": combine, "label_prob": None}
-    setup = _setup(model, test, initial, methods, actions, n_samples, n_chains, burn_in, n_resamples, options, calibrate,
+               "stop_confidence_above": stop_confidence_above, "mc": mc, "combine": combine, "label_tables": None}
+    setup = _setup(models, test, initial, methods, actions, n_samples, n_chains, burn_in, n_resamples, options, calibrate,
                    target)
     ref, rule = reference_categories(model, test, reference)
     if rule == "label-posterior":  # accuracy by the most probable label (plain data: it travels to the workers)
-        setup.options["label_prob"] = label_table(model).prob.tolist()
+        tables = check_label_tables([label_table(m) for m in models])
+        setup.options["label_tables"] = [{"labels": t.labels.tolist(), "prob": t.prob.tolist()} for t in tables]
     idx = list(range(test.n_objects)) if objects is None else [check_int("object index", j, 0, test.n_objects - 1) for j in objects]
     seed_runs = [spawn_seed(rng) for _ in range(seeds)]
     object_seeds = [[s + j for j in idx] for s in seed_runs]
@@ -562,7 +611,7 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
         bar = tqdm(total=len(tasks), desc="evaluate", unit="object", leave=False, disable=None)
     t0 = _time.perf_counter()
     try:
-        results = _run_tasks(setup, model, counts, tasks, workers, backend, threads, ray_address, bar)
+        results = _run_tasks(setup, models, counts, tasks, workers, backend, threads, ray_address, bar)
     except _par._TaskError as exc:
         raise InputError(f"test object {test.object_ids[idx[exc.row]]!r}: {exc.message}") from None
     finally:
@@ -582,7 +631,7 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
                             n_samples=setup.ap.n_samples, seeds=seeds, objects=[test.object_ids[j] for j in idx],
                             object_seeds=object_seeds, reference=[int(ref[j]) for j in idx], reference_rule=rule,
                             n_categories=model.n_categories_, full_posterior=full, per_method=per_method,
-                            wall=wall)
+                            wall=wall, n_models=len(models))
 
 
 def _check_execution(workers, backend, threads):
@@ -598,7 +647,7 @@ def _check_execution(workers, backend, threads):
     return workers, backend, threads
 
 
-def _run_tasks(setup, model, counts, tasks, workers, backend, threads, ray_address, bar) -> list:
+def _run_tasks(setup, models, counts, tasks, workers, backend, threads, ray_address, bar) -> list:
     """The results of the tasks in task order: in this process, or on workers (:mod:`mhdp._parallel`)."""
     def tick(_res):
         if bar is not None:
@@ -629,7 +678,7 @@ def _run_tasks(setup, model, counts, tasks, workers, backend, threads, ray_addre
             "n_chains": setup.ap.n_chains, "burn_in": setup.ap.burn_in, "n_resamples": setup.ap.n_resamples,
             "calibrate": setup.ap.calibrate, "target": setup.ap.target, "options": dict(setup.options, mc=None if setup.options["mc"] is None else dataclasses.asdict(setup.options["mc"])),
             "counts": counts}
-    out = _par.run_tasks(spec, model, tasks, workers=workers, backend=backend, threads=threads, ray_address=ray_address,
+    out = _par.run_tasks(spec, models, tasks, workers=workers, backend=backend, threads=threads, ray_address=ray_address,
                          on_result=tick)
     for res in out:
         res["runs"] = {m: _Run(**d) for m, d in res["runs"].items()}

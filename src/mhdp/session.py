@@ -43,10 +43,10 @@ import numpy as np
 
 from ._validation import check_random_state, is_int, spawn_seed
 from .active import DECISION_MC, ActivePerception, AdaptiveMC
-from .ensemble import EnsembleObjective, check_ensemble, ensemble_seeds
+from .ensemble import EnsembleObjective, as_models, ensemble_seeds
 from .errors import InputError
 from .infogain import IGEstimate
-from .labels import label_table
+from .labels import label_table, mean_label_posterior
 from .objectives import AdaptiveObjective
 from .selection import Engine
 
@@ -169,10 +169,12 @@ class Session:
     random_state : None, int or numpy.random.Generator, default=0
         An int is the session's seed (:attr:`seed`); a Generator or None
         draws one.
-    cache : RecognitionCache, optional
+    cache : RecognitionCache or sequence of RecognitionCache, optional
         Share an object's recognitions with other sessions (the simulated
         protocol does); ``observed`` then names modalities the cache holds.
-        A single model only.
+        An ensemble takes one cache per model (``cache[c].ap.model`` is
+        ``model[c]``), each seeded ``seeds[c]`` to recognise as the session
+        would on its own.
     target : {"category", "labels"}, default="category"
         What the information gain is about (see
         :class:`mhdp.active.ActivePerception`); ``"labels"`` needs the
@@ -199,10 +201,7 @@ class Session:
         else:
             seed = spawn_seed(check_random_state(random_state))
         self.seed = seed
-        if isinstance(model, (list, tuple)):
-            models = check_ensemble(model)
-        else:
-            models = (model,)
+        models = as_models(model)
         self.models = models
         self.model = models[0]
         self.seeds = tuple(ensemble_seeds(len(models), seed))
@@ -229,9 +228,14 @@ class Session:
             self._log.append(["observe", None, {m: np.asarray(c).tolist() for m, c in observed.items()}])
             initial = list(added)
         else:
-            if len(models) > 1:
-                raise InputError("a shared recognition cache (cache=) is for a session on a single model")
-            caches = [cache]
+            caches = list(cache) if isinstance(cache, (list, tuple)) else [cache]
+            if len(caches) != len(models):
+                raise InputError(f"cache= needs one recognition cache per model: {len(models)} models, "
+                                 f"{len(caches)} caches")
+            wrong = [c for c, (k, m) in enumerate(zip(caches, models)) if getattr(getattr(k, "ap", None), "model", None) is not m]
+            if wrong:
+                raise InputError(f"recognition cache {wrong[0]} is not one of model {wrong[0]}")
+            cache = caches[0]
             initial = list(observed)
         self._cache = cache
         self._label_tables = None
@@ -299,12 +303,8 @@ class Session:
         if self._label_tables is None:
             self._label_tables = [self._ap.label_table or label_table(self.model)] + [label_table(m) for m in self.models[1:]]
         objs = getattr(self._objective, "objectives", [self._objective])
-        probs = [t.posterior(o.recognition) for t, o in zip(self._label_tables, objs)]
-        values = self._label_tables[0].labels
-        if any(not np.array_equal(t.labels, values) for t in self._label_tables[1:]):
-            raise InputError("the models of the ensemble were fitted on different labels")
-        mean = np.mean(probs, axis=0)
-        return {int(v): float(p) for v, p in zip(values, mean)}
+        mean = mean_label_posterior(self._label_tables, [o.recognition for o in objs])
+        return {int(v): float(p) for v, p in zip(self._label_tables[0].labels, mean)}
 
     @property
     def n_evaluations(self) -> int:
