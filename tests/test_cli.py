@@ -287,22 +287,80 @@ def test_info_reports_the_labels_of_each_category(model_file, small_data, capsys
     assert "labels " in capsys.readouterr().out
 
 
-def test_plan_with_an_ensemble(model_file, data_dir, object_dir, tmp_path, capsys):
-    from mhdp.model import MHDP
-    from mhdp.session import Session
+@pytest.fixture(scope="module")
+def other_model_file(tmp_path_factory, data_dir):
+    p = tmp_path_factory.mktemp("other") / "m1.npz"
+    assert main(["fit", str(data_dir), "-o", str(p), "--seed", "1", "--iterations", "30", "-q"]) == 0
+    return p
 
-    other = tmp_path / "m1.npz"
-    assert main(["fit", str(data_dir), "-o", str(other), "--seed", "1", "--iterations", "30", "-q"]) == 0
+
+def test_plan_with_an_ensemble(model_file, other_model_file, data_dir, object_dir, tmp_path, capsys):
+    from mhdp.active import DECISION_MC, ActivePerception, plan
+    from mhdp.ensemble import ensemble_seeds
+    from mhdp.model import MHDP
+
+    other = other_model_file
     capsys.readouterr()
-    assert main(["plan", str(model_file), str(object_dir), "--observed", "m1", "--samples", "200", "--method", "greedy",
-                 "--ensemble", str(other), "--json"]) == 0
+    base = ["plan", str(model_file), str(object_dir), "--observed", "m1", "--samples", "200", "--method", "greedy",
+            "--ensemble", str(other)]
+    assert main(base + ["--budget", "3", "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
+    # the library's plan over the two models, from caches seeded as the command's
     models = [MHDP.load(model_file), MHDP.load(other)]
     obs = {"m1": np.loadtxt(object_dir / "m1.csv", delimiter=",", dtype=np.int64).ravel()}
-    sug = Session(models, obs, method="greedy", n_samples=200, random_state=0).suggest()
-    assert doc["ensemble"] == 2 and doc["plan"] == [sug.action]
-    assert {a: v["value"] for a, v in doc["information_gain"].items()} == pytest.approx(
-        {a: e.value for a, e in sug.gains.items()})
-    assert main(["plan", str(model_file), str(object_dir), "--observed", "m1", "--ensemble", str(other),
-                 "--budget", "2"]) == 2
-    assert "next action only" in capsys.readouterr().err
+    aps = [ActivePerception(m, n_samples=200) for m in models]
+    caches = [ap.cache(s) for ap, s in zip(aps, ensemble_seeds(2, 0))]
+    for c in caches:
+        c.add(obs)
+    res, single, rec = plan(aps, obs, 3, "greedy", random_state=0, cache=caches, mc=DECISION_MC)
+    assert doc["ensemble"] == 2 and len(doc["plan"]) == 3 and doc["plan"] == res.sequence
+    assert doc["gains"] == [float(g) for g in res.chosen_gains]
+    assert {a: v["value"] for a, v in doc["information_gain"].items()} == {a: e.value for a, e in single.items()}
+    assert doc["posterior"] == rec.posterior.tolist() and len(doc["posteriors"]) == 2
+    # budget 1 is the first action of the longer plan (the first step is the same computation)
+    assert main(base + ["--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["plan"] == doc["plan"][:1]
+    assert main(base + ["--budget", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "an ensemble of 2 models" in out and "mean over the models" in out and " -> " in out
+    # a time budget plans on copies of the objective: it works for an ensemble too, and is never exceeded
+    assert main(base + ["--costs", "m2=3,m3=1,m4=2,m5=2", "--time-budget", "4", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["plan"] and doc["cost_spent"] <= 4
+
+
+def test_ensemble_mismatch_is_a_one_line_error(model_file, data_dir, object_dir, small_data, tmp_path, capsys):
+    fewer_data = write_generic(tmp_path / "fewer", small_data, modalities=["m1", "m2", "m3"])
+    fewer = tmp_path / "fewer.npz"
+    assert main(["fit", str(fewer_data), "-o", str(fewer), "--iterations", "5", "-q"]) == 0
+    capsys.readouterr()
+    for argv in (["plan", str(model_file), str(object_dir), "--observed", "m1"],
+                 ["evaluate", str(model_file), str(data_dir), "--observed", "m1", "-q"]):
+        assert main(argv + ["--samples", "100", "--ensemble", str(fewer)]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("mhdp: error: --ensemble: model 1 of the ensemble has modalities") and "Traceback" not in err
+        assert str(fewer) in err and err.count("\n") == 1
+        assert main(argv + ["--samples", "100", "--ensemble", str(tmp_path / "missing.npz")]) == 2
+        assert "Traceback" not in capsys.readouterr().err
+    assert main(["plan", str(model_file), str(object_dir), "--observed", "m1", "--ensemble", f"{fewer},{fewer}"]) == 2
+    assert "given twice" in capsys.readouterr().err
+
+
+def test_evaluate_with_an_ensemble(model_file, other_model_file, small_data, tmp_path, capsys):
+    from mhdp.model import MHDP
+    from mhdp.protocol import evaluate
+
+    test = small_data.subset([2, 9, 40])
+    test_dir = write_generic(tmp_path / "test", test)
+    capsys.readouterr()
+    argv = ["evaluate", str(model_file), str(test_dir), "--observed", "m1", "--methods", "greedy,lazy,best",
+            "--samples", "100", "--seed", "3", "-q", "--ensemble", str(other_model_file)]
+    assert main(argv + ["--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    models = [MHDP.load(model_file), MHDP.load(other_model_file)]
+    want = evaluate(models, test, ["m1"], ["greedy", "lazy", "best"], n_samples=100, random_state=3).to_json()
+    assert doc["n_models"] == 2
+    for key in ("greedy", "lazy", "best", "object_seeds", "full_posterior"):
+        assert doc[key] == want[key]
+    assert main(argv) == 0
+    assert "an ensemble of 2 models" in capsys.readouterr().out

@@ -311,3 +311,148 @@ def test_evaluate_refuses_mismatched_ensembles(models, small_data):
         evaluate([models[0], fewer], small_data, ["m1"], ["greedy"], n_samples=100, objects=[0])
     with pytest.raises(InputError, match="at least one"):
         evaluate([], small_data, ["m1"], ["greedy"], n_samples=100, objects=[0])
+
+
+# ---------------------------------------------------------------------------
+# Planning several actions over an ensemble (mhdp.active.plan(aps, ...), EnsemblePlanObjective)
+# ---------------------------------------------------------------------------
+
+CAND = ["m2", "m3", "m4", "m5"]
+
+
+def _plan_parts(models, v, seed=0):
+    aps = [ActivePerception(m, n_samples=K) for m in models]
+    caches = [ap.cache(s) for ap, s in zip(aps, ensemble_seeds(len(models), seed))]
+    for c in caches:
+        c.add(v)
+    return aps, caches
+
+
+def _same_plan(a, b):
+    (ra, sa, reca), (rb, sb, recb) = a, b
+    assert ra.sequence == rb.sequence and ra.gains == rb.gains and ra.gain_errors == rb.gain_errors
+    assert ra.chosen_gains == rb.chosen_gains and ra.n_evaluations == rb.n_evaluations and ra.ties == rb.ties
+    assert sa == sb
+    np.testing.assert_array_equal(reca.posterior, recb.posterior)
+
+
+@pytest.mark.parametrize("method", ["greedy", "lazy"])
+def test_plan_on_an_ensemble_of_one_is_plan(small_model, small_data, method):
+    from mhdp.active import plan
+
+    _, v = first_view(small_data)
+    ap = ActivePerception(small_model, n_samples=K)
+    _same_plan(plan([ap], v, 3, method, random_state=4), plan(ap, v, 3, method, random_state=4))
+    (ca,), (cb,) = _plan_parts([small_model], v, 2)[1], _plan_parts([small_model], v, 2)[1]
+    _same_plan(plan([ap], v, 3, method, random_state=4, cache=[ca]), plan(ap, v, 3, method, random_state=4, cache=cb))
+
+
+def test_ensemble_plan_objective_of_one_is_the_plan_objective(small_model, small_data):
+    """The wrapper itself (values, errors, the refined first step through decide_ensemble) over one model."""
+    from mhdp.ensemble import EnsemblePlanObjective
+    from mhdp.objectives import PlanObjective
+    from mhdp.selection import select
+
+    for j in range(small_data.n_objects):
+        _, v = first_view(small_data, j)
+        (ap,), (cache,) = _plan_parts([small_model], v, j)
+        po = PlanObjective(ap, cache(cache.observed), CAND, random_state=1, cache=cache, mc=DECISION_MC)
+        ra = select(po, "lazy", 3)
+        if po.decided is not None and max(po.decided.draws.values()) > 1:
+            break
+    else:
+        pytest.fail("no object of the small problem had a near-tie to refine")
+    (ap,), (cache,) = _plan_parts([small_model], v, j)
+    ens = EnsemblePlanObjective([PlanObjective(ap, cache(cache.observed), CAND, random_state=1, cache=cache, mc=DECISION_MC)])
+    rb = select(ens, "lazy", 3)
+    assert ra.sequence == rb.sequence and ra.gains == rb.gains and ra.ties == rb.ties
+    assert ens.decided.estimates == po.decided.estimates and ens.decided.draws == po.decided.draws
+    assert ens.errors == po.errors
+
+
+def test_ensemble_plan_values_are_the_mean_of_the_models_values(models, small_data):
+    import itertools
+
+    from mhdp.ensemble import EnsemblePlanObjective
+    from mhdp.objectives import PlanObjective
+
+    _, v = first_view(small_data)
+    aps, caches = _plan_parts(models, v, 3)
+
+    def objectives():
+        return [PlanObjective(ap, c(c.observed), CAND, random_state=10 + i) for i, (ap, c) in enumerate(zip(aps, caches))]
+
+    ens, twins = EnsemblePlanObjective(objectives()), objectives()
+    for L in range(1, len(CAND) + 1):
+        for A in itertools.combinations(CAND, L):
+            vals = [t.value(A) for t in twins]
+            assert vals[0] != vals[1]  # the models differ: a mean cannot pass for one model's value
+            assert ens.value(A) == pytest.approx(sum(vals) / 2, rel=1e-14, abs=1e-15)
+            ses = [t.errors[frozenset(A)] for t in twins]
+            assert ens.errors[frozenset(A)] == pytest.approx(math.sqrt(ses[0] ** 2 + ses[1] ** 2) / 2, rel=1e-14)
+    assert ens.value([]) == 0.0
+
+
+def test_plan_on_an_ensemble_follows_the_averaged_marginal_gains(models, small_data):
+    """Greedy over plan(aps, ...) (mc=None): each step the best mean marginal gain, from the documented seeds."""
+    from mhdp.active import plan
+    from mhdp.objectives import PlanObjective
+
+    _, v = first_view(small_data)
+    aps, caches = _plan_parts(models, v, 3)
+    res, single, rec = plan(aps, v, 3, "greedy", random_state=5, cache=caches, mc=None)
+    rng = np.random.default_rng(5)  # the objectives draw their seeds from random_state in model order
+    twins = [PlanObjective(ap, c(c.observed), CAND, random_state=rng) for ap, c in zip(aps, caches)]
+
+    def mean(A):
+        return sum(t.value(A) for t in twins) / len(twins)
+
+    taken = []
+    for step, a in enumerate(res.sequence):
+        gains = {b: mean(taken + [b]) - mean(taken) for b in CAND if b not in taken}
+        assert a == max(gains, key=gains.get)
+        assert res.chosen_gains[step] == pytest.approx(gains[a], rel=1e-12, abs=1e-14)
+        taken.append(a)
+    assert len(res.sequence) == 3
+    assert {a: e.value for a, e in single.items()} == pytest.approx({a: mean([a]) for a in CAND}, rel=1e-14)
+    assert all(e.n_samples == 2 * K for e in single.values())
+    np.testing.assert_array_equal(rec.posterior, caches[0](caches[0].observed).posterior)
+
+
+def test_plan_on_an_ensemble_refines_the_first_action_by_the_averaged_gains(models, small_data):
+    from mhdp.active import plan
+    from mhdp.objectives import PlanObjective
+
+    for j in range(small_data.n_objects):
+        _, v = first_view(small_data, j)
+        aps, caches = _plan_parts(models, v, j)
+        res, single, _ = plan(aps, v, 2, "lazy", random_state=j, cache=caches)
+        twin_aps, twin_caches = _plan_parts(models, v, j)
+        # draw 0 from the plan's own estimates (the objectives' seeds), the others from the documented draws
+        rng = np.random.default_rng(j)
+        twins = [PlanObjective(ap, c(c.observed), CAND, random_state=rng, cache=c) for ap, c in zip(twin_aps, twin_caches)]
+        for t in twins:
+            for a in CAND:
+                t.value([a])
+        d = decide_ensemble(twin_aps, twin_caches, CAND, DECISION_MC, first=[dict(t._terms) for t in twins])
+        if max(d.draws.values()) > 1:
+            break
+    else:
+        pytest.fail("no object of the small problem had a near-tie to refine")
+    assert res.sequence[0] == d.action and tuple(res.ties.get(0, ())) == tuple(d.tied)
+    assert {a: single[a] for a in d.estimates} == d.estimates
+
+
+def test_plan_refuses_mismatched_ensembles(models, small_data):
+    from mhdp.active import plan
+
+    _, v = first_view(small_data)
+    aps, caches = _plan_parts(models, v)
+    with pytest.raises(InputError, match="one recognition cache per model"):
+        plan(aps, v, 2, cache=caches[:1])
+    with pytest.raises(InputError, match="one recognition cache per model"):
+        plan(aps, v, 2, cache=caches[::-1])
+    with pytest.raises(InputError, match="other actions"):
+        plan([aps[0], ActivePerception(models[1], {"a": ["m2", "m3"], "b": ["m4"]}, n_samples=K)], v, 2)
+    with pytest.raises(InputError, match="not an MHDP"):
+        plan([aps[0], "ap"], v, 2)

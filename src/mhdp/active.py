@@ -773,37 +773,84 @@ class RecognitionCache:
         return self.split[frozenset(mods)]
 
 
-def plan(ap: ActivePerception, observation: Mapping, budget: int = 1, method: str = "lazy", random_state=None, *,
-         cache: RecognitionCache | None = None, mc: AdaptiveMC | None = DECISION_MC, **options):
+def plan(ap, observation: Mapping, budget: int = 1, method: str = "lazy", random_state=None, *,
+         cache=None, mc: AdaptiveMC | None = DECISION_MC, **options):
     """Choose the next ``budget`` actions from the observed modalities only (no observation revealed).
 
-    Returns the :class:`~mhdp.selection.SelectionResult`, the IG of every
-    candidate action on its own (an :class:`~mhdp.infogain.IGEstimate` each)
-    and the recognition the plan was made from. With ``cache`` (a
-    :class:`RecognitionCache` holding the observation) the plan is made from
-    its recognition and ``observation`` is not used. With ``mc`` (default
-    :data:`DECISION_MC`; only its decision part is used) the first action's
-    near-ties draw more recognitions and a remaining tie is broken by rule
-    (:meth:`ActivePerception.decide`; the result's ``ties``); the single IGs
-    returned are then the means over the draws. ``mc=None``: one recognition.
+    Parameters
+    ----------
+    ap : ActivePerception or sequence of ActivePerception
+        One model's, or an ensemble's: one per model (models fitted on the
+        same data with different seeds, the same actions; checked by
+        :func:`mhdp.ensemble.check_ensemble`). An ensemble plans over
+        :class:`mhdp.ensemble.EnsemblePlanObjective`: the value of a set is
+        the mean of the models' values, its standard error
+        ``sqrt(sum_c se_c^2) / C``, and the first action's near-ties are
+        refined by :func:`mhdp.ensemble.decide_ensemble`. A sequence of one
+        is that one bit for bit.
+    observation : mapping
+        Modality -> counts observed (not used with ``cache``).
+    budget : int, default=1
+        Actions to plan (None: as many as ``time_budget`` or the stopping
+        rules allow).
+    method : {"greedy", "lazy", "random"}, default="lazy"
+    random_state : None, int or numpy.random.Generator
+        Drawn from, in order: the seed of the object's cache (without
+        ``cache``; an ensemble's caches are seeded
+        :func:`mhdp.ensemble.ensemble_seeds` of it), the virtual-observation
+        seed of each model's :class:`~mhdp.objectives.PlanObjective`, in
+        model order, then the optimizer.
+    cache : RecognitionCache or sequence of RecognitionCache, optional
+        The object's recognitions (one cache per model for an ensemble,
+        ``cache[c].ap.model`` that of ``ap[c]``): the plan is made from
+        their recognitions of everything they hold and ``observation`` is
+        not used.
+    mc : AdaptiveMC or None, default=DECISION_MC
+        Only its decision part is used: the first action's near-ties draw
+        more recognitions and a remaining tie is broken by rule
+        (:meth:`ActivePerception.decide`; the result's ``ties``); the single
+        IGs returned are then the means over the draws. None: one
+        recognition.
+    **options
+        ``costs``, ``time_budget``, ``stop_gain_below`` ... of :func:`mhdp.selection.select`.
+
+    Returns
+    -------
+    (SelectionResult, dict, Recognition)
+        The plan; the IG of every candidate action on its own (an
+        :class:`~mhdp.infogain.IGEstimate` each; for an ensemble the mean
+        over the models, ``n_samples`` every model's); and the recognition
+        the plan was made from (the first model's).
     """
+    from .ensemble import EnsemblePlanObjective, check_ensemble, ensemble_seeds
+
     rng = check_random_state(random_state)
+    aps = list(ap) if isinstance(ap, (list, tuple)) else [ap]
+    if isinstance(ap, (list, tuple)):
+        check_ensemble([getattr(a, "model", None) for a in aps])
+        wrong = [c for c, a in enumerate(aps) if a.actions != aps[0].actions]
+        if wrong:
+            raise InputError(f"ActivePerception {wrong[0]} of the ensemble has other actions than the first")
     if cache is None:
-        cache = ap.cache(spawn_seed(rng))
-        cache.add(observation)
-    rec = cache(cache.observed)
-    candidates = remaining_actions(ap.actions, cache.observed)
+        caches = [a.cache(s) for a, s in zip(aps, ensemble_seeds(len(aps), spawn_seed(rng)))]
+        for c in caches:
+            c.add(observation)
+    else:
+        caches = list(cache) if isinstance(cache, (list, tuple)) else [cache]
+        if len(caches) != len(aps) or any(c.ap.model is not a.model for c, a in zip(caches, aps)):
+            raise InputError(f"plan needs one recognition cache per model, of that model ({len(aps)} models, "
+                             f"{len(caches)} caches)")
+    candidates = remaining_actions(aps[0].actions, caches[0].observed)
     if not candidates:
         raise InputError("every action's modalities are observed already: nothing to plan")
-    obj = PlanObjective(ap, rec, candidates, random_state=rng, cache=cache, mc=mc)
-    single = {}
-    for a in candidates:
-        value = obj.value([a])
-        single[a] = IGEstimate(value, obj.errors[frozenset([a])], ap.n_samples, 0)
+    objs = [PlanObjective(a, c(c.observed), candidates, random_state=rng, cache=c, mc=mc) for a, c in zip(aps, caches)]
+    obj = objs[0] if len(objs) == 1 else EnsemblePlanObjective(objs)
+    n_samples = sum(a.n_samples for a in aps)
+    single = {a: IGEstimate(obj.value([a]), obj.errors[frozenset([a])], n_samples, 0) for a in candidates}
     res = _sel.select(obj, method, budget, random_state=rng, **options)
     if obj.decided is not None:
         single.update(obj.decided.estimates)
-    return res, single, rec
+    return res, single, objs[0].recognition
 
 
 def resample_agreement(ap: ActivePerception, cache: RecognitionCache, action: str, candidates: Sequence[str],

@@ -361,12 +361,29 @@ def _cost_opts(args, actions, candidates) -> dict:
             "stop_confidence_above": args.stop_confidence}
 
 
+def _models(args, model) -> list:
+    """The model and those named by ``--ensemble`` (a comma list of files), checked to be an ensemble."""
+    if not args.ensemble:
+        return [model]
+    from .ensemble import check_ensemble
+
+    files = [args.model] + _names(args.ensemble, "--ensemble")
+    models = [model] + [_load_model(f) for f in files[1:]]
+    try:
+        return list(check_ensemble(models))
+    except InputError as exc:
+        names = ", ".join(f"{c} = {_safe(f)}" for c, f in enumerate(files))
+        raise InputError(f"--ensemble: {exc} (models: {names})") from None
+
+
 def cmd_plan(args):
     from ._validation import normalize_actions, remaining_actions
     from .active import DECISION_MC, ActivePerception, plan, resample_agreement
+    from .ensemble import ensemble_seeds
 
     target = _json_target(args.json)
     model = _load_model(args.model)
+    models = _models(args, model)
     objs = _load_new_objects(args.objects, model.dims_)
     if len(objs) != 1:
         raise InputError(f"plan takes one object; the files hold {len(objs)}: {[_safe(n) for n, _ in objs][:5]}")
@@ -381,15 +398,17 @@ def cmd_plan(args):
     if opts["stop_confidence_above"] is not None:
         raise InputError("--stop-confidence needs observations revealed as actions are taken: use mhdp evaluate or mhdp serve")
     mc = dataclasses.replace(DECISION_MC, indifference=args.indifference)
-    if args.ensemble:
-        return _plan_ensemble(args, model, name, obs, observed, actions, opts, mc, target)
-    ap = ActivePerception(model, actions, n_samples=args.samples, random_state=args.seed, n_resamples=args.resamples,
-                          calibrate=args.calibrate, target=args.target)
+    aps = [ActivePerception(m, actions, n_samples=args.samples, random_state=args.seed, n_resamples=args.resamples,
+                            calibrate=args.calibrate, target=args.target) for m in models]
     budget = None if opts["time_budget"] is not None else args.budget
-    cache = ap.cache(args.seed)
-    cache.add(obs)
-    res, single, rec = plan(ap, obs, budget=budget, method=args.method, random_state=args.seed, cache=cache, mc=mc, **opts)
-    agree = resample_agreement(ap, cache, res.sequence[0], cand, random_state=args.seed) if res.sequence else None
+    caches = [ap.cache(s) for ap, s in zip(aps, ensemble_seeds(len(aps), args.seed))]
+    for cache in caches:
+        cache.add(obs)
+    one = len(models) == 1
+    res, single, rec = plan(aps[0] if one else aps, obs, budget=budget, method=args.method, random_state=args.seed,
+                            cache=caches[0] if one else caches, mc=mc, **opts)
+    # how often the first action wins over the object's resamples (one model: the resamples are its cache's)
+    agree = resample_agreement(aps[0], caches[0], res.sequence[0], cand, random_state=args.seed) if res.sequence and one else None
     stop = {"gain": "stop_gain", "time": "budget", "budget": None, "exhausted": None, None: None}.get(res.stopped_by)
     doc = {"object": name, "observed": observed, "method": args.method, "plan": list(res.sequence),
            "gains": [float(g) for g in res.chosen_gains],
@@ -398,49 +417,26 @@ def cmd_plan(args):
            "cost_spent": res.cost_spent, "posterior": rec.posterior.tolist(), "resamples": args.resamples,
            "target": args.target,
            "first_action_best_in_resamples": agree}
+    if not one:
+        doc.update({"ensemble": len(models), "posteriors": [c(c.observed).posterior.tolist() for c in caches],
+                    "tied": list(res.ties.get(0, []))})
     if target is not None:
         _emit_json(doc, target)
         return 0
     cat = "new (not yet seen)" if rec.argmax == model.n_categories_ else rec.argmax
-    print(f"{_safe(name)}: observed {','.join(observed)}; category {cat} (p = {rec.posterior.max():.3f})")
+    belief = (f"category {cat} (p = {rec.posterior.max():.3f})" if one else
+              f"an ensemble of {len(models)} models (the first model's category {cat}, p = {rec.posterior.max():.3f})")
+    print(f"{_safe(name)}: observed {','.join(observed)}; {belief}")
     for a, e in sorted(single.items(), key=lambda kv: -kv[1].value):
-        print(f"  IG({_safe(a)}) = {e.value:.4f} ± {e.stderr:.4f} nats")
+        print(f"  IG({_safe(a)}) = {e.value:.4f} ± {e.stderr:.4f} nats" + ("" if one else " (mean over the models)"))
     if res.sequence:
         print(f"next: {' -> '.join(map(_safe, res.sequence))}  ({args.method}, {res.n_evaluations} IG evaluations)")
-        if args.resamples > 1:
+        if res.ties.get(0):
+            print(f"  {_safe(res.sequence[0])}: tied with {', '.join(map(_safe, res.ties[0]))}; the tie rule chose")
+        if args.resamples > 1 and agree is not None:
             print(f"  {_safe(res.sequence[0])} has the highest IG in {agree:.0%} of {args.resamples} resamples of the object")
     if stop is not None:
         print(f"stop: {stop}")
-    return 0
-
-
-def _plan_ensemble(args, model, name, obs, observed, actions, opts, mc, target):
-    """``mhdp plan --ensemble``: the next action by the gain averaged over several models (a Session's first step)."""
-    from .session import Session
-
-    if args.budget != 1 or opts["time_budget"] is not None:
-        raise InputError("--ensemble plans the next action only: leave out --budget and --time-budget")
-    models = [model] + [_load_model(f) for f in _names(args.ensemble, "--ensemble")]
-    s = Session(models, obs, method=args.method, actions=actions, costs=opts["costs"], stop_gain=opts["stop_gain_below"],
-                n_samples=args.samples, n_resamples=args.resamples, calibrate=args.calibrate, target=args.target, mc=mc,
-                random_state=args.seed)
-    sug = s.suggest()
-    doc = {"object": name, "observed": observed, "method": args.method, "plan": [] if sug.action is None else [sug.action],
-           "gains": [] if sug.action is None or sug.gain is None else [float(sug.gain)],
-           "information_gain": {a: {"value": e.value, "stderr": e.stderr} for a, e in sug.gains.items()},
-           "stop": sug.reason, "posterior": s.posterior.tolist(), "posteriors": [p.tolist() for p in s.posteriors],
-           "ensemble": len(models), "tied": list(sug.tied), "resamples": args.resamples, "target": args.target}
-    if target is not None:
-        _emit_json(doc, target)
-        return 0
-    print(f"{_safe(name)}: observed {','.join(observed)}; an ensemble of {len(models)} models (the first model's "
-          f"category {s.category}, p = {s.posterior.max():.3f})")
-    for a, e in sorted(sug.gains.items(), key=lambda kv: -kv[1].value):
-        print(f"  IG({_safe(a)}) = {e.value:.4f} ± {e.stderr:.4f} nats (mean over the models)")
-    if sug.action is not None:
-        print(f"next: {_safe(sug.action)}" + (f"  (tied: {', '.join(map(_safe, sug.tied))}; the tie rule chose)" if sug.tied else ""))
-    else:
-        print(f"stop: {sug.reason}")
     return 0
 
 
@@ -452,6 +448,7 @@ def cmd_evaluate(args):
 
     target = _json_target(args.json)
     model = _load_model(args.model)
+    models = _models(args, model)
     test = load_dataset(args.testdata, split="test", dims=model.dims_)
     methods = _names(args.methods, "--methods")
     initial = _names(args.observed, "--observed")
@@ -459,7 +456,7 @@ def cmd_evaluate(args):
     opts = _cost_opts(args, actions, remaining_actions(actions, initial))
     mc = DECISION_MC if args.adaptive_mc is None else AdaptiveMC(target_se=args.adaptive_mc, max_draws=DECISION_MC.max_draws)
     mc = dataclasses.replace(mc, indifference=args.indifference)
-    res = evaluate(model, test, initial, methods, actions=actions, n_samples=args.samples, seeds=args.seeds,
+    res = evaluate(models if len(models) > 1 else model, test, initial, methods, actions=actions, n_samples=args.samples, seeds=args.seeds,
                    random_state=args.seed, reference=args.reference, progress=not args.quiet, mc=mc,
                    n_resamples=args.resamples, calibrate=args.calibrate, target=args.target, **opts, **_execution(args))
     if target is not None:
@@ -646,6 +643,11 @@ def _add_target(p):
                         "P(label | category) from the model's training labels (labels.csv)")
 
 
+def _add_ensemble(p, what):
+    p.add_argument("--ensemble", default=None, metavar="MODELS",
+                   help="comma list of further model files (fitted on the same data with other seeds): " + what)
+
+
 def _parser_plan_evaluate(sub):
     from ._validation import EVAL_METHODS, REFERENCES
 
@@ -663,9 +665,7 @@ def _parser_plan_evaluate(sub):
     _add_calibrate(p)
     _add_target(p)
     _add_indifference(p)
-    p.add_argument("--ensemble", default=None, metavar="MODELS",
-                   help="comma list of further model files (fitted on the same data with other seeds): the next "
-                        "action by the information gain averaged over all the models (budget 1)")
+    _add_ensemble(p, "actions planned by the information gain averaged over all the models")
     _add_seed(p)
     _add_cost_options(p)
     _add_json(p)
@@ -682,6 +682,9 @@ def _parser_plan_evaluate(sub):
     _add_calibrate(e)
     _add_target(e)
     _add_indifference(e)
+    _add_ensemble(e, "greedy and lazy decide by the information gain averaged over all the models; the scores "
+                     "(KL, accuracy, best/worst/average) are the first model's, label-posterior accuracy the "
+                     "averaged label posterior's")
     e.add_argument("--seeds", type=_pos_int, default=1, help="repeat the protocol with this many seeds (default 1)")
     _add_seed(e)
     e.add_argument("--reference", default="auto", choices=REFERENCES,

@@ -22,9 +22,15 @@ independent between models, so its standard error is combined the same way.
   recognition cache and seed);
 * :func:`decide_ensemble` -- :meth:`mhdp.active.ActivePerception.decide` over C
   models: more recognitions for near-ties of the *averaged* gains, then the
-  tie rule.
+  tie rule;
+* :class:`EnsemblePlanObjective` -- :class:`mhdp.objectives.PlanObjective`
+  over C models (planning several actions from the observed modalities only:
+  ``mhdp.active.plan(aps, ...)``).
 
-:class:`mhdp.session.Session` accepts a sequence of models and uses these.
+:class:`mhdp.session.Session`, :func:`mhdp.protocol.evaluate` and
+:func:`mhdp.active.plan` accept a sequence of models (of ActivePerceptions
+for ``plan``) in place of one and use these.
+
 Categories are not aligned across models (category 3 of one model need not
 be category 3 of another), so no posterior is averaged: a session reports the
 first model's posterior and category, and every model's in
@@ -42,9 +48,10 @@ from ._validation import check_int, check_random_state, is_int, spawn_seed
 from .active import Decided, _contenders, _difference, _mean_estimate, decision_loop, set_code
 from .errors import InputError
 from .infogain import IGEstimate
-from .objectives import record_decision
+from .objectives import PlanObjective, SetFunctionObjective, record_decision
 
-__all__ = ["fit_ensemble", "ensemble_seeds", "check_ensemble", "as_models", "EnsembleObjective", "decide_ensemble"]
+__all__ = ["fit_ensemble", "ensemble_seeds", "check_ensemble", "as_models", "EnsembleObjective",
+           "EnsemblePlanObjective", "decide_ensemble"]
 
 #: The most models an ensemble may hold.
 MAX_MODELS = 256
@@ -396,3 +403,65 @@ class EnsembleObjective:
             finally:
                 o._reveal = reveal
         self.history.append(action)
+
+
+class EnsemblePlanObjective(PlanObjective):
+    """Planning from the observed modalities over C models: F_bar(A) = (1 / C) sum_c F_c(A).
+
+    A non-adaptive set function, so the optimizers of :mod:`mhdp.selection`
+    (greedy, lazy greedy, the cost-aware dry run, brute force over
+    :meth:`value`) run over it as over one model's
+    :class:`~mhdp.objectives.PlanObjective`.
+
+    Parameters
+    ----------
+    objectives : sequence of PlanObjective
+        One per model (each on its own recognition of the object, with its own
+        virtual-observation seed), on the same candidate actions.
+
+    Notes
+    -----
+    The value of a set is the mean of the models' values and its standard
+    error ``sqrt(sum_c se_c^2) / C`` (:attr:`errors`). The first step's
+    choice is refined for near-ties by :func:`decide_ensemble` on the models'
+    caches (when every objective has one and ``mc`` refines decisions);
+    with one model everything is that model's :class:`PlanObjective` bit for
+    bit.
+    """
+
+    adaptive = False
+
+    def __init__(self, objectives: Sequence):
+        self.objectives = list(objectives)
+        if not self.objectives:
+            raise InputError("an ensemble objective needs at least one model's objective")
+        o0 = self.objectives[0]
+        for c, o in enumerate(self.objectives[1:], start=1):
+            if tuple(o.actions) != tuple(o0.actions):
+                raise InputError(f"objective {c} of the ensemble has other candidate actions than objective 0")
+        self.ap = o0.ap
+        self.recognition = o0.recognition
+        self.cache = o0.cache if all(o.cache is not None for o in self.objectives) else None
+        self.mc = o0.mc
+        self.errors = {}
+        self._decided = [None]
+
+        def fn(subset: frozenset) -> float:
+            if not subset:
+                return 0.0
+            est = _combine([IGEstimate(o.value(subset), o.errors[subset], o.ap.n_samples, 0) for o in self.objectives])
+            self.errors[subset] = est.stderr
+            return est.value
+
+        SetFunctionObjective.__init__(self, o0.actions, fn)
+
+    @property
+    def recognitions(self) -> list:
+        """Every model's recognition the plan is made from."""
+        return [o.recognition for o in self.objectives]
+
+    def _decide(self, actions: Sequence[str], modalities: frozenset, costs: Mapping | None):
+        """The refined first choice by the averaged gains (:func:`decide_ensemble`), reusing draw 0's evaluations."""
+        first = [{a: o._terms[a] for a in actions if a in o._terms} for o in self.objectives]
+        return decide_ensemble([o.ap for o in self.objectives], [o.cache for o in self.objectives], actions, self.mc,
+                               modalities=modalities, costs=costs, first=first)

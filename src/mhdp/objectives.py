@@ -386,6 +386,16 @@ class PlanObjective(SetFunctionObjective):
     recognition of the observed set is ``recognition``) and ``mc`` with
     ``max_draws > 1``, the first step's choice draws more recognitions for
     near-ties (:meth:`settle`); later steps' marginal gains are unchanged.
+    :class:`mhdp.ensemble.EnsemblePlanObjective` is the same over several
+    models.
+
+    Attributes
+    ----------
+    seed : int
+        The seed of the virtual observations of every set's estimate (drawn
+        from ``random_state``).
+    errors : dict
+        Set -> the standard error of its estimate, for the sets evaluated.
     """
 
     adaptive = False
@@ -400,7 +410,7 @@ class PlanObjective(SetFunctionObjective):
         self.mc = mc
         self._decided = [None]  # shared with copies (the dry run of the cost-aware optimizer)
         self._terms = {}
-        seed = spawn_seed(rng)
+        seed = self.seed = spawn_seed(rng)
 
         def fn(subset: frozenset) -> float:
             if not subset:
@@ -422,10 +432,13 @@ class PlanObjective(SetFunctionObjective):
         """
         if self.cache is None or self.mc is None or not self.mc.decides or self.committed or len(actions) < 2:
             return None
-        mods = frozenset(m for m in self.cache.observed)
-        self._decided[0] = self.ap.decide(self.cache, actions, self.mc, modalities=mods, costs=costs,
-                                          first={a: self._terms[a] for a in actions if a in self._terms})
+        self._decided[0] = self._decide(actions, frozenset(self.cache.observed), costs)
         return self._decided[0]
+
+    def _decide(self, actions: Sequence[str], modalities: frozenset, costs: Mapping | None):
+        """The refined first choice (:meth:`mhdp.active.ActivePerception.decide`), reusing draw 0's evaluations."""
+        return self.ap.decide(self.cache, actions, self.mc, modalities=modalities, costs=costs,
+                              first={a: self._terms[a] for a in actions if a in self._terms})
 
     @property
     def decided(self):
@@ -434,6 +447,6 @@ class PlanObjective(SetFunctionObjective):
 
     def copy(self) -> "PlanObjective":
         """An independent copy (same committed set; values, errors and the first step's decision shared)."""
-        new = object.__new__(PlanObjective)
+        new = object.__new__(type(self))
         new.__dict__.update(self.__dict__)
         return new
