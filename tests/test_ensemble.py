@@ -456,3 +456,11 @@ def test_plan_refuses_mismatched_ensembles(models, small_data):
         plan([aps[0], ActivePerception(models[1], {"a": ["m2", "m3"], "b": ["m4"]}, n_samples=K)], v, 2)
     with pytest.raises(InputError, match="not an MHDP"):
         plan([aps[0], "ap"], v, 2)
+    from mhdp.ensemble import EnsemblePlanObjective
+    from mhdp.objectives import PlanObjective
+
+    recs = [c(c.observed) for c in caches]
+    with pytest.raises(InputError, match="other candidate actions"):
+        EnsemblePlanObjective([PlanObjective(aps[0], recs[0], CAND), PlanObjective(aps[1], recs[1], CAND[:2])])
+    with pytest.raises(InputError, match="at least one"):
+        EnsemblePlanObjective([])

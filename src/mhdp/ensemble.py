@@ -275,6 +275,17 @@ def decide_ensemble(aps: Sequence, caches: Sequence, actions: Sequence[str], mc,
     return decision_loop(actions, mc, costs, draws, evaluate, contenders, exact, result)
 
 
+def _model_objectives(objectives, what: str, key) -> list:
+    """The models' objectives of an ensemble objective as a list, checked: at least one, all alike in ``key(o)``."""
+    objectives = list(objectives)
+    if not objectives:
+        raise InputError("an ensemble objective needs at least one model's objective")
+    for c, o in enumerate(objectives[1:], start=1):
+        if key(o) != key(objectives[0]):
+            raise InputError(f"objective {c} of the ensemble has other {what} than objective 0")
+    return objectives
+
+
 class EnsembleObjective:
     """The robot's objective over C fitted models: every gain is the mean of the models' gains.
 
@@ -299,13 +310,9 @@ class EnsembleObjective:
     adaptive = True
 
     def __init__(self, objectives: Sequence):
-        self.objectives = list(objectives)
-        if not self.objectives:
-            raise InputError("an ensemble objective needs at least one model's objective")
+        self.objectives = _model_objectives(objectives, "actions or observed modalities",
+                                            lambda o: (tuple(o.actions), o.modalities))
         o0 = self.objectives[0]
-        for c, o in enumerate(self.objectives[1:], start=1):
-            if tuple(o.actions) != tuple(o0.actions) or o.modalities != o0.modalities:
-                raise InputError(f"objective {c} of the ensemble has other actions or observed modalities than objective 0")
         self.actions = tuple(o0.actions)
         self.estimates = {}  # action -> its latest averaged IGEstimate
         self.decisions = []
@@ -432,13 +439,8 @@ class EnsemblePlanObjective(PlanObjective):
     adaptive = False
 
     def __init__(self, objectives: Sequence):
-        self.objectives = list(objectives)
-        if not self.objectives:
-            raise InputError("an ensemble objective needs at least one model's objective")
+        self.objectives = _model_objectives(objectives, "candidate actions", lambda o: tuple(o.actions))
         o0 = self.objectives[0]
-        for c, o in enumerate(self.objectives[1:], start=1):
-            if tuple(o.actions) != tuple(o0.actions):
-                raise InputError(f"objective {c} of the ensemble has other candidate actions than objective 0")
         self.ap = o0.ap
         self.recognition = o0.recognition
         self.cache = o0.cache if all(o.cache is not None for o in self.objectives) else None

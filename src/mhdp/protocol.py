@@ -7,7 +7,10 @@ full-information posterior, whether the argmax category matches the
 reference, and the number of IG evaluations. The adaptive methods (greedy,
 lazy greedy, random) run as :class:`mhdp.session.Session` objects, so a
 robot's session with the same seed makes the same choices; the exhaustive
-baselines (best, worst, average over all orders) score every set.
+baselines (best, worst, average over all orders) score every set. ``model``
+may be an ensemble (a sequence of models): greedy and lazy then decide by the
+gain averaged over the models, as ``Session(models, ...)`` does, and the
+scores stay the first model's.
 
 :func:`evaluate` returns an :class:`EvaluationResult` (``to_json()``,
 ``to_text()``); with ``workers=N`` or ``backend="ray"`` its tasks (one object
