@@ -432,7 +432,7 @@ def cmd_plan(args):
     if res.sequence:
         print(f"next: {' -> '.join(map(_safe, res.sequence))}  ({args.method}, {res.n_evaluations} IG evaluations)")
         if res.ties.get(0):
-            print(f"  {_safe(res.sequence[0])}: tied with {', '.join(map(_safe, res.ties[0]))}; the tie rule chose")
+            print(f"  tied: {', '.join(map(_safe, res.ties[0]))}; the tie rule chose {_safe(res.sequence[0])}")
         if args.resamples > 1 and agree is not None:
             print(f"  {_safe(res.sequence[0])} has the highest IG in {agree:.0%} of {args.resamples} resamples of the object")
     if stop is not None:

@@ -183,7 +183,11 @@ class MethodResult:
 
 @dataclasses.dataclass
 class EvaluationResult:
-    """The result of :func:`evaluate`; ``result["greedy"]`` is the :class:`MethodResult` of greedy."""
+    """The result of :func:`evaluate`; ``result["greedy"]`` is the :class:`MethodResult` of greedy.
+
+    ``n_models`` is the size of the ensemble that decided (1: one model);
+    ``n_categories``, ``full_posterior`` and every score are the first model's.
+    """
 
     methods: list
     initial: list
@@ -198,7 +202,6 @@ class EvaluationResult:
     full_posterior: list
     per_method: dict
     wall: dict = dataclasses.field(default_factory=dict)
-    #: models of the ensemble whose averaged gains made greedy's and lazy's decisions (1: a single model)
     n_models: int = 1
 
     def __getitem__(self, method: str) -> MethodResult:
