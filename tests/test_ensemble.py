@@ -187,5 +187,280 @@ def test_mismatched_models_raise(models, small_data):
         Session([], v, n_samples=K)
     with pytest.raises(InputError, match="not an MHDP"):
         check_ensemble([models[0], "model"])
-    with pytest.raises(InputError, match="single model"):
+    with pytest.raises(InputError, match="one recognition cache per model"):
         Session(models, ["m1"], n_samples=K, cache=ActivePerception(models[0], n_samples=K).cache(0))
+    with pytest.raises(InputError, match="cache 1 is not one of model 1"):
+        Session(models, ["m1"], n_samples=K, cache=[ActivePerception(models[0], n_samples=K).cache(c) for c in range(2)])
+
+
+# ---------------------------------------------------------------------------
+# The evaluation protocol on an ensemble (mhdp.protocol.evaluate(models, ...))
+# ---------------------------------------------------------------------------
+
+EVAL_OBJECTS = [2, OBJ]
+EVAL_KW = dict(n_samples=200, objects=EVAL_OBJECTS, random_state=4)
+
+
+def _doc(res):
+    import json
+
+    doc = res.to_json()
+    doc.pop("wall")
+    return json.dumps(doc, sort_keys=True, allow_nan=False)
+
+
+@pytest.fixture(scope="module")
+def ensemble_eval(models, small_data):
+    from mhdp.protocol import evaluate
+
+    return evaluate(models, small_data, ["m1"], ["greedy", "lazy", "random", "best"], **EVAL_KW)
+
+
+def test_evaluate_on_an_ensemble_of_one_is_the_single_model(small_model, small_data):
+    from mhdp.protocol import evaluate
+
+    methods = ["greedy", "lazy", "random", "average"]
+    one = evaluate([small_model], small_data, ["m1"], methods, **EVAL_KW)
+    single = evaluate(small_model, small_data, ["m1"], methods, **EVAL_KW)
+    assert one.n_models == single.n_models == 1 and _doc(one) == _doc(single)
+    assert "ensemble" not in single.to_text()
+
+
+def test_evaluate_decides_as_an_ensemble_session(models, small_data, ensemble_eval):
+    r = ensemble_eval
+    assert r.n_models == 2 and r.to_json()["n_models"] == 2 and "an ensemble of 2 models" in r.to_text()
+    for oi, j in enumerate(EVAL_OBJECTS):
+        full = small_data.observation(j)
+        for method in ("greedy", "lazy"):
+            s = Session(models, {"m1": full["m1"]}, method=method, n_samples=200, random_state=r.object_seeds[0][oi])
+            seq = []
+            while (sug := s.suggest()).action is not None:
+                s.observe(sug.action, {m: full[m] for m in s.actions[sug.action]})
+                seq.append(sug.action)
+            assert seq == r[method].sequences[oi]
+            assert s.n_evaluations == r[method].ig_evaluations["per_object"][oi]
+        # scored on the first model: its full-information posterior, from the cache the session's first model uses
+        np.testing.assert_array_equal(s.posterior, r.full_posterior[oi])
+        assert r["greedy"].posteriors[oi][-1] == s.posteriors[0].tolist()
+
+
+def test_evaluate_ensemble_decisions_differ_from_the_first_models(models, small_data, ensemble_eval):
+    """The decisions are the ensemble's, not the first model's (else this test could not tell them apart)."""
+    from mhdp.protocol import evaluate
+
+    first = evaluate(models[0], small_data, ["m1"], ["greedy"], **EVAL_KW)
+    gains_e = ensemble_eval["greedy"].gains[0][0]
+    gains_1 = first["greedy"].gains[0][0]
+    assert set(gains_e) == set(gains_1) and all(gains_e[a] != gains_1[a] for a in gains_e)
+    # the exhaustive baselines score the first model's sets: the same with or without the other models
+    assert first.full_posterior == ensemble_eval.full_posterior
+
+
+def test_evaluate_ensemble_on_workers_is_the_serial_result(models, small_data, ensemble_eval):
+    from mhdp.protocol import evaluate
+
+    par = evaluate(models, small_data, ["m1"], ["greedy", "lazy", "random", "best"], workers=2, threads=1, **EVAL_KW)
+    assert par.wall["workers"] == 2 and par.n_models == 2
+    assert _doc(par) == _doc(ensemble_eval)
+
+
+def test_evaluate_ensemble_on_ray_is_the_serial_result(models, small_data, ensemble_eval):
+    ray = pytest.importorskip("ray", reason="Ray is not installed (pip install 'mhdp[ray]')")
+    from mhdp.protocol import evaluate
+
+    if ray.is_initialized():
+        pytest.skip("Ray is initialised already by another test")
+    par = evaluate(models, small_data, ["m1"], ["greedy", "lazy", "random", "best"], workers=2, backend="ray",
+                   **EVAL_KW)
+    assert _doc(par) == _doc(ensemble_eval)
+
+
+def test_evaluate_ensemble_label_posterior_is_the_averaged_one(models, small_data):
+    """With reference="label-posterior" an ensemble is right when the argmax of its averaged label posterior is."""
+    from mhdp.labels import label_table
+    from mhdp.protocol import evaluate
+
+    objects = [0, 4, 10, 33, 50, 61]
+    r = evaluate(models, small_data, ["m1"], ["greedy"], n_samples=200, objects=objects, random_state=1,
+                 reference="label-posterior", mc=None)
+    values = label_table(models[0]).labels
+    mismatch = 0
+    for oi, j in enumerate(objects):
+        full = small_data.observation(j)
+        s = Session(models, {"m1": full["m1"]}, n_samples=200, random_state=r.object_seeds[0][oi], mc=None)
+        want = []
+        while True:
+            lp = s.label_posterior
+            want.append(float(max(lp, key=lp.get) == small_data.labels[j]))
+            first = label_table(models[0]).posterior(s.posteriors[0])
+            mismatch += values[int(np.argmax(first))] != max(lp, key=lp.get)  # the first model alone would say
+            sug = s.suggest()
+            if sug.action is None:
+                break
+            s.observe(sug.action, {m: full[m] for m in s.actions[sug.action]})
+        assert r["greedy"].accuracy_per_object[oi] == want
+        assert values[r.reference[oi]] == small_data.labels[j]
+    assert mismatch > 0  # somewhere the first model's label posterior alone says otherwise: the test tells them apart
+
+
+def test_evaluate_refuses_mismatched_ensembles(models, small_data):
+    from mhdp.protocol import evaluate
+
+    fewer = MHDP(n_iter=5, split_merge=0, random_state=0).fit(small_data.subset(modalities=["m1", "m2", "m3"]))
+    with pytest.raises(InputError, match="model 1 of the ensemble has modalities"):
+        evaluate([models[0], fewer], small_data, ["m1"], ["greedy"], n_samples=100, objects=[0])
+    with pytest.raises(InputError, match="at least one"):
+        evaluate([], small_data, ["m1"], ["greedy"], n_samples=100, objects=[0])
+
+
+# ---------------------------------------------------------------------------
+# Planning several actions over an ensemble (mhdp.active.plan(aps, ...), EnsemblePlanObjective)
+# ---------------------------------------------------------------------------
+
+CAND = ["m2", "m3", "m4", "m5"]
+
+
+def _plan_parts(models, v, seed=0):
+    aps = [ActivePerception(m, n_samples=K) for m in models]
+    caches = [ap.cache(s) for ap, s in zip(aps, ensemble_seeds(len(models), seed))]
+    for c in caches:
+        c.add(v)
+    return aps, caches
+
+
+def _same_plan(a, b):
+    (ra, sa, reca), (rb, sb, recb) = a, b
+    assert ra.sequence == rb.sequence and ra.gains == rb.gains and ra.gain_errors == rb.gain_errors
+    assert ra.chosen_gains == rb.chosen_gains and ra.n_evaluations == rb.n_evaluations and ra.ties == rb.ties
+    assert sa == sb
+    np.testing.assert_array_equal(reca.posterior, recb.posterior)
+
+
+@pytest.mark.parametrize("method", ["greedy", "lazy"])
+def test_plan_on_an_ensemble_of_one_is_plan(small_model, small_data, method):
+    from mhdp.active import plan
+
+    _, v = first_view(small_data)
+    ap = ActivePerception(small_model, n_samples=K)
+    _same_plan(plan([ap], v, 3, method, random_state=4), plan(ap, v, 3, method, random_state=4))
+    (ca,), (cb,) = _plan_parts([small_model], v, 2)[1], _plan_parts([small_model], v, 2)[1]
+    _same_plan(plan([ap], v, 3, method, random_state=4, cache=[ca]), plan(ap, v, 3, method, random_state=4, cache=cb))
+
+
+def test_ensemble_plan_objective_of_one_is_the_plan_objective(small_model, small_data):
+    """The wrapper itself (values, errors, the refined first step through decide_ensemble) over one model."""
+    from mhdp.ensemble import EnsemblePlanObjective
+    from mhdp.objectives import PlanObjective
+    from mhdp.selection import select
+
+    for j in range(small_data.n_objects):
+        _, v = first_view(small_data, j)
+        (ap,), (cache,) = _plan_parts([small_model], v, j)
+        po = PlanObjective(ap, cache(cache.observed), CAND, random_state=1, cache=cache, mc=DECISION_MC)
+        ra = select(po, "lazy", 3)
+        if po.decided is not None and max(po.decided.draws.values()) > 1:
+            break
+    else:
+        pytest.fail("no object of the small problem had a near-tie to refine")
+    (ap,), (cache,) = _plan_parts([small_model], v, j)
+    ens = EnsemblePlanObjective([PlanObjective(ap, cache(cache.observed), CAND, random_state=1, cache=cache, mc=DECISION_MC)])
+    rb = select(ens, "lazy", 3)
+    assert ra.sequence == rb.sequence and ra.gains == rb.gains and ra.ties == rb.ties
+    assert ens.decided.estimates == po.decided.estimates and ens.decided.draws == po.decided.draws
+    assert ens.errors == po.errors
+
+
+def test_ensemble_plan_values_are_the_mean_of_the_models_values(models, small_data):
+    import itertools
+
+    from mhdp.ensemble import EnsemblePlanObjective
+    from mhdp.objectives import PlanObjective
+
+    _, v = first_view(small_data)
+    aps, caches = _plan_parts(models, v, 3)
+
+    def objectives():
+        return [PlanObjective(ap, c(c.observed), CAND, random_state=10 + i) for i, (ap, c) in enumerate(zip(aps, caches))]
+
+    ens, twins = EnsemblePlanObjective(objectives()), objectives()
+    for L in range(1, len(CAND) + 1):
+        for A in itertools.combinations(CAND, L):
+            vals = [t.value(A) for t in twins]
+            assert vals[0] != vals[1]  # the models differ: a mean cannot pass for one model's value
+            assert ens.value(A) == pytest.approx(sum(vals) / 2, rel=1e-14, abs=1e-15)
+            ses = [t.errors[frozenset(A)] for t in twins]
+            assert ens.errors[frozenset(A)] == pytest.approx(math.sqrt(ses[0] ** 2 + ses[1] ** 2) / 2, rel=1e-14)
+    assert ens.value([]) == 0.0
+
+
+def test_plan_on_an_ensemble_follows_the_averaged_marginal_gains(models, small_data):
+    """Greedy over plan(aps, ...) (mc=None): each step the best mean marginal gain, from the documented seeds."""
+    from mhdp.active import plan
+    from mhdp.objectives import PlanObjective
+
+    _, v = first_view(small_data)
+    aps, caches = _plan_parts(models, v, 3)
+    res, single, rec = plan(aps, v, 3, "greedy", random_state=5, cache=caches, mc=None)
+    rng = np.random.default_rng(5)  # the objectives draw their seeds from random_state in model order
+    twins = [PlanObjective(ap, c(c.observed), CAND, random_state=rng) for ap, c in zip(aps, caches)]
+
+    def mean(A):
+        return sum(t.value(A) for t in twins) / len(twins)
+
+    taken = []
+    for step, a in enumerate(res.sequence):
+        gains = {b: mean(taken + [b]) - mean(taken) for b in CAND if b not in taken}
+        assert a == max(gains, key=gains.get)
+        assert res.chosen_gains[step] == pytest.approx(gains[a], rel=1e-12, abs=1e-14)
+        taken.append(a)
+    assert len(res.sequence) == 3
+    assert {a: e.value for a, e in single.items()} == pytest.approx({a: mean([a]) for a in CAND}, rel=1e-14)
+    assert all(e.n_samples == 2 * K for e in single.values())
+    np.testing.assert_array_equal(rec.posterior, caches[0](caches[0].observed).posterior)
+
+
+def test_plan_on_an_ensemble_refines_the_first_action_by_the_averaged_gains(models, small_data):
+    from mhdp.active import plan
+    from mhdp.objectives import PlanObjective
+
+    for j in range(small_data.n_objects):
+        _, v = first_view(small_data, j)
+        aps, caches = _plan_parts(models, v, j)
+        res, single, _ = plan(aps, v, 2, "lazy", random_state=j, cache=caches)
+        twin_aps, twin_caches = _plan_parts(models, v, j)
+        # draw 0 from the plan's own estimates (the objectives' seeds), the others from the documented draws
+        rng = np.random.default_rng(j)
+        twins = [PlanObjective(ap, c(c.observed), CAND, random_state=rng, cache=c) for ap, c in zip(twin_aps, twin_caches)]
+        for t in twins:
+            for a in CAND:
+                t.value([a])
+        d = decide_ensemble(twin_aps, twin_caches, CAND, DECISION_MC, first=[dict(t._terms) for t in twins])
+        if max(d.draws.values()) > 1:
+            break
+    else:
+        pytest.fail("no object of the small problem had a near-tie to refine")
+    assert res.sequence[0] == d.action and tuple(res.ties.get(0, ())) == tuple(d.tied)
+    assert {a: single[a] for a in d.estimates} == d.estimates
+
+
+def test_plan_refuses_mismatched_ensembles(models, small_data):
+    from mhdp.active import plan
+
+    _, v = first_view(small_data)
+    aps, caches = _plan_parts(models, v)
+    with pytest.raises(InputError, match="one recognition cache per model"):
+        plan(aps, v, 2, cache=caches[:1])
+    with pytest.raises(InputError, match="one recognition cache per model"):
+        plan(aps, v, 2, cache=caches[::-1])
+    with pytest.raises(InputError, match="other actions"):
+        plan([aps[0], ActivePerception(models[1], {"a": ["m2", "m3"], "b": ["m4"]}, n_samples=K)], v, 2)
+    with pytest.raises(InputError, match="not an MHDP"):
+        plan([aps[0], "ap"], v, 2)
+    from mhdp.ensemble import EnsemblePlanObjective
+    from mhdp.objectives import PlanObjective
+
+    recs = [c(c.observed) for c in caches]
+    with pytest.raises(InputError, match="other candidate actions"):
+        EnsemblePlanObjective([PlanObjective(aps[0], recs[0], CAND), PlanObjective(aps[1], recs[1], CAND[:2])])
+    with pytest.raises(InputError, match="at least one"):
+        EnsemblePlanObjective([])
