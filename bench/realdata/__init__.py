@@ -6,4 +6,4 @@ categories against the labels, runs the active-perception loop and the IG calibr
 Needs the optional packages ``mvlearn`` (data files only; it is never imported) and
 ``tomotopy`` (peer model).
 """
-from .builders import Benchmark, authors, digits, mfeat, BUILDERS  # noqa: F401
+from .builders import Benchmark, authors, cancer, digits, mfeat, BUILDERS  # noqa: F401

@@ -15,6 +15,11 @@ to confirm), each split per class into training and test objects.
   continuous ``fou`` (76), ``kar`` (64), ``zer`` (47), ``mor`` (6) turned into one feature
   per variable in one of 4 quantile bins (edges from the training objects of the part).
   Feature counts per object range from 6 (``mor``, the weak first view) to ~7,000.
+- ``cancer``: scikit-learn's bundled Wisconsin breast-cancer data (569 objects, 2 classes;
+  added after every setting was chosen, and never used to choose one). Views: the ten
+  measurements of the cell nuclei as their ``se`` (standard errors: the weak first view),
+  ``mean`` and ``worst`` values, each variable one feature in one of 8 quantile bins (edges from
+  the training objects of the part): 10 features per object per view.
 - ``authors``: the authors' Experiment 1 data (17 objects, v/as/ah/h), read in place, not
   resampled. No labels are published: the labels are the 7-group reference partition of
   /work/shared/notes/findings.md ({1},{2,3,4},{5,6,7},{8},{9,10,11},{12,13,14},{15,16,17});
@@ -132,6 +137,22 @@ def mfeat(part="tune", n_train=20, n_test=10, seed=0, fac_divisor=10, n_bins=4) 
                      note=f"fac / {fac_divisor}; continuous views in {n_bins} quantile bins")
 
 
+def cancer(part="tune", n_train=50, n_test=50, seed=0, n_bins=8) -> Benchmark:
+    """scikit-learn's breast-cancer data in three views (see the module docstring); n_train / n_test per class."""
+    from sklearn.datasets import load_breast_cancer
+
+    _check_part(part)
+    d = load_breast_cancer()
+    x, y = d.data, d.target.astype(np.int64)
+    tr, te = _split(y, seed, n_train, n_test, part)
+    # the 30 columns are the ten measurements' means, standard errors and worst values, in that order
+    views = {"se": x[:, 10:20], "mean": x[:, 0:10], "worst": x[:, 20:30]}
+    counts = {v: _quantile_bins(a[tr], a, n_bins) for v, a in views.items()}
+    src = "sklearn breast cancer"
+    return Benchmark("cancer", part, _dataset(counts, y, tr, "c", src), _dataset(counts, y, te, "c", src), first="se",
+                     note=f"ten variables per view in {n_bins} quantile bins; not used to choose any setting")
+
+
 def authors(part="tune", data_dir=None) -> Benchmark:
     """The authors' Experiment 1 data, no resampling; labels = the findings' 7-group partition."""
     root = Path(data_dir) if data_dir is not None else AUTHORS_DIR
@@ -147,4 +168,4 @@ def authors(part="tune", data_dir=None) -> Benchmark:
     return Benchmark("authors", "all", train, test, first="v", note="labels: findings.md 7-group partition; test = twins")
 
 
-BUILDERS = {"digits": digits, "mfeat": mfeat, "authors": authors}
+BUILDERS = {"digits": digits, "mfeat": mfeat, "cancer": cancer, "authors": authors}
