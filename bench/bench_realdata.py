@@ -17,10 +17,11 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import numpy as np  # noqa: E402
 
 from mhdp.data import Dataset  # noqa: E402
+from mhdp.labels import label_evidence  # noqa: E402
 from realdata import BUILDERS  # noqa: E402
 from realdata.candidates import CANDIDATES  # noqa: E402
 from realdata.harness import (active_perception, category_scores, first_action_agreement, fit_candidate,  # noqa: E402
-                              partition_preference, reference_clusterings, target_counts, tomotopy_scores)
+                              reference_clusterings, target_counts, tomotopy_scores)
 
 
 def drop_views(bench, views):
@@ -110,7 +111,7 @@ def main(argv=None):
             print(f"{cn:<18}{sc['ari']:7.3f}{sc['nmi']:7.3f}{sc['C']:5d}{f.seconds:8.1f}  {ca:>10}  {nm}{extra}",
                   flush=True)
             if a.preference:
-                pref = partition_preference(f.model, B.train, B.train.labels)
+                pref = label_evidence(f.model)
                 res["fits"][cn]["preference"] = pref
                 print(f"{'':<18}labels' partition - fitted, log ML per view (nats): "
                       + ", ".join(f"{m} {v:+.0f}" for m, v in pref.items()) + f"; sum {sum(pref.values()):+.0f}")

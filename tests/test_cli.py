@@ -308,8 +308,10 @@ def test_info_reports_the_labels_of_each_category(model_file, small_data, capsys
         want = np.bincount(small_data.labels[am == k], minlength=small_data.labels.max() + 1)
         assert {int(v): c for v, c in counts.items()} == {v: int(c) for v, c in enumerate(want) if c}
         assert list(counts.values()) == sorted(counts.values(), reverse=True)
+    assert set(info["label_evidence"]) == set(small_data.modalities)
     assert main(["info", str(model_file)]) == 0
-    assert "labels " in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "labels " in out and "evidence for the labels' partition" in out
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,7 @@ from mhdp.active import ActivePerception
 from mhdp.errors import InputError
 from mhdp.infogain import (_prepare, exact_information_gain, exact_label_information_gain, information_gain,
                            label_information_gain)
-from mhdp.labels import label_table, loo_label_scores, SMOOTHING_GRID
+from mhdp.labels import label_evidence, label_table, loo_label_scores, SMOOTHING_GRID
 
 
 def _instance(seed, c=4, n_rows=6, conc=0.3):
@@ -271,3 +271,50 @@ def test_label_table_loo_picks_the_best_smoothing(small_model, small_data):
     assert np.allclose(t.prob, label_table(small_model, smoothing=t.smoothing).prob)
     with pytest.raises(InputError, match="'loo'"):
         label_table(small_model, smoothing="best")
+
+
+# ------------------------------------------------------------------------------------------- label_evidence
+
+def _sequence_log_evidence(x, groups, alpha):
+    """Independent reference: per group, scipy's Dirichlet-multinomial pmf of the pooled counts, less the multinomial
+    coefficient (the pmf counts every order of the features; the model scores one sequence)."""
+    from scipy.special import gammaln
+    from scipy.stats import dirichlet_multinomial
+
+    total = 0.0
+    for g in np.unique(groups):
+        n = x[groups == g].sum(axis=0).astype(np.int64)
+        N = int(n.sum())
+        coef = gammaln(N + 1) - gammaln(n + 1).sum()
+        total += dirichlet_multinomial.logpmf(n, np.full(n.size, alpha), N) - coef
+    return total
+
+
+def test_label_evidence_against_scipy_and_its_invariants(small_model, small_data):
+    lab = np.asarray(small_data.labels).copy()
+    ev = label_evidence(small_model)
+    assert list(ev) == list(small_model.modalities_)
+    fit = small_model.training_argmax_
+    for m in small_model.modalities_:
+        x = small_model.training_counts_[m]
+        a = small_model.alpha0_[m] / small_model.weights_[m]
+        want = _sequence_log_evidence(x, lab, a) - _sequence_log_evidence(x, fit, a)
+        assert ev[m] == pytest.approx(want, rel=1e-9, abs=1e-6)
+    # the fitted partition as labels: no preference; renaming the labels changes nothing
+    assert all(abs(v) < 1e-9 for v in label_evidence(small_model, fit.astype(np.int64)).values())
+    renamed = label_evidence(small_model, (lab * 7 + 3).astype(np.int64))
+    assert all(renamed[m] == pytest.approx(ev[m], abs=1e-9) for m in ev)
+    # labels shuffled at random fit every modality worse than the categories found
+    rng = np.random.default_rng(0)
+    shuffled = label_evidence(small_model, rng.permutation(lab))
+    assert all(v < 0 for v in shuffled.values()) and sum(shuffled.values()) < -1000
+    # unlabelled objects take no part
+    part = lab.copy()
+    part[::3] = -1
+    keep = part >= 0
+    x = small_model.training_counts_["m1"][keep]
+    a = small_model.alpha0_["m1"] / small_model.weights_["m1"]
+    want = _sequence_log_evidence(x, part[keep], a) - _sequence_log_evidence(x, fit[keep], a)
+    assert label_evidence(small_model, part)["m1"] == pytest.approx(want, rel=1e-9, abs=1e-6)
+    with pytest.raises(InputError, match="no training object has a label"):
+        label_evidence(small_model, np.full(lab.size, -1))

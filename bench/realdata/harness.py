@@ -12,7 +12,6 @@ import itertools
 import time
 
 import numpy as np
-from scipy.special import gammaln
 
 from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
 
@@ -162,34 +161,6 @@ def label_to_category(model, labels):
 
 
 # ----------------------------------------------------------------------------- clustering references
-def _pooled_log_ml(x, assign, alpha):
-    """log p(tokens | partition) of one modality: each category's pooled histogram under a symmetric Dirichlet(alpha)."""
-    d = x.shape[1]
-    total = 0.0
-    for k in np.unique(assign):
-        n = x[assign == k].sum(axis=0)
-        total += gammaln(d * alpha) - gammaln(d * alpha + n.sum()) + float(np.sum(gammaln(alpha + n) - gammaln(alpha)))
-    return total
-
-
-def partition_preference(model, train: Dataset, labels) -> dict:
-    """Per modality, log p(X^m | the labels' partition) - log p(X^m | the fitted partition), each category's features
-    pooled under the model's Dirichlet (its alpha0 and balancing): > 0 where the view prefers the labels. It leaves
-    out the tables and the CRP's prior on partitions, so it is the views' evidence only, not the model's log joint."""
-    lab = np.asarray(labels)
-    fit = np.asarray(model.training_argmax_)
-    out = {}
-    for m in model.modalities_:
-        x = train.counts[m]
-        target = (getattr(model, "balance_", None) or {}).get(m)
-        if target is not None:
-            x = round_to_total(x, target, up=False)
-        x = x.astype(np.float64)
-        a = float(model.alpha0_[m])
-        out[m] = _pooled_log_ml(x, lab, a) - _pooled_log_ml(x, fit, a)
-    return out
-
-
 def reference_clusterings(train: Dataset, seeds=(0, 1, 2)):
     """How separable the classes are without labels: k-means and spectral clustering told the true number of
     classes, on the views' standardised square-root proportions concatenated (mean ARI / NMI over seeds)."""

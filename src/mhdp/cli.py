@@ -308,9 +308,12 @@ def _info_doc(model) -> dict:
     if labels is not None:
         from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
 
+        from .labels import label_evidence
+
         keep = np.asarray(labels) >= 0
         doc["ari"] = float(adjusted_rand_score(np.asarray(labels)[keep], model.training_argmax_[keep]))
         doc["nmi"] = float(normalized_mutual_info_score(np.asarray(labels)[keep], model.training_argmax_[keep]))
+        doc["label_evidence"] = label_evidence(model)
         lab, am = np.asarray(labels), model.training_argmax_
         # per category: how many of its training objects carry each label (most frequent first)
         doc["category_labels"] = [
@@ -348,6 +351,8 @@ def cmd_info(args):
     print(f"balance {doc['balance_rule'] or 'none'}; split-merge proposals per sweep {doc['split_merge']}")
     if "ari" in doc:
         print(f"agreement with the training labels: ARI {doc['ari']:.3f}, NMI {doc['nmi']:.3f}")
+        print("evidence for the labels' partition over the categories found, per modality (nats; < 0: the modality "
+              "prefers the categories): " + ", ".join(f"{_safe(m)} {v:+.1f}" for m, v in doc["label_evidence"].items()))
     if "n_chains" in doc:
         print(f"chains: {doc['n_chains']}, kept {doc['best_chain']} (best mean log joint over the last 10% of sweeps); "
               f"agreement between chains ARI {doc['chain_ari']:.3f}; final log joint per chain "

@@ -19,11 +19,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import gammaln
 
 from ._validation import check_real
 from .errors import InputError
 
-__all__ = ["LabelTable", "label_table", "loo_label_scores", "mean_label_posterior", "TARGETS", "SMOOTHING_GRID"]
+__all__ = ["LabelTable", "label_table", "loo_label_scores", "label_evidence", "mean_label_posterior", "TARGETS",
+           "SMOOTHING_GRID"]
 
 #: What the information gain is about: the object's category (the paper) or its label.
 TARGETS = ("category", "labels")
@@ -158,6 +160,66 @@ def label_table(model, labels=None, smoothing="loo") -> LabelTable:
     prob = np.where(total > 0, counts / np.where(total > 0, total, 1.0), freq[None, :])
     prob = np.vstack([prob, freq[None, :]])
     return LabelTable(values.astype(np.int64), prob, float(smoothing))
+
+
+def _pooled_log_evidence(counts, assign, alpha) -> float:
+    """log p(features | partition) of one modality: each group's pooled features under a symmetric Dirichlet(alpha)."""
+    d = counts.shape[1]
+    groups = np.unique(assign, return_inverse=True)[1]
+    pooled = np.zeros((int(groups.max()) + 1, d))
+    np.add.at(pooled, groups, counts)
+    n = pooled.sum(axis=1)
+    return float(np.sum(gammaln(d * alpha) - gammaln(d * alpha + n)) + np.sum(gammaln(alpha + pooled) - gammaln(alpha)))
+
+
+def label_evidence(model, labels=None) -> dict:
+    """Per modality, how strongly its training histograms favour the labels' partition over the fitted one (nats).
+
+    For modality ``m``: log p(X^m | the labelled objects grouped by label)
+    minus log p(X^m | the same objects grouped by their training category
+    (``training_argmax_``)), each group's features pooled under the model's
+    emission prior, a symmetric Dirichlet of ``alpha0^m / w^m`` on the counts
+    the model was fitted on (``training_counts_``: after resampling and
+    balancing; the weight enters as it does in the sampler, whose factors
+    ``n + alpha0 + r w`` are those of a Dirichlet(alpha0 / w) on unweighted
+    counts, up to factors of ``w`` that cancel). Positive: the modality's
+    evidence prefers the labels; negative: it prefers the categories found. The
+    tables and the prior on partitions are left out, so the sum is not the
+    model's log joint, but the signs say which modality pulls the categories
+    away from the labels (``mhdp info``).
+
+    Parameters
+    ----------
+    model : MHDP
+        A fitted model.
+    labels : array_like of int, shape (J,), optional
+        The training objects' labels (-1: none, left out); default
+        ``model.training_labels_``.
+
+    Returns
+    -------
+    dict
+        Modality -> log evidence ratio (float).
+    """
+    model._check_fitted()
+    if labels is None:
+        labels = getattr(model, "training_labels_", None)
+        if labels is None:
+            raise InputError("the model has no training labels (its training data had no labels.csv); give labels=")
+    lab = np.asarray(labels)
+    j = model.training_argmax_.shape[0]
+    if lab.shape != (j,) or not np.issubdtype(lab.dtype, np.integer):
+        raise InputError(f"labels must hold one integer label per training object ({j}), got shape {lab.shape}")
+    known = lab >= 0
+    if not known.any():
+        raise InputError("no training object has a label (all are -1)")
+    fitted = np.asarray(model.training_argmax_)[known]
+    out = {}
+    for m in model.modalities_:
+        x = np.asarray(model.training_counts_[m], dtype=np.float64)[known]
+        alpha = float(model.alpha0_[m]) / float(model.weights_[m])
+        out[m] = _pooled_log_evidence(x, lab[known], alpha) - _pooled_log_evidence(x, fitted, alpha)
+    return out
 
 
 def mean_label_posterior(tables, recognitions) -> np.ndarray:
