@@ -13,7 +13,9 @@ accuracy by the category rule, ``reference="labels"``) for three settings:
 It prints, per setting, the accuracy and the KL to the full-information posterior after one and two actions for
 greedy IG and for ``average`` (the mean over all sets of each size: the expected random choice), the paired
 standard error of greedy - average after one action, the share of objects on which the ensemble's first action
-differs from the single model's, and the median seconds per object against ``one`` in the same run. Scores are
+differs from the single model's, and greedy's seconds per object against ``one`` in the same run (recognitions
+for the scores included; ``bench_stability.py`` times the decision alone). ``average`` is enumerated once, on the
+first model, for all settings. Scores are
 the first model's for every setting (categories are not aligned across models), so the settings differ only in
 their decisions.
 
@@ -67,9 +69,12 @@ def main(argv=None):
         settings = {"one": (models[0], DECISION_MC), "one-stable": (models[0], STABLE_MC),
                     f"ens-{a.models}": (models, STABLE_MC)}
         out, secs, first = {}, {}, {}
+        # the average over all sets is scored on the first model whatever decides: enumerated once, untimed
+        baseline = evaluate(models[0], B.test, [B.first], methods=("average",), n_samples=a.samples,
+                            random_state=a.seed, reference="labels", objects=idx.tolist())
         for tag, (model, mc) in settings.items():
             t0 = time.perf_counter()
-            res = evaluate(model, B.test, [B.first], methods=("greedy", "average"), n_samples=a.samples,
+            res = evaluate(model, B.test, [B.first], methods=("greedy",), n_samples=a.samples,
                            random_state=a.seed, reference="labels", objects=idx.tolist(), mc=mc)
             secs[tag] = (time.perf_counter() - t0) / idx.size
             out[tag] = res
@@ -79,9 +84,9 @@ def main(argv=None):
               f"{'KL g1':>8}{'KL r1':>8}{'KL g2':>8}{'KL r2':>8}{'differs':>9}{'time':>7}")
         for tag, res in out.items():
             g1, kg1, pg1 = _step(res, "greedy", 1)
-            r1, kr1, pr1 = _step(res, "average", 1)
+            r1, kr1, pr1 = _step(baseline, "average", 1)
             g2, kg2, _ = _step(res, "greedy", 2)
-            r2, kr2, _ = _step(res, "average", 2)
+            r2, kr2, _ = _step(baseline, "average", 2)
             d = pg1 - pr1
             se = d.std(ddof=1) / np.sqrt(d.size) if d.size > 1 else float("nan")
             differs = np.mean([x != y for x, y in zip(first[tag], first["one"])])
