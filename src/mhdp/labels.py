@@ -66,20 +66,26 @@ class LabelTable:
         return int(self.labels[int(np.argmax(self.posterior(recognition)))])
 
 
-def _label_onehot(model, labels):
-    """The labelled training objects' category posteriors (n, C), one-hot labels (n, L), label values, frequencies."""
+def _training_labels(model, labels):
+    """The training objects' labels (``labels`` or ``model.training_labels_``), checked, and the mask of labelled ones."""
     if labels is None:
         labels = getattr(model, "training_labels_", None)
         if labels is None:
             raise InputError("the model has no training labels (its training data had no labels.csv); "
                              "give labels=, or use the category as the target")
     lab = np.asarray(labels)
-    j = model.category_posterior_.shape[0]
+    j = len(model.object_ids_)
     if lab.shape != (j,) or not np.issubdtype(lab.dtype, np.integer):
         raise InputError(f"labels must hold one integer label per training object ({j}), got shape {lab.shape}")
     known = lab >= 0
     if not known.any():
         raise InputError("no training object has a label (all are -1)")
+    return lab, known
+
+
+def _label_onehot(model, labels):
+    """The labelled training objects' category posteriors (n, C), one-hot labels (n, L), label values, frequencies."""
+    lab, known = _training_labels(model, labels)
     values, inv = np.unique(lab[known], return_inverse=True)
     onehot = np.zeros((int(known.sum()), values.size))
     onehot[np.arange(inv.size), inv] = 1.0
@@ -202,17 +208,7 @@ def label_evidence(model, labels=None) -> dict:
         Modality -> log evidence ratio (float).
     """
     model._check_fitted()
-    if labels is None:
-        labels = getattr(model, "training_labels_", None)
-        if labels is None:
-            raise InputError("the model has no training labels (its training data had no labels.csv); give labels=")
-    lab = np.asarray(labels)
-    j = model.training_argmax_.shape[0]
-    if lab.shape != (j,) or not np.issubdtype(lab.dtype, np.integer):
-        raise InputError(f"labels must hold one integer label per training object ({j}), got shape {lab.shape}")
-    known = lab >= 0
-    if not known.any():
-        raise InputError("no training object has a label (all are -1)")
+    lab, known = _training_labels(model, labels)
     fitted = np.asarray(model.training_argmax_)[known]
     out = {}
     for m in model.modalities_:
