@@ -822,7 +822,7 @@ def plan(ap, observation: Mapping, budget: int = 1, method: str = "lazy", random
         over the models, ``n_samples`` every model's); and the recognition
         the plan was made from (the first model's).
     """
-    from .ensemble import EnsemblePlanObjective, check_ensemble, ensemble_seeds
+    from .ensemble import EnsemblePlanObjective, as_caches, check_ensemble, ensemble_seeds
 
     rng = check_random_state(random_state)
     aps = list(ap) if isinstance(ap, (list, tuple)) else [ap]
@@ -836,10 +836,7 @@ def plan(ap, observation: Mapping, budget: int = 1, method: str = "lazy", random
         for c in caches:
             c.add(observation)
     else:
-        caches = list(cache) if isinstance(cache, (list, tuple)) else [cache]
-        if len(caches) != len(aps) or any(c.ap.model is not a.model for c, a in zip(caches, aps)):
-            raise InputError(f"plan needs one recognition cache per model, of that model ({len(aps)} models, "
-                             f"{len(caches)} caches)")
+        caches = as_caches(cache, [a.model for a in aps])
     candidates = remaining_actions(aps[0].actions, caches[0].observed)
     if not candidates:
         raise InputError("every action's modalities are observed already: nothing to plan")

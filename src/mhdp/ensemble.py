@@ -50,7 +50,7 @@ from .errors import InputError
 from .infogain import IGEstimate
 from .objectives import PlanObjective, SetFunctionObjective, record_decision
 
-__all__ = ["fit_ensemble", "ensemble_seeds", "check_ensemble", "as_models", "EnsembleObjective",
+__all__ = ["fit_ensemble", "ensemble_seeds", "check_ensemble", "as_models", "as_caches", "EnsembleObjective",
            "EnsemblePlanObjective", "decide_ensemble"]
 
 #: The most models an ensemble may hold.
@@ -143,6 +143,18 @@ def as_models(model) -> tuple:
     if isinstance(model, (list, tuple)):
         return check_ensemble(model)
     return (model,)
+
+
+def as_caches(cache, models) -> list:
+    """``cache`` (one :class:`~mhdp.active.RecognitionCache`, or a sequence) as one cache per model, each of its model."""
+    caches = list(cache) if isinstance(cache, (list, tuple)) else [cache]
+    if len(caches) != len(models):
+        raise InputError(f"one recognition cache per model is needed: {len(models)} models, {len(caches)} caches")
+    wrong = [c for c, (k, m) in enumerate(zip(caches, models)) if getattr(getattr(k, "ap", None), "model", None) is not m]
+    if wrong:
+        raise InputError(f"recognition cache {wrong[0]} is not one of model {wrong[0]} (one recognition cache per "
+                         "model, in model order)")
+    return caches
 
 
 def _combine(ests) -> IGEstimate:

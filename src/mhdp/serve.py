@@ -140,13 +140,11 @@ class SessionServer:
     def __init__(self, model, **session_defaults):
         from .session import Session
 
-        if isinstance(model, (list, tuple)):
-            from .ensemble import check_ensemble
+        from .ensemble import as_models
 
-            model = check_ensemble(model)
-            model = model[0] if len(model) == 1 else list(model)
-        else:
-            model._check_fitted()
+        models = as_models(model)
+        models[0]._check_fitted()  # an ensemble's are checked by as_models
+        model = models[0] if len(models) == 1 else list(models)
         self._Session = Session
         self.model = model
         self.session_defaults = dict(session_defaults)

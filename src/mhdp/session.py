@@ -43,7 +43,7 @@ import numpy as np
 
 from ._validation import check_random_state, is_int, spawn_seed
 from .active import DECISION_MC, ActivePerception, AdaptiveMC
-from .ensemble import EnsembleObjective, as_models, ensemble_seeds
+from .ensemble import EnsembleObjective, as_caches, as_models, ensemble_seeds
 from .errors import InputError
 from .infogain import IGEstimate
 from .labels import label_table, mean_label_posterior
@@ -228,13 +228,7 @@ class Session:
             self._log.append(["observe", None, {m: np.asarray(c).tolist() for m, c in observed.items()}])
             initial = list(added)
         else:
-            caches = list(cache) if isinstance(cache, (list, tuple)) else [cache]
-            if len(caches) != len(models):
-                raise InputError(f"cache= needs one recognition cache per model: {len(models)} models, "
-                                 f"{len(caches)} caches")
-            wrong = [c for c, (k, m) in enumerate(zip(caches, models)) if getattr(getattr(k, "ap", None), "model", None) is not m]
-            if wrong:
-                raise InputError(f"recognition cache {wrong[0]} is not one of model {wrong[0]}")
+            caches = as_caches(cache, models)
             cache = caches[0]
             initial = list(observed)
         self._cache = cache
