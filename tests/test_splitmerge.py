@@ -98,8 +98,10 @@ def test_split_merge_splits_what_gibbs_cannot():
         for f in range(n_var):
             x[j, f * n_bins + rng.choice(n_bins, p=probs[c, f])] = 1
     ds = Dataset(("q",), {"q": x}, [f"o{j}" for j in range(labels.size)], labels)
-    gibbs = MHDP(n_iter=60, split_merge=0, random_state=0).fit(ds)
-    sm = MHDP(n_iter=60, split_merge=20, random_state=0).fit(ds)
+    # one categorical over all bins (variables=None): the model the moves were built for; with one categorical
+    # per variable (the default here) Gibbs alone gets further (ARI 0.66) but not there (tests/test_variables.py)
+    gibbs = MHDP(n_iter=60, split_merge=0, random_state=0, variables=None).fit(ds)
+    sm = MHDP(n_iter=60, split_merge=20, random_state=0, variables=None).fit(ds)
     a_gibbs = adjusted_rand_score(labels, gibbs.training_argmax_)
     a_sm = adjusted_rand_score(labels, sm.training_argmax_)
     assert a_sm >= 0.9 and a_gibbs < 0.5, (a_sm, a_gibbs)

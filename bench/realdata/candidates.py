@@ -3,6 +3,8 @@ from .harness import Candidate
 
 CANDIDATES = {c.name: c for c in [
     Candidate("defaults", defaults=True),
+    # the defaults before MHDP(variables="auto"): one categorical per modality, quantile-binned views included
+    Candidate("defaults-novars", defaults=True, lib={"variables": None}),
     # the paper's hyperparameters with random resampling to 200 features where a modality has more
     Candidate("paper", balance="resample", rule="cap200", paper_authors=True),
     Candidate("resample100", balance="resample", rule="cap100"),

@@ -112,7 +112,8 @@ def fit_candidate(c: Candidate, train: Dataset, n_iter: int, seed: int, authors:
         return Fitted(c, model, lambda o: o, time.perf_counter() - t0, log_joint=float(model.log_likelihood_[-1]))
     nm = PAPER_RESAMPLE if (authors and c.paper_authors) else target_counts(train, c.rule)
     transform = lambda o: o  # noqa: E731
-    kw = dict(lam=c.lam, gamma=c.gamma, resample_hyper=c.hyper)
+    # the paper's model (one categorical per modality) under every hand-made candidate, as before variables existed
+    kw = dict(lam=c.lam, gamma=c.gamma, resample_hyper=c.hyper, variables=None)
     data = train
     if c.balance == "resample":
         kw["resample"] = {m: v for m, v in nm.items() if v is not None} or None

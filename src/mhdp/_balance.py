@@ -26,7 +26,11 @@ resampled every histogram at random to hand-set totals N^m. Here:
   multinomial ones; a modality whose histograms vary no more than multinomial
   noise is left whole;
 * :func:`alpha0_ml` picks each modality's Dirichlet alpha0 by the marginal
-  likelihood of the categories' pooled histograms (``MHDP(alpha0="ml")``).
+  likelihood of the categories' pooled histograms (``MHDP(alpha0="ml")``);
+* :func:`one_per_variable` recognises a modality made of V variables, each
+  binned into the same number of bins and giving one feature per object (e.g.
+  continuous measurements put in quantile bins), which ``MHDP(variables=...)``
+  models with one categorical per variable (:func:`variable_rows`).
 """
 
 from __future__ import annotations
@@ -35,7 +39,7 @@ import numpy as np
 from scipy.special import gammaln
 
 __all__ = ["BALANCE_RULES", "AUTO_RATIO", "ALPHA0_GRID", "round_to_total", "balance_targets", "alpha0_ml", "dm_precision",
-           "dispersion_targets"]
+           "dispersion_targets", "one_per_variable", "variable_rows"]
 
 #: The named balancing rules of ``MHDP(balance=...)`` (the default first).
 BALANCE_RULES = ("dispersion", "worth", "auto")
@@ -103,18 +107,54 @@ def _dm_loglik(pooled: np.ndarray, a: float) -> float:
     return float(np.sum(gammaln(d * a) - gammaln(n + d * a)) + np.sum(gammaln(pooled + a) - gammaln(a)))
 
 
-def alpha0_ml(counts: dict, assign: np.ndarray, grid=ALPHA0_GRID) -> dict:
+def one_per_variable(counts) -> int | None:
+    """V when a modality is V variables of b >= 2 bins each, one feature per variable and object; else None.
+
+    ``counts`` (J, d): every non-empty row must hold exactly V >= 2 features,
+    one in each of the V consecutive blocks of b = d / V bins (as when each
+    of V continuous measurements is put in one of b quantile bins). At least
+    two non-empty rows are needed. A bag-of-features histogram practically
+    never has that shape, so the test is safe to run on any data.
+    """
+    c = np.asarray(counts)
+    if c.ndim != 2:
+        return None
+    rows = c[c.sum(axis=1) > 0]
+    if rows.shape[0] < 2:
+        return None
+    V = int(rows[0].sum())
+    d = c.shape[1]
+    if V < 2 or d % V or d // V < 2 or np.any(rows.sum(axis=1) != V):
+        return None
+    return V if np.all(rows.reshape(rows.shape[0], V, d // V).sum(axis=2) == 1) else None
+
+
+def variable_rows(pooled, variables) -> np.ndarray:
+    """Rows (n, d) of a modality of ``variables`` variables as (n * V, d / V) rows, one per variable (V None: as is).
+
+    The marginal likelihood of a modality with one categorical per variable
+    is the sum over these rows of the Dirichlet-multinomial of each.
+    """
+    a = np.asarray(pooled)
+    if not variables or variables == 1:
+        return a
+    return a.reshape(a.shape[0] * int(variables), a.shape[1] // int(variables))
+
+
+def alpha0_ml(counts: dict, assign: np.ndarray, grid=ALPHA0_GRID, variables=None) -> dict:
     """Per modality, the alpha0 of ``grid`` maximising the marginal likelihood of the categories' pooled histograms.
 
     ``counts``: modality -> (J, d_m); ``assign``: (J,) category of each object
-    (e.g. the training argmax of a first fit).
+    (e.g. the training argmax of a first fit); ``variables``: modality -> V
+    (or None) for modalities of several variables (one categorical each).
     """
     assign = np.asarray(assign)
     cats = np.unique(assign)
+    variables = variables or {}
     out = {}
     for m, c in counts.items():
         c = np.asarray(c, dtype=np.float64)
-        pooled = np.stack([c[assign == k].sum(axis=0) for k in cats])
+        pooled = variable_rows(np.stack([c[assign == k].sum(axis=0) for k in cats]), variables.get(m))
         pooled = pooled[pooled.sum(axis=1) > 0]
         if pooled.size == 0:
             out[m] = float(grid[len(grid) // 2])

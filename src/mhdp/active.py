@@ -83,15 +83,20 @@ def effective_features(model) -> dict:
     the ratio of the observed spread of the objects' proportions around their
     category to the multinomial spread; for a Dirichlet-multinomial it is
     (N + c) / (1 + c), and N_eff = N^m / phi^m (at least 1, at most N^m).
-    Computed once per fitted state (kept on the model; a refit replaces the arrays it is keyed on).
+    A modality of several variables (``model.variables_``) keeps its N^m:
+    each variable yields one feature, which cannot be scaled down. Computed once per fitted state (kept on the model; a refit replaces the arrays it is keyed on).
     """
     cached = getattr(model, "_effective_features", None)
     if cached is not None and cached[0] is model.category_counts_:
         return dict(cached[1])
     C = model.n_categories_
+    variables = getattr(model, "variables_", None) or {}
     out = {}
     for m in model.modalities_:
         n_m = model.n_features(m)
+        if variables.get(m):  # one feature per variable: nothing to scale down (a variable yields one or none)
+            out[m] = max(int(n_m), 1)
+            continue
         c = np.asarray(model.training_counts_[m], dtype=np.float64)
         tot = c.sum(axis=1)
         keep = tot > 0
@@ -402,8 +407,10 @@ class ActivePerception:
         if not mods:
             return IGEstimate(0.0, 0.0, 0, 0), (None, n_batches)
         rng = self._rng(random_state)
-        em = [self.model.emissions_[m] for m in mods]
-        counts = [self.features[m] for m in mods]
+        # a modality of several variables contributes one independent part per variable (MHDP.emission_blocks)
+        parts = [p for m in mods for p in self.model.emission_blocks(m, self.features[m])]
+        em = [e for e, _ in parts]
+        counts = [n for _, n in parts]
         # batch means over five batches per chain: long enough for the chains' autocorrelation
         with _KERNEL_LOCK:
             pi = _chain_prefix(recognition, n_samples)

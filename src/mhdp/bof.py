@@ -7,7 +7,9 @@ training feature vectors of all objects pooled, and an object is then described,
 modality, by how many of its feature vectors fall on each codeword ("visual word").
 
 :class:`Codebook` is that quantiser for one modality; :class:`BagOfFeatures` holds one
-codebook per modality.  Both follow the scikit-learn estimator conventions (the
+codebook per modality. :class:`QuantileBins` turns a modality given as one vector of continuous
+measurements per object into a histogram of one feature per measurement (its quantile bin), the
+shape that :class:`mhdp.MHDP` (``variables="auto"``) models with one categorical per measurement.  Both follow the scikit-learn estimator conventions (the
 constructor only stores its parameters, fitted attributes end in ``_``) but take a list
 of per-object ``(n_i, dim)`` arrays instead of one matrix.
 
@@ -42,7 +44,7 @@ from sklearn.utils.validation import check_is_fitted
 from mhdp._validation import check_random_state, spawn_seed
 from mhdp.errors import DataError, InputError, ModelFileError
 
-__all__ = ["PAPER_WORDS", "Codebook", "BagOfFeatures", "STATE_VERSION"]
+__all__ = ["PAPER_WORDS", "Codebook", "BagOfFeatures", "QuantileBins", "STATE_VERSION"]
 
 #: Codebook sizes used in the paper (section 5.1): vision, audio (shake), audio (hit), haptics.
 PAPER_WORDS: dict[str, int] = {"v": 25, "as": 25, "ah": 25, "h": 5}
@@ -669,3 +671,115 @@ class BagOfFeatures(BaseEstimator):
     # sklearn-style aliases named in the project brief
     to_arrays = state_dict
     from_arrays = from_state_dict
+
+
+# --------------------------------------------------------------------------- quantile bins
+
+
+class QuantileBins(BaseEstimator):
+    """Continuous measurements as a histogram of one feature per variable, in its quantile bin.
+
+    Each of the V columns of a (J, V) matrix (one row per object) is cut at its
+    training quantiles into ``n_bins`` bins; an object's histogram has
+    ``V * n_bins`` bins, variable ``v`` owning bins ``v * n_bins ..
+    (v + 1) * n_bins - 1``, with exactly one feature in each variable's block.
+    :class:`mhdp.MHDP` recognises that shape (``variables="auto"``) and gives
+    every variable a categorical of its own; a plain histogram model would
+    treat the V features as exchangeable and favour merging categories.
+
+    Parameters
+    ----------
+    n_bins : int, default=8
+        Bins per variable (at least 2). A variable with fewer distinct
+        training quantiles uses fewer of them (ties are never split).
+    allow_missing : bool, default=False
+        If True, a NaN gives its variable no feature (that object's block of
+        the variable is all zero); otherwise it raises
+        :class:`~mhdp.errors.DataError`.
+
+    Attributes
+    ----------
+    edges_ : ndarray of shape (V, n_bins - 1)
+        Inner bin edges per variable (``+inf`` pads the edges of a variable
+        with tied quantiles); a value ``x`` falls in bin
+        ``searchsorted(edges_[v], x, side="right")``. A plain array: store it
+        with :func:`numpy.savez` and rebuild with :meth:`from_edges`.
+    n_variables_ : int
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> x = np.random.default_rng(0).normal(size=(20, 3))
+    >>> h = QuantileBins(4).fit_transform(x)
+    >>> h.shape, set(h.reshape(20, 3, 4).sum(axis=2).ravel().tolist())
+    ((20, 12), {1})
+    """
+
+    def __init__(self, n_bins: int = 8, allow_missing: bool = False):
+        self.n_bins = n_bins
+        self.allow_missing = allow_missing
+
+    def _check(self, x, what, modality=None):
+        try:
+            a = np.asarray(x, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise DataError(f"{what} must be a (objects, variables) array of real numbers ({exc})", modality=modality) from None
+        if a.ndim != 2 or a.shape[0] == 0 or a.shape[1] == 0:
+            raise DataError(f"{what} must be a non-empty (objects, variables) array, got shape {a.shape}", modality=modality)
+        bad = ~np.isfinite(a) if not self.allow_missing else np.isinf(a)
+        if bad.any():
+            j, v = map(int, np.argwhere(bad)[0])
+            raise DataError(f"variable {v}: {a[j, v]} is not a finite number"
+                            + ("" if self.allow_missing else " (allow_missing=True makes NaN 'not measured')"),
+                            row=j + 1, modality=modality)
+        return a
+
+    def fit(self, X, y=None) -> "QuantileBins":
+        """Bin edges from the training objects' quantiles (``X``: (J, V), J >= 2)."""
+        n_bins = _check_positive_int(self.n_bins, "n_bins")
+        if n_bins < 2:
+            raise InputError(f"n_bins must be at least 2, got {n_bins}")
+        a = self._check(X, "X")
+        if a.shape[0] < 2:
+            raise DataError(f"at least 2 objects are needed to place quantile bins, got {a.shape[0]}")
+        qs = np.linspace(0.0, 1.0, n_bins + 1)[1:-1]
+        edges = np.full((a.shape[1], n_bins - 1), np.inf)
+        for v in range(a.shape[1]):
+            col = a[:, v][~np.isnan(a[:, v])]
+            if col.size == 0:
+                raise DataError(f"variable {v} is missing (NaN) for every training object")
+            e = np.unique(np.quantile(col, qs))
+            edges[v, : e.size] = e
+        self.edges_ = edges
+        self.n_variables_ = int(a.shape[1])
+        return self
+
+    @classmethod
+    def from_edges(cls, edges, allow_missing: bool = False) -> "QuantileBins":
+        """A fitted encoder from stored :attr:`edges_`."""
+        e = np.asarray(edges, dtype=np.float64)
+        if e.ndim != 2 or e.shape[0] < 1 or e.shape[1] < 1 or np.isnan(e).any() or np.any(np.diff(e, axis=1) < 0):
+            raise InputError("edges must be a (variables, n_bins - 1) array of non-decreasing numbers")
+        enc = cls(n_bins=e.shape[1] + 1, allow_missing=allow_missing)
+        enc.edges_ = e.copy()
+        enc.n_variables_ = int(e.shape[0])
+        return enc
+
+    def transform(self, X) -> np.ndarray:
+        """(J, V * n_bins) int64 histograms, one feature per variable (none for a missing value)."""
+        check_is_fitted(self, "edges_")
+        a = self._check(X, "X")
+        V, nb = self.edges_.shape[0], self.edges_.shape[1] + 1
+        if a.shape[1] != V:
+            raise DataError(f"expected {V} variables per object (as in training), got {a.shape[1]}")
+        out = np.zeros((a.shape[0], V * nb), dtype=np.int64)
+        rows = np.arange(a.shape[0])
+        for v in range(V):
+            col = a[:, v]
+            seen = ~np.isnan(col)
+            b = np.searchsorted(self.edges_[v], col[seen], side="right")
+            out[rows[seen], v * nb + b] = 1
+        return out
+
+    def fit_transform(self, X, y=None) -> np.ndarray:
+        return self.fit(X).transform(X)

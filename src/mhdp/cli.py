@@ -129,6 +129,20 @@ def _balance_arg(text):
     return _kv_list(text, int, "--balance")
 
 
+def _variables_arg(text):
+    """``--variables``: 'auto', 'none', a number of variables for every modality, or fou=76,kar=64."""
+    t = text.strip().lower()
+    if t == "auto":
+        return "auto"
+    if t in ("none", "off"):
+        return None
+    if t.isdigit():
+        return int(t)
+    if "=" not in t:
+        raise InputError(f"--variables: {text!r} is none of auto, none, a number, or fou=76,kar=64")
+    return _kv_list(text, int, "--variables")
+
+
 def _actions_arg(text):
     """``shake=as+h;hit=ah`` -> {"shake": ("as", "h"), "hit": ("ah",)}."""
     if not text:
@@ -217,9 +231,10 @@ def cmd_fit(args):
     resample = _resample_arg(args.resample)
     alpha0 = _alpha_arg(args.alpha0)
     balance = _balance_arg(args.balance)
+    variables = _variables_arg(args.variables)
     ds = load_dataset(args.data, split=args.split, layout=args.layout)
     params = dict(n_iter=args.iterations, lam=args.lam, gamma=args.gamma, weights=weights, resample=resample,
-                  balance=balance, resample_hyper=args.resample_hyper, n_chains=args.chains, n_jobs=args.jobs,
+                  balance=balance, variables=variables, resample_hyper=args.resample_hyper, n_chains=args.chains, n_jobs=args.jobs,
                   progress=not args.quiet, **({} if alpha0 is None else {"alpha0": alpha0}),
                   **({} if args.split_merge is None else {"split_merge": args.split_merge}))
     models = fit_ensemble(ds, args.ensemble, args.seed, **params)  # every model fitted before any is written
@@ -291,6 +306,7 @@ def _info_doc(model) -> dict:
         "weights": model.weights_,
         "alpha0": model.alpha0_,
         "resample": model.resample_,
+        "variables": dict(getattr(model, "variables_", None) or {m: None for m in model.modalities_}),
         "actions": model.actions_,
         "lam": model.lam_,
         "gamma": model.gamma_,
@@ -338,12 +354,14 @@ def cmd_info(args):
         _emit_json(doc, target)
         return 0
     print(f"{model.n_categories_} categories over {len(model.object_ids_)} training objects")
-    print("modality  bins  weight  alpha0  resampled to  balanced to  N^m (IG)")
+    print("modality  bins  weight  alpha0  resampled to  balanced to  N^m (IG)  variables")
     bal = getattr(model, "balance_", None) or {}
+    var = getattr(model, "variables_", None) or {}
     for m in model.modalities_:
-        n, b = model.resample_.get(m), bal.get(m)
+        n, b, v = model.resample_.get(m), bal.get(m), var.get(m)
         print(f"  {_safe(m):<8s}{model.dims_[m]:5d}  {model.weights_[m]:6.3g}  {model.alpha0_[m]:6.3g}  "
-              f"{'-' if n is None else n:>12}  {'-' if b is None else b:>11}  {model.n_features(m):>8}")
+              f"{'-' if n is None else n:>12}  {'-' if b is None else b:>11}  {model.n_features(m):>8}  "
+              f"{'-' if v is None else v:>9}")
     if model.actions_:
         print("actions: " + "; ".join(f"{_safe(a)} = {'+'.join(map(_safe, v))}" for a, v in model.actions_.items()))
     tail = f", final log joint {doc['final_log_joint']:.1f} after {doc['n_iter']} sweeps" if doc["final_log_joint"] is not None else ""
@@ -624,6 +642,10 @@ def _parser_fit(sub):
                    "far as the spread of their histograms within a pilot fit's categories says their features are "
                    "worth), 'worth' (every modality, big or small, scaled to its worth), 'auto' (big modalities scaled down to "
                    "the median size), 'none', a cap N for every modality, or v=200,h=50")
+    f.add_argument("--variables", default="auto", help="modalities made of several variables of their own bins, one "
+                   "feature per variable (e.g. quantile bins): 'auto' (default: modalities.toml's variables, else "
+                   "recognised from the data), 'none' (one categorical per modality, the paper's model), a number, or "
+                   "fou=76,kar=64; each variable then gets a categorical of its own")
     f.add_argument("--split-merge", type=_nonneg_int, default=None,
                    help="split-merge proposals on the categories per sweep (default: MHDP's, see mhdp.MHDP; 0: Gibbs "
                    "moves only, as the paper)")

@@ -13,6 +13,8 @@ Three layouts are read by :func:`load_dataset` and give one :class:`Dataset`
       weight = 1.0      # w^m, finite, > 0 and <= MAX_SETTING
       alpha0 = 1.0      # Dirichlet alpha0^m, the same bounds
       resample = 100    # N^m, an integer in 1..MAX_RESAMPLE
+      variables = 10    # the modality is 10 variables of d / 10 bins each, one feature per
+                        # variable (e.g. quantile bins): one categorical per variable (MHDP variables)
 
       [actions]         # optional: actions yielding several modalities
       shake = ["as", "h"]
@@ -108,7 +110,7 @@ MAX_RESAMPLE = 10**7
 LAYOUTS = ("auto", "generic", "authors", "objects")
 
 _SIDE_FILES = ("labels.csv", "modalities.toml", "objects.txt")
-_SETTINGS = ("weight", "alpha0", "resample")
+_SETTINGS = ("weight", "alpha0", "resample", "variables")
 _SPLIT = re.compile(r"[,\s]+")
 _LINES = re.compile(r"\r\n|\r|\n")
 _INT_TOKEN = re.compile(r"[+-]?[0-9]+\Z")
@@ -160,7 +162,7 @@ class Dataset:
     labels : ndarray of shape (J,) or None
         Integer class labels (``-1`` = none), if known.
     settings : dict
-        Per-modality settings (``weight``, ``alpha0``, ``resample``), e.g. from
+        Per-modality settings (``weight``, ``alpha0``, ``resample``, ``variables``), e.g. from
         ``modalities.toml``.
     actions : dict or None
         Action name -> tuple of modalities, if the data defines actions.
@@ -319,8 +321,8 @@ def _check_labels(labels, n: int, source) -> np.ndarray:
 
 def _check_setting(name: str, value, path, modality):
     try:
-        if name == "resample":
-            return check_int("resample", value, minimum=1, maximum=MAX_RESAMPLE)
+        if name in ("resample", "variables"):
+            return check_int(name, value, minimum=1, maximum=MAX_RESAMPLE)
         return check_positive(name, value, maximum=MAX_SETTING)
     except InputError as exc:
         raise _error(str(exc), path=path, modality=modality) from None
@@ -330,7 +332,7 @@ def _check_settings(settings, modalities, source) -> dict:
     if settings is None:
         return {}
     if not isinstance(settings, Mapping):
-        raise _error("settings must map modality names to {weight, alpha0, resample}", path=source)
+        raise _error("settings must map modality names to {weight, alpha0, resample, variables}", path=source)
     out = {}
     for m, entry in settings.items():
         if m not in modalities:
@@ -340,7 +342,8 @@ def _check_settings(settings, modalities, source) -> dict:
         checked = {}
         for name, v in entry.items():
             if name not in _SETTINGS:
-                raise _error(f"unknown setting {name!r} (known: weight, alpha0, resample)", path=source, modality=m)
+                raise _error(f"unknown setting {name!r} (known: weight, alpha0, resample, variables)", path=source,
+                             modality=m)
             checked[name] = _check_setting(name, v, source, m)
         out[m] = checked
     return out

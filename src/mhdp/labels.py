@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import gammaln
 
+from ._balance import variable_rows
 from ._validation import check_real
 from .errors import InputError
 
@@ -168,12 +169,14 @@ def label_table(model, labels=None, smoothing="loo") -> LabelTable:
     return LabelTable(values.astype(np.int64), prob, float(smoothing))
 
 
-def _pooled_log_evidence(counts, assign, alpha) -> float:
-    """log p(features | partition) of one modality: each group's pooled features under a symmetric Dirichlet(alpha)."""
-    d = counts.shape[1]
+def _pooled_log_evidence(counts, assign, alpha, variables=None) -> float:
+    """log p(features | partition) of one modality: each group's pooled features under a symmetric Dirichlet(alpha)
+    (per variable for a modality of several variables)."""
     groups = np.unique(assign, return_inverse=True)[1]
-    pooled = np.zeros((int(groups.max()) + 1, d))
+    pooled = np.zeros((int(groups.max()) + 1, counts.shape[1]))
     np.add.at(pooled, groups, counts)
+    pooled = variable_rows(pooled, variables)
+    d = pooled.shape[1]
     n = pooled.sum(axis=1)
     return float(np.sum(gammaln(d * alpha) - gammaln(d * alpha + n)) + np.sum(gammaln(alpha + pooled) - gammaln(alpha)))
 
@@ -210,11 +213,13 @@ def label_evidence(model, labels=None) -> dict:
     model._check_fitted()
     lab, known = _training_labels(model, labels)
     fitted = np.asarray(model.training_argmax_)[known]
+    variables = getattr(model, "variables_", None) or {}
     out = {}
     for m in model.modalities_:
         x = np.asarray(model.training_counts_[m], dtype=np.float64)[known]
         alpha = float(model.alpha0_[m]) / float(model.weights_[m])
-        out[m] = _pooled_log_evidence(x, lab[known], alpha) - _pooled_log_evidence(x, fitted, alpha)
+        v = variables.get(m)
+        out[m] = _pooled_log_evidence(x, lab[known], alpha, v) - _pooled_log_evidence(x, fitted, alpha, v)
     return out
 
 

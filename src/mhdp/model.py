@@ -61,14 +61,15 @@ from ._gibbs import TrainState
 from ._validation import check_int, check_positive, check_random_state, check_real, is_int, is_real, normalize_actions, spawn_seed
 from ._version import __version__
 from .errors import InputError, ModelFileError
-from ._balance import BALANCE_RULES, alpha0_ml, balance_targets, dispersion_targets, round_to_total
+from ._balance import (BALANCE_RULES, alpha0_ml, balance_targets, dispersion_targets, one_per_variable, round_to_total,
+                       variable_rows)
 from .data import Dataset, resample_counts, validate_observation
 from .util import atomic_write_bytes
 
 __all__ = ["MHDP", "Recognition", "FORMAT_VERSION", "MAX_PARAMETER"]
 
 #: Version of the model file format written by :meth:`MHDP.save` (1: before ``seed`` and ``log_joint``).
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 #: Largest accepted lam, gamma, alpha0 and weight (larger values overflow the sampler's products).
 MAX_PARAMETER = 1e6
 _U32 = 2**32 - 1
@@ -129,6 +130,55 @@ def _per_modality(name, value, mods, settings, key):
     return out
 
 
+def _resolve_variables(value, dataset, resample) -> dict:
+    """``MHDP(variables=...)`` per modality: V >= 2 or None (see the class docstring); raises InputError."""
+    mods = dataset.modalities
+    settings = dataset.settings or {}
+    if not (value is None or value == "auto" or is_int(value) or isinstance(value, Mapping)):
+        raise InputError(f"variables must be 'auto', None, a number of variables or a per-modality dict, got {value!r}")
+    if isinstance(value, Mapping):
+        unknown = set(value) - set(mods)
+        if unknown:
+            raise InputError(f"variables names unknown modalities {sorted(map(str, unknown))}; the data has {list(mods)}")
+    out = {}
+    for m in mods:
+        d = int(dataset.counts[m].shape[1])
+        v = value.get(m, "auto") if isinstance(value, Mapping) else value
+        if v == "auto":
+            v = (settings.get(m) or {}).get("variables")
+            if v is None:
+                out[m] = None if resample[m] is not None else one_per_variable(dataset.counts[m])
+                continue
+        if v is None:
+            out[m] = None
+            continue
+        v = check_int(f"variables[{m!r}]", v, minimum=1, maximum=d)
+        if d % v:
+            raise InputError(f"modality {m!r}: {v} variables do not divide its {d} bins into equal blocks")
+        if v > 1 and resample[m] is not None:
+            raise InputError(f"modality {m!r} has {v} variables and cannot be resampled (resampling would break its "
+                             "one feature per variable): drop its resample setting or set variables to 1")
+        out[m] = v if v > 1 else None
+    return out
+
+
+def _state_inputs(mats, mods, weights, alpha0, variables):
+    """The sampler's count matrices, weights and alpha0: a modality of V variables becomes V blocks of bins,
+    each normalised on its own (consecutive blocks, so the global bins and the category counts keep their order)."""
+    weights = np.asarray(weights, dtype=np.float64)
+    alpha0 = np.asarray(alpha0, dtype=np.float64)
+    if not any(variables.get(m) for m in mods):
+        return list(mats), weights, alpha0
+    out, w, a = [], [], []
+    for c, m, wm, am in zip(mats, mods, weights, alpha0):
+        v = variables.get(m) or 1
+        b = c.shape[1] // v
+        out.extend(c[:, i * b:(i + 1) * b] for i in range(v))
+        w.extend([wm] * v)
+        a.extend([am] * v)
+    return out, np.array(w), np.array(a)
+
+
 #: Bytes per feature and chain of a recognition (the token array and the chain's per-table arrays).
 _REC_BYTES_PER_TOKEN = 96
 #: Bytes per feature of the training state (token, table and slot arrays, and the token build).
@@ -186,6 +236,7 @@ class _FitConfig:
     n_chains: int = 1
     n_jobs: int = 1
     split_merge: int = 0
+    variables: dict = dataclasses.field(default_factory=dict)
 
 
 class MHDP(BaseEstimator):
@@ -263,6 +314,24 @@ class MHDP(BaseEstimator):
         Gibbs moves change one table at a time and cannot split a category
         whose objects' features do not repeat within an object, nor merge two
         big ones. 0: Gibbs moves only, as the paper (and the reproductions).
+    variables : "auto", None, int or dict, default="auto"
+        Modalities made of several variables, each binned on its own and
+        giving one feature per object (continuous measurements put in quantile
+        bins: V variables of b bins are d = V b bins). One categorical over
+        all d bins treats the V features as exchangeable draws and adds to the
+        likelihood of every category a term for how its features spread over
+        the variables, which rewards merging categories (tens of nats per merge
+        at 50-80 variables); with ``variables`` each variable gets a
+        categorical of its own over its b bins, in training, recognition and
+        the information gain's virtual observations (one feature per
+        variable). ``"auto"``: a modality's ``modalities.toml`` ``variables``
+        where set, else V when every training object has exactly one feature
+        in each of V consecutive equal blocks of at least 2 bins
+        (:func:`mhdp._balance.one_per_variable`; bag-of-features histograms
+        never have that shape). None: one categorical per modality for all
+        (the paper's model; the reproductions). An int V or a dict modality ->
+        V sets it (1: one categorical); a dict leaves unlisted modalities to
+        ``"auto"``. Such modalities are never balanced or resampled.
 
     lam, gamma, alpha0 and weights must be finite, positive and at most
     :data:`MAX_PARAMETER` (1e6).
@@ -320,6 +389,9 @@ class MHDP(BaseEstimator):
         Mean pairwise adjusted Rand index between the chains' training
         argmax (1.0: every chain grouped the objects the same way; NaN with
         one chain).
+    variables_ : dict
+        Modality -> number of variables V (each its own categorical over
+        d_m / V bins), or None (one categorical over the modality's bins).
     """
 
     def __init__(
@@ -338,6 +410,7 @@ class MHDP(BaseEstimator):
         n_chains: int = 1,
         n_jobs=None,
         split_merge: int = 20,
+        variables="auto",
     ):
         self.n_iter = n_iter
         self.lam = lam
@@ -353,6 +426,7 @@ class MHDP(BaseEstimator):
         self.n_chains = n_chains
         self.n_jobs = n_jobs
         self.split_merge = split_merge
+        self.variables = variables
 
     @property
     def log_likelihood_(self):
@@ -405,6 +479,8 @@ class MHDP(BaseEstimator):
             n_chains=check_int("n_chains", self.n_chains, minimum=1),
             n_jobs=_check_n_jobs(self.n_jobs, self.n_chains),
             split_merge=check_int("split_merge", self.split_merge, minimum=0, maximum=10**6),
+            variables=_resolve_variables(self.variables, dataset,
+                                         _per_modality("resample", self.resample, mods, settings, "resample")),
         )
 
     def _fit_rng(self):
@@ -454,7 +530,7 @@ class MHDP(BaseEstimator):
         if cfg.alpha0_ml:
             cfg = dataclasses.replace(cfg, alpha0=self._pilot_alpha0(counts, mods, cfg, rng))
         avec = np.array([cfg.alpha0[m] for m in mods], dtype=np.float64)
-        mats = [counts[m] for m in mods]
+        mats, wvec, avec = _state_inputs([counts[m] for m in mods], mods, wvec, avec, cfg.variables)
         if n_chains == 1:
             st = TrainState.from_counts(mats, wvec, avec, rng)
             lam, gamma, traces = self._run_sweeps(st, rng, cfg)
@@ -482,6 +558,7 @@ class MHDP(BaseEstimator):
         self.resample_ = dict(cfg.resample)
         self.balance_ = balance
         self.features_ = features
+        self.variables_ = {m: cfg.variables.get(m) for m in mods}
         self.lam_ = float(lam)
         self.gamma_ = float(gamma)
         self.category_counts_, self.category_tables_, self.category_posterior_ = cat
@@ -509,14 +586,16 @@ class MHDP(BaseEstimator):
         """
         mods = list(counts)
         b = self.balance
-        free = {m: counts[m] for m in mods if cfg.resample[m] is None}
+        sized = {m: counts[m] for m in mods if cfg.resample[m] is None}
+        # modalities of several variables count towards the median size but are never scaled (one feature each)
+        free = {m: c for m, c in sized.items() if not cfg.variables.get(m)}
         if b is None:
             target = {}
         elif isinstance(b, str):
             if b not in BALANCE_RULES:
                 raise InputError(f"balance must be one of {', '.join(map(repr, BALANCE_RULES))}, None, a positive "
                                  f"integer or a per-modality dict, got {b!r}")
-            target = balance_targets(free)
+            target = {m: t for m, t in balance_targets(sized).items() if m in free}
             if (b == "dispersion" and target) or (b == "worth" and free):
                 target = dispersion_targets(free, self._pilot_assign(counts, target, cfg, rng), target,
                                             every=b == "worth")
@@ -525,6 +604,10 @@ class MHDP(BaseEstimator):
             if unknown:
                 raise InputError(f"balance names unknown modalities {sorted(map(str, unknown))}; the data has {mods}")
             target = {m: check_int(f"balance[{m!r}]", v, minimum=1, maximum=10**7) for m, v in b.items() if v is not None}
+            fixed = sorted(m for m in target if cfg.variables.get(m))
+            if fixed:
+                raise InputError(f"balance names modality {fixed[0]!r}, which has {cfg.variables[fixed[0]]} variables "
+                                 "(one feature each) and cannot be scaled")
         else:
             n = check_int("balance", b, minimum=1, maximum=10**7)
             target = {m: n for m in free}
@@ -541,8 +624,8 @@ class MHDP(BaseEstimator):
         """The training argmax of a pilot fit (a quarter of the sweeps, at least 20) of the (J, d_m) count
         matrices ``mats`` of modalities ``mods``, Dirichlet parameters ``alpha0``, the fit's other settings."""
         pilot = dataclasses.replace(cfg, n_iter=max(20, cfg.n_iter // 4))
-        st = TrainState.from_counts(mats, np.array([cfg.weights[m] for m in mods], dtype=np.float64),
-                                    np.asarray(alpha0, dtype=np.float64), rng)
+        st = TrainState.from_counts(*_state_inputs(mats, mods, [cfg.weights[m] for m in mods], alpha0, cfg.variables),
+                                    rng)
         self._run_sweeps(st, rng, pilot)
         return np.argmax(st.categories()[2], axis=1)
 
@@ -556,7 +639,7 @@ class MHDP(BaseEstimator):
         """``alpha0="ml"``: a pilot fit with alpha0 2, then each modality's alpha0 by the marginal likelihood of
         the pilot categories' pooled histograms (:func:`mhdp._balance.alpha0_ml`)."""
         assign = self._pilot_categories([counts[m] for m in mods], mods, np.full(len(mods), 2.0), cfg, rng)
-        return alpha0_ml(counts, assign)
+        return alpha0_ml(counts, assign, variables=cfg.variables)
 
     def _run_chains(self, seed, mats, wvec, avec, cfg, n_jobs):
         """``n_chains`` independent chains, ``n_jobs`` at a time in threads; one result per chain, in order.
@@ -636,13 +719,16 @@ class MHDP(BaseEstimator):
         C = self.category_counts_.shape[0]
         self.n_categories_ = int(C)
         self.training_argmax_ = np.argmax(self.category_posterior_, axis=1).astype(np.int64)
+        variables = getattr(self, "variables_", None) or {}
         em = {}
         for i, m in enumerate(mods):
-            cnt = self.category_counts_[:, off[i] : off[i + 1]]
+            v = variables.get(m) or 1  # one categorical per variable, over b = d / V bins each
+            b = int(dims[i]) // v
+            cnt = np.maximum(self.category_counts_[:, off[i] : off[i + 1]], 0.0).reshape(C, v, b)
             a0 = self.alpha0_[m]
             e = np.empty((C + 1, dims[i]))
-            e[:C] = (np.maximum(cnt, 0.0) + a0) / (np.maximum(cnt, 0.0).sum(axis=1, keepdims=True) + dims[i] * a0)
-            e[C] = 1.0 / dims[i]
+            e[:C] = ((cnt + a0) / (cnt.sum(axis=2, keepdims=True) + b * a0)).reshape(C, dims[i])
+            e[C] = 1.0 / b
             em[m] = e
         self.emissions_ = em
         self._bin_offset = off
@@ -800,7 +886,8 @@ class MHDP(BaseEstimator):
     def predict_modality(self, observation, modality: str, n_samples: int = 1000, random_state=None, **kwargs) -> np.ndarray:
         """Predictive distribution over the bins of ``modality`` given the observed ones.
 
-        The mean over posterior samples of ``pi @ emissions_[modality]``.
+        The mean over posterior samples of ``pi @ emissions_[modality]``
+        (for a modality of V variables each variable's block sums to one).
         """
         self._check_fitted()
         if modality not in self.emissions_:
@@ -813,7 +900,9 @@ class MHDP(BaseEstimator):
 
         A posterior sample pi is drawn, then the counts from
         Multinomial(n_features, pi @ emissions_[modality]). ``n_features``
-        defaults to the model's N^m.
+        defaults to the model's N^m. For a modality of several variables
+        (``variables_``) each variable's block is drawn on its own
+        (:meth:`emission_blocks`: one feature per variable by default).
         """
         self._check_fitted()
         rng = check_random_state(random_state)
@@ -823,8 +912,32 @@ class MHDP(BaseEstimator):
             n_features = self.n_features(modality)
         rec = self.recognize(observation, n_samples, random_state=rng, **kwargs)
         pi = rec.samples[rng.integers(rec.samples.shape[0])]
-        p = pi @ self.emissions_[modality]
-        return rng.multinomial(int(n_features), p / p.sum())
+        parts = []
+        for e, n in self.emission_blocks(modality, n_features):
+            p = pi @ e
+            parts.append(rng.multinomial(int(n), p / p.sum()))
+        return np.concatenate(parts)
+
+    def emission_blocks(self, modality: str, n_features: int | None = None) -> list:
+        """The independent categorical parts of a modality's emissions, with the features each part yields.
+
+        ``[(emissions_[modality], n_features)]`` for an ordinary modality;
+        for a modality of V variables (``variables_``), one ``(C+1, d / V)``
+        block per variable, each yielding ``max(1, round(n_features / V))``
+        features (one each at the default ``n_features``, N^m = V). A virtual
+        observation of the modality is one multinomial draw per part (what
+        the information gain and :meth:`sample_modality` draw).
+        """
+        self._check_fitted()
+        if modality not in self.emissions_:
+            raise InputError(f"unknown modality {modality!r}; the model has {list(self.modalities_)}")
+        n = self.n_features(modality) if n_features is None else int(n_features)
+        e = self.emissions_[modality]
+        v = (getattr(self, "variables_", None) or {}).get(modality)
+        if not v:
+            return [(e, n)]
+        b = e.shape[1] // v
+        return [(e[:, i * b:(i + 1) * b], max(1, int(round(n / v)))) for i in range(v)]
 
     def n_features(self, modality: str) -> int:
         """N^m: features a modality yields (its resample count, else the training median)."""
@@ -867,6 +980,12 @@ class MHDP(BaseEstimator):
             "object_ids": self.object_ids_,
             "actions": self.actions_,
         }
+        variables = getattr(self, "variables_", None) or {}
+        if any(variables.values()):  # format 3: files without variables stay readable by format-2 readers
+            meta["format_version"] = FORMAT_VERSION
+            meta["variables"] = {m: variables.get(m) for m in self.modalities_}
+        else:
+            meta["format_version"] = 2
         if getattr(self, "n_chains_", 1) > 1:
             meta["chains"] = {
                 "n_chains": int(self.n_chains_),
@@ -939,6 +1058,7 @@ class MHDP(BaseEstimator):
         model.resample_ = dict(meta["resample"])
         model.balance_ = meta.get("balance") or {m: None for m in model.modalities_}
         model.features_ = meta.get("features") or {m: None for m in model.modalities_}
+        model.variables_ = meta.get("variables") or {m: None for m in model.modalities_}
         model.lam_ = meta["lam"]
         model.gamma_ = meta["gamma"]
         model.n_tables_ = meta["n_tables"]
@@ -977,8 +1097,8 @@ MAX_MEMBER_BYTES = 2**30
 _MAX_META_BYTES = 2**28
 _META_KEYS = {"format", "format_version", "mhdp_version", "params", "seed", "modalities", "dims", "weights",
               "alpha0", "resample", "lam", "gamma", "n_tables", "object_ids", "actions", "balance", "features",
-              "chains"}
-_META_OPTIONAL = {"mhdp_version", "seed", "actions", "balance", "features", "chains"}
+              "chains", "variables"}
+_META_OPTIONAL = {"mhdp_version", "seed", "actions", "balance", "features", "chains", "variables"}
 _ARRAY_KINDS = {  # member -> accepted dtype kinds, dtype it is converted to
     "category_counts": ("iuf", np.float64),
     "category_tables": ("iu", np.int64),
@@ -1198,6 +1318,16 @@ def _check_meta_values(meta, mods):
             raise InputError(f"{key!r} must give a value (or null) for each modality {list(mods)}")
         out[key] = {m: (None if x is None else check_int(f"{key}[{m!r}]", x, minimum=0 if key == "features" else 1,
                                                           maximum=10**7)) for m, x in v.items()}
+    v = meta.get("variables")  # optional (format 3): modality -> number of variables or null
+    if v is not None:
+        if not isinstance(v, dict) or set(v) != set(mods):
+            raise InputError(f"'variables' must give a value (or null) for each modality {list(mods)}")
+        out["variables"] = {}
+        for m, x in v.items():
+            x = None if x is None else check_int(f"variables[{m!r}]", x, minimum=2, maximum=out["dims"][m])
+            if x is not None and out["dims"][m] % x:
+                raise InputError(f"variables[{m!r}] = {x} does not divide the modality's {out['dims'][m]} bins")
+            out["variables"][m] = x
     out["lam"] = check_positive("lam", meta["lam"], maximum=MAX_PARAMETER)
     out["gamma"] = check_positive("gamma", meta["gamma"], maximum=MAX_PARAMETER)
     out["n_tables"] = check_int("n_tables", meta["n_tables"], minimum=1)
@@ -1241,7 +1371,7 @@ def _check_chains_meta(ch):
 
 
 #: Constructor parameters added after format 1, with the value that files lacking them were fitted with.
-_PARAMS_BEFORE = {"split_merge": 0}
+_PARAMS_BEFORE = {"split_merge": 0, "variables": None}
 
 
 def _check_params_json(params, mods):
@@ -1262,6 +1392,9 @@ def _check_params_json(params, mods):
         raise InputError(f"params balance must be one of {', '.join(map(repr, BALANCE_RULES))}, null, an integer or "
                          f"a per-modality object, got {b!r}")
     check_int("params split_merge", p["split_merge"], minimum=0, maximum=10**6)
+    v = p["variables"]
+    if not (v is None or v == "auto" or (is_int(v) and v >= 1) or isinstance(v, dict)):
+        raise InputError(f"params variables must be 'auto', null, a number of variables or a per-modality object, got {v!r}")
     for key, setting in (("alpha0", "alpha0"), ("weights", "weight"), ("resample", "resample")):
         v = p[key]
         if key == "alpha0" and v == "ml":
