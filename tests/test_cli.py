@@ -121,6 +121,7 @@ def test_actions_from_modalities_toml_reach_the_planner(tmp_path, capsys):
         (["fit", ".", "-o", "x.npz", "--weights", "m1=1,m1=2"], "given twice"),
         (["fit", ".", "-o", "x.npz", "--balance", "bogus"], "none of dispersion"),
         (["fit", ".", "-o", "x.npz", "--split-merge", "x"], "--split-merge"),
+        (["fit", ".", "-o", "x.npz", "--variables", "many"], "none of auto"),
         (["fit", ".", "-o", "/dev/null"], "not a regular file"),
         (["fit", ".", "-o", "/no/such/dir/x.npz"], "no such directory"),
     ],
@@ -270,6 +271,31 @@ def test_fit_balance_and_split_merge_options_reach_the_model(data_dir, tmp_path)
     assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "5", "--balance", "dispersion", "-q"]) == 0
     assert MHDP.load(p).get_params()["split_merge"] == MHDP().split_merge  # the library's default
     assert main(["fit", str(data_dir), "-o", str(p), "--split-merge", "-1", "-q"]) == 2
+
+
+def test_fit_variables_option_reaches_the_model(tmp_path, capsys):
+    from mhdp.data import Dataset
+    from mhdp.model import MHDP
+
+    rng = np.random.default_rng(0)
+    y = np.repeat([0, 1], 5)
+    q = np.zeros((10, 12), dtype=np.int64)  # 3 variables of 4 bins, one feature each
+    for j in range(10):
+        for v in range(3):
+            q[j, 4 * v + rng.integers(4)] = 1
+    h = rng.multinomial(20, np.ones(6) / 6, size=10)
+    d = write_generic(tmp_path / "d", Dataset(("q", "h"), {"q": q, "h": h}, None, y))
+    p = tmp_path / "m.npz"
+    assert main(["fit", str(d), "-o", str(p), "--iterations", "5", "-q"]) == 0
+    assert MHDP.load(p).variables_ == {"q": 3, "h": None}
+    assert main(["info", str(p)]) == 0
+    assert "variables" in capsys.readouterr().out
+    assert main(["info", str(p), "--json", str(tmp_path / "i.json")]) == 0
+    assert json.loads((tmp_path / "i.json").read_text())["variables"] == {"q": 3, "h": None}
+    assert main(["fit", str(d), "-o", str(p), "--iterations", "5", "--variables", "none", "-q"]) == 0
+    assert MHDP.load(p).variables_ == {"q": None, "h": None}
+    assert main(["fit", str(d), "-o", str(p), "--iterations", "5", "--variables", "q=5", "-q"]) == 2
+    assert "do not divide" in capsys.readouterr().err
 
 
 def test_plan_and_evaluate_with_the_label_target(model_file, data_dir, object_dir, capsys):

@@ -214,7 +214,8 @@ def tomotopy_scores(train: Dataset, seed: int, balance_n=None, initial_k=20, alp
 
 
 # ----------------------------------------------------------------------------- active perception
-def active_perception(fitted: Fitted, train_labels, test: Dataset, first: str, n_objects: int, n_samples: int, seed: int):
+def active_perception(fitted: Fitted, train_labels, test: Dataset, first: str, n_objects: int, n_samples: int, seed: int,
+                      per_object: bool = False):
     """Greedy IG vs random vs per-object oracle, after one and two actions (one action per modality).
 
     Accuracy (acc): argmax of the posterior == the category of the object's label (label_to_category).
@@ -223,7 +224,10 @@ def active_perception(fitted: Fitted, train_labels, test: Dataset, first: str, n
     KL: KL(full-information posterior || posterior after the actions). Oracle: per object, the
     best action (set) for each score separately (any correct one for accuracy, least KL for KL). Calibration per modality:
     predicted IG of the first action vs realised KL(after || before) of the category posterior (and of the label
-    posterior: what target="labels" predicts), top probability vs accuracy.
+    posterior: what target="labels" predicts), top probability vs accuracy. With ``per_object``, ``res["objects"]``
+    holds per test object and candidate view the predicted IG, the KL to the full posterior and the label accuracy
+    after the first view and that one, and what is known before acting (the label posterior and the entropy of the
+    category posterior after the first view): see bench_policy_bound.py.
     """
     model = fitted.model
     cal = fitted.cand.defaults if fitted.cand.calibrate is None else fitted.cand.calibrate
@@ -314,6 +318,19 @@ def active_perception(fitted: Fitted, train_labels, test: Dataset, first: str, n
     for sc in ("acc", "lacc"):  # the best single view in hindsight (the same view for every object)
         res[f"b_{sc}1"] = float(max(np.mean(cal[a][sc]) for a in cands))
     res["greedy_choice"] = {a: chosen.count(a) / n for a in cands}
+    if per_object:
+        def entropy(p):
+            p = np.asarray(p)
+            return float(-(p[p > 0] * np.log(p[p > 0])).sum())
+
+        res["objects"] = {
+            "views": cands,
+            "pred": np.array([cal[a]["pred"] for a in cands]).T,
+            "kl": np.array([[kl(key1[a], i) for a in cands] for i in range(n)]),
+            "lacc": np.array([cal[a]["lacc"] for a in cands]).T,
+            "label_post0": np.array([table.posterior(recs[(first,)][i]) for i in range(n)]),
+            "entropy0": np.array([entropy(recs[(first,)][i].posterior) for i in range(n)]),
+        }
     res["calibration"] = {
         a: {"pred": float(np.mean(v["pred"])), "real": float(np.mean(v["real"])),
             "ratio": float(np.mean(v["real"]) / max(np.mean(v["pred"]), 1e-12)),

@@ -116,31 +116,27 @@ def _alpha_arg(text):
         return _kv_list(text, float, "--alpha0")
 
 
-def _balance_arg(text):
+def _rule_arg(text, flag, rules, example):
+    """A named rule of ``rules``, 'none' (None), one integer for every modality, or per modality ``example``."""
     t = text.strip().lower()
-    if t in ("auto", "dispersion", "worth"):
+    if t in rules:
         return t
     if t in ("none", "off"):
         return None
     if t.isdigit():
         return int(t)
     if "=" not in t:
-        raise InputError(f"--balance: {text!r} is none of dispersion, worth, auto, none, a number, or v=200,h=50")
-    return _kv_list(text, int, "--balance")
+        raise InputError(f"{flag}: {text!r} is none of {', '.join(rules)}, none, a number, or {example}")
+    return _kv_list(text, int, flag)
+
+
+def _balance_arg(text):
+    return _rule_arg(text, "--balance", ("dispersion", "worth", "auto"), "v=200,h=50")
 
 
 def _variables_arg(text):
     """``--variables``: 'auto', 'none', a number of variables for every modality, or fou=76,kar=64."""
-    t = text.strip().lower()
-    if t == "auto":
-        return "auto"
-    if t in ("none", "off"):
-        return None
-    if t.isdigit():
-        return int(t)
-    if "=" not in t:
-        raise InputError(f"--variables: {text!r} is none of auto, none, a number, or fou=76,kar=64")
-    return _kv_list(text, int, "--variables")
+    return _rule_arg(text, "--variables", ("auto",), "fou=76,kar=64")
 
 
 def _actions_arg(text):

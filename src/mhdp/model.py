@@ -106,15 +106,20 @@ class Recognition:
         return int(np.argmax(self.posterior))
 
 
+def _check_known_modalities(name, value, mods) -> None:
+    """A per-modality dict ``value`` of setting ``name`` names only modalities of ``mods`` (raises InputError)."""
+    if isinstance(value, Mapping):
+        unknown = set(value) - set(mods)
+        if unknown:
+            raise InputError(f"{name} names unknown modalities {sorted(map(str, unknown))}; the data has {list(mods)}")
+
+
 def _per_modality(name, value, mods, settings, key):
     """One setting per modality: the caller's ``value`` (a number for all modalities or a dict per
     modality) where given, else the dataset's ``modalities.toml`` (``settings[m][key]``), else
     :data:`_MODALITY_DEFAULTS`. Validated: weights and alpha0 positive and at most
     :data:`MAX_PARAMETER`, resample an integer >= 1 or None."""
-    if isinstance(value, Mapping):
-        unknown = set(value) - set(mods)
-        if unknown:
-            raise InputError(f"{name} names unknown modalities {sorted(map(str, unknown))}; the data has {list(mods)}")
+    _check_known_modalities(name, value, mods)
     out = {}
     for m in mods:
         if isinstance(value, Mapping) and m in value:
@@ -136,10 +141,7 @@ def _resolve_variables(value, dataset, resample) -> dict:
     settings = dataset.settings or {}
     if not (value is None or value == "auto" or is_int(value) or isinstance(value, Mapping)):
         raise InputError(f"variables must be 'auto', None, a number of variables or a per-modality dict, got {value!r}")
-    if isinstance(value, Mapping):
-        unknown = set(value) - set(mods)
-        if unknown:
-            raise InputError(f"variables names unknown modalities {sorted(map(str, unknown))}; the data has {list(mods)}")
+    _check_known_modalities("variables", value, mods)
     out = {}
     for m in mods:
         d = int(dataset.counts[m].shape[1])
