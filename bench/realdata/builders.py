@@ -20,6 +20,12 @@ to confirm), each split per class into training and test objects.
   measurements of the cell nuclei as their ``se`` (standard errors: the weak first view),
   ``mean`` and ``worst`` values, each variable one feature in one of 8 quantile bins (edges from
   the training objects of the part): 10 features per object per view.
+- ``wine``: scikit-learn's bundled wine data (178 objects, 3 classes; added in round 6, after every
+  setting was chosen, to judge the defaults and ``mhdp.bof.QuantileBins`` on data nobody tuned on). Views:
+  ``basic`` (alcohol, malic acid, ash, alcalinity of ash, magnesium: the first view), ``phenols`` (total
+  phenols, flavanoids, nonflavanoid phenols, proanthocyanins, OD280/OD315) and ``colour`` (colour intensity,
+  hue, proline), each measurement one feature in one of 4 quantile bins; 12 training and 12 test objects
+  per class and part.
 - ``authors``: the authors' Experiment 1 data (17 objects, v/as/ah/h), read in place, not
   resampled. No labels are published: the labels are the 7-group reference partition of
   /work/shared/notes/findings.md ({1},{2,3,4},{5,6,7},{8},{9,10,11},{12,13,14},{15,16,17});
@@ -153,6 +159,26 @@ def cancer(part="tune", n_train=50, n_test=50, seed=0, n_bins=8) -> Benchmark:
                      note=f"ten variables per view in {n_bins} quantile bins; not used to choose any setting")
 
 
+def wine(part="tune", n_train=12, n_test=12, seed=0, n_bins=4) -> Benchmark:
+    """scikit-learn's wine data in three views of chemical measurements, binned by mhdp.bof.QuantileBins."""
+    from sklearn.datasets import load_wine
+
+    from mhdp.bof import QuantileBins
+
+    _check_part(part)
+    d = load_wine()
+    x, y = d.data, d.target.astype(np.int64)
+    tr, te = _split(y, seed, n_train, n_test, part)
+    # alcohol, malic acid, ash, alcalinity, magnesium | phenols, flavanoids, nonflavanoid phenols,
+    # proanthocyanins, OD280/OD315 | colour intensity, hue, proline
+    views = {"basic": [0, 1, 2, 3, 4], "phenols": [5, 6, 7, 8, 11], "colour": [9, 10, 12]}
+    counts = {v: QuantileBins(n_bins).fit(x[tr][:, cols]).transform(x[:, cols]) for v, cols in views.items()}
+    src = "sklearn wine"
+    return Benchmark("wine", part, _dataset(counts, y, tr, "w", src), _dataset(counts, y, te, "w", src), first="basic",
+                     note=f"13 measurements in three views, {n_bins} quantile bins each (mhdp.bof.QuantileBins); "
+                          "added after every setting was chosen")
+
+
 def authors(part="tune", data_dir=None) -> Benchmark:
     """The authors' Experiment 1 data, no resampling; labels = the findings' 7-group partition."""
     root = Path(data_dir) if data_dir is not None else AUTHORS_DIR
@@ -168,4 +194,4 @@ def authors(part="tune", data_dir=None) -> Benchmark:
     return Benchmark("authors", "all", train, test, first="v", note="labels: findings.md 7-group partition; test = twins")
 
 
-BUILDERS = {"digits": digits, "mfeat": mfeat, "cancer": cancer, "authors": authors}
+BUILDERS = {"digits": digits, "mfeat": mfeat, "cancer": cancer, "wine": wine, "authors": authors}
