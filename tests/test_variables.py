@@ -334,3 +334,32 @@ def test_quantile_bins_bad_input():
         QuantileBins(4).fit(np.zeros(5))
     with pytest.raises(InputError, match="non-decreasing"):
         QuantileBins.from_edges([[1.0, 0.0]])
+
+
+# ------------------------------------------------------------------ through the protocol and a session
+def test_protocol_and_session_with_variables():
+    """evaluate and a Session run on a model with variables make the same choices (the protocol's recognitions
+    are seeded by the set of modalities, so they are not those of the split data's model, only its law)."""
+    from mhdp.protocol import evaluate
+    from mhdp.session import Session
+
+    ds = _data(5)
+    model = MHDP(n_iter=20, random_state=1).fit(ds)
+    assert model.variables_["q"] == 6
+    r = evaluate(model, ds, ["h"], ["greedy", "lazy", "random"], n_samples=300, objects=[0, 4, 9], random_state=2,
+                 reference="labels")
+    for meth in ("greedy", "lazy", "random"):
+        assert all(sorted(seq) == ["q", "r"] for seq in r[meth].sequences)
+        kl = np.asarray(r[meth].kl)
+        assert np.all(np.isfinite(kl)) and kl[-1] == pytest.approx(0.0, abs=1e-12)  # mean KL per step
+    full = ds.observation(4)
+    s = Session(model, {"h": full["h"]}, method="greedy", n_samples=300, random_state=r.object_seeds[0][1])
+    seq = []
+    while True:
+        sug = s.suggest()
+        if sug.action is None:
+            break
+        s.observe(sug.action, {sug.action: full[sug.action]})
+        seq.append(sug.action)
+    assert seq == r["greedy"].sequences[1]
+    np.testing.assert_allclose(s.posterior, r.full_posterior[1])
