@@ -417,3 +417,16 @@ def test_evaluate_with_an_ensemble(model_file, other_model_file, small_data, tmp
         assert doc[key] == want[key]
     assert main(argv) == 0
     assert "an ensemble of 2 models" in capsys.readouterr().out
+
+
+def test_calibration_command(model_file, data_dir, tmp_path, capsys):
+    assert main(["calibration", str(model_file), str(data_dir), "--observed", "m1", "--samples", "200", "-q"]) == 0
+    out = capsys.readouterr().out
+    assert "realised" in out and "ratio" in out and "m2" in out
+    j = tmp_path / "c.json"
+    assert main(["calibration", str(model_file), str(data_dir), "--observed", "m1", "--samples", "200", "-q",
+                 "--json", str(j)]) == 0
+    doc = json.loads(j.read_text())
+    assert doc["initial"] == ["m1"] and set(doc["actions"]) >= {"m2"} and doc["actions"]["m2"]["n"] > 0
+    assert main(["calibration", str(model_file), str(data_dir), "--observed", "zz", "-q"]) == 2
+    assert "unknown initial modality" in capsys.readouterr().err

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from mhdp.active import ActivePerception, AdaptiveMC
+from mhdp.active import ActivePerception, AdaptiveMC, kl_divergence
 from mhdp.data import Dataset
 from mhdp.errors import InputError
 from mhdp.protocol import compare_adaptive_mc, evaluate, reference_categories
@@ -234,3 +234,71 @@ def test_label_posterior_reference_scores_the_most_probable_label(small_model, s
     assert r.reference == ref.tolist() and "label-posterior" in r.to_text()
     cat = evaluate(small_model, test, ["m1"], ["greedy"], n_samples=200, random_state=0, mc=None)
     assert cat["greedy"].kl == r["greedy"].kl  # the reference changes the score, never the decisions
+
+
+# ------------------------------------------------------------------ information_calibration
+def _halves(d):
+    idx = np.arange(d.n_objects)
+
+    def sub(mask):
+        return Dataset(d.modalities, {m: d.counts[m][mask] for m in d.modalities},
+                       [d.object_ids[i] for i in idx[mask]], d.labels[mask])
+
+    return sub(idx % 2 == 0), sub(idx % 2 == 1)
+
+
+def test_information_calibration_on_objects_that_follow_the_model():
+    """Held-out objects of the synthetic recipe (multinomial draws from class emissions, what the model assumes):
+    the realised KL is an unbiased draw of the information gain, so the means agree within their standard errors."""
+    from mhdp import synthetic
+    from mhdp.model import MHDP
+    from mhdp.protocol import information_calibration
+
+    train, test = _halves(synthetic(n_pure=6, n_mixed=0, objects_per_class=20, n_modalities=4, random_state=0))
+    model = MHDP(n_iter=100, random_state=0).fit(train)
+    r = information_calibration(model, test, ["m1"], n_samples=1000, random_state=0)
+    assert set(r["actions"]) == {"m2", "m3", "m4"} and len(r["objects"]) == test.n_objects
+    for a, v in r["actions"].items():
+        assert v["n"] == test.n_objects
+        se = np.hypot(v["predicted_se"], v["realised_se"])
+        assert abs(v["realised"] - v["predicted"]) <= 4 * se, (a, v)
+        assert v["ratio"] == pytest.approx(v["realised"] / v["predicted"])
+        assert v["accuracy_after"] >= r["accuracy_before"]      # every modality here is informative
+    assert 0.0 <= r["top_agreement"] <= 1.0
+
+
+def test_information_calibration_is_the_hand_computation(small_model, small_data):
+    from mhdp._validation import check_random_state, spawn_seed
+    from mhdp.labels import label_table
+    from mhdp.protocol import information_calibration
+
+    objs = [3, 7]
+    r = information_calibration(small_model, small_data, ["m1"], n_samples=300, objects=objs, random_state=5)
+    ap = ActivePerception(small_model, n_samples=300, n_chains=4, burn_in=100)
+    rng = check_random_state(5)
+    table = label_table(small_model)
+    pred, real, acc = {}, {}, {}
+    for j in objs:
+        seed = spawn_seed(rng)
+        cache = ap.cache(seed)
+        cache.add(small_data.observation(j))
+        r0 = cache(frozenset(["m1"]))
+        for i, a in enumerate(["m2", "m3", "m4", "m5"]):
+            pred.setdefault(a, []).append(ap.set_gain(r0, [a], random_state=np.random.default_rng([seed, i])).value)
+            r1 = cache(frozenset(["m1", a]))
+            real.setdefault(a, []).append(kl_divergence(r1.posterior, r0.posterior))
+            acc.setdefault(a, []).append(float(table.predict(r1) == small_data.labels[j]))
+    for a, v in r["actions"].items():
+        assert v["predicted"] == pytest.approx(np.mean(pred[a]), rel=1e-12)
+        assert v["realised"] == pytest.approx(np.mean(real[a]), rel=1e-12)
+        assert v["accuracy_after"] == np.mean(acc[a])
+    # labels: the label posterior's KL; no labels on the test side: no accuracy
+    lab = information_calibration(small_model, small_data, ["m1"], n_samples=300, objects=objs, random_state=5,
+                                  target="labels")
+    assert lab["target"] == "labels" and all(v["realised"] >= 0 for v in lab["actions"].values())
+    import dataclasses
+    unlabelled = dataclasses.replace(small_data, labels=None)
+    u = information_calibration(small_model, unlabelled, ["m1"], n_samples=300, objects=objs, random_state=5)
+    assert u["accuracy_before"] is None and all(v["accuracy_after"] is None for v in u["actions"].values())
+    with pytest.raises(InputError, match="unknown initial modality"):
+        information_calibration(small_model, small_data, ["zz"])

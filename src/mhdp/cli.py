@@ -505,6 +505,44 @@ def cmd_evaluate(args):
     return 0
 
 
+def cmd_calibration(args):
+    from .data import load_dataset
+    from .protocol import information_calibration
+
+    target = _json_target(args.json)
+    model = _load_model(args.model)
+    test = load_dataset(args.testdata, split="test", dims=model.dims_)
+    initial = _names(args.observed, "--observed")
+    res = information_calibration(model, test, initial, n_samples=args.samples, calibrate=args.calibrate,
+                                  target=args.target, random_state=args.seed, progress=not args.quiet)
+    if target is not None:
+        _emit_json(res, target)
+    if target == "-":
+        return 0
+
+    def num(x, fmt="{:.3f}"):
+        return "-" if x is None else fmt.format(x)
+
+    print(f"information gain about the {res['target']} against what each action told, {len(res['objects'])} test "
+          f"objects, from {'+'.join(map(_safe, res['initial']))}:")
+    print(f"  {'action':<12s} {'objects':>7s}  {'predicted (SE)':>16s}  {'realised (SE)':>16s}  {'ratio':>6s}  label accuracy after")
+    for a, v in res["actions"].items():
+        print(f"  {_safe(a):<12s} {v['n']:7d}  {num(v['predicted']):>7s} ({num(v['predicted_se'])})  "
+              f"{num(v['realised']):>7s} ({num(v['realised_se'])})  {num(v['ratio'], '{:.2f}'):>6s}  "
+              f"{num(v['accuracy_after'])}")
+    tail = []
+    if res["accuracy_before"] is not None:
+        tail.append(f"label accuracy before any action {res['accuracy_before']:.3f}")
+    if res["top_agreement"] is not None:
+        tail.append(f"the action with the highest predicted gain told the most for {100 * res['top_agreement']:.0f}% "
+                    "of the objects")
+    if tail:
+        print("; ".join(tail))
+    print("ratio = realised / predicted: near 1 where the objects follow the model; > 1 the model under-predicts "
+          "what an action tells, < 1 it over-predicts")
+    return 0
+
+
 def cmd_demo(args):
     from .experiments import demo
 
@@ -745,6 +783,21 @@ def _parser_plan_evaluate(sub):
     _add_json(e)
     e.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     e.set_defaults(func=cmd_evaluate)
+
+    c = sub.add_parser("calibration", help="predicted information gain against what each action really told, on a "
+                       "held-out test set", description="Each action's predicted information gain beside the information "
+                       "it really gave (KL of the posterior after it from the posterior before), on held-out objects, "
+                       "with label accuracy when both sides have labels (mhdp.protocol.information_calibration).")
+    c.add_argument("model", help="model file (.npz)")
+    c.add_argument("testdata", help="held-out test dataset directory")
+    _observed_option(c, True, ["--initial"])
+    _add_samples(c, 1000)
+    _add_calibrate(c)
+    _add_target(c)
+    _add_seed(c)
+    _add_json(c)
+    c.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    c.set_defaults(func=cmd_calibration)
 
 
 def _parser_reproduce(sub):

@@ -17,8 +17,10 @@ scores stay the first model's.
 for one seed, every method) run on worker processes or a Ray cluster
 (:mod:`mhdp._parallel`) with the same result bit for bit; :func:`stopping_analysis` replays stopping rules on greedy's
 runs; :func:`compare_adaptive_mc` compares adaptive Monte Carlo with fixed K
-decision by decision; :func:`reference_categories` says which category counts
-as correct for each test object.
+decision by decision; :func:`information_calibration` sets each action's
+predicted information gain beside what it really told on held-out objects;
+:func:`reference_categories` says which category counts as correct for each
+test object.
 """
 
 from __future__ import annotations
@@ -49,6 +51,7 @@ __all__ = [
     "reference_categories",
     "stopping_analysis",
     "compare_adaptive_mc",
+    "information_calibration",
 ]
 
 ADAPTIVE_METHODS = ("greedy", "lazy", "random")
@@ -867,3 +870,121 @@ def _compare_object(ap, full_obs, initial, cand, meth, mc, seed, tally: _McTally
         tally.within_2se += (best - vals[choice].value) <= 2 * vals[choice].stderr
         tally.decisions += 1
         remaining.remove(ref)
+
+
+# ---------------------------------------------------------------------------
+# Calibration of the information gain on held-out objects
+# ---------------------------------------------------------------------------
+
+
+def information_calibration(model, test, initial, *, actions=None, n_samples: int = 1000, n_chains: int = 4,
+                            burn_in: int = 100, calibrate: bool = True, target: str = "category", objects=None,
+                            random_state=0, progress: bool = False) -> dict:
+    """Each action's predicted information gain beside what it really told, on objects the model has not seen.
+
+    For every test object, recognised from the ``initial`` modalities, and
+    every other action ``a`` whose modalities the object has: the predicted
+    gain IG(a) (the estimate decisions use) and the information really
+    gained, KL(P(k | initial, a) || P(k | initial)) -- the information gain is
+    the expected value of that KL under the model, so on objects that follow
+    the model the two agree on average (``ratio`` near 1); above 1 the model
+    under-predicts what the action tells, below 1 it over-predicts. With
+    ``target="labels"`` both are about the label (the label posterior's KL).
+    With labels on both sides (``model.training_labels_`` and ``test.labels``)
+    also the label-posterior accuracy before and after each action. Every
+    action sees the same recognition from ``initial`` (one
+    :class:`~mhdp.active.RecognitionCache` per object, seeded from
+    ``random_state``).
+
+    Parameters
+    ----------
+    model : MHDP
+    test : Dataset
+        Held-out objects with the modalities to compare.
+    initial : sequence of str
+        The modalities observed first.
+    actions, n_samples, n_chains, burn_in, calibrate, target
+        As for :class:`~mhdp.active.ActivePerception`.
+    objects : sequence of int, optional
+        Test objects to use (default all).
+    random_state : None, int or numpy.random.Generator
+    progress : bool
+
+    Returns
+    -------
+    dict
+        ``actions``: per action ``n`` (objects), ``predicted`` and
+        ``realised`` (means, with standard errors ``predicted_se``,
+        ``realised_se``), ``ratio`` (realised / predicted) and, with labels,
+        ``accuracy_after``; ``accuracy_before``; ``top_agreement`` (the share
+        of objects with two or more actions for which the action with the
+        highest predicted gain also told the most); ``initial``, ``target``,
+        ``objects``.
+    """
+    setup = _setup((model,), test, initial, ("random",), actions, n_samples, n_chains, burn_in, 1, {"costs": None},
+                   calibrate=calibrate, target=target)
+    ap, initial, cand = setup.ap, setup.initial, setup.cand
+    rng = check_random_state(random_state)
+    idx = list(range(test.n_objects)) if objects is None else [check_int("object", j, minimum=0, maximum=test.n_objects - 1)
+                                                               for j in objects]
+    labelled = getattr(model, "training_labels_", None) is not None and test.labels is not None
+    table = (ap.label_table if ap.label_table is not None else label_table(model)) if (labelled or target == "labels") else None
+    pred = {a: [] for a in cand}
+    real = {a: [] for a in cand}
+    right = {a: [] for a in cand}
+    before, top = [], []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(idx), desc="information gain vs realised", leave=False, disable=None)
+    try:
+        for j in idx:
+            seed = spawn_seed(rng)
+            full = test.observation(j)
+            if not all(m in full for m in initial):
+                continue
+            cache = ap.cache(seed)
+            cache.add(full)
+            r0 = cache(frozenset(initial))
+            lab = int(test.labels[j]) if labelled else -1
+            if lab >= 0:
+                before.append(float(table.predict(r0) == lab))
+            gains = {}
+            for i, a in enumerate(cand):
+                mods = frozenset(ap.actions[a])
+                if not mods <= set(cache.observed):
+                    continue
+                g = ap.set_gain(r0, [a], random_state=np.random.default_rng([seed, i])).value
+                r1 = cache(frozenset(initial) | mods)
+                if target == "labels":
+                    k = kl_divergence(table.posterior(r1), table.posterior(r0))
+                else:
+                    k = kl_divergence(r1.posterior, r0.posterior)
+                pred[a].append(g)
+                real[a].append(k)
+                gains[a] = (g, k)
+                if lab >= 0:
+                    right[a].append(float(table.predict(r1) == lab))
+            if len(gains) >= 2:
+                top.append(float(max(gains, key=lambda a: gains[a][0]) == max(gains, key=lambda a: gains[a][1])))
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+
+    def mean_se(v):
+        v = np.asarray(v, dtype=np.float64)
+        if v.size == 0:
+            return None, None
+        return float(v.mean()), (float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else None)
+
+    out = {}
+    for a in cand:
+        p, pse = mean_se(pred[a])
+        r, rse = mean_se(real[a])
+        out[a] = {"n": len(pred[a]), "predicted": p, "predicted_se": pse, "realised": r, "realised_se": rse,
+                  "ratio": (r / p) if p else None, "accuracy_after": mean_se(right[a])[0]}
+    return {"initial": list(initial), "target": target, "objects": [test.object_ids[j] for j in idx], "actions": out,
+            "accuracy_before": mean_se(before)[0], "top_agreement": mean_se(top)[0]}
