@@ -267,9 +267,11 @@ def _prepare(pi, emissions, counts, n_samples, random_state):
     x = np.zeros((k4, d_tot))
     lt = np.empty((d_tot, n_u))
     off = 0
-    for (e, n), d in zip(active, dims):
-        with one_blas_thread():  # the same mixture probabilities whatever BLAS's thread count
-            p = _normalise_rows(theta @ _normalise_rows(e))
+    # the same mixture probabilities whatever BLAS's thread count; one context for all the parts (a modality of
+    # many variables is one part per variable, and entering the context costs about as much as a small product)
+    with one_blas_thread():
+        probs = [_normalise_rows(theta @ _normalise_rows(e)) for e, _ in active]
+    for (e, n), d, p in zip(active, dims, probs):
         prob, alias = _ig_kernels.alias_tables(p)
         uniforms = rng.random(k * n)
         _ig_kernels.draw_counts(prob, alias, own, n, uniforms, x, off)
