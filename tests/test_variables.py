@@ -91,6 +91,24 @@ def test_one_per_variable_detects_quantile_bins_and_nothing_else():
     assert one_per_variable(np.eye(4, dtype=np.int64)[[0, 1, 2, 3, 1]]) is None  # one feature per object: V = 1
 
 
+def test_one_per_variable_with_missing_measurements_and_the_chance_guard():
+    from mhdp.bof import QuantileBins
+
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(30, 4))
+    x[rng.random(x.shape) < 0.2] = np.nan                      # measurements missing at random
+    h = QuantileBins(5, allow_missing=True).fit(x).transform(x)
+    assert (h.sum(axis=1) < 4).any()
+    assert one_per_variable(h) == 4                             # missing measurements are no features
+    # two variables: one feature per block happens by chance half the time, so 20 complete objects are needed
+    two = _quantile_like(rng, 19, 2, 3)
+    assert one_per_variable(two) is None
+    assert one_per_variable(np.vstack([two, two[:1]])) == 2
+    # exchangeable draws with as many features as blocks: not claimed
+    bof = rng.multinomial(3, np.ones(9) / 9, size=40)
+    assert one_per_variable(bof) is None
+
+
 def test_variable_rows():
     a = np.arange(12).reshape(2, 6)
     assert variable_rows(a, None) is a

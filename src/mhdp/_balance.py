@@ -39,7 +39,8 @@ import numpy as np
 from scipy.special import gammaln
 
 __all__ = ["BALANCE_RULES", "AUTO_RATIO", "ALPHA0_GRID", "round_to_total", "balance_targets", "alpha0_ml", "dm_precision",
-           "dispersion_targets", "one_per_variable", "variable_rows"]
+           "dispersion_targets", "one_per_variable", "variable_rows",
+           "CHANCE_SHAPE"]
 
 #: The named balancing rules of ``MHDP(balance=...)`` (the default first).
 BALANCE_RULES = ("dispersion", "worth", "auto")
@@ -107,26 +108,45 @@ def _dm_loglik(pooled: np.ndarray, a: float) -> float:
     return float(np.sum(gammaln(d * a) - gammaln(n + d * a)) + np.sum(gammaln(pooled + a) - gammaln(a)))
 
 
+#: :func:`one_per_variable` claims the shape only when exchangeable features would show it by chance with at most
+#: this probability (all complete rows at once).
+CHANCE_SHAPE = 1e-6
+
+
 def one_per_variable(counts) -> int | None:
     """V when a modality is V variables of b >= 2 bins each, one feature per variable and object; else None.
 
-    ``counts`` (J, d): every non-empty row must hold exactly V >= 2 features,
-    one in each of the V consecutive blocks of b = d / V bins (as when each
-    of V continuous measurements is put in one of b quantile bins). At least
-    two non-empty rows are needed. A bag-of-features histogram practically
-    never has that shape, so the test is safe to run on any data.
+    ``counts`` (J, d): no non-empty row holds more than one feature in any of
+    the V consecutive blocks of b = d / V bins, where V >= 2 is the largest
+    row total (as when each of V continuous measurements is put in one of b
+    quantile bins; a row with fewer features misses some measurements,
+    :class:`mhdp.bof.QuantileBins` with ``allow_missing``). The rows with all V
+    features must be too many to show the shape by chance: V features drawn
+    into the V blocks at random land one per block with probability
+    V! / V^V, and that to the power of the number of complete rows must be at
+    most :data:`CHANCE_SHAPE` (so V = 2 needs 20 complete objects, V = 3 ten,
+    V = 10 two). A bag-of-features histogram practically never has that shape,
+    so the test is safe to run on any data; set ``MHDP(variables=...)`` where
+    it is too cautious.
     """
+    from math import lgamma, log
+
     c = np.asarray(counts)
     if c.ndim != 2:
         return None
-    rows = c[c.sum(axis=1) > 0]
+    tot = c.sum(axis=1)
+    rows = c[tot > 0]
     if rows.shape[0] < 2:
         return None
-    V = int(rows[0].sum())
+    V = int(rows.sum(axis=1).max())
     d = c.shape[1]
-    if V < 2 or d % V or d // V < 2 or np.any(rows.sum(axis=1) != V):
+    if V < 2 or d % V or d // V < 2:
         return None
-    return V if np.all(rows.reshape(rows.shape[0], V, d // V).sum(axis=2) == 1) else None
+    if np.any(rows.reshape(rows.shape[0], V, d // V).sum(axis=2) > 1):
+        return None
+    complete = int(np.sum(rows.sum(axis=1) == V))
+    log_chance = lgamma(V + 1) - V * log(V)  # log(V! / V^V) < 0
+    return V if complete * log_chance <= log(CHANCE_SHAPE) else None
 
 
 def variable_rows(pooled, variables) -> np.ndarray:

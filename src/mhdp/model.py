@@ -327,10 +327,11 @@ class MHDP(BaseEstimator):
         categorical of its own over its b bins, in training, recognition and
         the information gain's virtual observations (one feature per
         variable). ``"auto"``: a modality's ``modalities.toml`` ``variables``
-        where set, else V when every training object has exactly one feature
-        in each of V consecutive equal blocks of at least 2 bins
-        (:func:`mhdp._balance.one_per_variable`; bag-of-features histograms
-        never have that shape). None: one categorical per modality for all
+        where set, else V when no training object has two features in one of
+        V consecutive equal blocks of at least 2 bins, V the largest row total
+        (missing measurements allowed), with enough complete objects that
+        the shape cannot be chance (:func:`mhdp._balance.one_per_variable`;
+        bag-of-features histograms never have it). None: one categorical per modality for all
         (the paper's model; the reproductions). An int V or a dict modality ->
         V sets it (1: one categorical); a dict leaves unlisted modalities to
         ``"auto"``. Such modalities are never balanced or resampled.
