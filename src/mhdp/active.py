@@ -415,10 +415,11 @@ class ActivePerception:
         with _KERNEL_LOCK:
             pi = _chain_prefix(recognition, n_samples)
             if self.label_table is None:
-                est, phi = _information_gain_terms(pi, em, counts, n_samples=None, random_state=rng, n_batches=n_batches)
+                est, phi = _information_gain_terms(pi, em, counts, n_samples=None, random_state=rng, n_batches=n_batches,
+                                                   check_rows=False)  # a fitted model's emissions
             else:
                 est, phi = _label_information_gain_terms(pi, self.label_table.prob, em, counts, n_samples=None,
-                                                         random_state=rng, n_batches=n_batches)
+                                                         random_state=rng, n_batches=n_batches, check_rows=False)
         return est, (phi, n_batches)
 
     def decide(self, cache: "RecognitionCache", actions: Sequence[str], mc: AdaptiveMC, *, modalities=None, costs=None,

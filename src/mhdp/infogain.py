@@ -148,7 +148,7 @@ def _as_counts(counts, n_modalities=None) -> list:
     return [int(n) for n in counts]
 
 
-def _as_emissions(emissions, n_categories: int) -> list:
+def _as_emissions(emissions, n_categories: int, check_rows: bool = True) -> list:
     if isinstance(emissions, np.ndarray):
         if emissions.ndim == 2:
             raise InputError("emissions must be a sequence of 2-D (C, d_m) arrays; wrap a single matrix in a list")
@@ -172,14 +172,16 @@ def _as_emissions(emissions, n_categories: int) -> list:
             )
         if arr.shape[1] < 1:
             raise InputError(f"emissions[{m}] must have at least one column (feature bin)")
-        _check_stochastic_rows(arr, f"emissions[{m}]")
+        if check_rows:
+            _check_stochastic_rows(arr, f"emissions[{m}]")
         out.append(arr)
     return out
 
 
-def _validate(pi, emissions, counts):
+def _validate(pi, emissions, counts, check_rows=True):
+    """``check_rows=False``: the emission rows are known to be distributions (a fitted model's), only shapes are checked."""
     pi = _as_pi(pi)
-    ems = _as_emissions(emissions, pi.shape[1])
+    ems = _as_emissions(emissions, pi.shape[1], check_rows)
     cts = _as_counts(counts, len(ems))
     return pi, ems, cts
 
@@ -232,14 +234,14 @@ class _Draws:
     theta: np.ndarray | None = None  # (U, C) the distinct used rows of pi, normalised
 
 
-def _prepare(pi, emissions, counts, n_samples, random_state):
+def _prepare(pi, emissions, counts, n_samples, random_state, check_rows=True):
     """Validate, draw the K (z, X) pairs and build the kernel inputs.
 
     Returns ``(draws, trivial)``; ``trivial`` is an :class:`IGEstimate` when
     the answer is exactly 0 (no features, or a single distinct row) and
     ``draws`` is then None.
     """
-    pi, ems, cts = _validate(pi, emissions, counts)
+    pi, ems, cts = _validate(pi, emissions, counts, check_rows)
     if n_samples is not None and (not _is_int(n_samples) or n_samples < 1):
         raise InputError(f"n_samples must be a positive int or None, got {n_samples!r}")
     rng = _as_rng(random_state)
@@ -381,14 +383,15 @@ def information_gain(pi, emissions, counts, n_samples=5000, random_state=None, *
     return _information_gain_terms(pi, emissions, counts, n_samples, random_state, n_batches)[0]
 
 
-def _information_gain_terms(pi, emissions, counts, n_samples=5000, random_state=None, n_batches=None):
+def _information_gain_terms(pi, emissions, counts, n_samples=5000, random_state=None, n_batches=None, check_rows=True):
     """:func:`information_gain` and its K influence terms ``phi_k`` (None when the answer is exact).
 
     With ``n_samples=None`` the terms come in the row order of ``pi`` (chain
     order), so two estimates from the same rows can be paired: the standard
-    error of a difference of gains is that of the difference of their terms.
+    error of a difference of gains is that of the difference of their terms. ``check_rows=False`` skips checking
+    that the emission rows are distributions (a fitted model's emissions, called by :mod:`mhdp.active`).
     """
-    dr, trivial = _prepare(pi, emissions, counts, n_samples, random_state)
+    dr, trivial = _prepare(pi, emissions, counts, n_samples, random_state, check_rows)
     if trivial is not None:
         return trivial, None
     g, r = _ig_kernels.compute_terms(dr.x, dr.lt, dr.w, dr.own, dr.n_samples)
@@ -677,10 +680,10 @@ def label_information_gain(pi, label_prob, emissions, counts, n_samples=5000, ra
 
 
 def _label_information_gain_terms(pi, label_prob, emissions, counts, n_samples=5000, random_state=None,
-                                  n_batches=None):
+                                  n_batches=None, check_rows=True):
     """:func:`label_information_gain` and its influence terms (None when exact); cf. :func:`_information_gain_terms`."""
     q = _as_label_prob(label_prob, _as_pi(pi).shape[1])
-    dr, trivial = _prepare(pi, emissions, counts, n_samples, random_state)
+    dr, trivial = _prepare(pi, emissions, counts, n_samples, random_state, check_rows)
     if trivial is not None:
         return trivial, None
     with one_blas_thread():  # BLAS threads would change the rounding of the products
