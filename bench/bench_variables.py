@@ -14,22 +14,18 @@ beside two histograms), medians of ``--repeats`` runs of:
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 
+from bench_infogain import _median_ms
 from mhdp.active import ActivePerception
 from mhdp.model import MHDP
 from realdata import builders
 
 
 def median_time(f, repeats):
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        f()
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+    """Median seconds of ``repeats`` calls (bench_infogain's timer)."""
+    return _median_ms(f, repeats) / 1e3
 
 
 def main(argv=None):
