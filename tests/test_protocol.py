@@ -135,6 +135,29 @@ def test_adaptive_mc_agrees_and_uses_fewer_samples(small_model, small_data):
     assert ev["greedy"].ig_samples_per_object < 10 * 800
 
 
+def test_adaptive_mc_comparison_of_an_ensemble(small_model, small_data):
+    from mhdp.model import MHDP
+
+    def untimed(r):
+        return {k: ({x: y for x, y in v.items() if "seconds" not in x and "time" not in x} if isinstance(v, dict) else v)
+                for k, v in r.items() if k != "n_models"}
+
+    kw = dict(methods=("lazy",), mc=AdaptiveMC(target_se=0.02, k_min=200), n_samples=800, objects=OBJECTS[:3],
+              random_state=0)
+    one = compare_adaptive_mc(small_model, small_data, ["m1"], **kw)
+    ens1 = compare_adaptive_mc([small_model], small_data, ["m1"], **kw)
+    assert one["n_models"] == ens1["n_models"] == 1 and untimed(one) == untimed(ens1)   # an ensemble of one is the model
+    other = MHDP(n_iter=100, random_state=7, split_merge=0).fit(small_data)
+    two = compare_adaptive_mc([small_model, other], small_data, ["m1"], **kw)
+    e = two["lazy"]
+    assert two["n_models"] == 2 and e["decisions"] == one["lazy"]["decisions"] == 9
+    for k in ("share_same_as_fixed", "share_fixed_rerun_same", "share_fixed_new_chain_same",
+              "share_adaptive_within_2se_of_best"):
+        assert 0.0 <= e[k] <= 1.0
+    assert e["regret_fixed"] >= 0.0 and e["regret_adaptive"] >= 0.0
+    assert untimed(two) != untimed(one)
+
+
 def test_adaptive_mc_reaches_the_target_or_uses_everything(small_model, small_data):
     ap = ActivePerception(small_model, n_samples=2000, random_state=0)
     rec = ap.recognize(ap.prepare(small_data.observation(14, ["m1"]), 0), prepared=True)

@@ -778,11 +778,22 @@ def compare_adaptive_mc(model, test, initial, methods=("greedy", "lazy"), mc: Ad
     shares of decisions that agree with the fixed-K choice, the regret of each
     choice against an independent K-sample scoring of every candidate, the IG
     evaluation time of each, and the samples used.
+
+    ``model`` may be an ensemble (a sequence of models, as for
+    :func:`evaluate`): every decision is then the ensemble's
+    (:class:`mhdp.ensemble.EnsembleObjective`, model ``c`` recognising from its
+    own cache seeded ``ensemble_seeds(C, object_seed)[c]``) and the
+    independent scoring is the mean of the models' gains. An ensemble of one
+    model gives the single model's result.
     """
+    from .ensemble import EnsembleObjective
+
+    models = as_models(model)
     mc = mc or AdaptiveMC()
     rng = check_random_state(random_state)
-    ap = ActivePerception(model, actions, n_samples=n_samples, n_chains=n_chains, random_state=rng, calibrate=calibrate)
-    cand = remaining_actions(ap.actions, initial)
+    aps = tuple(ActivePerception(m, actions, n_samples=n_samples, n_chains=n_chains, random_state=rng, calibrate=calibrate)
+                for m in models)
+    cand = remaining_actions(aps[0].actions, initial)
     idx = list(range(test.n_objects)) if objects is None else list(objects)
     seed = spawn_seed(rng)
     bar = None
@@ -795,14 +806,14 @@ def compare_adaptive_mc(model, test, initial, methods=("greedy", "lazy"), mc: Ad
         for meth in methods:
             tally = _McTally()
             for j in idx:
-                _compare_object(ap, test.observation(j), initial, cand, meth, mc, [seed, j], tally)
+                _compare_object(aps, test.observation(j), initial, cand, meth, mc, [seed, j], tally, EnsembleObjective)
                 if bar is not None:
                     bar.update(1)
             out[meth] = tally.summary()
     finally:
         if bar is not None:
             bar.close()
-    return {"n_samples": n_samples, "mc": dataclasses.asdict(mc), "initial": list(initial),
+    return {"n_samples": n_samples, "mc": dataclasses.asdict(mc), "initial": list(initial), "n_models": len(models),
             "objects": [test.object_ids[j] for j in idx], **out}
 
 
@@ -832,20 +843,31 @@ class _McTally:
                 "mean_samples_per_evaluation": float(np.mean(self.samples)) if self.samples else 0.0}
 
 
-def _compare_object(ap, full_obs, initial, cand, meth, mc, seed, tally: _McTally) -> None:
-    cache = ap.cache(int(np.random.SeedSequence(seed).generate_state(1)[0]))
-    cache.add(full_obs)
+def _compare_object(aps, full_obs, initial, cand, meth, mc, seed, tally: _McTally, ensemble_objective) -> None:
+    C = len(aps)
+    object_seed = int(np.random.SeedSequence(seed).generate_state(1)[0])
+    caches = [ap.cache(s) for ap, s in zip(aps, ensemble_seeds(C, object_seed))]
+    for cache in caches:
+        cache.add(full_obs)
     method = "greedy" if meth == "greedy" else "lazy"
+    ap0 = aps[0]
     remaining = list(cand)
+
+    def streams(*tag):
+        """One generator per model: the single model's stream for model 0, so an ensemble of one is that model."""
+        return [np.random.default_rng([*seed, *tag] + ([c] if c else [])) for c in range(C)]
+
     for step in range(len(cand) - 1):  # the last action is no decision
-        key = frozenset(initial) | frozenset(m for a in cand if a not in remaining for m in ap.actions[a])
+        key = frozenset(initial) | frozenset(m for a in cand if a not in remaining for m in ap0.actions[a])
         t0 = _time.perf_counter()
-        cache(key)
+        for cache in caches:
+            cache(key)
         tally.t_recognition += _time.perf_counter() - t0
 
-        def decide(tag, mc_=None, with_cache=cache):
-            obj = AdaptiveObjective(ap, key, None, candidates=remaining, random_state=np.random.default_rng([*seed, step, tag]),
-                                    mc=mc_, cache=with_cache)
+        def decide(tag, mc_=None, with_caches=caches):
+            objs = [AdaptiveObjective(ap, key, None, candidates=remaining, random_state=r, mc=mc_, cache=k)
+                    for ap, k, r in zip(aps, with_caches, streams(step, tag))]
+            obj = objs[0] if C == 1 else ensemble_objective(objs)
             t1 = _time.perf_counter()
             res = _sel.select(obj, method, 1, evaluate_last=True)
             return res.sequence[0], _time.perf_counter() - t1, obj.samples_used
@@ -853,21 +875,25 @@ def _compare_object(ap, full_obs, initial, cand, meth, mc, seed, tally: _McTally
         ref, dt, _ = decide(1)
         tally.t_fixed += dt
         again, _, _ = decide(2)
-        # fixed K with a new recognition chain: how much the chain alone moves the decision
-        fresh = cache.rechain(int(np.random.SeedSequence([*seed, step, 4]).generate_state(1)[0]))
-        tally.fixed_new_chain_same += decide(5, with_cache=fresh)[0] == ref
+        # fixed K with new recognition chains: how much the chains alone move the decision
+        fresh_seed = int(np.random.SeedSequence([*seed, step, 4]).generate_state(1)[0])
+        fresh = [k.rechain(s) for k, s in zip(caches, ensemble_seeds(C, fresh_seed))]
+        tally.fixed_new_chain_same += decide(5, with_caches=fresh)[0] == ref
         choice, dt, used = decide(3, mc)
         tally.t_adaptive += dt
         tally.samples.extend(used)
         tally.fixed_rerun_same += again == ref
         tally.same_as_fixed += choice == ref
-        # near-ties: an independent K-sample evaluation of every candidate scores both choices
-        rrs = np.random.default_rng([*seed, step, 6])
-        vals = {a: ap.set_gain(cache(key), [a], random_state=rrs) for a in remaining}
-        best = max(v.value for v in vals.values())
-        tally.regret_fixed.append(best - vals[ref].value)
-        tally.regret_adaptive.append(best - vals[choice].value)
-        tally.within_2se += (best - vals[choice].value) <= 2 * vals[choice].stderr
+        # near-ties: an independent K-sample evaluation of every candidate (the mean over the models) scores both
+        rrs = streams(step, 6)
+        vals = {}
+        for a in remaining:
+            ests = [ap.set_gain(k(key), [a], random_state=r) for ap, k, r in zip(aps, caches, rrs)]
+            vals[a] = (float(np.mean([e.value for e in ests])), float(np.sqrt(sum(e.stderr ** 2 for e in ests))) / C)
+        best = max(v for v, _ in vals.values())
+        tally.regret_fixed.append(best - vals[ref][0])
+        tally.regret_adaptive.append(best - vals[choice][0])
+        tally.within_2se += (best - vals[choice][0]) <= 2 * vals[choice][1]
         tally.decisions += 1
         remaining.remove(ref)
 
