@@ -35,12 +35,14 @@ resampled every histogram at random to hand-set totals N^m. Here:
 
 from __future__ import annotations
 
+from math import lgamma, log
+
 import numpy as np
 from scipy.special import gammaln
 
 __all__ = ["BALANCE_RULES", "AUTO_RATIO", "ALPHA0_GRID", "round_to_total", "balance_targets", "alpha0_ml", "dm_precision",
            "dispersion_targets", "one_per_variable", "variable_rows",
-           "CHANCE_SHAPE"]
+           "variable_blocks", "CHANCE_SHAPE"]
 
 #: The named balancing rules of ``MHDP(balance=...)`` (the default first).
 BALANCE_RULES = ("dispersion", "worth", "auto")
@@ -129,8 +131,6 @@ def one_per_variable(counts) -> int | None:
     so the test is safe to run on any data; set ``MHDP(variables=...)`` where
     it is too cautious.
     """
-    from math import lgamma, log
-
     c = np.asarray(counts)
     if c.ndim != 2:
         return None
@@ -159,6 +159,14 @@ def variable_rows(pooled, variables) -> np.ndarray:
     if not variables or variables == 1:
         return a
     return a.reshape(a.shape[0] * int(variables), a.shape[1] // int(variables))
+
+
+def variable_blocks(a, variables) -> list:
+    """The columns of ``a`` (n, d) as V consecutive (n, d / V) views, one per variable (V None: ``[a]``)."""
+    if not variables or variables == 1:
+        return [a]
+    b = a.shape[1] // int(variables)
+    return [a[:, i * b:(i + 1) * b] for i in range(int(variables))]
 
 
 def alpha0_ml(counts: dict, assign: np.ndarray, grid=ALPHA0_GRID, variables=None) -> dict:

@@ -19,9 +19,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import gammaln
 
-from ._balance import variable_rows
+from ._balance import _dm_loglik, variable_rows
 from ._validation import check_real
 from .errors import InputError
 
@@ -175,10 +174,7 @@ def _pooled_log_evidence(counts, assign, alpha, variables=None) -> float:
     groups = np.unique(assign, return_inverse=True)[1]
     pooled = np.zeros((int(groups.max()) + 1, counts.shape[1]))
     np.add.at(pooled, groups, counts)
-    pooled = variable_rows(pooled, variables)
-    d = pooled.shape[1]
-    n = pooled.sum(axis=1)
-    return float(np.sum(gammaln(d * alpha) - gammaln(d * alpha + n)) + np.sum(gammaln(alpha + pooled) - gammaln(alpha)))
+    return _dm_loglik(variable_rows(pooled, variables), alpha)
 
 
 def label_evidence(model, labels=None) -> dict:

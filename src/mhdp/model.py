@@ -62,7 +62,7 @@ from ._validation import check_int, check_positive, check_random_state, check_re
 from ._version import __version__
 from .errors import InputError, ModelFileError
 from ._balance import (BALANCE_RULES, alpha0_ml, balance_targets, dispersion_targets, one_per_variable, round_to_total,
-                       variable_rows)
+                       variable_blocks)
 from .data import Dataset, resample_counts, validate_observation
 from .util import atomic_write_bytes
 
@@ -173,11 +173,10 @@ def _state_inputs(mats, mods, weights, alpha0, variables):
         return list(mats), weights, alpha0
     out, w, a = [], [], []
     for c, m, wm, am in zip(mats, mods, weights, alpha0):
-        v = variables.get(m) or 1
-        b = c.shape[1] // v
-        out.extend(c[:, i * b:(i + 1) * b] for i in range(v))
-        w.extend([wm] * v)
-        a.extend([am] * v)
+        blocks = variable_blocks(c, variables.get(m))
+        out.extend(blocks)
+        w.extend([wm] * len(blocks))
+        a.extend([am] * len(blocks))
     return out, np.array(w), np.array(a)
 
 
@@ -935,12 +934,9 @@ class MHDP(BaseEstimator):
         if modality not in self.emissions_:
             raise InputError(f"unknown modality {modality!r}; the model has {list(self.modalities_)}")
         n = self.n_features(modality) if n_features is None else int(n_features)
-        e = self.emissions_[modality]
         v = (getattr(self, "variables_", None) or {}).get(modality)
-        if not v:
-            return [(e, n)]
-        b = e.shape[1] // v
-        return [(e[:, i * b:(i + 1) * b], max(1, int(round(n / v)))) for i in range(v)]
+        per = max(1, int(round(n / v))) if v else n
+        return [(e, per) for e in variable_blocks(self.emissions_[modality], v)]
 
     def n_features(self, modality: str) -> int:
         """N^m: features a modality yields (its resample count, else the training median)."""
@@ -964,9 +960,11 @@ class MHDP(BaseEstimator):
         """
         self._check_fitted()
         path = Path(path)
+        variables = getattr(self, "variables_", None) or {}
         meta = {
             "format": "mhdp-model",
-            "format_version": FORMAT_VERSION,
+            # format 3 only with variables: files without them stay readable by format-2 readers
+            "format_version": FORMAT_VERSION if any(variables.values()) else 2,
             "mhdp_version": __version__,
             "params": self._json_params(),
             "seed": getattr(self, "seed_", None),
@@ -983,12 +981,8 @@ class MHDP(BaseEstimator):
             "object_ids": self.object_ids_,
             "actions": self.actions_,
         }
-        variables = getattr(self, "variables_", None) or {}
-        if any(variables.values()):  # format 3: files without variables stay readable by format-2 readers
-            meta["format_version"] = FORMAT_VERSION
+        if any(variables.values()):
             meta["variables"] = {m: variables.get(m) for m in self.modalities_}
-        else:
-            meta["format_version"] = 2
         if getattr(self, "n_chains_", 1) > 1:
             meta["chains"] = {
                 "n_chains": int(self.n_chains_),

@@ -36,7 +36,7 @@ from . import _parallel as _par
 from . import selection as _sel
 from ._validation import EVAL_METHODS, REFERENCES, check_int, check_random_state, normalize_actions, remaining_actions, spawn_seed
 from .active import DECISION_MC, ActivePerception, AdaptiveMC, kl_divergence
-from .ensemble import as_models, ensemble_seeds
+from .ensemble import EnsembleObjective, as_models, ensemble_seeds
 from .errors import InputError
 from .labels import LabelTable, check_label_tables, label_table, mean_label_posterior
 from .objectives import AdaptiveObjective
@@ -786,8 +786,6 @@ def compare_adaptive_mc(model, test, initial, methods=("greedy", "lazy"), mc: Ad
     independent scoring is the mean of the models' gains. An ensemble of one
     model gives the single model's result.
     """
-    from .ensemble import EnsembleObjective
-
     models = as_models(model)
     mc = mc or AdaptiveMC()
     rng = check_random_state(random_state)
@@ -806,7 +804,7 @@ def compare_adaptive_mc(model, test, initial, methods=("greedy", "lazy"), mc: Ad
         for meth in methods:
             tally = _McTally()
             for j in idx:
-                _compare_object(aps, test.observation(j), initial, cand, meth, mc, [seed, j], tally, EnsembleObjective)
+                _compare_object(aps, test.observation(j), initial, cand, meth, mc, [seed, j], tally)
                 if bar is not None:
                     bar.update(1)
             out[meth] = tally.summary()
@@ -843,7 +841,7 @@ class _McTally:
                 "mean_samples_per_evaluation": float(np.mean(self.samples)) if self.samples else 0.0}
 
 
-def _compare_object(aps, full_obs, initial, cand, meth, mc, seed, tally: _McTally, ensemble_objective) -> None:
+def _compare_object(aps, full_obs, initial, cand, meth, mc, seed, tally: _McTally) -> None:
     C = len(aps)
     object_seed = int(np.random.SeedSequence(seed).generate_state(1)[0])
     caches = [ap.cache(s) for ap, s in zip(aps, ensemble_seeds(C, object_seed))]
@@ -867,7 +865,7 @@ def _compare_object(aps, full_obs, initial, cand, meth, mc, seed, tally: _McTall
         def decide(tag, mc_=None, with_caches=caches):
             objs = [AdaptiveObjective(ap, key, None, candidates=remaining, random_state=r, mc=mc_, cache=k)
                     for ap, k, r in zip(aps, with_caches, streams(step, tag))]
-            obj = objs[0] if C == 1 else ensemble_objective(objs)
+            obj = objs[0] if C == 1 else EnsembleObjective(objs)
             t1 = _time.perf_counter()
             res = _sel.select(obj, method, 1, evaluate_last=True)
             return res.sequence[0], _time.perf_counter() - t1, obj.samples_used
