@@ -104,6 +104,10 @@ def main(argv=None):
             sc.update(seconds=f.seconds, chain_ari=f.chain_ari, alpha0=f.alpha0)
             res["fits"][cn] = sc
             extra = "" if f.alpha0 is None else " a0=" + ",".join(f"{m}:{v:.2g}" for m, v in f.alpha0.items())
+            temper = getattr(f.model, "temper_", None) or {}
+            if any(t != 1.0 for t in temper.values()):
+                sc["temper"] = dict(temper)
+                extra += " temper=" + ",".join(f"{m}:{t:.2g}" for m, t in temper.items())
             nm = {m: v for m, v in (f.model.resample_ or {}).items() if v}
             if c.balance in ("det", "weight"):
                 nm = {m: v for m, v in target_counts(B.train, c.rule).items() if v}

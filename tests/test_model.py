@@ -466,7 +466,8 @@ def test_sklearn_clone_and_params():
     bad = MHDP(lam=-1, alpha0="x")
     assert bad.lam == -1 and sklearn.base.clone(bad).alpha0 == "x"
     assert set(MHDP().get_params()) == {"n_iter", "lam", "gamma", "alpha0", "weights", "resample", "balance", "resample_hyper",
-                                        "hyper_prior", "random_state", "progress", "n_chains", "n_jobs", "split_merge", "variables"}
+                                        "hyper_prior", "random_state", "progress", "n_chains", "n_jobs", "split_merge", "variables",
+                                        "temper"}
 
 
 @pytest.mark.parametrize("make_rs", [lambda: None, lambda: np.random.default_rng(42)], ids=["None", "Generator"])

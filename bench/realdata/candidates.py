@@ -5,6 +5,8 @@ CANDIDATES = {c.name: c for c in [
     Candidate("defaults", defaults=True),
     # the defaults before MHDP(variables="auto"): one categorical per modality, quantile-binned views included
     Candidate("defaults-novars", defaults=True, lib={"variables": None}),
+    # round 7: likelihood temperatures per modality by the training labels' leave-one-out score (MHDP(temper="labels"))
+    Candidate("defaults-temper", defaults=True, lib={"temper": "labels"}),
     # the paper's hyperparameters with random resampling to 200 features where a modality has more
     Candidate("paper", balance="resample", rule="cap200", paper_authors=True),
     Candidate("resample100", balance="resample", rule="cap100"),

@@ -42,7 +42,7 @@ from scipy.special import gammaln
 
 __all__ = ["BALANCE_RULES", "AUTO_RATIO", "ALPHA0_GRID", "round_to_total", "balance_targets", "alpha0_ml", "dm_precision",
            "dispersion_targets", "one_per_variable", "variable_rows",
-           "variable_blocks", "CHANCE_SHAPE"]
+           "variable_blocks", "temper_emissions", "CHANCE_SHAPE"]
 
 #: The named balancing rules of ``MHDP(balance=...)`` (the default first).
 BALANCE_RULES = ("dispersion", "worth", "auto")
@@ -167,6 +167,22 @@ def variable_blocks(a, variables) -> list:
         return [a]
     b = a.shape[1] // int(variables)
     return [a[:, i * b:(i + 1) * b] for i in range(int(variables))]
+
+
+def temper_emissions(emissions, tau: float, variables=None) -> np.ndarray:
+    """Emissions (C+1, d) flattened to ``theta ** tau``, renormalised per categorical (per variable block).
+
+    ``tau`` = 1 returns them unchanged; the last row (a new category, uniform
+    per block) stays uniform.
+    """
+    e = np.asarray(emissions, dtype=np.float64)
+    if tau == 1.0:
+        return e
+    out = []
+    for block in variable_blocks(e, variables):
+        f = block**tau
+        out.append(f / f.sum(axis=1, keepdims=True))
+    return np.concatenate(out, axis=1)
 
 
 def alpha0_ml(counts: dict, assign: np.ndarray, grid=ALPHA0_GRID, variables=None) -> dict:

@@ -134,6 +134,21 @@ def _balance_arg(text):
     return _rule_arg(text, "--balance", ("dispersion", "worth", "auto"), "v=200,h=50")
 
 
+def _temper_arg(text):
+    """``--temper``: 'none', 'labels', one temperature in (0, 1] for every modality, or v=0.5,h=0.3."""
+    t = text.strip().lower()
+    if t in ("none", "off"):
+        return None
+    if t == "labels":
+        return "labels"
+    try:
+        return float(t)
+    except ValueError:
+        if "=" not in t:
+            raise InputError(f"--temper: {text!r} is none of none, labels, a temperature in (0, 1], or v=0.5,h=0.3") from None
+        return _kv_list(text, float, "--temper")
+
+
 def _variables_arg(text):
     """``--variables``: 'auto', 'none', a number of variables for every modality, or fou=76,kar=64."""
     return _rule_arg(text, "--variables", ("auto",), "fou=76,kar=64")
@@ -228,9 +243,10 @@ def cmd_fit(args):
     alpha0 = _alpha_arg(args.alpha0)
     balance = _balance_arg(args.balance)
     variables = _variables_arg(args.variables)
+    temper = _temper_arg(args.temper)
     ds = load_dataset(args.data, split=args.split, layout=args.layout)
     params = dict(n_iter=args.iterations, lam=args.lam, gamma=args.gamma, weights=weights, resample=resample,
-                  balance=balance, variables=variables, resample_hyper=args.resample_hyper, n_chains=args.chains, n_jobs=args.jobs,
+                  balance=balance, variables=variables, temper=temper, resample_hyper=args.resample_hyper, n_chains=args.chains, n_jobs=args.jobs,
                   progress=not args.quiet, **({} if alpha0 is None else {"alpha0": alpha0}),
                   **({} if args.split_merge is None else {"split_merge": args.split_merge}))
     models = fit_ensemble(ds, args.ensemble, args.seed, **params)  # every model fitted before any is written
@@ -303,6 +319,7 @@ def _info_doc(model) -> dict:
         "alpha0": model.alpha0_,
         "resample": model.resample_,
         "variables": dict(getattr(model, "variables_", None) or {m: None for m in model.modalities_}),
+        "temper": dict(getattr(model, "temper_", None) or {m: 1.0 for m in model.modalities_}),
         "actions": model.actions_,
         "lam": model.lam_,
         "gamma": model.gamma_,
@@ -350,14 +367,15 @@ def cmd_info(args):
         _emit_json(doc, target)
         return 0
     print(f"{model.n_categories_} categories over {len(model.object_ids_)} training objects")
-    print("modality  bins  weight  alpha0  resampled to  balanced to  N^m (IG)  variables")
+    print("modality  bins  weight  alpha0  resampled to  balanced to  N^m (IG)  variables  temper")
     bal = getattr(model, "balance_", None) or {}
     var = getattr(model, "variables_", None) or {}
+    temper = getattr(model, "temper_", None) or {}
     for m in model.modalities_:
         n, b, v = model.resample_.get(m), bal.get(m), var.get(m)
         print(f"  {_safe(m):<8s}{model.dims_[m]:5d}  {model.weights_[m]:6.3g}  {model.alpha0_[m]:6.3g}  "
               f"{'-' if n is None else n:>12}  {'-' if b is None else b:>11}  {model.n_features(m):>8}  "
-              f"{'-' if v is None else v:>9}")
+              f"{'-' if v is None else v:>9}  {temper.get(m, 1.0):6.3g}")
     if model.actions_:
         print("actions: " + "; ".join(f"{_safe(a)} = {'+'.join(map(_safe, v))}" for a, v in model.actions_.items()))
     tail = f", final log joint {doc['final_log_joint']:.1f} after {doc['n_iter']} sweeps" if doc["final_log_joint"] is not None else ""
@@ -680,6 +698,10 @@ def _parser_fit(sub):
                    "feature per variable (e.g. quantile bins): 'auto' (default: modalities.toml's variables, else "
                    "recognised from the data), 'none' (one categorical per modality, the paper's model), a number, or "
                    "fou=76,kar=64; each variable then gets a categorical of its own")
+    f.add_argument("--temper", default="none", help="likelihood temperatures for recognition and the information gain: "
+                   "'none' (default, the paper's model), 'labels' (per modality, the best leave-one-out score of the "
+                   "training labels: needs labels.csv; counts down modalities whose features move together), one "
+                   "temperature in (0, 1] for all, or v=0.5,h=0.3")
     f.add_argument("--split-merge", type=_nonneg_int, default=None,
                    help="split-merge proposals on the categories per sweep (default: MHDP's, see mhdp.MHDP; 0: Gibbs "
                    "moves only, as the paper)")

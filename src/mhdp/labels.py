@@ -20,17 +20,21 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._balance import _dm_loglik, variable_rows
-from ._validation import check_real
+from ._balance import _dm_loglik, temper_emissions, variable_rows
+from ._validation import check_int, check_real
 from .errors import InputError
 
 __all__ = ["LabelTable", "label_table", "loo_label_scores", "label_evidence", "mean_label_posterior", "TARGETS",
-           "SMOOTHING_GRID"]
+           "SMOOTHING_GRID", "TEMPER_GRID", "fit_temperature", "temper_emissions"]
 
 #: What the information gain is about: the object's category (the paper) or its label.
 TARGETS = ("category", "labels")
 #: The smoothings ``label_table(smoothing="loo")`` chooses from (pseudo-objects per category).
 SMOOTHING_GRID = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
+#: The temperatures ``fit_temperature`` chooses from, largest first (ties keep the larger): 0.05 .. 1, log-spaced.
+TEMPER_GRID = tuple(float(x) for x in np.exp(np.linspace(0.0, np.log(0.05), 10)))
+#: Elements of the (objects, C + 1, bins) arrays ``fit_temperature`` holds at a time.
+_TEMPER_CHUNK = 2_000_000
 
 
 @dataclass(frozen=True)
@@ -104,21 +108,23 @@ def loo_label_scores(model, labels=None, grid=SMOOTHING_GRID) -> np.ndarray:
     """
     model._check_fitted()
     post, onehot, _, _ = _label_onehot(model, labels)
-    inv = np.argmax(onehot, axis=1)
-    n = inv.size
-    # without object j: its label's frequency, its own share of every row, and its label's cell
-    freq_own = (onehot.sum(axis=0)[inv] - 1.0) / max(n - 1, 1)  # (n,)
-    counts = post.T @ onehot  # (C, L)
-    total = post.sum(axis=0)  # (C,)
     out = np.empty(len(grid))
     for i, s in enumerate(grid):
-        s = check_real("smoothing", s, minimum=0.0)
-        num = counts[:, inv].T - post + s * freq_own[:, None]  # (n, C): object j, category k
-        den = total[None, :] - post + s
-        fallback = np.broadcast_to(freq_own[:, None], num.shape)
-        p = np.where(den > 1e-9, np.clip(num, 0.0, None) / np.maximum(den, 1e-9), fallback)
+        p, _ = _loo_own_label(post, onehot, check_real("smoothing", s, minimum=0.0))
         out[i] = float(np.sum(np.log(np.maximum(np.sum(post * p, axis=1), 1e-300))))
     return out
+
+
+def _loo_own_label(post, onehot, s):
+    """``(P_{-j}(l_j | k) as (n, C), f_{-j}(l_j) as (n,))``: each labelled object's own label under the label table
+    of smoothing ``s`` built without it (its label's frequency, its share of every row and its label's cell left
+    out; a category holding only ``j`` falls back to the frequency)."""
+    inv = np.argmax(onehot, axis=1)
+    freq_own = (onehot.sum(axis=0)[inv] - 1.0) / max(inv.size - 1, 1)
+    num = (post.T @ onehot)[:, inv].T - post + s * freq_own[:, None]  # (n, C): object j, category k
+    den = post.sum(axis=0)[None, :] - post + s
+    fallback = np.broadcast_to(freq_own[:, None], num.shape)
+    return np.where(den > 1e-9, np.clip(num, 0.0, None) / np.maximum(den, 1e-9), fallback), freq_own
 
 
 def label_table(model, labels=None, smoothing="loo") -> LabelTable:
@@ -257,3 +263,109 @@ def check_label_tables(tables) -> list:
     if any(not np.array_equal(t.labels, values) for t in tables[1:]):
         raise InputError("the models of the ensemble were fitted on different labels")
     return tables
+
+
+def _loo_view_loglik(model, m, known, taus) -> np.ndarray:
+    """(len(taus), n, C+1): each labelled training object's modality-``m`` log-likelihood under every category,
+    the object left out of the category counts (its share ``P(k | j)`` of its features), emissions tempered."""
+    mods = list(model.modalities_)
+    i = mods.index(m)
+    off = np.concatenate([[0], np.cumsum([model.dims_[x] for x in mods])])
+    C = model.n_categories_
+    cnt = np.maximum(np.asarray(model.category_counts_, dtype=np.float64)[:, off[i]:off[i + 1]], 0.0)
+    x = np.asarray(model.training_counts_[m], dtype=np.float64)[known]
+    post = np.asarray(model.category_posterior_, dtype=np.float64)[known][:, :C]
+    v = (getattr(model, "variables_", None) or {}).get(m) or 1
+    d = x.shape[1]
+    b = d // v
+    a0 = float(model.alpha0_[m])
+    w = float(model.weights_[m])
+    n = x.shape[0]
+    out = np.empty((len(taus), n, C + 1))
+    # a new category: uniform per block whatever the temperature
+    out[:, :, C] = -np.log(b) * x.sum(axis=1)[None, :]
+    step = max(1, _TEMPER_CHUNK // max(1, C * d))
+    for s in range(0, n, step):
+        xs, ps = x[s:s + step], post[s:s + step]
+        loo = np.maximum(cnt[None] - w * ps[:, :, None] * xs[:, None, :], 0.0) + a0  # (n_s, C, d)
+        logt = np.log(loo).reshape(xs.shape[0], C, v, b)
+        logt = logt - np.log(np.exp(logt).sum(axis=3, keepdims=True))  # the LOO emissions, per block
+        xb = xs.reshape(xs.shape[0], 1, v, b)
+        nblk = xb.sum(axis=3)  # (n_s, 1, v) features per block
+        for t, tau in enumerate(taus):
+            z = tau * logt
+            zmax = z.max(axis=3, keepdims=True)
+            lognorm = (zmax + np.log(np.exp(z - zmax).sum(axis=3, keepdims=True)))[..., 0]  # (n_s, C, v)
+            out[t, s:s + step, :C] = np.sum(xb * z, axis=(2, 3)) - np.sum(nblk * lognorm, axis=2)
+    return out
+
+
+def fit_temperature(model, labels=None, grid=TEMPER_GRID, n_rounds: int = 3) -> dict:
+    """Per modality, the likelihood temperature with the best leave-one-out log score of the training labels.
+
+    The MHDP takes an object's features as independent draws from its
+    category's emissions. Measurements that move together within one modality
+    (several measurements of one thing, or a histogram whose bins vary
+    together between objects of one category) then count as more evidence
+    than they are, and the category posterior, the label posterior and the
+    information gain of that modality are all overconfident: greedy active
+    perception favours the modality with the most such features. Tempering
+    flattens each category's emissions to ``theta ** tau`` (renormalised per
+    categorical; :func:`temper_emissions`), so that each feature tells less.
+
+    ``tau^m`` is chosen by coordinate ascent over ``grid`` (``n_rounds``
+    rounds over the modalities, from 1): the score is
+    ``sum_j log sum_k P_tau(k | X_j) P_{-j}(l_j | k)`` over the labelled
+    training objects, where ``P_tau(k | X_j)`` is proportional to
+    ``M_k prod_m prod_features theta_{-j,k}^tau`` (all of the object's
+    features at one category, the categories' emissions without the object's
+    share ``P(k | X_j)`` of its features, ``M_k`` less that share of one
+    table, a new category with ``gamma``) and ``P_{-j}`` is the model's label
+    table (:func:`label_table`, its leave-one-out smoothing) without the
+    object. An approximation of leaving the object out of the fit, which
+    would need a refit per object.
+
+    Parameters
+    ----------
+    model : MHDP
+        A fitted model (its temperature is ignored: the score uses the fitted counts).
+    labels : array_like of int, shape (J,), optional
+        The training objects' labels (-1: none, left out); default ``model.training_labels_``.
+    grid : sequence of float, default=TEMPER_GRID
+        Candidate temperatures in (0, 1], in order of preference for ties.
+    n_rounds : int, default=3
+
+    Returns
+    -------
+    dict
+        Modality -> tau (float in ``grid``, or 1.0).
+    """
+    model._check_fitted()
+    grid = [check_real("temperature", t, minimum=1e-6) for t in grid]
+    if not grid or max(grid) > 1.0:
+        raise InputError(f"temperatures must be in (0, 1], got {list(grid)}")
+    _, known = _training_labels(model, labels)
+    table = label_table(model, labels)
+    post, onehot, _, _ = _label_onehot(model, labels)
+    C = model.n_categories_
+    n = post.shape[0]
+    p_own, freq_own = _loo_own_label(post, onehot, table.smoothing)
+    p_own = np.concatenate([p_own, freq_own[:, None]], axis=1)  # a new category: the labels' frequencies
+    tables = np.asarray(model.category_tables_, dtype=np.float64)[None, :C] - post
+    log_prior = np.log(np.concatenate([np.maximum(tables, 1e-3), np.full((n, 1), float(model.gamma_))], axis=1))
+    mods = list(model.modalities_)
+    ll = {m: _loo_view_loglik(model, m, known, grid) for m in mods}
+
+    def scores(idx):  # per object
+        z = log_prior + sum(ll[m][idx[m]] for m in mods)
+        z = z - z.max(axis=1, keepdims=True)
+        p = np.exp(z)
+        p /= p.sum(axis=1, keepdims=True)
+        return np.log(np.maximum(np.sum(p * p_own, axis=1), 1e-300))
+
+    idx = {m: int(np.argmax(grid)) for m in mods}  # from the largest temperature (1: the model as fitted)
+    for _ in range(check_int("n_rounds", n_rounds, minimum=1)):
+        for m in mods:
+            tot = [float(np.sum(scores({**idx, m: t}))) for t in range(len(grid))]
+            idx[m] = int(np.argmax(tot))  # the first of equal ones: grid order is the preference
+    return {m: float(grid[idx[m]]) for m in mods}

@@ -62,14 +62,14 @@ from ._validation import check_int, check_positive, check_random_state, check_re
 from ._version import __version__
 from .errors import InputError, ModelFileError
 from ._balance import (BALANCE_RULES, alpha0_ml, balance_targets, dispersion_targets, one_per_variable, round_to_total,
-                       variable_blocks)
+                       temper_emissions, variable_blocks)
 from .data import Dataset, resample_counts, validate_observation
 from .util import atomic_write_bytes
 
 __all__ = ["MHDP", "Recognition", "FORMAT_VERSION", "MAX_PARAMETER"]
 
 #: Version of the model file format written by :meth:`MHDP.save` (1: before ``seed`` and ``log_joint``).
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 #: Largest accepted lam, gamma, alpha0 and weight (larger values overflow the sampler's products).
 MAX_PARAMETER = 1e6
 _U32 = 2**32 - 1
@@ -334,6 +334,19 @@ class MHDP(BaseEstimator):
         (the paper's model; the reproductions). An int V or a dict modality ->
         V sets it (1: one categorical); a dict leaves unlisted modalities to
         ``"auto"``. Such modalities are never balanced or resampled.
+    temper : None, "labels", float or dict, default=None
+        Likelihood temperatures tau^m in (0, 1] for recognition, the
+        information gain and the predictions (not for training): each
+        category's emissions are flattened to ``theta ** tau`` (renormalised
+        per categorical), so that a feature of modality m tells less. The
+        model takes an object's features as independent draws; measurements
+        that move together (several measurements of one thing) then look like
+        more evidence than they are, and greedy active perception favours the
+        modality with the most of them. ``"labels"``: per modality, the
+        temperature with the best leave-one-out log score of the training
+        labels (:func:`mhdp.labels.fit_temperature`; needs ``labels.csv``).
+        A float or a dict (modality -> tau, the others 1) sets them. None:
+        no tempering (the paper's model).
 
     lam, gamma, alpha0 and weights must be finite, positive and at most
     :data:`MAX_PARAMETER` (1e6).
@@ -378,6 +391,8 @@ class MHDP(BaseEstimator):
     actions_ : dict or None
         Action name -> modalities, from the dataset's ``modalities.toml``
         (used by :class:`mhdp.active.ActivePerception` when none are given).
+    temper_ : dict
+        Modality -> the likelihood temperature tau^m the emissions were flattened with (1.0: none).
     n_chains_ : int
         Number of training chains run.
     best_chain_ : int
@@ -413,6 +428,7 @@ class MHDP(BaseEstimator):
         n_jobs=None,
         split_merge: int = 20,
         variables="auto",
+        temper=None,
     ):
         self.n_iter = n_iter
         self.lam = lam
@@ -429,6 +445,7 @@ class MHDP(BaseEstimator):
         self.n_jobs = n_jobs
         self.split_merge = split_merge
         self.variables = variables
+        self.temper = temper
 
     @property
     def log_likelihood_(self):
@@ -570,8 +587,33 @@ class MHDP(BaseEstimator):
         self.training_labels_ = None if dataset.labels is None else np.asarray(dataset.labels, dtype=np.int64).copy()
         self.actions_ = None if dataset.actions is None else {a: list(v) for a, v in dataset.actions.items()}
         self.training_counts_ = {m: counts[m].copy() for m in mods}
+        self.temper_ = {m: 1.0 for m in mods}
         self._finish()
+        temper = self._temperatures(dataset)
+        if any(t != 1.0 for t in temper.values()):
+            self.temper_ = temper
+            self._finish()
         return self
+
+    def _temperatures(self, dataset) -> dict:
+        """``temper`` resolved on the fitted state: modality -> tau (validated; ``"labels"`` fitted)."""
+        mods = self.modalities_
+        t = self.temper
+        if t is None:
+            return {m: 1.0 for m in mods}
+        if isinstance(t, str):
+            if t != "labels":
+                raise InputError(f"temper must be None, 'labels', a temperature in (0, 1] or a per-modality dict, got {t!r}")
+            if dataset.labels is None or not np.any(np.asarray(dataset.labels) >= 0):
+                raise InputError("temper='labels' needs the training objects' labels (labels.csv), and the data has none")
+            from .labels import fit_temperature
+
+            return fit_temperature(self)
+        if isinstance(t, Mapping):
+            _check_known_modalities("temper", t, mods)
+            return {m: check_real(f"temper[{m!r}]", t.get(m, 1.0), minimum=1e-6, maximum=1.0) for m in mods}
+        tau = check_real("temper", t, minimum=1e-6, maximum=1.0)
+        return {m: tau for m in mods}
 
     def _balance_plan(self, counts, cfg, rng):
         """(balance_, features_): the total each modality is rounded to (None: left alone), and N^m for the IG.
@@ -722,6 +764,7 @@ class MHDP(BaseEstimator):
         self.n_categories_ = int(C)
         self.training_argmax_ = np.argmax(self.category_posterior_, axis=1).astype(np.int64)
         variables = getattr(self, "variables_", None) or {}
+        temper = getattr(self, "temper_", None) or {}
         em = {}
         for i, m in enumerate(mods):
             v = variables.get(m) or 1  # one categorical per variable, over b = d / V bins each
@@ -731,7 +774,7 @@ class MHDP(BaseEstimator):
             e = np.empty((C + 1, dims[i]))
             e[:C] = ((cnt + a0) / (cnt.sum(axis=2, keepdims=True) + b * a0)).reshape(C, dims[i])
             e[C] = 1.0 / b
-            em[m] = e
+            em[m] = temper_emissions(e, float(temper.get(m, 1.0)), variables.get(m))
         self.emissions_ = em
         self._bin_offset = off
         self._theta = np.concatenate([em[m] for m in mods], axis=1)
@@ -961,10 +1004,12 @@ class MHDP(BaseEstimator):
         self._check_fitted()
         path = Path(path)
         variables = getattr(self, "variables_", None) or {}
+        temper = getattr(self, "temper_", None) or {}
+        tempered = any(float(t) != 1.0 for t in temper.values())
         meta = {
             "format": "mhdp-model",
-            # format 3 only with variables: files without them stay readable by format-2 readers
-            "format_version": FORMAT_VERSION if any(variables.values()) else 2,
+            # format 4 only with temperatures, 3 with variables: other files stay readable by older readers
+            "format_version": 4 if tempered else 3 if any(variables.values()) else 2,
             "mhdp_version": __version__,
             "params": self._json_params(),
             "seed": getattr(self, "seed_", None),
@@ -983,6 +1028,8 @@ class MHDP(BaseEstimator):
         }
         if any(variables.values()):
             meta["variables"] = {m: variables.get(m) for m in self.modalities_}
+        if tempered:
+            meta["temper"] = {m: float(temper.get(m, 1.0)) for m in self.modalities_}
         if getattr(self, "n_chains_", 1) > 1:
             meta["chains"] = {
                 "n_chains": int(self.n_chains_),
@@ -1056,6 +1103,7 @@ class MHDP(BaseEstimator):
         model.balance_ = meta.get("balance") or {m: None for m in model.modalities_}
         model.features_ = meta.get("features") or {m: None for m in model.modalities_}
         model.variables_ = meta.get("variables") or {m: None for m in model.modalities_}
+        model.temper_ = meta.get("temper") or {m: 1.0 for m in model.modalities_}
         model.lam_ = meta["lam"]
         model.gamma_ = meta["gamma"]
         model.n_tables_ = meta["n_tables"]
@@ -1094,8 +1142,8 @@ MAX_MEMBER_BYTES = 2**30
 _MAX_META_BYTES = 2**28
 _META_KEYS = {"format", "format_version", "mhdp_version", "params", "seed", "modalities", "dims", "weights",
               "alpha0", "resample", "lam", "gamma", "n_tables", "object_ids", "actions", "balance", "features",
-              "chains", "variables"}
-_META_OPTIONAL = {"mhdp_version", "seed", "actions", "balance", "features", "chains", "variables"}
+              "chains", "variables", "temper"}
+_META_OPTIONAL = {"mhdp_version", "seed", "actions", "balance", "features", "chains", "variables", "temper"}
 _ARRAY_KINDS = {  # member -> accepted dtype kinds, dtype it is converted to
     "category_counts": ("iuf", np.float64),
     "category_tables": ("iu", np.int64),
@@ -1325,6 +1373,11 @@ def _check_meta_values(meta, mods):
             if x is not None and out["dims"][m] % x:
                 raise InputError(f"variables[{m!r}] = {x} does not divide the modality's {out['dims'][m]} bins")
             out["variables"][m] = x
+    v = meta.get("temper")  # optional (format 4): modality -> likelihood temperature in (0, 1]
+    if v is not None:
+        if not isinstance(v, dict) or set(v) != set(mods):
+            raise InputError(f"'temper' must give a temperature for each modality {list(mods)}")
+        out["temper"] = {m: check_real(f"temper[{m!r}]", x, minimum=1e-6, maximum=1.0) for m, x in v.items()}
     out["lam"] = check_positive("lam", meta["lam"], maximum=MAX_PARAMETER)
     out["gamma"] = check_positive("gamma", meta["gamma"], maximum=MAX_PARAMETER)
     out["n_tables"] = check_int("n_tables", meta["n_tables"], minimum=1)
@@ -1368,7 +1421,7 @@ def _check_chains_meta(ch):
 
 
 #: Constructor parameters added after format 1, with the value that files lacking them were fitted with.
-_PARAMS_BEFORE = {"split_merge": 0, "variables": None}
+_PARAMS_BEFORE = {"split_merge": 0, "variables": None, "temper": None}
 
 
 def _check_params_json(params, mods):
@@ -1392,6 +1445,9 @@ def _check_params_json(params, mods):
     v = p["variables"]
     if not (v is None or v == "auto" or (is_int(v) and v >= 1) or isinstance(v, dict)):
         raise InputError(f"params variables must be 'auto', null, a number of variables or a per-modality object, got {v!r}")
+    t = p["temper"]
+    if not (t is None or t == "labels" or (is_real(t) and not isinstance(t, bool) and 0 < t <= 1) or isinstance(t, dict)):
+        raise InputError(f"params temper must be null, 'labels', a temperature in (0, 1] or a per-modality object, got {t!r}")
     for key, setting in (("alpha0", "alpha0"), ("weights", "weight"), ("resample", "resample")):
         v = p[key]
         if key == "alpha0" and v == "ml":
