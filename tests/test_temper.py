@@ -184,3 +184,19 @@ def test_cli_fit_temper(tmp_path, capsys):
     assert main(["fit", str(d), "-o", str(p), "--iterations", "5", "--temper", "warm", "-q"]) == 2
     assert "--temper" in capsys.readouterr().err
     assert main(["fit", str(d), "-o", str(p), "--iterations", "5", "--temper", "3", "-q"]) == 2
+
+
+def test_effective_features_ignore_the_temperature():
+    """The calibration's N_eff measures the histograms' spread around the categories' means, untempered."""
+    from mhdp.active import effective_features
+
+    base = _planted(3, n_obj=60)
+    rng = np.random.default_rng(0)
+    means = np.array([[0.6, 0.2, 0.1, 0.1], [0.1, 0.1, 0.2, 0.6]])
+    g = np.stack([rng.multinomial(200, rng.dirichlet(20 * means[k])) for k in base.labels])  # overdispersed counts
+    ds = Dataset(base.modalities + ("g",), {**base.counts, "g": g}, base.object_ids, base.labels)
+    plain = MHDP(n_iter=20, random_state=0).fit(ds)
+    hot = MHDP(n_iter=20, random_state=0, temper={"g": 0.2}).fit(ds)
+    assert 1 < effective_features(plain)["g"] < 200
+    assert effective_features(hot) == effective_features(plain)
+    assert not np.allclose(hot.emissions_["g"], plain.emissions_["g"])

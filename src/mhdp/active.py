@@ -84,7 +84,10 @@ def effective_features(model) -> dict:
     category to the multinomial spread; for a Dirichlet-multinomial it is
     (N + c) / (1 + c), and N_eff = N^m / phi^m (at least 1, at most N^m).
     A modality of several variables (``model.variables_``) keeps its N^m:
-    each variable yields one feature, which cannot be scaled down. Computed once per fitted state (kept on the model; a refit replaces the arrays it is keyed on).
+    each variable yields one feature, which cannot be scaled down. theta_k are
+    the categories' predictive means before any likelihood temperature
+    (``MHDP(temper=...)``): tempering corrects the likelihood, not the spread
+    of the histograms. Computed once per fitted state (kept on the model; a refit replaces the arrays it is keyed on).
     """
     cached = getattr(model, "_effective_features", None)
     if cached is not None and cached[0] is model.category_counts_:
@@ -103,7 +106,7 @@ def effective_features(model) -> dict:
         if keep.sum() < 2 or n_m < 1:
             out[m] = max(int(n_m), 1)
             continue
-        theta = model.emissions_[m][:C][model.training_argmax_[keep]]
+        theta = getattr(model, "_emission_means", model.emissions_)[m][:C][model.training_argmax_[keep]]
         p = c[keep] / tot[keep, None]
         observed = np.sum((p - theta) ** 2)
         expected = np.sum((1.0 - np.sum(theta**2, axis=1)) / tot[keep])

@@ -765,7 +765,7 @@ class MHDP(BaseEstimator):
         self.training_argmax_ = np.argmax(self.category_posterior_, axis=1).astype(np.int64)
         variables = getattr(self, "variables_", None) or {}
         temper = getattr(self, "temper_", None) or {}
-        em = {}
+        em, raw = {}, {}
         for i, m in enumerate(mods):
             v = variables.get(m) or 1  # one categorical per variable, over b = d / V bins each
             b = int(dims[i]) // v
@@ -774,8 +774,12 @@ class MHDP(BaseEstimator):
             e = np.empty((C + 1, dims[i]))
             e[:C] = ((cnt + a0) / (cnt.sum(axis=2, keepdims=True) + b * a0)).reshape(C, dims[i])
             e[C] = 1.0 / b
+            raw[m] = e
             em[m] = temper_emissions(e, float(temper.get(m, 1.0)), variables.get(m))
         self.emissions_ = em
+        # the categories' predictive means before any temperature (what the histograms' overdispersion is measured
+        # against: mhdp.active.effective_features)
+        self._emission_means = raw
         self._bin_offset = off
         self._theta = np.concatenate([em[m] for m in mods], axis=1)
         self._log_theta = np.log(self._theta)
