@@ -86,9 +86,10 @@ def test_temper_leaves_the_fit_alone_and_flattens_what_recognition_and_the_gain_
     assert gains[1] < gains[0]
 
 
-def test_loo_loglik_matches_a_loop_over_objects_and_categories():
+@pytest.mark.parametrize("weights", [None, {"h": 2.5}])
+def test_loo_loglik_matches_a_loop_over_objects_and_categories(weights):
     ds = _planted(1, n_obj=30)
-    model = MHDP(n_iter=10, random_state=0).fit(ds)
+    model = MHDP(n_iter=10, random_state=0, weights=weights).fit(ds)
     known = np.ones(30, dtype=bool)
     taus = [1.0, 0.4]
     mods = list(model.modalities_)
@@ -102,7 +103,8 @@ def test_loo_loglik_matches_a_loop_over_objects_and_categories():
         for j in (0, 7, 29):
             x = model.training_counts_[m][j].astype(float)
             for k in range(C):
-                loo = np.maximum(cnt[k] - model.category_posterior_[j, k] * x, 0.0) + model.alpha0_[m]
+                share = model.weights_[m] * model.category_posterior_[j, k] * x  # a feature counts w^m
+                loo = np.maximum(cnt[k] - share, 0.0) + model.alpha0_[m]
                 for t, tau in enumerate(taus):
                     ll = 0.0
                     for blk in range(v):
@@ -123,6 +125,17 @@ def test_fit_temperature_counts_a_copied_measurement_down():
         assert set(model.temper_.values()) <= set(TEMPER_GRID)
         # the same as calling it on the untempered fit
         assert fit_temperature(MHDP(n_iter=40, random_state=seed).fit(_planted(seed))) == model.temper_
+
+
+def test_fit_temperature_with_partial_or_uninformative_labels():
+    ds = _planted(4, n_obj=60)
+    model = MHDP(n_iter=20, random_state=0).fit(ds)
+    part = np.array(ds.labels)
+    part[::3] = -1  # a third unlabelled: left out of the score, still in the fit
+    t = fit_temperature(model, labels=part)
+    assert set(t) == set(ds.modalities) and all(0 < v <= 1 for v in t.values())
+    # one label for everyone: no temperature changes the score, so every modality keeps 1
+    assert fit_temperature(model, labels=np.zeros(60, dtype=np.int64)) == {m: 1.0 for m in ds.modalities}
 
 
 def test_temper_errors():

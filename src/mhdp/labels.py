@@ -332,7 +332,7 @@ def fit_temperature(model, labels=None, grid=TEMPER_GRID, n_rounds: int = 3) -> 
     labels : array_like of int, shape (J,), optional
         The training objects' labels (-1: none, left out); default ``model.training_labels_``.
     grid : sequence of float, default=TEMPER_GRID
-        Candidate temperatures in (0, 1], in order of preference for ties.
+        Candidate temperatures in (0, 1], in order of preference for ties (equal to rounding).
     n_rounds : int, default=3
 
     Returns
@@ -366,6 +366,7 @@ def fit_temperature(model, labels=None, grid=TEMPER_GRID, n_rounds: int = 3) -> 
     idx = {m: int(np.argmax(grid)) for m in mods}  # from the largest temperature (1: the model as fitted)
     for _ in range(check_int("n_rounds", n_rounds, minimum=1)):
         for m in mods:
-            tot = [float(np.sum(scores({**idx, m: t}))) for t in range(len(grid))]
-            idx[m] = int(np.argmax(tot))  # the first of equal ones: grid order is the preference
+            tot = np.array([float(np.sum(scores({**idx, m: t}))) for t in range(len(grid))])
+            # the first of equal ones (to rounding): grid order is the preference
+            idx[m] = int(np.flatnonzero(tot >= tot.max() - 1e-9 * (1.0 + abs(tot.max())))[0])
     return {m: float(grid[idx[m]]) for m in mods}

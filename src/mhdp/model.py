@@ -609,10 +609,16 @@ class MHDP(BaseEstimator):
             from .labels import fit_temperature
 
             return fit_temperature(self)
+        def one(name, x):
+            x = check_real(name, x)
+            if not 0.0 < x <= 1.0:
+                raise InputError(f"{name} must be a temperature in (0, 1], got {x!r}")
+            return x
+
         if isinstance(t, Mapping):
             _check_known_modalities("temper", t, mods)
-            return {m: check_real(f"temper[{m!r}]", t.get(m, 1.0), minimum=1e-6, maximum=1.0) for m in mods}
-        tau = check_real("temper", t, minimum=1e-6, maximum=1.0)
+            return {m: one(f"temper[{m!r}]", t.get(m, 1.0)) for m in mods}
+        tau = one("temper", t)
         return {m: tau for m in mods}
 
     def _balance_plan(self, counts, cfg, rng):
