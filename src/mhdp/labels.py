@@ -323,7 +323,10 @@ def fit_temperature(model, labels=None, grid=TEMPER_GRID, n_rounds: int = 3) -> 
     table, a new category with ``gamma``) and ``P_{-j}`` is the model's label
     table (:func:`label_table`, its leave-one-out smoothing) without the
     object. An approximation of leaving the object out of the fit, which
-    would need a refit per object.
+    would need a refit per object. It costs about J C D len(grid) operations
+    for J labelled objects, C categories and D bins in all (0.3 s for the
+    mfeat benchmark's 200 objects, 7 categories and 1,228 bins; a fit there
+    takes 5 s), held to about 2e6 elements at a time.
 
     Parameters
     ----------
