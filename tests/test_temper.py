@@ -123,6 +123,9 @@ def test_fit_temperature_counts_a_copied_measurement_down():
         assert model.temper_["dup"] <= 0.3, (seed, model.temper_)
         assert model.temper_["ind"] >= 0.7, (seed, model.temper_)
         assert set(model.temper_.values()) <= set(TEMPER_GRID)
+        # on these data the plain best score counts the copy down at least as far (the one-SE rule stops at the
+        # largest tau within one standard error of it)
+        assert fit_temperature(model, rule="best")["dup"] <= model.temper_["dup"]
         # the same as calling it on the untempered fit
         assert fit_temperature(MHDP(n_iter=40, random_state=seed).fit(_planted(seed))) == model.temper_
 
@@ -150,6 +153,8 @@ def test_temper_errors():
     model = MHDP(n_iter=3, random_state=0).fit(ds)
     with pytest.raises(InputError):
         fit_temperature(model, grid=[1.0, 2.0])
+    with pytest.raises(InputError, match="rule"):
+        fit_temperature(model, rule="hottest")
 
 
 def test_save_load_keeps_temperatures(tmp_path):

@@ -300,7 +300,7 @@ def _loo_view_loglik(model, m, known, taus) -> np.ndarray:
     return out
 
 
-def fit_temperature(model, labels=None, grid=TEMPER_GRID, n_rounds: int = 3) -> dict:
+def fit_temperature(model, labels=None, grid=TEMPER_GRID, n_rounds: int = 3, rule: str = "one-se") -> dict:
     """Per modality, the likelihood temperature with the best leave-one-out log score of the training labels.
 
     The MHDP takes an object's features as independent draws from its
@@ -314,7 +314,12 @@ def fit_temperature(model, labels=None, grid=TEMPER_GRID, n_rounds: int = 3) -> 
     categorical; :func:`temper_emissions`), so that each feature tells less.
 
     ``tau^m`` is chosen by coordinate ascent over ``grid`` (``n_rounds``
-    rounds over the modalities, from 1): the score is
+    rounds over the modalities, from 1). With ``rule="one-se"`` (the
+    default) each step keeps the largest temperature whose score is within
+    one standard error (over the objects) of the best: a few dozen objects
+    rarely tell temperatures apart, and the plain best (``rule="best"``)
+    then follows the noise, and the decisions with it (bench/README
+    "Round 7"). The score is
     ``sum_j log sum_k P_tau(k | X_j) P_{-j}(l_j | k)`` over the labelled
     training objects, where ``P_tau(k | X_j)`` is proportional to
     ``M_k prod_m prod_features theta_{-j,k}^tau`` (all of the object's
@@ -337,6 +342,7 @@ def fit_temperature(model, labels=None, grid=TEMPER_GRID, n_rounds: int = 3) -> 
     grid : sequence of float, default=TEMPER_GRID
         Candidate temperatures in (0, 1], in order of preference for ties (equal to rounding).
     n_rounds : int, default=3
+    rule : {"one-se", "best"}, default="one-se"
 
     Returns
     -------
@@ -344,6 +350,8 @@ def fit_temperature(model, labels=None, grid=TEMPER_GRID, n_rounds: int = 3) -> 
         Modality -> tau (float in ``grid``, or 1.0).
     """
     model._check_fitted()
+    if rule not in ("best", "one-se"):
+        raise InputError(f"rule must be 'best' or 'one-se', got {rule!r}")
     grid = [check_real("temperature", t, minimum=1e-6) for t in grid]
     if not grid or max(grid) > 1.0:
         raise InputError(f"temperatures must be in (0, 1], got {list(grid)}")
@@ -369,7 +377,12 @@ def fit_temperature(model, labels=None, grid=TEMPER_GRID, n_rounds: int = 3) -> 
     idx = {m: int(np.argmax(grid)) for m in mods}  # from the largest temperature (1: the model as fitted)
     for _ in range(check_int("n_rounds", n_rounds, minimum=1)):
         for m in mods:
-            tot = np.array([float(np.sum(scores({**idx, m: t}))) for t in range(len(grid))])
-            # the first of equal ones (to rounding): grid order is the preference
-            idx[m] = int(np.flatnonzero(tot >= tot.max() - 1e-9 * (1.0 + abs(tot.max())))[0])
+            per = np.array([scores({**idx, m: t}) for t in range(len(grid))])  # (grid, n): per object
+            tot = per.sum(axis=1)
+            best = int(np.argmax(tot))
+            slack = 1e-9 * (1.0 + abs(tot[best]))  # equal to rounding
+            if rule == "one-se" and n > 1:  # the standard error of each total's difference from the best
+                slack = slack + np.sqrt(n) * np.std(per - per[best], axis=1, ddof=1)
+            # the first within the slack: grid order is the preference
+            idx[m] = int(np.flatnonzero(tot >= tot[best] - slack)[0])
     return {m: float(grid[idx[m]]) for m in mods}
