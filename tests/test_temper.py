@@ -141,7 +141,7 @@ def test_fit_temperature_with_partial_or_uninformative_labels():
     assert fit_temperature(model, labels=np.zeros(60, dtype=np.int64)) == {m: 1.0 for m in ds.modalities}
 
 
-def test_temper_errors():
+def test_temper_errors(monkeypatch):
     ds = _planted(0, n_obj=30)
     unlabelled = Dataset(ds.modalities, ds.counts, ds.object_ids, None)
     with pytest.raises(InputError, match="labels"):
@@ -153,6 +153,18 @@ def test_temper_errors():
     model = MHDP(n_iter=3, random_state=0).fit(ds)
     with pytest.raises(InputError):
         fit_temperature(model, grid=[1.0, 2.0])
+    # checked before the sampler starts, not after a long fit
+    import mhdp.model
+
+    def started(*a, **k):
+        raise AssertionError("the sampler started")
+
+    monkeypatch.setattr(mhdp.model.TrainState, "from_counts", started)
+    for bad in ("hot", 2.0, {"zzz": 0.5}):
+        with pytest.raises(InputError):
+            MHDP(n_iter=3, temper=bad).fit(ds)
+    with pytest.raises(InputError, match="labels"):
+        MHDP(n_iter=3, temper="labels").fit(unlabelled)
     with pytest.raises(InputError, match="rule"):
         fit_temperature(model, rule="hottest")
 

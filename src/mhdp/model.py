@@ -164,6 +164,32 @@ def _resolve_variables(value, dataset, resample) -> dict:
     return out
 
 
+def _check_temper(value, dataset):
+    """``temper`` checked before the fit: ``"labels"`` (the data has labels) or modality -> tau in (0, 1]."""
+    mods = dataset.modalities
+    if value is None:
+        return {m: 1.0 for m in mods}
+    if isinstance(value, str):
+        if value != "labels":
+            raise InputError(f"temper must be None, 'labels', a temperature in (0, 1] or a per-modality dict, "
+                             f"got {value!r}")
+        if dataset.labels is None or not np.any(np.asarray(dataset.labels) >= 0):
+            raise InputError("temper='labels' needs the training objects' labels (labels.csv), and the data has none")
+        return "labels"
+
+    def one(name, x):
+        x = check_real(name, x)
+        if not 0.0 < x <= 1.0:
+            raise InputError(f"{name} must be a temperature in (0, 1], got {x!r}")
+        return x
+
+    if isinstance(value, Mapping):
+        _check_known_modalities("temper", value, mods)
+        return {m: one(f"temper[{m!r}]", value.get(m, 1.0)) for m in mods}
+    tau = one("temper", value)
+    return {m: tau for m in mods}
+
+
 def _state_inputs(mats, mods, weights, alpha0, variables):
     """The sampler's count matrices, weights and alpha0: a modality of V variables becomes V blocks of bins,
     each normalised on its own (consecutive blocks, so the global bins and the category counts keep their order)."""
@@ -238,6 +264,7 @@ class _FitConfig:
     n_jobs: int = 1
     split_merge: int = 0
     variables: dict = dataclasses.field(default_factory=dict)
+    temper: object = None  # "labels" or modality -> tau
 
 
 class MHDP(BaseEstimator):
@@ -342,9 +369,10 @@ class MHDP(BaseEstimator):
         model takes an object's features as independent draws; measurements
         that move together (several measurements of one thing) then look like
         more evidence than they are, and greedy active perception favours the
-        modality with the most of them. ``"labels"``: per modality, the
-        temperature with the best leave-one-out log score of the training
-        labels (:func:`mhdp.labels.fit_temperature`; needs ``labels.csv``).
+        modality with the most of them. ``"labels"``: per modality, from the
+        leave-one-out log score of the training labels, the largest
+        temperature within one standard error of the best
+        (:func:`mhdp.labels.fit_temperature`; needs ``labels.csv``).
         A float or a dict (modality -> tau, the others 1) sets them. None:
         no tempering (the paper's model).
 
@@ -500,6 +528,7 @@ class MHDP(BaseEstimator):
             split_merge=check_int("split_merge", self.split_merge, minimum=0, maximum=10**6),
             variables=_resolve_variables(self.variables, dataset,
                                          _per_modality("resample", self.resample, mods, settings, "resample")),
+            temper=_check_temper(self.temper, dataset),
         )
 
     def _fit_rng(self):
@@ -589,37 +618,16 @@ class MHDP(BaseEstimator):
         self.training_counts_ = {m: counts[m].copy() for m in mods}
         self.temper_ = {m: 1.0 for m in mods}
         self._finish()
-        temper = self._temperatures(dataset)
+        if cfg.temper == "labels":
+            from .labels import fit_temperature
+
+            temper = fit_temperature(self)
+        else:
+            temper = cfg.temper
         if any(t != 1.0 for t in temper.values()):
             self.temper_ = temper
             self._finish()
         return self
-
-    def _temperatures(self, dataset) -> dict:
-        """``temper`` resolved on the fitted state: modality -> tau (validated; ``"labels"`` fitted)."""
-        mods = self.modalities_
-        t = self.temper
-        if t is None:
-            return {m: 1.0 for m in mods}
-        if isinstance(t, str):
-            if t != "labels":
-                raise InputError(f"temper must be None, 'labels', a temperature in (0, 1] or a per-modality dict, got {t!r}")
-            if dataset.labels is None or not np.any(np.asarray(dataset.labels) >= 0):
-                raise InputError("temper='labels' needs the training objects' labels (labels.csv), and the data has none")
-            from .labels import fit_temperature
-
-            return fit_temperature(self)
-        def one(name, x):
-            x = check_real(name, x)
-            if not 0.0 < x <= 1.0:
-                raise InputError(f"{name} must be a temperature in (0, 1], got {x!r}")
-            return x
-
-        if isinstance(t, Mapping):
-            _check_known_modalities("temper", t, mods)
-            return {m: one(f"temper[{m!r}]", t.get(m, 1.0)) for m in mods}
-        tau = one("temper", t)
-        return {m: tau for m in mods}
 
     def _balance_plan(self, counts, cfg, rng):
         """(balance_, features_): the total each modality is rounded to (None: left alone), and N^m for the IG.
@@ -1019,7 +1027,7 @@ class MHDP(BaseEstimator):
         meta = {
             "format": "mhdp-model",
             # format 4 only with temperatures, 3 with variables: other files stay readable by older readers
-            "format_version": 4 if tempered else 3 if any(variables.values()) else 2,
+            "format_version": FORMAT_VERSION if tempered else 3 if any(variables.values()) else 2,
             "mhdp_version": __version__,
             "params": self._json_params(),
             "seed": getattr(self, "seed_", None),
