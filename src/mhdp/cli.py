@@ -116,18 +116,23 @@ def _alpha_arg(text):
         return _kv_list(text, float, "--alpha0")
 
 
-def _rule_arg(text, flag, rules, example):
-    """A named rule of ``rules``, 'none' (None), one integer for every modality, or per modality ``example``."""
+def _rule_arg(text, flag, rules, example, number=int):
+    """A named rule of ``rules``, 'none' (None), one ``number`` for every modality, or per modality ``example``."""
     t = text.strip().lower()
     if t in rules:
         return t
     if t in ("none", "off"):
         return None
-    if t.isdigit():
+    if number is int and t.isdigit():
         return int(t)
+    if number is not int:
+        try:
+            return number(t)
+        except ValueError:
+            pass
     if "=" not in t:
         raise InputError(f"{flag}: {text!r} is none of {', '.join(rules)}, none, a number, or {example}")
-    return _kv_list(text, int, flag)
+    return _kv_list(text, number, flag)
 
 
 def _balance_arg(text):
@@ -136,17 +141,7 @@ def _balance_arg(text):
 
 def _temper_arg(text):
     """``--temper``: 'none', 'labels', one temperature in (0, 1] for every modality, or v=0.5,h=0.3."""
-    t = text.strip().lower()
-    if t in ("none", "off"):
-        return None
-    if t == "labels":
-        return "labels"
-    try:
-        return float(t)
-    except ValueError:
-        if "=" not in t:
-            raise InputError(f"--temper: {text!r} is none of none, labels, a temperature in (0, 1], or v=0.5,h=0.3") from None
-        return _kv_list(text, float, "--temper")
+    return _rule_arg(text, "--temper", ("labels",), "v=0.5,h=0.3", number=float)
 
 
 def _variables_arg(text):
@@ -699,8 +694,9 @@ def _parser_fit(sub):
                    "recognised from the data), 'none' (one categorical per modality, the paper's model), a number, or "
                    "fou=76,kar=64; each variable then gets a categorical of its own")
     f.add_argument("--temper", default="none", help="likelihood temperatures for recognition and the information gain: "
-                   "'none' (default, the paper's model), 'labels' (per modality, the best leave-one-out score of the "
-                   "training labels: needs labels.csv; counts down modalities whose features move together), one "
+                   "'none' (default, the paper's model), 'labels' (per modality, from the leave-one-out score of the "
+                   "training labels, the largest temperature within one standard error of the best: needs labels.csv; "
+                   "counts down modalities whose features move together), one "
                    "temperature in (0, 1] for all, or v=0.5,h=0.3")
     f.add_argument("--split-merge", type=_nonneg_int, default=None,
                    help="split-merge proposals on the categories per sweep (default: MHDP's, see mhdp.MHDP; 0: Gibbs "

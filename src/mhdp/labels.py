@@ -20,12 +20,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._balance import _dm_loglik, temper_emissions, variable_rows
+from ._balance import _dm_loglik, variable_rows
 from ._validation import check_int, check_real
 from .errors import InputError
 
 __all__ = ["LabelTable", "label_table", "loo_label_scores", "label_evidence", "mean_label_posterior", "TARGETS",
-           "SMOOTHING_GRID", "TEMPER_GRID", "fit_temperature", "temper_emissions"]
+           "SMOOTHING_GRID", "TEMPER_GRID", "fit_temperature"]
 
 #: What the information gain is about: the object's category (the paper) or its label.
 TARGETS = ("category", "labels")
@@ -268,9 +268,8 @@ def check_label_tables(tables) -> list:
 def _loo_view_loglik(model, m, known, taus) -> np.ndarray:
     """(len(taus), n, C+1): each labelled training object's modality-``m`` log-likelihood under every category,
     the object left out of the category counts (its share ``P(k | j)`` of its features), emissions tempered."""
-    mods = list(model.modalities_)
-    i = mods.index(m)
-    off = np.concatenate([[0], np.cumsum([model.dims_[x] for x in mods])])
+    i = list(model.modalities_).index(m)
+    off = model._bin_offset
     C = model.n_categories_
     cnt = np.maximum(np.asarray(model.category_counts_, dtype=np.float64)[:, off[i]:off[i + 1]], 0.0)
     x = np.asarray(model.training_counts_[m], dtype=np.float64)[known]
@@ -301,7 +300,7 @@ def _loo_view_loglik(model, m, known, taus) -> np.ndarray:
 
 
 def fit_temperature(model, labels=None, grid=TEMPER_GRID, n_rounds: int = 3, rule: str = "one-se") -> dict:
-    """Per modality, the likelihood temperature with the best leave-one-out log score of the training labels.
+    """Per modality, a likelihood temperature chosen by the leave-one-out log score of the training labels.
 
     The MHDP takes an object's features as independent draws from its
     category's emissions. Measurements that move together within one modality
@@ -311,7 +310,7 @@ def fit_temperature(model, labels=None, grid=TEMPER_GRID, n_rounds: int = 3, rul
     information gain of that modality are all overconfident: greedy active
     perception favours the modality with the most such features. Tempering
     flattens each category's emissions to ``theta ** tau`` (renormalised per
-    categorical; :func:`temper_emissions`), so that each feature tells less.
+    categorical; :func:`mhdp._balance.temper_emissions`), so that each feature tells less.
 
     ``tau^m`` is chosen by coordinate ascent over ``grid`` (``n_rounds``
     rounds over the modalities, from 1). With ``rule="one-se"`` (the
