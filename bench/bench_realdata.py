@@ -20,6 +20,8 @@ from mhdp.data import Dataset  # noqa: E402
 from mhdp.labels import label_evidence  # noqa: E402
 from realdata import BUILDERS  # noqa: E402
 from realdata.candidates import CANDIDATES  # noqa: E402
+
+OFFICIAL = ("authors", "motions", "vowels")  # benchmarks with one fixed train / test split
 from realdata.harness import (active_perception, category_scores, first_action_agreement, fit_candidate,  # noqa: E402
                               reference_clusterings, target_counts, tomotopy_scores)
 
@@ -38,6 +40,41 @@ def drop_views(bench, views):
 
     return dataclasses.replace(bench, train=without(bench.train), test=without(bench.test),
                                note=f"{bench.note}; without {','.join(gone)}")
+
+
+def print_ap(cn, first, K, r):
+    """The active-perception lines of one candidate and first view."""
+    print(f"-- active perception, {cn}: {r['n']} test objects, first = {first}, K = {K} ({r['seconds']:.0f} s)")
+    print(f"   accuracy  first only {r['acc0']:.3f}  full {r['acc_full']:.3f}   label accuracy first only "
+          f"{r['lacc0']:.3f}  full {r['lacc_full']:.3f}")
+    for step in (1, 2):
+        print(f"   after {step}: acc greedy {r[f'g_acc{step}']:.3f} random {r[f'r_acc{step}']:.3f} "
+              f"oracle {r[f'o_acc{step}']:.3f} | label acc greedy {r[f'g_lacc{step}']:.3f} random "
+              f"{r[f'r_lacc{step}']:.3f} oracle {r[f'o_lacc{step}']:.3f} | KL greedy {r[f'g_kl{step}']:.3f} "
+              f"random {r[f'r_kl{step}']:.3f} oracle {r[f'o_kl{step}']:.3f}")
+    print(f"   after 1, greedy - random (paired SE): acc {r['g_acc1'] - r['r_acc1']:+.3f} ({r['se_diff_acc1']:.3f}) "
+          f"label acc {r['g_lacc1'] - r['r_lacc1']:+.3f} ({r['se_diff_lacc1']:.3f}) KL "
+          f"{r['g_kl1'] - r['r_kl1']:+.3f} ({r['se_diff_kl1']:.3f}); best single view: acc {r['b_acc1']:.3f} "
+          f"label acc {r['b_lacc1']:.3f}")
+    print("   greedy first choice: " + ", ".join(f"{m} {v:.2f}" for m, v in r["greedy_choice"].items()))
+    print("   calibration (one view after the first): modality pred IG / realised KL / ratio / realised label KL "
+          "/ ratio to the target's KL | top prob / acc / label acc")
+    for m, v in r["calibration"].items():
+        print(f"     {m:<6} {v['pred']:.3f} / {v['real']:.3f} / {v['ratio']:.2f} / {v['real_label']:.3f} / "
+              f"{v['ratio_target']:.2f} | {v['top']:.3f} / {v['acc']:.3f} / {v['lacc']:.3f}")
+    sys.stdout.flush()
+
+def print_first_mean(cn, per_first):
+    """Greedy - random after one action, averaged over the first views (each view's objects weigh the same)."""
+    keys = ("g_acc1", "r_acc1", "o_acc1", "g_lacc1", "r_lacc1", "o_lacc1", "g_kl1", "r_kl1")
+    m = {k: float(np.mean([r[k] for r in per_first.values()])) for k in keys}
+    print(f"-- {cn}, mean over the {len(per_first)} first views, after 1: acc greedy {m['g_acc1']:.3f} random "
+          f"{m['r_acc1']:.3f} oracle {m['o_acc1']:.3f} | label acc greedy {m['g_lacc1']:.3f} random {m['r_lacc1']:.3f} "
+          f"oracle {m['o_lacc1']:.3f} | KL greedy {m['g_kl1']:.3f} random {m['r_kl1']:.3f} "
+          f"({100 * (m['g_kl1'] / m['r_kl1'] - 1):+.0f}%)", flush=True)
+    se = {k: [r[f"se_diff_{k}1"] for r in per_first.values()] for k in ("acc", "lacc", "kl")}
+    print(f"   greedy - random: acc {m['g_acc1'] - m['r_acc1']:+.3f}, label acc {m['g_lacc1'] - m['r_lacc1']:+.3f}; "
+          "paired SE per first view " + ", ".join(f"{k} {min(v):.3f}-{max(v):.3f}" for k, v in se.items()), flush=True)
 
 
 def main(argv=None):
@@ -62,6 +99,9 @@ def main(argv=None):
                    help="per view: log marginal likelihood of the labels' partition minus the fitted one's")
     p.add_argument("--drop-views", default="", metavar="V1,V2",
                    help="leave these modalities out of every benchmark that has them (e.g. fac: which view decides?)")
+    p.add_argument("--first", default="", metavar="VIEW|all",
+                   help="the view seen first in the active-perception loop (default: the benchmark's; 'all': each "
+                        "view in turn, and the mean over them)")
     p.add_argument("--json", default=None)
     a = p.parse_args(argv)
     n_iter = a.n_iter or (30 if a.quick else 100)
@@ -73,7 +113,7 @@ def main(argv=None):
     results = {"n_iter": n_iter, "K": K, "part": a.part, "bench": {}}
     t_all = time.perf_counter()
     for bname in a.bench.split(","):
-        B = BUILDERS[bname](a.part, n_test=a.n_test) if a.n_test and bname != "authors" else BUILDERS[bname](a.part)
+        B = BUILDERS[bname](a.part, n_test=a.n_test) if a.n_test and bname not in OFFICIAL else BUILDERS[bname](a.part)
         B = drop_views(B, [v for v in a.drop_views.split(",") if v])
         res = results["bench"][bname] = {"fits": {}, "ap": {}}
         means = {m: round(float(B.train.counts[m].sum(1).mean()), 1) for m in B.train.modalities}
@@ -139,32 +179,20 @@ def main(argv=None):
                 res["fits"][tag] = s
                 print(f"{tag:<18}{s['ari']:7.3f}{s['nmi']:7.3f}{s['C']:5d}{s['seconds']:8.1f}  "
                       f"{s['settings']} (eta 0.01, gamma 1; grid best on eq100)", flush=True)
+        firsts = list(B.train.modalities) if a.first == "all" else [a.first or B.first]
         for cn in ap_c:
             if cn not in fitted:
                 continue
-            t0 = time.perf_counter()
-            r = active_perception(fitted[cn], B.train.labels, B.test, B.first, n_ap, K, a.seed)
-            r["seconds"] = time.perf_counter() - t0
-            res["ap"][cn] = r
-            print(f"-- active perception, {cn}: {r['n']} test objects, first = {B.first}, K = {K} ({r['seconds']:.0f} s)")
-            print(f"   accuracy  first only {r['acc0']:.3f}  full {r['acc_full']:.3f}   label accuracy first only "
-                  f"{r['lacc0']:.3f}  full {r['lacc_full']:.3f}")
-            for step in (1, 2):
-                print(f"   after {step}: acc greedy {r[f'g_acc{step}']:.3f} random {r[f'r_acc{step}']:.3f} "
-                      f"oracle {r[f'o_acc{step}']:.3f} | label acc greedy {r[f'g_lacc{step}']:.3f} random "
-                      f"{r[f'r_lacc{step}']:.3f} oracle {r[f'o_lacc{step}']:.3f} | KL greedy {r[f'g_kl{step}']:.3f} "
-                      f"random {r[f'r_kl{step}']:.3f} oracle {r[f'o_kl{step}']:.3f}")
-            print(f"   after 1, greedy - random (paired SE): acc {r['g_acc1'] - r['r_acc1']:+.3f} ({r['se_diff_acc1']:.3f}) "
-                  f"label acc {r['g_lacc1'] - r['r_lacc1']:+.3f} ({r['se_diff_lacc1']:.3f}) KL "
-                  f"{r['g_kl1'] - r['r_kl1']:+.3f} ({r['se_diff_kl1']:.3f}); best single view: acc {r['b_acc1']:.3f} "
-                  f"label acc {r['b_lacc1']:.3f}")
-            print("   greedy first choice: " + ", ".join(f"{m} {v:.2f}" for m, v in r["greedy_choice"].items()))
-            print("   calibration (one view after the first): modality pred IG / realised KL / ratio / realised label KL "
-                  "/ ratio to the target's KL | top prob / acc / label acc")
-            for m, v in r["calibration"].items():
-                print(f"     {m:<6} {v['pred']:.3f} / {v['real']:.3f} / {v['ratio']:.2f} / {v['real_label']:.3f} / "
-                      f"{v['ratio_target']:.2f} | {v['top']:.3f} / {v['acc']:.3f} / {v['lacc']:.3f}")
-            sys.stdout.flush()
+            per_first = {}
+            for first in firsts:
+                t0 = time.perf_counter()
+                r = active_perception(fitted[cn], B.train.labels, B.test, first, n_ap, K, a.seed)
+                r["seconds"] = time.perf_counter() - t0
+                per_first[first] = r
+                print_ap(cn, first, K, r)
+            res["ap"][cn] = per_first[firsts[0]] if len(firsts) == 1 else per_first
+            if len(firsts) > 1:
+                print_first_mean(cn, per_first)
         if bname == "authors":
             res["agreement"] = {}
             for cn in ag_c:

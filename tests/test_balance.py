@@ -1,5 +1,7 @@
 """Deterministic balancing of modalities and alpha0 from the data."""
 
+import json
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -134,7 +136,7 @@ def test_dispersion_balance_scales_an_overdispersed_modality_to_its_worth_and_ke
 
     noisy = _lopsided(precision=20.0)
     pure = noisy.labels < 14
-    m = MHDP(n_iter=100, random_state=0).fit(noisy)  # the default: balance="dispersion"
+    m = MHDP(n_iter=100, random_state=0).fit(noisy)  # the default "adaptive" is "dispersion" here (sizes differ 500-fold)
     # worth of 10,000 features of precision 20: about 21, at least the median size 20
     assert 20 <= m.balance_["big"] <= 30 and all(m.balance_[k] is None for k in noisy.modalities if k != "big")
     assert adjusted_rand_score(noisy.labels[pure], m.training_argmax_[pure]) >= 0.9
@@ -166,4 +168,82 @@ def test_worth_balance_tempers_every_overdispersed_modality_and_only_those():
     # larger (here about 40 features): a known upward bias, hence the bound of a third of N
     assert 5 <= worth.balance_["m2"] <= 200 // 3, worth.balance_
     assert all(worth.balance_[m] is None for m in ds.modalities if m != "m2")
-    assert MHDP(n_iter=5, random_state=0).fit(ds).balance_ == {m: None for m in ds.modalities}  # sizes comparable
+    # the default ("adaptive": sizes comparable, so "worth-median") floors m2 at the median worth, a whole
+    # modality's here (the three multinomial ones are worth all their features): nothing is scaled
+    assert MHDP(n_iter=5, random_state=0).fit(ds).balance_ == {m: None for m in ds.modalities}
+    assert MHDP(n_iter=5, balance="dispersion", random_state=0).fit(ds).balance_ == {m: None for m in ds.modalities}
+
+
+def _overdispersed(seed, precision, n_classes=4, per_class=10, n_modalities=4, n_bins=8, n_features=60):
+    """Equal-sized modalities; each object's histogram is drawn from a Dirichlet-multinomial of ``precision`` around
+    its class's mean (the objects of a class differ more than multinomial noise, as windows of a motion sensor do)."""
+    from mhdp.data import Dataset
+
+    rng = np.random.default_rng(seed)
+    lab = np.repeat(np.arange(n_classes), per_class)
+    counts = {}
+    for m in range(n_modalities):
+        theta = rng.dirichlet(np.ones(n_bins), size=n_classes)
+        counts[f"m{m}"] = np.stack([rng.multinomial(n_features, rng.dirichlet(precision * theta[k])) for k in lab])
+    return Dataset(tuple(counts), counts, [f"o{i}" for i in range(lab.size)], lab, source="overdispersed")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_adaptive_balance_recovers_classes_that_overdispersion_splits(seed, tmp_path):
+    from sklearn.metrics import adjusted_rand_score
+
+    from mhdp.model import MHDP
+
+    ds = _overdispersed(seed, precision=20.0)
+    old = MHDP(n_iter=60, balance="dispersion", random_state=0).fit(ds)
+    assert all(v is None for v in old.balance_.values())  # sizes comparable: "dispersion" does nothing
+    assert adjusted_rand_score(ds.labels, old.training_argmax_) < 0.7  # and every class is split (13-15 categories)
+    new = MHDP(n_iter=60, random_state=0).fit(ds)
+    assert adjusted_rand_score(ds.labels, new.training_argmax_) >= 0.9
+    # 60 features of precision 20 are worth 60 * 21 / 80 ~ 16; the pilot splits the classes and measures less spread
+    # than there is (the upward bias of test_worth_balance_...): 26-33 here, and never the whole 60
+    assert all(16 <= v <= 45 for v in new.balance_.values()), new.balance_
+    assert new.get_params()["balance"] == "adaptive"
+    path = new.save(tmp_path / "m.npz")
+    with np.load(path, allow_pickle=False) as f:  # a rule older readers do not know: format 5, which they refuse
+        assert json.loads(str(f["meta"]))["format_version"] == 5
+    loaded = MHDP.load(path)
+    assert loaded.balance_ == new.balance_
+    x = {m: ds.counts[m][0] for m in ds.modalities}
+    np.testing.assert_array_equal(loaded.recognize(x, random_state=1).posterior, new.recognize(x, random_state=1).posterior)
+
+
+def test_worth_median_floors_each_modality_at_the_median_worth():
+    from mhdp._balance import dispersion_targets, dm_precision
+
+    ds = _overdispersed(0, precision=5.0, n_modalities=1, n_features=100)
+    rng = np.random.default_rng(0)
+    lab = ds.labels
+    theta = rng.dirichlet(np.ones(8), size=4)
+    counts = {"noisy": ds.counts["m0"]}  # precision 5
+    for name, c in (("mid", 30.0), ("clean", 300.0)):
+        counts[name] = np.stack([rng.multinomial(100, rng.dirichlet(c * theta[k])) for k in lab])
+    worth = {}
+    for m, x in counts.items():
+        c = dm_precision(x, lab)
+        worth[m] = 100 * (1 + c) / (100 + c)
+    assert worth["noisy"] < worth["mid"] < worth["clean"] < 100
+    floor = sorted(worth.values())[1]  # the median of three
+    plain = dispersion_targets(counts, lab, {}, every=True)
+    assert plain == {m: round(w) for m, w in worth.items()}
+    floored = dispersion_targets(counts, lab, {}, every=True, median_floor=True)
+    assert floored == {"noisy": round(floor), "mid": round(floor), "clean": round(worth["clean"])}
+    # never scaled up: a modality smaller than the floor is left whole
+    small = dict(counts, tiny=counts["noisy"][:, :8] // 20)
+    out = dispersion_targets(small, lab, {}, every=True, median_floor=True)
+    assert small["tiny"].sum(axis=1).mean() < min(out.values()) and "tiny" not in out
+
+
+def test_adaptive_is_dispersion_when_the_sizes_differ_tenfold():
+    from mhdp.model import MHDP
+
+    ds = _lopsided(precision=20.0)
+    a = MHDP(n_iter=30, random_state=0).fit(ds)
+    b = MHDP(n_iter=30, balance="dispersion", random_state=0).fit(ds)
+    assert a.balance_ == b.balance_ and a.balance_["big"] is not None
+    np.testing.assert_array_equal(a.category_counts_, b.category_counts_)

@@ -119,7 +119,7 @@ def test_actions_from_modalities_toml_reach_the_planner(tmp_path, capsys):
         (["fit", "/no/such/dir", "-o", "x.npz"], "no such"),
         (["fit", ".", "-o", "x.npz", "--resample", "v=abc"], "--resample"),
         (["fit", ".", "-o", "x.npz", "--weights", "m1=1,m1=2"], "given twice"),
-        (["fit", ".", "-o", "x.npz", "--balance", "bogus"], "none of dispersion"),
+        (["fit", ".", "-o", "x.npz", "--balance", "bogus"], "none of adaptive, dispersion, worth-median"),
         (["fit", ".", "-o", "x.npz", "--split-merge", "x"], "--split-merge"),
         (["fit", ".", "-o", "x.npz", "--variables", "many"], "none of auto"),
         (["fit", ".", "-o", "/dev/null"], "not a regular file"),

@@ -171,7 +171,7 @@ def test_temper_errors(monkeypatch):
 
 def test_save_load_keeps_temperatures(tmp_path):
     ds = _planted(2, n_obj=40)
-    model = MHDP(n_iter=10, random_state=0, temper={"dup": 0.25, "h": 0.5}).fit(ds)
+    model = MHDP(n_iter=10, random_state=0, temper={"dup": 0.25, "h": 0.5}, balance="dispersion").fit(ds)
     path = model.save(tmp_path / "m.npz")
     with np.load(path, allow_pickle=False) as f:
         meta = json.loads(str(f["meta"]))
@@ -183,7 +183,7 @@ def test_save_load_keeps_temperatures(tmp_path):
     obs = {m: ds.counts[m][3] for m in ds.modalities}
     np.testing.assert_array_equal(back.recognize(obs, 200, random_state=1).samples,
                                   model.recognize(obs, 200, random_state=1).samples)
-    plain = MHDP(n_iter=10, random_state=0).fit(ds).save(tmp_path / "p.npz")
+    plain = MHDP(n_iter=10, random_state=0, balance="dispersion").fit(ds).save(tmp_path / "p.npz")
     with np.load(plain, allow_pickle=False) as f:
         meta_plain = json.loads(str(f["meta"]))
     assert meta_plain["format_version"] == 3 and "temper" not in meta_plain  # untempered: readable by format-3 readers

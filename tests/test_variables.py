@@ -276,7 +276,8 @@ def test_balance_leaves_variables_whole_and_counts_them_in_the_median():
 
 def test_save_load_keeps_variables(tmp_path):
     ds = _data()
-    model = MHDP(n_iter=10, random_state=0).fit(ds)
+    # balance="dispersion": a rule older readers know, so the file is format 3 (the default "adaptive" makes it 5)
+    model = MHDP(n_iter=10, random_state=0, balance="dispersion").fit(ds)
     path = model.save(tmp_path / "m.npz")
     with np.load(path, allow_pickle=False) as f:
         meta = json.loads(str(f["meta"]))
@@ -286,7 +287,7 @@ def test_save_load_keeps_variables(tmp_path):
     obs = {"q": ds.counts["q"][0], "h": ds.counts["h"][0]}
     np.testing.assert_array_equal(back.recognize(obs, 200, random_state=1).samples,
                                   model.recognize(obs, 200, random_state=1).samples)
-    plain = MHDP(n_iter=10, random_state=0, variables=None).fit(ds).save(tmp_path / "p.npz")
+    plain = MHDP(n_iter=10, random_state=0, variables=None, balance="dispersion").fit(ds).save(tmp_path / "p.npz")
     with np.load(plain, allow_pickle=False) as f:
         meta = json.loads(str(f["meta"]))
     assert meta["format_version"] == 2 and "variables" not in meta   # readable by format-2 readers

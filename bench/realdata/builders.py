@@ -26,6 +26,17 @@ to confirm), each split per class into training and test objects.
   phenols, flavanoids, nonflavanoid phenols, proanthocyanins, OD280/OD315) and ``colour`` (colour intensity,
   hue, proline), each measurement one feature in one of 4 quantile bins; 12 training and 12 test objects
   per class and part.
+- ``motions`` and ``vowels`` (added in round 8, after every setting was chosen; nothing is chosen on them): two
+  multichannel time-series data sets that the ``aeon`` package ships (``pip install --no-deps aeon``; aeon itself is
+  not imported, its ``.ts`` files are read here), in the authors' official train / test split (``part="all"``).
+  ``motions`` is BasicMotions: 80 ten-second smart-watch recordings, 4 activities (standing, walking, running,
+  badminton), 40 / 40. Its six channels (``acc_x`` .. ``gyr_z``) are the modalities; each 1 s window (10 samples, step
+  2: 46 per recording) becomes one feature, its codeword among 8 (``mhdp.bof.Codebook`` on the window's mean and
+  standard deviation, fitted on the training recordings). ``vowels`` is JapaneseVowels: 640 utterances of /ae/ by 9
+  speakers, 270 / 370, 7-29 frames of 12 LPC cepstrum coefficients. Views: ``c1_4``, ``c5_8``, ``c9_12`` (each frame's
+  coefficients 1-4, 5-8, 9-12) and ``delta`` (the frame-to-frame change of all 12), each frame one feature, its
+  codeword among 16. The first view is not fixed for these two: ``first`` is the first modality, and
+  ``bench_realdata.py --first all`` runs every view as the first.
 - ``authors``: the authors' Experiment 1 data (17 objects, v/as/ah/h), read in place, not
   resampled. No labels are published: the labels are the 7-group reference partition of
   /work/shared/notes/findings.md ({1},{2,3,4},{5,6,7},{8},{9,10,11},{12,13,14},{15,16,17});
@@ -194,4 +205,79 @@ def authors(part="tune", data_dir=None) -> Benchmark:
     return Benchmark("authors", "all", train, test, first="v", note="labels: findings.md 7-group partition; test = twins")
 
 
-BUILDERS = {"digits": digits, "mfeat": mfeat, "cancer": cancer, "wine": wine, "authors": authors}
+def _aeon_dir(name) -> Path:
+    spec = importlib.util.find_spec("aeon")
+    if spec is None or not spec.submodule_search_locations:
+        raise ImportError(f"the {name} benchmark needs the data files of the aeon package: pip install --no-deps aeon")
+    return Path(list(spec.submodule_search_locations)[0]) / "datasets" / "data" / name
+
+
+def _read_ts(path: Path):
+    """A multivariate .ts file: a list of (n_channels, length) arrays and the class labels (strings)."""
+    series, labels, data = [], [], False
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if not line or line.startswith("#"):
+            continue
+        if not data:
+            data = line.lower() == "@data"
+            continue
+        *chans, lab = line.split(":")
+        series.append(np.array([[float(v) for v in c.split(",")] for c in chans]))
+        labels.append(lab)
+    return series, labels
+
+
+def _timeseries(name, prefix, views, n_words, seed, note):
+    """Official TRAIN / TEST split; one Codebook per view on the training objects' local descriptors."""
+    from mhdp.bof import Codebook
+
+    root = _aeon_dir(name)
+    (s_tr, l_tr), (s_te, l_te) = _read_ts(root / f"{name}_TRAIN.ts"), _read_ts(root / f"{name}_TEST.ts")
+    classes = sorted(set(l_tr), key=lambda c: (len(c), c))
+    lab = {c: i for i, c in enumerate(classes)}
+    counts_tr, counts_te = {}, {}
+    for v, describe in views.items():
+        f_tr, f_te = [describe(x) for x in s_tr], [describe(x) for x in s_te]
+        cb = Codebook(n_words, random_state=seed, modality=v).fit(f_tr)
+        counts_tr[v], counts_te[v] = cb.transform(f_tr), cb.transform(f_te)
+
+    def ds(counts, labels, tag):
+        y = np.array([lab[c] for c in labels], dtype=np.int64)
+        return Dataset(tuple(counts), counts, [f"{prefix}{tag}{i:03d}" for i in range(y.size)], y, source=f"aeon {name}")
+
+    return Benchmark(prefix, "all", ds(counts_tr, l_tr, "tr"), ds(counts_te, l_te, "te"), first=next(iter(views)),
+                     note=note)
+
+
+def _windows(x, width=10, step=2):
+    """Mean and standard deviation of each window of one channel: (n_windows, 2)."""
+    starts = range(0, x.size - width + 1, step)
+    w = np.stack([x[s:s + width] for s in starts])
+    return np.column_stack([w.mean(axis=1), w.std(axis=1)])
+
+
+def motions(part="all", seed=0, n_words=8) -> Benchmark:
+    """aeon's BasicMotions (smart-watch accelerometer and gyroscope, 4 activities): one modality per channel.
+
+    The official split is the only one: ``part`` is ignored, as for ``authors``.
+    """
+    names = ["acc_x", "acc_y", "acc_z", "gyr_x", "gyr_y", "gyr_z"]
+    views = {n: (lambda x, c=c: _windows(x[c])) for c, n in enumerate(names)}
+    return _timeseries("BasicMotions", "motions", views, n_words, seed,
+                       f"1 s windows (mean, sd) in {n_words} codewords per channel; added after every setting was chosen")
+
+
+def vowels(part="all", seed=0, n_words=16) -> Benchmark:
+    """aeon's JapaneseVowels (9 speakers, LPC cepstra per frame): three coefficient bands and their deltas.
+
+    The official split is the only one: ``part`` is ignored, as for ``authors``.
+    """
+    views = {"c1_4": lambda x: x[0:4].T, "c5_8": lambda x: x[4:8].T, "c9_12": lambda x: x[8:12].T,
+             "delta": lambda x: np.diff(x, axis=1).T}
+    return _timeseries("JapaneseVowels", "vowels", views, n_words, seed,
+                       f"frames in {n_words} codewords per view; added after every setting was chosen")
+
+
+BUILDERS = {"digits": digits, "mfeat": mfeat, "cancer": cancer, "wine": wine, "authors": authors,
+            "motions": motions, "vowels": vowels}

@@ -24,7 +24,15 @@ resampled every histogram at random to hand-set totals N^m. Here:
   worth: its Dirichlet-multinomial precision ``c`` (:func:`dm_precision`)
   gives an object of N features the information of N (1 + c) / (N + c)
   multinomial ones; a modality whose histograms vary no more than multinomial
-  noise is left whole;
+  noise is left whole. ``"worth"`` scales every modality to its worth, and
+  ``"worth-median"`` does so with a floor at the median of the modalities'
+  worths: one view whose pooled precision is low (a 5-bin haptic histogram that
+  is noisy for most categories yet sets one object apart) is not discounted far
+  below the others. ``"adaptive"`` (the default) is ``"dispersion"`` when the
+  modalities' sizes differ tenfold or more and ``"worth-median"`` when they do
+  not: modalities of comparable sizes whose histograms all vary a lot within a
+  category (windows of a motion sensor, frames of speech) otherwise split every
+  category by the objects' own quirks;
 * :func:`alpha0_ml` picks each modality's Dirichlet alpha0 by the marginal
   likelihood of the categories' pooled histograms (``MHDP(alpha0="ml")``);
 * :func:`one_per_variable` recognises a modality made of V variables, each
@@ -45,7 +53,7 @@ __all__ = ["BALANCE_RULES", "AUTO_RATIO", "ALPHA0_GRID", "round_to_total", "bala
            "variable_blocks", "temper_emissions", "CHANCE_SHAPE"]
 
 #: The named balancing rules of ``MHDP(balance=...)`` (the default first).
-BALANCE_RULES = ("dispersion", "worth", "auto")
+BALANCE_RULES = ("adaptive", "dispersion", "worth-median", "worth", "auto")
 #: ``balance="auto"`` balances when the largest mean feature count per object is at least this many times the smallest.
 AUTO_RATIO = 10.0
 #: The grid :func:`alpha0_ml` searches.
@@ -241,7 +249,7 @@ def dm_precision(counts, assign) -> float:
     return (A - observed) / (observed - E)
 
 
-def dispersion_targets(counts: dict, assign, base: dict, every: bool = False) -> dict:
+def dispersion_targets(counts: dict, assign, base: dict, every: bool = False, median_floor: bool = False) -> dict:
     """``balance="dispersion"``: each modality of ``base`` (:func:`balance_targets`) scaled down to at most its
     worth.
 
@@ -250,18 +258,27 @@ def dispersion_targets(counts: dict, assign, base: dict, every: bool = False) ->
     ``max(base[m], round(N (1 + c) / (N + c)))``, and is left whole (not
     listed) when that is at least N (in particular when c is infinite).
     With ``every`` (``balance="worth"``) every modality of ``counts`` is scaled
-    to its worth, with no floor but one feature.
+    to its worth, with no floor but one feature. With ``median_floor`` as well
+    (``balance="worth-median"``) every modality is scaled to its worth but not
+    below the median of the modalities' worths (nor above its own size): the
+    floor is in units of information, where ``"dispersion"``'s is in features.
     """
     out = {}
-    items = {m: (1 if every else base[m]) for m in (counts if every else base)}
-    for m, target in items.items():
+    worth = {}
+    for m in (counts if every else base):
         t = np.asarray(counts[m]).sum(axis=1)
         if not np.any(t > 0):
             continue
         mean = float(t[t > 0].mean())
         c = dm_precision(counts[m], assign)
-        worth = mean if not np.isfinite(c) else mean * (1.0 + c) / (mean + c)
-        total = max(int(target), int(round(worth)))
+        worth[m] = (mean, mean if not np.isfinite(c) else mean * (1.0 + c) / (mean + c))
+    if every and median_floor and worth:
+        floor = float(np.median([w for _, w in worth.values()]))
+        floors = {m: min(floor, mean) for m, (mean, _) in worth.items()}
+    else:
+        floors = {m: (1 if every else base[m]) for m in worth}
+    for m, (mean, w) in worth.items():
+        total = max(1, int(round(max(w, floors[m]))))
         if total < mean:
             out[m] = total
     return out

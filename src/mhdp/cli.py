@@ -136,7 +136,9 @@ def _rule_arg(text, flag, rules, example, number=int):
 
 
 def _balance_arg(text):
-    return _rule_arg(text, "--balance", ("dispersion", "worth", "auto"), "v=200,h=50")
+    from ._balance import BALANCE_RULES
+
+    return _rule_arg(text, "--balance", BALANCE_RULES, "v=200,h=50")
 
 
 def _temper_arg(text):
@@ -684,11 +686,13 @@ def _parser_fit(sub):
     f.add_argument("--weights", default=None, help="modality weights w^m: v=1,h=2")
     f.add_argument("--alpha0", default=None, help="Dirichlet alpha0: one number, v=2,h=1, or 'ml' (per modality, by the "
                    "marginal likelihood of a pilot fit's categories); default: modalities.toml, else 2")
-    f.add_argument("--balance", default="dispersion", help="modalities of very different sizes: 'dispersion' (default: "
-                   "when the sizes differ tenfold, those above the median size are scaled down, deterministically, as "
-                   "far as the spread of their histograms within a pilot fit's categories says their features are "
-                   "worth), 'worth' (every modality, big or small, scaled to its worth), 'auto' (big modalities scaled down to "
-                   "the median size), 'none', a cap N for every modality, or v=200,h=50")
+    f.add_argument("--balance", default="adaptive", help="modalities of very different sizes, and histograms that vary "
+                   "more than multinomial noise: 'adaptive' (default: 'dispersion' when the sizes differ tenfold, else "
+                   "'worth-median'), 'dispersion' (those above the median size scaled down, deterministically, as far "
+                   "as the spread of their histograms within a pilot fit's categories says their features are worth), "
+                   "'worth-median' (every modality scaled to its worth, none below the median worth), 'worth' (every "
+                   "modality scaled to its worth), 'auto' (big modalities scaled down to the median size), 'none', a "
+                   "cap N for every modality, or v=200,h=50")
     f.add_argument("--variables", default="auto", help="modalities made of several variables of their own bins, one "
                    "feature per variable (e.g. quantile bins): 'auto' (default: modalities.toml's variables, else "
                    "recognised from the data), 'none' (one categorical per modality, the paper's model), a number, or "

@@ -46,6 +46,7 @@ its validation, recognition results and model files.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import io as _stdio
 import json
@@ -69,7 +70,7 @@ from .util import atomic_write_bytes
 __all__ = ["MHDP", "Recognition", "FORMAT_VERSION", "MAX_PARAMETER"]
 
 #: Version of the model file format written by :meth:`MHDP.save` (1: before ``seed`` and ``log_joint``).
-FORMAT_VERSION = 4
+FORMAT_VERSION = 5
 #: Largest accepted lam, gamma, alpha0 and weight (larger values overflow the sampler's products).
 MAX_PARAMETER = 1e6
 _U32 = 2**32 - 1
@@ -222,6 +223,18 @@ def _memory_budget() -> int:
         return 8 * 2**30
 
 
+def _check_fit_memory(n_tok: int, n_jobs: int, what: str = "") -> None:
+    """Refuse a fit (or a pilot fit, ``what``) of ``n_tok`` features, ``n_jobs`` chains at a time, that would need more
+    memory than :func:`_memory_budget` allows (InputError, before anything is allocated)."""
+    need = n_tok * _FIT_BYTES_PER_TOKEN * n_jobs
+    if need > _memory_budget():
+        raise InputError(
+            f"{n_tok} features would need about {_gib(need)} of memory"
+            f"{f' ({n_jobs} chains at a time)' if n_jobs > 1 else ''}{f' for {what}' if what else ''}, more than the "
+            f"{_gib(_memory_budget())} allowed: resample the histograms to fewer features (resample=N^m)"
+            f"{' or run fewer chains at a time (n_jobs)' if n_jobs > 1 else ''}")
+
+
 def _gib(nbytes) -> str:
     return f"{nbytes / 2**30:.3g} GiB"
 
@@ -322,8 +335,9 @@ class MHDP(BaseEstimator):
         Chains run at the same time, in threads (the compiled sweeps release
         the GIL). None: ``min(n_chains, os.cpu_count())``; -1: all cores.
         The result does not depend on it.
-    balance : "dispersion", "auto", int, dict or None, default="dispersion"
-        Modalities of very different sizes (those without ``resample``).
+    balance : "adaptive", "dispersion", "worth-median", "worth", "auto", int, dict or None, default="adaptive"
+        Modalities of very different sizes (those without ``resample``), and
+        histograms that vary more within a category than multinomial noise.
         ``"auto"``: when the modalities' mean sizes differ tenfold, those above
         the median size are scaled down to it (deterministic largest-remainder
         rounding, :mod:`mhdp._balance`). ``"dispersion"``: the same, but a big
@@ -332,8 +346,12 @@ class MHDP(BaseEstimator):
         histograms vary around their categories like a Dirichlet-multinomial
         of precision c keeps N (1 + c) / (N + c) of its N features per object
         (at least the median size; all of them when they vary no more than
-        multinomial noise). ``"worth"``: every modality, small ones too, scaled
-        to its worth (no floor). An int caps every modality, a dict sets a total
+        multinomial noise); with sizes within tenfold it does nothing.
+        ``"worth"``: every modality, small ones too, scaled to its worth (no
+        floor). ``"worth-median"``: every modality scaled to its worth, but
+        none below the median of the modalities' worths. ``"adaptive"``:
+        ``"dispersion"`` when the sizes differ tenfold or more, else
+        ``"worth-median"``. An int caps every modality, a dict sets a total
         per modality, None leaves the counts alone. Scaled in training and
         for new objects alike, never up.
     split_merge : int, default=20
@@ -451,7 +469,7 @@ class MHDP(BaseEstimator):
         hyper_prior: tuple = (1.0, 1.0),
         random_state=None,
         progress: bool = False,
-        balance="dispersion",
+        balance="adaptive",
         n_chains: int = 1,
         n_jobs=None,
         split_merge: int = 20,
@@ -567,13 +585,7 @@ class MHDP(BaseEstimator):
         n_tok = int(tot.sum())
         n_chains = cfg.n_chains
         n_jobs = min(cfg.n_jobs, n_chains)
-        need = n_tok * _FIT_BYTES_PER_TOKEN * n_jobs
-        if need > _memory_budget():
-            raise InputError(
-                f"{n_tok} features would need about {_gib(need)} of memory"
-                f"{f' ({n_jobs} chains at a time)' if n_jobs > 1 else ''}, more than the "
-                f"{_gib(_memory_budget())} allowed: resample the histograms to fewer features (resample=N^m)"
-                f"{' or run fewer chains at a time (n_jobs)' if n_jobs > 1 else ''}")
+        _check_fit_memory(n_tok, n_jobs)
         wvec = np.array([cfg.weights[m] for m in mods], dtype=np.float64)
         if cfg.alpha0_ml:
             cfg = dataclasses.replace(cfg, alpha0=self._pilot_alpha0(counts, mods, cfg, rng))
@@ -635,8 +647,10 @@ class MHDP(BaseEstimator):
         ``balance`` applies to modalities without ``resample``: ``"auto"`` is
         :func:`mhdp._balance.balance_targets` (when the modalities' sizes
         differ tenfold or more, those above the median size are scaled down to
-        it), ``"dispersion"`` / ``"worth"`` refine it by a pilot fit
-        (:func:`mhdp._balance.dispersion_targets`), an int a cap for every
+        it), ``"dispersion"`` / ``"worth"`` / ``"worth-median"`` refine it by a pilot fit
+        (:func:`mhdp._balance.dispersion_targets`), ``"adaptive"`` is
+        ``"dispersion"`` when that rule scales something and ``"worth-median"``
+        otherwise, an int a cap for every
         modality, a dict per modality, None nothing. Histograms are only ever scaled *down* (largest-remainder
         rounding, deterministic), in training and for new objects alike; the
         IG's virtual observations have the median features a training object
@@ -654,9 +668,14 @@ class MHDP(BaseEstimator):
                 raise InputError(f"balance must be one of {', '.join(map(repr, BALANCE_RULES))}, None, a positive "
                                  f"integer or a per-modality dict, got {b!r}")
             target = {m: t for m, t in balance_targets(sized).items() if m in free}
-            if (b == "dispersion" and target) or (b == "worth" and free):
-                target = dispersion_targets(free, self._pilot_assign(counts, target, cfg, rng), target,
-                                            every=b == "worth")
+            if b == "adaptive":  # lopsided sizes: "dispersion"; comparable ones: "worth-median"
+                b = "dispersion" if target else "worth-median"
+            if (b == "dispersion" and target) or (b in ("worth", "worth-median") and free):
+                # "worth-median" runs its pilot on a copy of the stream: a fit that scales nothing is then bit for
+                # bit the fit with balance=None (the pilot runs on every data set, not only on lopsided ones)
+                pilot_rng = copy.deepcopy(rng) if b == "worth-median" else rng
+                target = dispersion_targets(free, self._pilot_assign(counts, target, cfg, pilot_rng), target,
+                                            every=b != "dispersion", median_floor=b == "worth-median")
         elif isinstance(b, Mapping):
             unknown = set(b) - set(mods)
             if unknown:
@@ -682,13 +701,14 @@ class MHDP(BaseEstimator):
         """The training argmax of a pilot fit (a quarter of the sweeps, at least 20) of the (J, d_m) count
         matrices ``mats`` of modalities ``mods``, Dirichlet parameters ``alpha0``, the fit's other settings."""
         pilot = dataclasses.replace(cfg, n_iter=max(20, cfg.n_iter // 4))
+        _check_fit_memory(int(sum(int(np.asarray(x).sum()) for x in mats)), 1, what="the balancing's pilot fit")
         st = TrainState.from_counts(*_state_inputs(mats, mods, [cfg.weights[m] for m in mods], alpha0, cfg.variables),
                                     rng)
         self._run_sweeps(st, rng, pilot)
         return np.argmax(st.categories()[2], axis=1)
 
     def _pilot_assign(self, counts, target, cfg, rng) -> np.ndarray:
-        """``balance="dispersion"`` / ``"worth"``: the pilot categories of the counts scaled down to ``target``."""
+        """``balance="dispersion"`` / ``"worth"`` / ``"worth-median"``: the pilot categories of the counts scaled down to ``target``."""
         mods = list(counts)
         mats = [round_to_total(counts[m], target[m], up=False) if m in target else counts[m] for m in mods]
         return self._pilot_categories(mats, mods, [cfg.alpha0[m] for m in mods], cfg, rng)
@@ -1026,8 +1046,10 @@ class MHDP(BaseEstimator):
         tempered = any(float(t) != 1.0 for t in temper.values())
         meta = {
             "format": "mhdp-model",
-            # format 4 only with temperatures, 3 with variables: other files stay readable by older readers
-            "format_version": FORMAT_VERSION if tempered else 3 if any(variables.values()) else 2,
+            # format 5 only for the balance rules added with it (their name is in the params), 4 with temperatures, 3 with
+            # variables: other files stay readable by older readers
+            "format_version": (FORMAT_VERSION if self.balance in ("adaptive", "worth-median") else 4 if tempered
+                               else 3 if any(variables.values()) else 2),
             "mhdp_version": __version__,
             "params": self._json_params(),
             "seed": getattr(self, "seed_", None),
