@@ -96,12 +96,18 @@ def test_auto_balance_recovers_what_a_huge_modality_hides(tmp_path):
     np.testing.assert_array_equal(loaded.prepare_observation({"big": ds.counts["big"][0]})["big"], obs["big"])
 
 
-def test_comparable_modalities_are_left_alone(small_data):
+@pytest.mark.parametrize("n_iter, hyper", [(5, False), (100, False), (60, True)])
+def test_comparable_modalities_are_left_alone(small_data, n_iter, hyper):
     from mhdp.model import MHDP
 
-    a = MHDP(n_iter=5, random_state=0).fit(small_data)
-    b = MHDP(n_iter=5, balance=None, random_state=0).fit(small_data)
+    # multinomial histograms of comparable sizes: the default's pilot ("worth-median") scales nothing, and the fit is
+    # the balance=None fit bit for bit, whether it goes on from the pilot's sweeps (n_iter >= 20 pilot sweeps) or
+    # starts afresh (n_iter = 5), with the concentrations resampled or not
+    a = MHDP(n_iter=n_iter, resample_hyper=hyper, random_state=0).fit(small_data)
+    b = MHDP(n_iter=n_iter, resample_hyper=hyper, balance=None, random_state=0).fit(small_data)
     np.testing.assert_array_equal(a.category_counts_, b.category_counts_)
+    np.testing.assert_array_equal(a.log_joint_, b.log_joint_)
+    assert a.lam_ == b.lam_ and a.gamma_ == b.gamma_
     assert all(v is None for v in a.balance_.values())
 
 

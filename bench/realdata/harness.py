@@ -113,7 +113,8 @@ def fit_candidate(c: Candidate, train: Dataset, n_iter: int, seed: int, authors:
     nm = PAPER_RESAMPLE if (authors and c.paper_authors) else target_counts(train, c.rule)
     transform = lambda o: o  # noqa: E731
     # the paper's model (one categorical per modality) under every hand-made candidate, as before variables existed
-    kw = dict(lam=c.lam, gamma=c.gamma, resample_hyper=c.hyper, variables=None)
+    # and the library's balance rule of the time they were measured ("dispersion", the default until round 8)
+    kw = dict(lam=c.lam, gamma=c.gamma, resample_hyper=c.hyper, variables=None, balance="dispersion")
     data = train
     if c.balance == "resample":
         kw["resample"] = {m: v for m, v in nm.items() if v is not None} or None

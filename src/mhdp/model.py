@@ -223,6 +223,21 @@ def _memory_budget() -> int:
         return 8 * 2**30
 
 
+@dataclasses.dataclass
+class _PilotRun:
+    """A pilot fit's state, its random stream after it, its sweeps, final concentrations and traces."""
+
+    state: TrainState
+    rng: np.random.Generator
+    n_iter: int
+    lam: float
+    gamma: float
+    traces: tuple
+
+    def argmax(self) -> np.ndarray:
+        return np.argmax(self.state.categories()[2], axis=1)
+
+
 def _check_fit_memory(n_tok: int, n_jobs: int, what: str = "") -> None:
     """Refuse a fit (or a pilot fit, ``what``) of ``n_tok`` features, ``n_jobs`` chains at a time, that would need more
     memory than :func:`_memory_budget` allows (InputError, before anything is allocated)."""
@@ -576,7 +591,7 @@ class MHDP(BaseEstimator):
         if any(v is not None for v in cfg.resample.values()):
             counts = {m: (resample_counts(counts[m], cfg.resample[m], rng) if cfg.resample[m] is not None else counts[m])
                       for m in mods}
-        balance, features = self._balance_plan(counts, cfg, rng)
+        balance, features, pilot = self._balance_plan(counts, cfg, rng)
         counts = {m: round_to_total(counts[m], balance[m], up=False) if balance[m] is not None else counts[m] for m in mods}
         tot = sum(counts[m].sum(axis=1) for m in mods)
         if np.any(tot == 0):
@@ -591,7 +606,15 @@ class MHDP(BaseEstimator):
             cfg = dataclasses.replace(cfg, alpha0=self._pilot_alpha0(counts, mods, cfg, rng))
         avec = np.array([cfg.alpha0[m] for m in mods], dtype=np.float64)
         mats, wvec, avec = _state_inputs([counts[m] for m in mods], mods, wvec, avec, cfg.variables)
-        if n_chains == 1:
+        # the "worth-median" pilot ran on these very counts from a copy of this stream, and scaled nothing: its
+        # sweeps are this fit's first sweeps, bit for bit, so the fit goes on from them
+        if (pilot is not None and n_chains == 1 and not cfg.alpha0_ml and pilot.n_iter <= cfg.n_iter
+                and all(balance[m] is None for m in mods)):
+            st, rng = pilot.state, pilot.rng
+            lam, gamma, traces = self._run_sweeps(st, rng, cfg, start=pilot)
+            chains = [(st.categories(), lam, gamma, traces, int(st.total_tables[0]))]
+            del st
+        elif n_chains == 1:
             st = TrainState.from_counts(mats, wvec, avec, rng)
             lam, gamma, traces = self._run_sweeps(st, rng, cfg)
             chains = [(st.categories(), lam, gamma, traces, int(st.total_tables[0]))]
@@ -642,7 +665,8 @@ class MHDP(BaseEstimator):
         return self
 
     def _balance_plan(self, counts, cfg, rng):
-        """(balance_, features_): the total each modality is rounded to (None: left alone), and N^m for the IG.
+        """(balance_, features_, pilot): the total each modality is rounded to (None: left alone), N^m for the IG,
+        and the ``"worth-median"`` pilot run on the unscaled counts (a :class:`_PilotRun`, else None).
 
         ``balance`` applies to modalities without ``resample``: ``"auto"`` is
         :func:`mhdp._balance.balance_targets` (when the modalities' sizes
@@ -658,6 +682,7 @@ class MHDP(BaseEstimator):
         """
         mods = list(counts)
         b = self.balance
+        pilot = None
         sized = {m: counts[m] for m in mods if cfg.resample[m] is None}
         # modalities of several variables count towards the median size but are never scaled (one feature each)
         free = {m: c for m, c in sized.items() if not cfg.variables.get(m)}
@@ -673,9 +698,12 @@ class MHDP(BaseEstimator):
             if (b == "dispersion" and target) or (b in ("worth", "worth-median") and free):
                 # "worth-median" runs its pilot on a copy of the stream: a fit that scales nothing is then bit for
                 # bit the fit with balance=None (the pilot runs on every data set, not only on lopsided ones)
+                keep = b == "worth-median" and not target  # a pilot on the fit's own counts: kept for the fit
                 pilot_rng = copy.deepcopy(rng) if b == "worth-median" else rng
-                target = dispersion_targets(free, self._pilot_assign(counts, target, cfg, pilot_rng), target,
-                                            every=b != "dispersion", median_floor=b == "worth-median")
+                assign, run = self._pilot_assign(counts, target, cfg, pilot_rng)
+                pilot = run if keep else None
+                target = dispersion_targets(free, assign, target, every=b != "dispersion",
+                                            median_floor=b == "worth-median")
         elif isinstance(b, Mapping):
             unknown = set(b) - set(mods)
             if unknown:
@@ -695,23 +723,30 @@ class MHDP(BaseEstimator):
             t = t[t > 0]
             med = int(np.median(t)) if t.size else 0
             features[m] = min(med, balance[m]) if balance[m] is not None else None
-        return balance, features
+        return balance, features, pilot
 
-    def _pilot_categories(self, mats, mods, alpha0, cfg, rng) -> np.ndarray:
-        """The training argmax of a pilot fit (a quarter of the sweeps, at least 20) of the (J, d_m) count
-        matrices ``mats`` of modalities ``mods``, Dirichlet parameters ``alpha0``, the fit's other settings."""
+    def _pilot_run(self, mats, mods, alpha0, cfg, rng) -> "_PilotRun":
+        """A pilot fit (a quarter of the sweeps, at least 20) of the (J, d_m) count matrices ``mats`` of modalities
+        ``mods``, Dirichlet parameters ``alpha0``, the fit's other settings."""
         pilot = dataclasses.replace(cfg, n_iter=max(20, cfg.n_iter // 4))
         _check_fit_memory(int(sum(int(np.asarray(x).sum()) for x in mats)), 1, what="the balancing's pilot fit")
-        st = TrainState.from_counts(*_state_inputs(mats, mods, [cfg.weights[m] for m in mods], alpha0, cfg.variables),
-                                    rng)
-        self._run_sweeps(st, rng, pilot)
-        return np.argmax(st.categories()[2], axis=1)
+        wvec = np.array([cfg.weights[m] for m in mods], dtype=np.float64)
+        st = TrainState.from_counts(*_state_inputs(mats, mods, wvec, np.asarray(alpha0, dtype=np.float64),
+                                                   cfg.variables), rng)
+        lam, gamma, traces = self._run_sweeps(st, rng, pilot)
+        return _PilotRun(st, rng, pilot.n_iter, lam, gamma, traces)
 
-    def _pilot_assign(self, counts, target, cfg, rng) -> np.ndarray:
-        """``balance="dispersion"`` / ``"worth"`` / ``"worth-median"``: the pilot categories of the counts scaled down to ``target``."""
+    def _pilot_categories(self, mats, mods, alpha0, cfg, rng) -> np.ndarray:
+        """The training argmax of a pilot fit (:meth:`_pilot_run`)."""
+        return self._pilot_run(mats, mods, alpha0, cfg, rng).argmax()
+
+    def _pilot_assign(self, counts, target, cfg, rng):
+        """``balance="dispersion"`` / ``"worth"`` / ``"worth-median"``: the pilot categories of the counts scaled
+        down to ``target``, and the pilot run."""
         mods = list(counts)
         mats = [round_to_total(counts[m], target[m], up=False) if m in target else counts[m] for m in mods]
-        return self._pilot_categories(mats, mods, [cfg.alpha0[m] for m in mods], cfg, rng)
+        run = self._pilot_run(mats, mods, [cfg.alpha0[m] for m in mods], cfg, rng)
+        return run.argmax(), run
 
     def _pilot_alpha0(self, counts, mods, cfg, rng) -> dict:
         """``alpha0="ml"``: a pilot fit with alpha0 2, then each modality's alpha0 by the marginal likelihood of
@@ -757,22 +792,28 @@ class MHDP(BaseEstimator):
             if bar is not None:
                 bar.close()
 
-    def _run_sweeps(self, st, rng, cfg, tick=None):
+    def _run_sweeps(self, st, rng, cfg, tick=None, start=None):
         """``n_iter`` sweeps (and concentration updates); returns the final lam, gamma and the traces.
 
-        ``tick(st)``, when given, is called after each sweep (and no progress bar is shown).
+        ``tick(st)``, when given, is called after each sweep (and no progress bar is shown). ``start``, a
+        :class:`_PilotRun` of ``st`` and ``rng``, holds the first sweeps already run: the others follow.
         """
         lam, gamma = cfg.lam, cfg.gamma
         trace = np.empty(cfg.n_iter)
         lam_trace = np.empty(cfg.n_iter)
         gamma_trace = np.empty(cfg.n_iter)
+        done = 0
+        if start is not None:
+            done, lam, gamma = start.n_iter, start.lam, start.gamma
+            for out, part in zip((trace, lam_trace, gamma_trace), start.traces):
+                out[:done] = part
         bar = None
         if self.progress and tick is None:
             from tqdm.auto import tqdm
 
-            bar = tqdm(total=cfg.n_iter, desc="Gibbs sweeps", unit="sweep", leave=False, disable=None)
+            bar = tqdm(total=cfg.n_iter, initial=done, desc="Gibbs sweeps", unit="sweep", leave=False, disable=None)
         try:
-            for i in range(cfg.n_iter):
+            for i in range(done, cfg.n_iter):
                 st.sweep(rng, lam, gamma, split_merge=cfg.split_merge)
                 if self.resample_hyper:
                     lam, gamma = st.resample_concentrations(rng, lam, gamma, *cfg.hyper)
