@@ -198,6 +198,7 @@ def _overdispersed(seed, precision, n_classes=4, per_class=10, n_modalities=4, n
 def test_adaptive_balance_recovers_classes_that_overdispersion_splits(seed, tmp_path):
     from sklearn.metrics import adjusted_rand_score
 
+    from mhdp.errors import ModelFileError
     from mhdp.model import MHDP
 
     ds = _overdispersed(seed, precision=20.0)
@@ -214,7 +215,13 @@ def test_adaptive_balance_recovers_classes_that_overdispersion_splits(seed, tmp_
     with np.load(path, allow_pickle=False) as f:  # a rule older readers do not know: format 5, which they refuse
         assert json.loads(str(f["meta"]))["format_version"] == 5
     loaded = MHDP.load(path)
-    assert loaded.balance_ == new.balance_
+    assert loaded.balance_ == new.balance_ and loaded.balance_rule_ == new.balance_rule_ == "worth-median"
+    with np.load(path, allow_pickle=False) as f:  # a file naming "adaptive" as the rule applied is refused
+        arrays = {k: f[k] for k in f.files}
+    meta = json.loads(str(arrays.pop("meta")))
+    np.savez(tmp_path / "bad.npz", **arrays, meta=np.array(json.dumps(dict(meta, balance_rule="adaptive"))))
+    with pytest.raises(ModelFileError, match="balance_rule"):
+        MHDP.load(tmp_path / "bad.npz")
     x = {m: ds.counts[m][0] for m in ds.modalities}
     np.testing.assert_array_equal(loaded.recognize(x, random_state=1).posterior, new.recognize(x, random_state=1).posterior)
 
@@ -252,4 +259,5 @@ def test_adaptive_is_dispersion_when_the_sizes_differ_tenfold():
     a = MHDP(n_iter=30, random_state=0).fit(ds)
     b = MHDP(n_iter=30, balance="dispersion", random_state=0).fit(ds)
     assert a.balance_ == b.balance_ and a.balance_["big"] is not None
+    assert a.balance_rule_ == b.balance_rule_ == "dispersion"
     np.testing.assert_array_equal(a.category_counts_, b.category_counts_)

@@ -255,7 +255,7 @@ def test_fit_an_ensemble_writes_the_models_of_fit_ensemble(data_dir, tmp_path, c
     assert "is a directory" in capsys.readouterr().err and not (tmp_path / "x.npz").exists()
 
 
-def test_fit_balance_and_split_merge_options_reach_the_model(data_dir, tmp_path):
+def test_fit_balance_and_split_merge_options_reach_the_model(data_dir, tmp_path, capsys):
     from mhdp.model import MHDP
 
     p = tmp_path / "m.npz"
@@ -271,6 +271,15 @@ def test_fit_balance_and_split_merge_options_reach_the_model(data_dir, tmp_path)
     assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "5", "--balance", "dispersion", "-q"]) == 0
     assert MHDP.load(p).get_params()["split_merge"] == MHDP().split_merge  # the library's default
     assert main(["fit", str(data_dir), "-o", str(p), "--split-merge", "-1", "-q"]) == 2
+    # the default "adaptive" says which rule it applied, in text and JSON, and keeps saying it after a reload
+    assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "25", "-q"]) == 0
+    capsys.readouterr()
+    assert main(["info", str(p), "--json", "-"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["balance_rule"] == "adaptive" and info["balance_applied"] in ("dispersion", "worth-median")
+    assert info["balance_applied"] == MHDP.load(p).balance_rule_
+    assert main(["info", str(p)]) == 0
+    assert f"balance adaptive ({info['balance_applied']} here)" in capsys.readouterr().out
 
 
 def test_fit_variables_option_reaches_the_model(tmp_path, capsys):

@@ -352,6 +352,7 @@ def _info_doc(model) -> dict:
     doc["balance"] = getattr(model, "balance_", None)
     params = model.get_params()
     doc["balance_rule"] = params["balance"] if isinstance(params["balance"], str) or params["balance"] is None else "totals"
+    doc["balance_applied"] = getattr(model, "balance_rule_", None)  # "adaptive" resolved: the rule this fit applied
     doc["split_merge"] = int(params["split_merge"])
     return doc
 
@@ -377,7 +378,11 @@ def cmd_info(args):
         print("actions: " + "; ".join(f"{_safe(a)} = {'+'.join(map(_safe, v))}" for a, v in model.actions_.items()))
     tail = f", final log joint {doc['final_log_joint']:.1f} after {doc['n_iter']} sweeps" if doc["final_log_joint"] is not None else ""
     print(f"lambda {model.lam_:.4g}, gamma {model.gamma_:.4g}, {model.n_tables_} tables{tail}; seed {doc['seed']}")
-    print(f"balance {doc['balance_rule'] or 'none'}; split-merge proposals per sweep {doc['split_merge']}")
+    applied = doc["balance_applied"]
+    rule = doc["balance_rule"] or "none"
+    if applied is not None and applied != rule:
+        rule += f" ({applied} here)"
+    print(f"balance {rule}; split-merge proposals per sweep {doc['split_merge']}")
     if "ari" in doc:
         print(f"agreement with the training labels: ARI {doc['ari']:.3f}, NMI {doc['nmi']:.3f}")
         print("evidence for the labels' partition over the categories found, per modality (nats; < 0: the modality "

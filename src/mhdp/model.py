@@ -454,6 +454,11 @@ class MHDP(BaseEstimator):
         (used by :class:`mhdp.active.ActivePerception` when none are given).
     temper_ : dict
         Modality -> the likelihood temperature tau^m the emissions were flattened with (1.0: none).
+    balance_ : dict
+        Modality -> the total its histograms were rounded to (None: left whole), in training and for new objects.
+    balance_rule_ : str or None
+        The named balance rule the fit applied (``"adaptive"`` resolved to ``"dispersion"`` or ``"worth-median"``;
+        None for an int, a dict or None).
     n_chains_ : int
         Number of training chains run.
     best_chain_ : int
@@ -591,7 +596,7 @@ class MHDP(BaseEstimator):
         if any(v is not None for v in cfg.resample.values()):
             counts = {m: (resample_counts(counts[m], cfg.resample[m], rng) if cfg.resample[m] is not None else counts[m])
                       for m in mods}
-        balance, features, pilot = self._balance_plan(counts, cfg, rng)
+        balance, features, pilot, rule = self._balance_plan(counts, cfg, rng)
         counts = {m: round_to_total(counts[m], balance[m], up=False) if balance[m] is not None else counts[m] for m in mods}
         tot = sum(counts[m].sum(axis=1) for m in mods)
         if np.any(tot == 0):
@@ -640,6 +645,7 @@ class MHDP(BaseEstimator):
         self.alpha0_ = dict(cfg.alpha0)
         self.resample_ = dict(cfg.resample)
         self.balance_ = balance
+        self.balance_rule_ = rule
         self.features_ = features
         self.variables_ = {m: cfg.variables.get(m) for m in mods}
         self.lam_ = float(lam)
@@ -665,8 +671,9 @@ class MHDP(BaseEstimator):
         return self
 
     def _balance_plan(self, counts, cfg, rng):
-        """(balance_, features_, pilot): the total each modality is rounded to (None: left alone), N^m for the IG,
-        and the ``"worth-median"`` pilot run on the unscaled counts (a :class:`_PilotRun`, else None).
+        """(balance_, features_, pilot, balance_rule_): the total each modality is rounded to (None: left alone),
+        N^m for the IG, the ``"worth-median"`` pilot run on the unscaled counts (a :class:`_PilotRun`, else None),
+        and the named rule applied (``"adaptive"`` resolved; None for an int, a dict or None).
 
         ``balance`` applies to modalities without ``resample``: ``"auto"`` is
         :func:`mhdp._balance.balance_targets` (when the modalities' sizes
@@ -682,7 +689,7 @@ class MHDP(BaseEstimator):
         """
         mods = list(counts)
         b = self.balance
-        pilot = None
+        pilot = rule = None
         sized = {m: counts[m] for m in mods if cfg.resample[m] is None}
         # modalities of several variables count towards the median size but are never scaled (one feature each)
         free = {m: c for m, c in sized.items() if not cfg.variables.get(m)}
@@ -695,6 +702,7 @@ class MHDP(BaseEstimator):
             target = {m: t for m, t in balance_targets(sized).items() if m in free}
             if b == "adaptive":  # lopsided sizes: "dispersion"; comparable ones: "worth-median"
                 b = "dispersion" if target else "worth-median"
+            rule = b
             if (b == "dispersion" and target) or (b in ("worth", "worth-median") and free):
                 # "worth-median" runs its pilot on a copy of the stream: a fit that scales nothing is then bit for
                 # bit the fit with balance=None (the pilot runs on every data set, not only on lopsided ones)
@@ -723,7 +731,7 @@ class MHDP(BaseEstimator):
             t = t[t > 0]
             med = int(np.median(t)) if t.size else 0
             features[m] = min(med, balance[m]) if balance[m] is not None else None
-        return balance, features, pilot
+        return balance, features, pilot, rule
 
     def _pilot_run(self, mats, mods, alpha0, cfg, rng) -> "_PilotRun":
         """A pilot fit (a quarter of the sweeps, at least 20) of the (J, d_m) count matrices ``mats`` of modalities
@@ -1101,6 +1109,7 @@ class MHDP(BaseEstimator):
             "resample": self.resample_,
             "balance": getattr(self, "balance_", None),
             "features": getattr(self, "features_", None),
+            "balance_rule": getattr(self, "balance_rule_", None),
             "lam": self.lam_,
             "gamma": self.gamma_,
             "n_tables": self.n_tables_,
@@ -1182,6 +1191,10 @@ class MHDP(BaseEstimator):
         model.alpha0_ = dict(meta["alpha0"])
         model.resample_ = dict(meta["resample"])
         model.balance_ = meta.get("balance") or {m: None for m in model.modalities_}
+        # files before "adaptive" hold no balance_rule: the rule was the named one of the params, if any
+        rule = meta.get("balance_rule")
+        pb = model.balance
+        model.balance_rule_ = rule if rule is not None else (pb if isinstance(pb, str) and pb != "adaptive" else None)
         model.features_ = meta.get("features") or {m: None for m in model.modalities_}
         model.variables_ = meta.get("variables") or {m: None for m in model.modalities_}
         model.temper_ = meta.get("temper") or {m: 1.0 for m in model.modalities_}
@@ -1223,8 +1236,9 @@ MAX_MEMBER_BYTES = 2**30
 _MAX_META_BYTES = 2**28
 _META_KEYS = {"format", "format_version", "mhdp_version", "params", "seed", "modalities", "dims", "weights",
               "alpha0", "resample", "lam", "gamma", "n_tables", "object_ids", "actions", "balance", "features",
-              "chains", "variables", "temper"}
-_META_OPTIONAL = {"mhdp_version", "seed", "actions", "balance", "features", "chains", "variables", "temper"}
+              "chains", "variables", "temper", "balance_rule"}
+_META_OPTIONAL = {"mhdp_version", "seed", "actions", "balance", "features", "chains", "variables", "temper",
+                  "balance_rule"}
 _ARRAY_KINDS = {  # member -> accepted dtype kinds, dtype it is converted to
     "category_counts": ("iuf", np.float64),
     "category_tables": ("iu", np.int64),
@@ -1444,6 +1458,11 @@ def _check_meta_values(meta, mods):
             raise InputError(f"{key!r} must give a value (or null) for each modality {list(mods)}")
         out[key] = {m: (None if x is None else check_int(f"{key}[{m!r}]", x, minimum=0 if key == "features" else 1,
                                                           maximum=10**7)) for m, x in v.items()}
+    v = meta.get("balance_rule")  # optional (format 5): the named balance rule a fit applied, or null
+    if not (v is None or (isinstance(v, str) and v in BALANCE_RULES and v != "adaptive")):
+        raise InputError(f"'balance_rule' must be one of {', '.join(repr(r) for r in BALANCE_RULES if r != 'adaptive')} "
+                         f"or null, got {v!r}")
+    out["balance_rule"] = v
     v = meta.get("variables")  # optional (format 3): modality -> number of variables or null
     if v is not None:
         if not isinstance(v, dict) or set(v) != set(mods):
