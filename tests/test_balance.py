@@ -261,3 +261,31 @@ def test_adaptive_is_dispersion_when_the_sizes_differ_tenfold():
     assert a.balance_ == b.balance_ and a.balance_["big"] is not None
     assert a.balance_rule_ == b.balance_rule_ == "dispersion"
     np.testing.assert_array_equal(a.category_counts_, b.category_counts_)
+
+
+@given(st.integers(0, 2**31 - 1), st.integers(2, 5), st.integers(1, 4), st.booleans())
+@settings(max_examples=60, deadline=None)
+def test_worth_rules_scale_down_only_and_respect_their_floors(seed, n_mod, n_cat, floor):
+    from mhdp._balance import dispersion_targets, dm_precision
+
+    rng = np.random.default_rng(seed)
+    assign = rng.integers(0, n_cat, size=24)
+    counts = {}
+    for m in range(n_mod):
+        size = int(rng.integers(1, 300))
+        prec = float(rng.choice([0.5, 5.0, 50.0, 1e6]))
+        counts[f"m{m}"] = np.stack([rng.multinomial(size, rng.dirichlet(np.full(6, prec / 6) + 1e-9)) for _ in assign])
+    out = dispersion_targets(counts, assign, {}, every=True, median_floor=floor)
+    means = {m: float(c.sum(axis=1).mean()) for m, c in counts.items()}
+    worth = {}
+    for m, c in counts.items():
+        p = dm_precision(c, assign)
+        worth[m] = means[m] if not np.isfinite(p) else means[m] * (1 + p) / (means[m] + p)
+    fl = float(np.median(list(worth.values())))
+    for m, total in out.items():
+        assert 1 <= total < means[m]  # only ever down, never to nothing
+        assert total == max(1, round(max(worth[m], min(fl, means[m]) if floor else 1)))
+    for m in counts:
+        if m not in out:  # left whole: worth (or the floor) at least its size, after rounding
+            assert round(max(worth[m], min(fl, means[m]) if floor else 1)) >= means[m]
+    assert out == dispersion_targets(counts, assign, {}, every=True, median_floor=floor)  # deterministic
