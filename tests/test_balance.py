@@ -273,8 +273,11 @@ def test_worth_rules_scale_down_only_and_respect_their_floors(seed, n_mod, n_cat
     counts = {}
     for m in range(n_mod):
         size = int(rng.integers(1, 300))
-        prec = float(rng.choice([0.5, 5.0, 50.0, 1e6]))
-        counts[f"m{m}"] = np.stack([rng.multinomial(size, rng.dirichlet(np.full(6, prec / 6) + 1e-9)) for _ in assign])
+        prec = float(rng.choice([0.5, 5.0, 50.0, 1e6, np.inf]))
+        mean = rng.dirichlet(np.ones(6))  # prec inf: multinomial around one mean
+        sizes = size + rng.integers(0, 4, size=assign.size)  # totals that vary by object
+        counts[f"m{m}"] = np.stack([rng.multinomial(n, mean if np.isinf(prec) else rng.dirichlet(prec * mean + 1e-9))
+                                    for n in sizes])
     out = dispersion_targets(counts, assign, {}, every=True, median_floor=floor)
     means = {m: float(c.sum(axis=1).mean()) for m, c in counts.items()}
     worth = {}
@@ -286,6 +289,8 @@ def test_worth_rules_scale_down_only_and_respect_their_floors(seed, n_mod, n_cat
         assert 1 <= total < means[m]  # only ever down, never to nothing
         assert total == max(1, round(max(worth[m], min(fl, means[m]) if floor else 1)))
     for m in counts:
-        if m not in out:  # left whole: worth (or the floor) at least its size, after rounding
-            assert round(max(worth[m], min(fl, means[m]) if floor else 1)) >= means[m]
+        if m not in out:  # left whole: multinomial (worth = size), or worth (or the floor) at least its size, rounded
+            assert worth[m] >= means[m] or round(max(worth[m], min(fl, means[m]) if floor else 1)) >= means[m]
+        else:
+            assert worth[m] < means[m]
     assert out == dispersion_targets(counts, assign, {}, every=True, median_floor=floor)  # deterministic

@@ -256,7 +256,9 @@ def dispersion_targets(counts: dict, assign, base: dict, every: bool = False, me
     A modality of ``base`` with mean N features per object and precision c
     (:func:`dm_precision` against ``assign``) gets the total
     ``max(base[m], round(N (1 + c) / (N + c)))``, and is left whole (not
-    listed) when that is at least N (in particular when c is infinite).
+    listed) when that is at least N, and always when c is infinite (before
+    round 8 such a modality was capped at its rounded mean size, so objects
+    above the mean lost a few features).
     With ``every`` (``balance="worth"``) every modality of ``counts`` is scaled
     to its worth, with no floor but one feature. With ``median_floor`` as well
     (``balance="worth-median"``) every modality is scaled to its worth but not
@@ -278,6 +280,8 @@ def dispersion_targets(counts: dict, assign, base: dict, every: bool = False, me
     else:
         floors = {m: (1 if every else base[m]) for m in worth}
     for m, (mean, w) in worth.items():
+        if w >= mean:  # no more spread than multinomial noise (c infinite): worth every feature, left whole
+            continue
         total = max(1, int(round(max(w, floors[m]))))
         if total < mean:
             out[m] = total
