@@ -294,3 +294,21 @@ def test_worth_rules_scale_down_only_and_respect_their_floors(seed, n_mod, n_cat
         else:
             assert worth[m] < means[m]
     assert out == dispersion_targets(counts, assign, {}, every=True, median_floor=floor)  # deterministic
+
+
+def test_cli_fit_says_what_the_balance_scaled(tmp_path, capsys):
+    from conftest import write_generic
+
+    from mhdp.cli import main
+    from mhdp.model import MHDP
+
+    ds = _overdispersed(0, precision=20.0)
+    write_generic(tmp_path / "d", ds)
+    assert main(["fit", str(tmp_path / "d"), "-o", str(tmp_path / "m.npz"), "--iterations", "40", "--seed", "0"]) == 0
+    err = capsys.readouterr().err
+    m = MHDP.load(tmp_path / "m.npz")
+    assert m.balance_rule_ == "worth-median" and all(v is not None for v in m.balance_.values())
+    assert "balance worth-median: histograms scaled down to at most " in err
+    assert all(f"{t} ({k})" in err for k, t in m.balance_.items())
+    assert main(["fit", str(tmp_path / "d"), "-o", str(tmp_path / "n.npz"), "--iterations", "40", "--balance", "none"]) == 0
+    assert "scaled down" not in capsys.readouterr().err

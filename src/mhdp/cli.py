@@ -253,6 +253,11 @@ def cmd_fit(args):
         for model, path in zip(models, outputs):
             _log(f"fitted {ds.n_objects} objects, {len(ds.modalities)} modalities ({', '.join(ds.modalities)}): "
                  f"{model.n_categories_} categories, {model.n_tables_} tables; wrote {path}")
+            scaled = {m: t for m, t in (model.balance_ or {}).items() if t is not None}
+            if scaled:
+                _log(f"balance {model.balance_rule_ or 'totals'}: histograms scaled down to at most "
+                     + ", ".join(f"{t} ({_safe(m)})" for m, t in scaled.items())
+                     + " features per object, in training and for new objects (--balance none keeps them whole)")
             if model.n_chains_ > 1:
                 _log(f"{model.n_chains_} chains, kept chain {model.best_chain_} (best mean log joint over the last 10% of "
                      f"sweeps); agreement between chains: ARI {model.chain_ari_:.3f}")
