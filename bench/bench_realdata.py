@@ -21,7 +21,7 @@ from mhdp.labels import label_evidence  # noqa: E402
 from realdata import BUILDERS  # noqa: E402
 from realdata.candidates import CANDIDATES  # noqa: E402
 
-OFFICIAL = ("authors", "motions", "vowels")  # benchmarks with one fixed train / test split
+OFFICIAL = ("authors", "motions", "vowels", "appliances")  # benchmarks with one fixed train / test split
 from realdata.harness import (active_perception, category_scores, first_action_agreement, fit_candidate,  # noqa: E402
                               reference_clusterings, target_counts, tomotopy_scores)
 

@@ -37,6 +37,8 @@ to confirm), each split per class into training and test objects.
   coefficients 1-4, 5-8, 9-12) and ``delta`` (the frame-to-frame change of all 12), each frame one feature, its
   codeword among 16. The first view is not fixed for these two: ``first`` is the first modality, and
   ``bench_realdata.py --first all`` runs every view as the first.
+- ``appliances`` (round 8, the last check of ``balance="adaptive"``, built after it was fixed): aeon's ACSF1, a day
+  of power draw of 10 appliance types, 100 / 100; three descriptors of the same 20-sample windows (``appliances``).
 - ``authors``: the authors' Experiment 1 data (17 objects, v/as/ah/h), read in place, not
   resampled. No labels are published: the labels are the 7-group reference partition of
   /work/shared/notes/findings.md ({1},{2,3,4},{5,6,7},{8},{9,10,11},{12,13,14},{15,16,17});
@@ -279,5 +281,27 @@ def vowels(part="all", seed=0, n_words=16) -> Benchmark:
                        f"frames in {n_words} codewords per view; added after every setting was chosen")
 
 
+def _halves(x, width=20, step=10):
+    """Windows of a log-scaled power series: their mean, SD and first-minus-second-half mean, each (n, 1)."""
+    z = np.log1p(np.maximum(x, 0.0))
+    w = np.stack([z[s:s + width] for s in range(0, z.size - width + 1, step)])
+    h = width // 2
+    return w.mean(axis=1)[:, None], w.std(axis=1)[:, None], (w[:, :h].mean(axis=1) - w[:, h:].mean(axis=1))[:, None]
+
+
+def appliances(part="all", seed=0, n_words=12) -> Benchmark:
+    """aeon's ACSF1 (a day of an appliance's power draw, 10 appliance types): three descriptors of the same windows.
+
+    Added in round 8 as the last check of ``balance="adaptive"``, its design fixed before any result was seen. The
+    official split (100 / 100; ``part`` is ignored). Each 20-sample window (step 10: 145 per series) of
+    log(1 + power) is one feature in each view: ``level`` (its mean), ``spread`` (its SD) and ``trend`` (the mean of
+    its first half minus that of its second), each in ``n_words`` codewords.
+    """
+    views = {"level": lambda x: _halves(x[0])[0], "spread": lambda x: _halves(x[0])[1],
+             "trend": lambda x: _halves(x[0])[2]}
+    return _timeseries("ACSF1", "appliances", views, n_words, seed,
+                       f"20-sample windows of log power in {n_words} codewords per view; the last check of round 8")
+
+
 BUILDERS = {"digits": digits, "mfeat": mfeat, "cancer": cancer, "wine": wine, "authors": authors,
-            "motions": motions, "vowels": vowels}
+            "motions": motions, "vowels": vowels, "appliances": appliances}
