@@ -14,6 +14,8 @@ Usage::
                                                                        # one recognition per decision (before)
     PYTHONPATH=src python bench/bench_stability.py --defaults --calibrate --resamples 1 --ensemble 1 2 4
                                                                        # decisions averaged over C fitted models
+    PYTHONPATH=src python bench/bench_stability.py --bench motions --calibrate --resamples 1 --ensemble 1 4 \
+        --indifference 0.05 --samples 1000                             # another benchmark (its held-out part)
 
 With ``--ensemble C [C ...]`` seed s fits the models of :func:`mhdp.ensemble.fit_ensemble` ``(train, max C,
 random_state=s)`` (the first is the model of seed s, the others seeded from [s, 43, c]; the C models of a
@@ -46,7 +48,7 @@ DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "active-percept
 
 
 def first_actions(train, test, seeds, n_samples, n_resamples, n_iter, fixed_model=False, paper=True, calibrate=False,
-                  mc=DECISION_MC, stats=None, ensemble=(1,)):
+                  mc=DECISION_MC, stats=None, ensemble=(1,), first="v"):
     """The first action chosen for every test object by every seed, per ensemble size: ``{C: [[action per seed]
     per object]}``; ``stats`` (a dict) collects, per C, timings and ties."""
     kw = dict(resample=PAPER_RESAMPLE) if paper else {}
@@ -61,7 +63,7 @@ def first_actions(train, test, seeds, n_samples, n_resamples, n_iter, fixed_mode
         stats[c] = dict(seconds=[], refined=0, tied=0, decisions=0)
     out = {c: [] for c in sizes}
     for j in range(test.n_objects):
-        v = test.observation(j, ["v"])
+        v = test.observation(j, [first])
         rows = {c: [] for c in sizes}
         for ms, s in zip(models, seeds):
             for c in sizes:
@@ -80,7 +82,7 @@ def first_actions(train, test, seeds, n_samples, n_resamples, n_iter, fixed_mode
     return out
 
 
-def reference_gains(train, test, n_models, n_samples, n_iter, paper=True, calibrate=False):
+def reference_gains(train, test, n_models, n_samples, n_iter, paper=True, calibrate=False, first="v"):
     """Per test object, action -> the information gain averaged over ``n_models`` further fits (mc=None each).
 
     Their seeds (:func:`mhdp.ensemble.ensemble_seeds` of 1,000,003) are not those of the decisions' models: the
@@ -90,7 +92,7 @@ def reference_gains(train, test, n_models, n_samples, n_iter, paper=True, calibr
     models = fit_ensemble(train, n_models, random_state=1_000_003, n_iter=n_iter, **kw)
     out = []
     for j in range(test.n_objects):
-        v = test.observation(j, ["v"])
+        v = test.observation(j, [first])
         per = [Session(m, v, n_samples=n_samples, random_state=m.random_state, calibrate=calibrate, mc=None).suggest()
                for m in models]
         out.append({a: statistics.fmean(p.gains[a].value for p in per) for a in per[0].gains})
@@ -100,6 +102,9 @@ def reference_gains(train, test, n_models, n_samples, n_iter, paper=True, calibr
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(DATA))
+    ap.add_argument("--bench", default=None, help="a labelled benchmark of bench/realdata (e.g. motions) instead of the "
+                    "authors' data: its train / test split, the library's defaults (implies --defaults)")
+    ap.add_argument("--first", default=None, help="the view seen first (default: v, or the benchmark's)")
     ap.add_argument("--seeds", type=int, default=5)
     ap.add_argument("--samples", type=int, default=5000)
     ap.add_argument("--iterations", type=int, default=200)
@@ -129,8 +134,16 @@ def main(argv=None):
     args = ap.parse_args(argv)
     mc = AdaptiveMC(k_min=None, z=args.z, max_draws=args.max_draws, break_ties=not args.no_tie_rule, z_stop=args.z_stop,
                     indifference=args.indifference)
-    train = load_dataset(args.data)
-    test = load_dataset(args.data, split="test")
+    if args.bench:
+        import sys
+
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from realdata import BUILDERS
+
+        b = BUILDERS[args.bench]("heldout")
+        train, test, first, args.defaults = b.train, b.test, args.first or b.first, True
+    else:
+        train, test, first = load_dataset(args.data), load_dataset(args.data, split="test"), args.first or "v"
     seeds = list(range(args.seeds))
     what = "session seeds on one model" if args.fixed_model else "seeds of model and session"
     what += ", the library's defaults" if args.defaults else ", the paper's N^m (random resampling)"
@@ -138,17 +151,18 @@ def main(argv=None):
     what += (f", up to {args.max_draws} recognitions per decision (z = {args.z:g}, z_stop = {args.z_stop:g}, "
              f"indifference = {args.indifference:g}")
     what += ", no tie rule)" if args.no_tie_rule else ", tie rule)"
-    print(f"{test.n_objects} objects, vision first, {args.seeds} {what}, K = {args.samples}")
+    print(f"{test.n_objects} objects, {first} first, {args.seeds} {what}, K = {args.samples}")
     ref = None
     if args.regret:
-        ref = reference_gains(train, test, args.regret, args.samples, args.iterations, not args.defaults, args.calibrate)
+        ref = reference_gains(train, test, args.regret, args.samples, args.iterations, not args.defaults, args.calibrate,
+                              first)
     print("R    C    all seeds agree   pairs with the majority   s/decision (median, mean)   refined   tie rule"
           "   seconds   time vs C=1" + ("   regret (mean, max nats)" if ref else ""))
     for r in args.resamples:
         t0 = time.perf_counter()
         st = {}
         acts = first_actions(train, test, seeds, args.samples, r, args.iterations, args.fixed_model, not args.defaults,
-                             args.calibrate, mc=mc, stats=st, ensemble=args.ensemble)
+                             args.calibrate, mc=mc, stats=st, ensemble=args.ensemble, first=first)
         elapsed = time.perf_counter() - t0
         base = statistics.median(st[min(args.ensemble)]["seconds"])
         for c in args.ensemble:
