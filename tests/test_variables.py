@@ -282,6 +282,8 @@ def test_save_load_keeps_variables(tmp_path):
     with np.load(path, allow_pickle=False) as f:
         meta = json.loads(str(f["meta"]))
     assert meta["format_version"] == 3 and meta["variables"] == {"q": 6, "h": None, "r": 3}
+    assert "balance_rule" not in meta  # a key format-3 readers would refuse; read back from the params
+    assert MHDP.load(path).balance_rule_ == model.balance_rule_ == "dispersion"
     back = MHDP.load(path)
     assert back.variables_ == model.variables_
     obs = {"q": ds.counts["q"][0], "h": ds.counts["h"][0]}

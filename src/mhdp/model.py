@@ -1109,13 +1109,14 @@ class MHDP(BaseEstimator):
             "resample": self.resample_,
             "balance": getattr(self, "balance_", None),
             "features": getattr(self, "features_", None),
-            "balance_rule": getattr(self, "balance_rule_", None),
             "lam": self.lam_,
             "gamma": self.gamma_,
             "n_tables": self.n_tables_,
             "object_ids": self.object_ids_,
             "actions": self.actions_,
         }
+        if self.balance in ("adaptive", "worth-median"):  # format 5; older rules are read back from the params
+            meta["balance_rule"] = getattr(self, "balance_rule_", None)
         if any(variables.values()):
             meta["variables"] = {m: variables.get(m) for m in self.modalities_}
         if tempered:
