@@ -44,7 +44,8 @@ from sklearn.utils.validation import check_is_fitted
 from mhdp._validation import check_random_state, spawn_seed
 from mhdp.errors import DataError, InputError, ModelFileError
 
-__all__ = ["PAPER_WORDS", "Codebook", "BagOfFeatures", "QuantileBins", "STATE_VERSION"]
+__all__ = ["PAPER_WORDS", "Codebook", "BagOfFeatures", "QuantileBins", "FeatureEncoder", "STATE_VERSION",
+           "DEFAULT_WORDS"]
 
 #: Codebook sizes used in the paper (section 5.1): vision, audio (shake), audio (hit), haptics.
 PAPER_WORDS: dict[str, int] = {"v": 25, "as": 25, "ah": 25, "h": 5}
@@ -783,3 +784,250 @@ class QuantileBins(BaseEstimator):
 
     def fit_transform(self, X, y=None) -> np.ndarray:
         return self.fit(X).transform(X)
+
+
+# --------------------------------------------------------------------------- raw feature tables
+
+#: Format of the files written by :meth:`FeatureEncoder.save`.
+ENCODER_FORMAT = "mhdp-features"
+ENCODER_VERSION = 1
+#: Default codebook size of :class:`FeatureEncoder` (the paper's for vision and both sounds).
+DEFAULT_WORDS = 25
+
+
+class FeatureEncoder(BaseEstimator):
+    """Raw feature tables to MHDP histograms: a :class:`Codebook` per modality of feature vectors, and
+    :class:`QuantileBins` per modality of measurements (one row per object).
+
+    This is what ``mhdp bof fit`` / ``mhdp bof transform`` run: fitted on the training objects, it encodes training
+    and new objects alike, and it is saved without pickle.
+
+    Parameters
+    ----------
+    words : int or dict of str to int, default=25
+        Codebook size of every modality not in ``quantile`` (an int), or per modality (a dict naming every such
+        modality).
+    quantile : dict of str to int, optional
+        Modalities of continuous measurements, one row per object, and their bins per measurement.
+    random_state : None, int or numpy.random.Generator, default=None
+        Seeds the codebooks (:class:`BagOfFeatures`); quantile bins are deterministic.
+
+    Attributes
+    ----------
+    modalities_ : list of str
+    kinds_ : dict
+        Modality -> ``"codebook"`` or ``"quantile"``.
+    dims_ : dict
+        Modality -> dimension of its raw rows (feature vector length, or number of measurements).
+    bof_ : BagOfFeatures or None
+        The codebooks.
+    quantile_ : dict
+        Modality -> fitted :class:`QuantileBins`.
+
+    Notes
+    -----
+    ``tables`` (as :func:`mhdp.data.read_feature_folder` returns them) map modality -> object id -> ``(n, D)``
+    rows. An object without rows in a modality is unobserved there: an all-zero histogram. A quantile modality
+    takes exactly one row per observed object.
+    """
+
+    def __init__(self, words=DEFAULT_WORDS, quantile=None, random_state=None):
+        self.words = words
+        self.quantile = quantile
+        self.random_state = random_state
+
+    def _plan(self, tables) -> dict:
+        mods = list(tables)
+        q = dict(self.quantile or {})
+        unknown = sorted(set(q) - set(mods))
+        if unknown:
+            raise InputError(f"quantile names modality {unknown[0]!r}, which has no feature table (tables: {mods})")
+        for m, b in q.items():
+            q[m] = _check_positive_int(b, f"quantile[{m!r}]")
+            if q[m] < 2:
+                raise InputError(f"quantile[{m!r}] must be at least 2 bins, got {q[m]}")
+        if isinstance(self.words, Mapping):
+            w = dict(self.words)
+            unknown = sorted(set(w) - set(mods))
+            if unknown:
+                raise InputError(f"words names modality {unknown[0]!r}, which has no feature table (tables: {mods})")
+            both = sorted(set(w) & set(q))
+            if both:
+                raise InputError(f"modality {both[0]!r} is given both words and quantile bins")
+            missing = [m for m in mods if m not in w and m not in q]
+            if missing:
+                raise InputError(f"modality {missing[0]!r} has neither a codebook size (words) nor quantile bins")
+        else:
+            w = {m: self.words for m in mods if m not in q}
+        w = {m: _check_positive_int(k, f"words[{m!r}]") for m, k in w.items()}
+        return {m: ("quantile", q[m]) if m in q else ("codebook", w[m]) for m in mods}
+
+    @staticmethod
+    def _dim(rows_by_object, modality) -> int:
+        dims = {np.asarray(x).shape[1] for x in rows_by_object.values()}
+        if len(dims) != 1:
+            raise DataError(f"feature vectors of different lengths {sorted(dims)}", modality=modality)
+        return dims.pop()
+
+    def _vectors(self, m, rows_by_object, object_ids, dim):
+        return [np.asarray(rows_by_object[o], dtype=np.float64) if o in rows_by_object else np.zeros((0, dim))
+                for o in object_ids]
+
+    def _measurements(self, m, rows_by_object, object_ids, dim) -> np.ndarray:
+        X = np.full((len(object_ids), dim), np.nan)
+        for j, o in enumerate(object_ids):
+            if o in rows_by_object:
+                r = np.asarray(rows_by_object[o], dtype=np.float64)
+                if r.shape[0] != 1:
+                    raise DataError(f"object {o!r} has {r.shape[0]} rows; a modality of measurements takes one row "
+                                    "per object", modality=m)
+                X[j] = r[0]
+        return X
+
+    def fit(self, tables, object_ids):
+        """Fit every modality's encoder on the training objects ``object_ids``.
+
+        Raises
+        ------
+        mhdp.errors.InputError
+            Settings that do not match the tables.
+        mhdp.errors.DataError
+            Rows of different lengths, a quantile modality with several rows for one object, too few vectors for a
+            codebook (naming the modality).
+        """
+        plan = self._plan(tables)
+        ids = list(object_ids)
+        dims = {m: self._dim(tables[m], m) for m in plan}
+        books = {m: k for m, (kind, k) in plan.items() if kind == "codebook"}
+        self.bof_ = None
+        if books:
+            self.bof_ = BagOfFeatures(books, random_state=self.random_state, allow_empty=True)
+            self.bof_.fit({m: self._vectors(m, tables[m], ids, dims[m]) for m in books})
+        self.quantile_ = {}
+        for m, (kind, b) in plan.items():
+            if kind == "quantile":
+                self.quantile_[m] = QuantileBins(b, allow_missing=True).fit(
+                    self._measurements(m, tables[m], ids, dims[m]))
+        self.modalities_ = list(plan)
+        self.kinds_ = {m: kind for m, (kind, _) in plan.items()}
+        self.dims_ = dims
+        return self
+
+    def transform(self, tables, object_ids) -> dict[str, np.ndarray]:
+        """Histograms of the objects ``object_ids``: modality -> (objects, bins) int64 counts, for every modality
+        the encoder knows (all zero where an object, or the whole of ``tables``, lacks it)."""
+        check_is_fitted(self, "modalities_")
+        unknown = [m for m in tables if m not in self.kinds_]
+        if unknown:
+            raise DataError(f"unknown modality (the encoder knows {', '.join(map(repr, self.modalities_))})",
+                            modality=unknown[0])
+        ids = list(object_ids)
+        out = {}
+        for m in self.modalities_:
+            rows = tables.get(m, {})
+            if rows:
+                d = self._dim(rows, m)
+                if d != self.dims_[m]:
+                    raise DataError(f"rows of {d} values, the encoder was fitted on {self.dims_[m]}", modality=m)
+            if self.kinds_[m] == "codebook":
+                out[m] = self.bof_.codebooks_[m].transform(self._vectors(m, rows, ids, self.dims_[m]))
+            else:
+                out[m] = self.quantile_[m].transform(self._measurements(m, rows, ids, self.dims_[m]))
+        return out
+
+    def fit_transform(self, tables, object_ids) -> dict[str, np.ndarray]:
+        return self.fit(tables, object_ids).transform(tables, object_ids)
+
+    # -- files -----------------------------------------------------------------------
+
+    def save(self, path):
+        """Write the fitted encoder to ``path`` (``.npz`` of plain arrays + JSON metadata), atomically."""
+        import io
+        import json
+
+        from mhdp._version import __version__
+        from mhdp.util import atomic_write_bytes
+
+        check_is_fitted(self, "modalities_")
+        arrays = dict(self.bof_.state_dict()) if self.bof_ is not None else {}
+        q = [m for m in self.modalities_ if self.kinds_[m] == "quantile"]
+        for i, m in enumerate(q):
+            arrays[f"quantile_edges_{i}"] = self.quantile_[m].edges_
+        meta = {"format": ENCODER_FORMAT, "format_version": ENCODER_VERSION, "mhdp_version": __version__,
+                "modalities": [{"name": m, "kind": self.kinds_[m], "dim": int(self.dims_[m])} for m in self.modalities_],
+                "quantile": q}
+        buf = io.BytesIO()
+        np.savez(buf, meta=np.array(json.dumps(meta)), **arrays)
+        return atomic_write_bytes(path, buf.getvalue())
+
+    @classmethod
+    def load(cls, path) -> "FeatureEncoder":
+        """Read a file of :meth:`save` (``allow_pickle=False``); a :class:`~mhdp.errors.ModelFileError` naming the
+        file for anything else."""
+        import json
+        from pathlib import Path
+
+        path = Path(path)
+
+        def bad(msg):
+            raise ModelFileError(f"{path}: not an mhdp feature-encoder file ({msg})")
+
+        if not path.exists():
+            raise ModelFileError(f"{path}: no such feature-encoder file")
+        import zipfile
+
+        try:  # declared sizes first: a crafted archive must not decompress to gigabytes
+            with zipfile.ZipFile(path) as zf:
+                big = next((i for i in zf.infolist() if i.file_size > 2**30), None)
+        except Exception as exc:
+            bad(f"not a readable .npz archive: {exc}")
+        if big is not None:
+            bad(f"member {big.filename!r} declares {big.file_size} bytes, more than the 2**30 allowed")
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                arrays = {k: f[k] for k in f.files}
+        except Exception as exc:  # a damaged or non-npz file, or one holding object arrays
+            bad(f"{type(exc).__name__}: {exc}")
+        try:
+            meta = json.loads(str(arrays.pop("meta")))
+        except (KeyError, ValueError) as exc:
+            bad(f"no readable metadata ({exc})")
+        if not isinstance(meta, dict) or meta.get("format") != ENCODER_FORMAT:
+            bad("wrong format name")
+        if meta.get("format_version") != ENCODER_VERSION:
+            bad(f"format version {meta.get('format_version')!r} (this mhdp reads {ENCODER_VERSION})")
+        mods = meta.get("modalities")
+        if not isinstance(mods, list) or not mods or not all(
+                isinstance(d, dict) and isinstance(d.get("name"), str) and d.get("kind") in ("codebook", "quantile")
+                and isinstance(d.get("dim"), int) and d["dim"] >= 1 for d in mods):
+            bad("'modalities' must list {name, kind, dim} objects")
+        enc = cls()
+        enc.modalities_ = [d["name"] for d in mods]
+        if len(set(enc.modalities_)) != len(enc.modalities_):
+            bad("a modality is listed twice")
+        enc.kinds_ = {d["name"]: d["kind"] for d in mods}
+        enc.dims_ = {d["name"]: d["dim"] for d in mods}
+        q = [m for m in enc.modalities_ if enc.kinds_[m] == "quantile"]
+        if meta.get("quantile") != q:
+            bad("'quantile' does not match the modalities")
+        books = [m for m in enc.modalities_ if enc.kinds_[m] == "codebook"]
+        try:
+            enc.bof_ = BagOfFeatures.from_state_dict(arrays) if books else None
+            enc.quantile_ = {m: QuantileBins.from_edges(arrays[f"quantile_edges_{i}"], allow_missing=True)
+                             for i, m in enumerate(q)}
+        except (KeyError, InputError, ModelFileError) as exc:
+            bad(str(exc).strip("'\""))
+        if books and enc.bof_.modalities_ != books:
+            bad("the codebooks do not match the modalities")
+        for m in books:
+            if enc.bof_.codebooks_[m].n_features_in_ != enc.dims_[m]:
+                bad(f"the codebook of {m!r} has vectors of {enc.bof_.codebooks_[m].n_features_in_} values, not "
+                    f"{enc.dims_[m]}")
+        for m in q:
+            if enc.quantile_[m].n_variables_ != enc.dims_[m]:
+                bad(f"the quantile bins of {m!r} have {enc.quantile_[m].n_variables_} variables, not {enc.dims_[m]}")
+        expected = {k for k in BagOfFeatures.from_state_dict(arrays).state_dict()} if books else set()
+        extra = set(arrays) - expected - {f"quantile_edges_{i}" for i in range(len(q))}
+        if extra:
+            bad(f"unknown array {sorted(extra)[0]!r}")
+        return enc

@@ -864,6 +864,7 @@ def build_parser() -> argparse.ArgumentParser:
     _parser_recognize_info(sub)
     _parser_plan_evaluate(sub)
     _parser_reproduce(sub)
+    _parser_bof(sub)
     d = sub.add_parser("demo", help="a short Experiment 2 on built-in synthetic data (no data needed)",
                        description="A short Experiment 2 on built-in synthetic data, with figures.")
     d.add_argument("--out", default="mhdp-demo", help="folder for figures and results (default ./mhdp-demo)")
@@ -881,6 +882,87 @@ def build_parser() -> argparse.ArgumentParser:
     _add_indifference(s)
     s.set_defaults(func=cmd_serve)
     return p
+
+
+def _words_arg(text):
+    """--words: one codebook size for every modality, or per modality (v=25,h=5)."""
+    t = text.strip()
+    if t.isdigit():
+        return int(t)
+    return _kv_list(text, int, "--words", example="v=25,h=5")
+
+
+def cmd_bof_fit(args):
+    from .bof import FeatureEncoder
+    from .data import read_feature_folder
+    from .util import check_output_file
+
+    check_output_file(args.output)
+    words = _words_arg(args.words)
+    quantile = _kv_list(args.quantile, int, "--quantile", example="q=8") or None
+    tables, ids, _ = read_feature_folder(args.raw)
+    enc = FeatureEncoder(words=words, quantile=quantile, random_state=args.seed).fit(tables, ids)
+    enc.save(args.output)
+    if not args.quiet:
+        parts = []
+        for m in enc.modalities_:
+            if enc.kinds_[m] == "codebook":
+                parts.append(f"{_safe(m)}: {enc.bof_.codebooks_[m].cluster_centers_.shape[0]} words over "
+                             f"{enc.dims_[m]}-d vectors")
+            else:
+                parts.append(f"{_safe(m)}: {enc.dims_[m]} measurements in {enc.quantile_[m].n_bins} quantile bins")
+        _log(f"fitted on {len(ids)} objects ({'; '.join(parts)}); wrote {args.output}")
+    return 0
+
+
+def cmd_bof_transform(args):
+    from .bof import FeatureEncoder
+    from .util import write_folder_atomically
+    from .data import read_feature_folder
+
+    enc = FeatureEncoder.load(args.encoder)
+    tables, ids, labels = read_feature_folder(args.raw, modalities=enc.modalities_)
+    counts = enc.transform(tables, ids)
+    files = {f"{m}.csv": "".join(",".join(map(str, row)) + "\n" for row in counts[m].tolist()) for m in counts}
+    files["objects.txt"] = "".join(f"{o}\n" for o in ids)
+    if labels is not None:
+        files["labels.csv"] = "".join(f"{v}\n" for v in labels.tolist())
+    write_folder_atomically(args.output, files)
+    if not args.quiet:
+        unseen = {m: int((c.sum(axis=1) == 0).sum()) for m, c in counts.items()}
+        note = "; not observed: " + ", ".join(f"{_safe(m)} {n}" for m, n in unseen.items() if n) if any(unseen.values()) else ""
+        _log(f"encoded {len(ids)} objects into {args.output} (a dataset folder for mhdp fit / recognize){note}")
+    return 0
+
+
+def _parser_bof(sub):
+    b = sub.add_parser("bof", help="raw feature vectors to histograms (k-means codebooks, quantile bins)",
+                       description="Raw feature tables to the histograms the MHDP reads. A raw folder holds one "
+                                   "<modality>.csv per modality with one row 'object_id, x1, ..., xD' per feature "
+                                   "vector (any number per object), optional objects.txt (the objects, in order) and "
+                                   "labels.csv (rows 'object_id, label').")
+    bs = b.add_subparsers(dest="bof_command", metavar="STEP")
+    f = bs.add_parser("fit", help="fit the encoders on training objects", description="Fit one k-means codebook per "
+                      "modality (or quantile bins for --quantile ones) on the training objects' raw features.")
+    f.add_argument("raw", help="raw feature folder of the training objects")
+    f.add_argument("-o", "--output", required=True, help="encoder file to write (.npz)")
+    f.add_argument("--words", default="25", help="codebook size: one number for every modality, or v=25,h=5 "
+                   "(default 25, the paper's for vision and sound)")
+    f.add_argument("--quantile", default=None, help="modalities of measurements (one row per object) and their bins "
+                   "per measurement: q=8")
+    _add_seed(f)
+    f.add_argument("-q", "--quiet", action="store_true", help="no summary")
+    f.set_defaults(func=cmd_bof_fit)
+    t = bs.add_parser("transform", help="encode objects into a dataset folder",
+                      description="Encode the raw features of objects (training or new ones) into a dataset folder "
+                                  "(generic layout: <modality>.csv counts, objects.txt, labels.csv), written whole "
+                                  "or not at all.")
+    t.add_argument("encoder", help="encoder file from mhdp bof fit")
+    t.add_argument("raw", help="raw feature folder")
+    t.add_argument("-o", "--output", required=True, help="dataset folder to create (must not exist, or be empty)")
+    t.add_argument("-q", "--quiet", action="store_true", help="no summary")
+    t.set_defaults(func=cmd_bof_transform)
+    b.set_defaults(func=lambda args: (b.print_help(sys.stderr), 2)[1])
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:

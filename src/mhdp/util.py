@@ -145,3 +145,39 @@ def _finite(x):
 def dumps_strict(obj, **kwargs) -> str:
     """``json.dumps`` of strict JSON: NaN and infinities become ``null`` (never the invalid ``NaN``)."""
     return json.dumps(_finite(obj), allow_nan=False, **kwargs)
+
+
+def write_folder_atomically(path, files: dict) -> Path:
+    """Write the folder ``path`` holding ``files`` (name -> text) whole or not at all.
+
+    The files are written into a temporary sibling folder that is then renamed to ``path``; ``path`` must not
+    exist, or be an empty folder (:class:`InputError` otherwise, and nothing is written).
+    """
+    import shutil
+
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if path.is_symlink() or (path.exists() and (not path.is_dir() or any(path.iterdir()))):
+        raise InputError(f"{path}: exists and is not an empty folder; name a new output folder")
+    if not parent.is_dir():
+        raise InputError(f"cannot write {path}: no such directory {parent}")
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent))
+    except OSError as exc:
+        raise InputError(f"cannot write {path}: {exc.strerror}") from None
+    try:
+        os.chmod(tmp, 0o777 & ~_umask())
+        for name, text in files.items():
+            with open(tmp / name, "w", encoding="utf-8", newline="") as fh:
+                fh.write(text)
+                fh.flush()
+                os.fsync(fh.fileno())
+        if path.exists():
+            path.rmdir()
+        os.rename(tmp, path)
+    except BaseException as exc:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if isinstance(exc, OSError):
+            raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
+        raise
+    return path
