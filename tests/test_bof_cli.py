@@ -173,3 +173,31 @@ def test_the_output_folder_is_written_whole_or_not_at_all(tmp_path, monkeypatch)
         util.write_folder_atomically(tmp_path / "out", files)
     with pytest.raises(DataError, match="no such file or directory"):
         read_feature_folder(tmp_path / "absent")
+
+
+def test_the_fast_reader_agrees_with_the_checked_one():
+    """Whatever the fast path accepts, the row-by-row reader reads the same; what it declines, that one judges."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from mhdp.data import _feature_rows_checked, _feature_rows_fast
+
+    good = ["1", "-2.5", "+.5", "3.", "1e3", "2E-2", " 4 ", "7", "0"]
+    token = st.sampled_from(good * 4 + ["nan", "inf", "1_0", "", "x", "1e400", "0x1", "--1", "1.2.3"])
+    oid = st.sampled_from(["o1", "o2", "o1", "o2", "obj 3", "", " o4", "o\u200b5"])
+    row = st.tuples(oid, st.lists(token, min_size=2, max_size=2)).map(lambda t: ",".join([t[0], *t[1]]))
+    text = st.lists(st.one_of(row, st.sampled_from(["", ",,,", "o1 1 2", "o9,1,2,3"])), min_size=1, max_size=6).map(
+        lambda rows: "\n".join(rows) + "\n")
+
+    @given(text)
+    @settings(max_examples=400, deadline=None)
+    def check(t):
+        fast = _feature_rows_fast(t)
+        if fast is None:
+            return
+        ids, rows, X = _feature_rows_checked(t, "f.csv", "v")  # must not raise when the fast path accepted
+        assert fast[0] == ids and fast[1] == rows and np.array_equal(fast[2], X)
+
+    check()
+    clean = "a,1,2\nb,3,4e1\n,,\n"
+    assert _feature_rows_fast(clean) is not None  # the common case does take the fast path

@@ -656,6 +656,54 @@ def read_feature_table(path, modality: str | None = None) -> tuple[list, list, n
     """
     path = Path(path)
     text = _read_text(path, modality)
+    fast = _feature_rows_fast(text)
+    if fast is not None:
+        return fast
+    return _feature_rows_checked(text, path, modality)
+
+
+#: What the numeric part of a clean comma-separated feature table may hold (the fast path's precondition).
+_NUMERIC_TEXT = re.compile(r"[0-9eE+\-.,\s]*\Z")
+
+
+def _feature_rows_fast(text: str):
+    """:func:`read_feature_table` of a clean comma-separated table, vectorised; None whenever anything is unusual
+    (whitespace separators, a blank row inside, an empty or odd field, a bad id, a non-finite value, ragged rows),
+    and the row-by-row reader then finds and names the problem."""
+    lines = _lines(text)
+    while lines and not lines[-1].strip(" \t,"):
+        lines.pop()
+    if not lines:
+        return None
+    parts = [ln.split(",", 1) for ln in lines]
+    if any(len(p) != 2 for p in parts):
+        return None
+    rest = [p[1] for p in parts]
+    width = rest[0].count(",") + 1
+    if any(r.count(",") + 1 != width for r in rest):
+        return None
+    numeric = ",".join(rest)
+    if not _NUMERIC_TEXT.match(numeric):
+        return None
+    try:
+        vals = np.array(numeric.split(","), dtype=np.float64)
+    except ValueError:
+        return None
+    if vals.size != len(lines) * width or not np.isfinite(vals).all():
+        return None
+    ids = [p[0].strip() for p in parts]
+    for oid in set(ids):
+        try:
+            check_name("object id", oid, error=_error)
+        except DataError:
+            return None
+        if _SPLIT.search(oid):
+            return None
+    return ids, list(range(1, len(lines) + 1)), vals.reshape(len(lines), width)
+
+
+def _feature_rows_checked(text: str, path, modality) -> tuple[list, list, np.ndarray]:
+    """:func:`read_feature_table` row by row, every value checked (the messages name the file, row and modality)."""
     ids, rows, vals = [], [], []
     width = None
     for lineno, toks in _data_rows(text, path, modality):
