@@ -54,6 +54,9 @@ def test_encoder_is_the_library_encoders_and_survives_a_file(tmp_path):
     Q = np.vstack([tables["q"][o] for o in ids])
     np.testing.assert_array_equal(out["q"], QuantileBins(4).fit_transform(Q))
     assert out["v"][4].sum() == 0 and out["v"].sum(axis=1)[0] == tables["v"]["o0"].shape[0]  # o4 unobserved
+    two = dict(tables, q=dict(tables["q"], o0=np.vstack([tables["q"]["o0"]] * 2)))
+    with pytest.raises(DataError, match="object 'o0' has 2 rows"):  # the library's own check, without files
+        FeatureEncoder(words={"v": 6}, quantile={"q": 4}).fit(two, ids)
     back = FeatureEncoder.load(enc.save(tmp_path / "enc.npz"))
     for m, c in back.transform(tables, ids).items():
         np.testing.assert_array_equal(c, out[m])
@@ -92,7 +95,8 @@ def test_cli_fit_transform_gives_a_dataset_mhdp_fits(tmp_path, capsys):
     (lambda d: (d / "v.csv").write_text("o0,1,2,3\n,1,2,3\n"), "row 2, modality 'v': empty field in column 1"),
     (lambda d: (d / "v.csv").write_text("o0,1,2,3\n\no1,1,2,3\n"), "blank row 2 between data rows"),
     (lambda d: (d / "v.csv").write_text("o0\n"), "expected an object id and at least one value"),
-    (lambda d: (d / "q.csv").write_text((d / "q.csv").read_text() + "o0 1 2 3 4\n"), "object 'o0' has 2 rows"),
+    (lambda d: (d / "q.csv").write_text((d / "q.csv").read_text() + "o0 1 2 3 4\n"),
+     "row 13, modality 'q': object 'o0' has a second row (first on row 1)"),
     (lambda d: (d / "labels.csv").write_text("o0,1\nzz,2\n"), "object 'zz' has a label but no feature vectors"),
     (lambda d: (d / "labels.csv").write_text("o0,one\n"), "expected 'object_id, integer label'"),
     (lambda d: (d / "objects.txt").write_text("o0\no1\n"), "is not in objects.txt"),

@@ -900,7 +900,7 @@ def cmd_bof_fit(args):
     check_output_file(args.output)
     words = _words_arg(args.words)
     quantile = _kv_list(args.quantile, int, "--quantile", example="q=8") or None
-    tables, ids, _ = read_feature_folder(args.raw)
+    tables, ids, _ = read_feature_folder(args.raw, single_row=tuple(quantile or ()))
     enc = FeatureEncoder(words=words, quantile=quantile, random_state=args.seed).fit(tables, ids)
     enc.save(args.output)
     if not args.quiet:
@@ -921,7 +921,8 @@ def cmd_bof_transform(args):
     from .data import read_feature_folder
 
     enc = FeatureEncoder.load(args.encoder)
-    tables, ids, labels = read_feature_folder(args.raw, modalities=enc.modalities_)
+    tables, ids, labels = read_feature_folder(args.raw, modalities=enc.modalities_,
+                                              single_row=tuple(m for m in enc.modalities_ if enc.kinds_[m] == "quantile"))
     counts = enc.transform(tables, ids)
     files = {f"{m}.csv": "".join(",".join(map(str, row)) + "\n" for row in counts[m].tolist()) for m in counts}
     files["objects.txt"] = "".join(f"{o}\n" for o in ids)

@@ -734,10 +734,11 @@ def _feature_rows_checked(text: str, path, modality) -> tuple[list, list, np.nda
     return ids, rows, np.asarray(vals, dtype=np.float64)
 
 
-def read_feature_folder(root, modalities=None) -> tuple[dict, list, np.ndarray | None]:
+def read_feature_folder(root, modalities=None, single_row=()) -> tuple[dict, list, np.ndarray | None]:
     """A folder of raw feature tables (``mhdp bof``): one ``<modality>.csv`` per modality
     (:func:`read_feature_table`), optional ``objects.txt`` (one id per line: the objects and their order) and
-    ``labels.csv`` (rows ``object_id, label``; -1 = none).
+    ``labels.csv`` (rows ``object_id, label``; -1 = none). The modalities of ``single_row`` (measurements) take at
+    most one row per object; a second one is refused with its file and row.
 
     Without ``objects.txt`` the objects are taken in the order they first appear, modality by modality. An object
     with no rows in a modality has not been observed in it. ``modalities`` (names) restricts the files read; a
@@ -774,7 +775,10 @@ def read_feature_folder(root, modalities=None) -> tuple[dict, list, np.ndarray |
     for m in order:
         ids, rows, X = read_feature_table(files[m], m)
         groups: dict[str, list] = {}
-        for oid, r in zip(ids, range(len(ids))):
+        for r, oid in enumerate(ids):
+            if m in single_row and oid in groups:
+                raise _error(f"object {oid!r} has a second row (first on row {rows[groups[oid][0]]}); a modality of "
+                             "measurements takes one row per object", path=files[m], row=rows[r], modality=m)
             groups.setdefault(oid, []).append(r)
             seen.setdefault(oid, None)
         tables[m] = {oid: X[idx] for oid, idx in groups.items()}
