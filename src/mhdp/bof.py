@@ -869,7 +869,8 @@ class FeatureEncoder(BaseEstimator):
             raise DataError(f"feature vectors of different lengths {sorted(dims)}", modality=modality)
         return dims.pop()
 
-    def _vectors(self, m, rows_by_object, object_ids, dim):
+    @staticmethod
+    def _vectors(rows_by_object, object_ids, dim):
         return [np.asarray(rows_by_object[o], dtype=np.float64) if o in rows_by_object else np.zeros((0, dim))
                 for o in object_ids]
 
@@ -902,7 +903,7 @@ class FeatureEncoder(BaseEstimator):
         self.bof_ = None
         if books:
             self.bof_ = BagOfFeatures(books, random_state=self.random_state, allow_empty=True)
-            self.bof_.fit({m: self._vectors(m, tables[m], ids, dims[m]) for m in books})
+            self.bof_.fit({m: self._vectors(tables[m], ids, dims[m]) for m in books})
         self.quantile_ = {}
         for m, (kind, b) in plan.items():
             if kind == "quantile":
@@ -930,7 +931,7 @@ class FeatureEncoder(BaseEstimator):
                 if d != self.dims_[m]:
                     raise DataError(f"rows of {d} values, the encoder was fitted on {self.dims_[m]}", modality=m)
             if self.kinds_[m] == "codebook":
-                out[m] = self.bof_.codebooks_[m].transform(self._vectors(m, rows, ids, self.dims_[m]))
+                out[m] = self.bof_.codebooks_[m].transform(self._vectors(rows, ids, self.dims_[m]))
             else:
                 out[m] = self.quantile_[m].transform(self._measurements(m, rows, ids, self.dims_[m]))
         return out
@@ -1026,7 +1027,7 @@ class FeatureEncoder(BaseEstimator):
         for m in q:
             if enc.quantile_[m].n_variables_ != enc.dims_[m]:
                 bad(f"the quantile bins of {m!r} have {enc.quantile_[m].n_variables_} variables, not {enc.dims_[m]}")
-        expected = {k for k in BagOfFeatures.from_state_dict(arrays).state_dict()} if books else set()
+        expected = set(enc.bof_.state_dict()) if books else set()
         extra = set(arrays) - expected - {f"quantile_edges_{i}" for i in range(len(q))}
         if extra:
             bad(f"unknown array {sorted(extra)[0]!r}")

@@ -809,7 +809,8 @@ def read_feature_folder(root, modalities=None, single_row=()) -> tuple[dict, lis
             if v < -1 or v > MAX_COUNT:
                 raise _error(f"label {v} is out of range (-1 = none, else 0..{MAX_COUNT})", path=lp, row=lineno)
             by_id[oid] = v
-        stray = next((o for o in by_id if o not in set(object_ids)), None)
+        known = set(object_ids)
+        stray = next((o for o in by_id if o not in known), None)
         if stray is not None:
             raise _error(f"object {stray!r} has a label but no feature vectors", path=lp)
         labels = np.array([by_id.get(o, -1) for o in object_ids], dtype=np.int64)
