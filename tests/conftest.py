@@ -24,6 +24,7 @@ def synthetic_small():
 @pytest.fixture(scope="session")
 def fitted_synthetic(synthetic_small):
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
 
     return MHDP(n_iter=150, random_state=1).fit(synthetic_small)
 
@@ -32,9 +33,10 @@ def fitted_synthetic(synthetic_small):
 def fitted_real(real_data_dir):
     from mhdp.data import PAPER_RESAMPLE, load_dataset
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
 
     tr = load_dataset(real_data_dir)
-    return MHDP(n_iter=200, resample=PAPER_RESAMPLE, random_state=0).fit(tr)
+    return MHDP(n_iter=200, random_state=0, representation=Representation(resample=PAPER_RESAMPLE)).fit(tr)
 
 
 @pytest.fixture(scope="session")
@@ -48,6 +50,7 @@ def small_data():
 @pytest.fixture(scope="session")
 def small_model(small_data):
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
 
     # the settings the downstream tests were written on (Gibbs moves only; the default fit is tested on its own)
     return MHDP(n_iter=100, random_state=0, split_merge=0).fit(small_data)

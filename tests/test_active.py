@@ -68,8 +68,9 @@ def test_plan_picks_the_best_single_action(small_model, small_data):
 
 def test_recognition_cache_resamples_each_modality_once_and_order_free(small_model, small_data):
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
 
-    m = MHDP(n_iter=20, resample={"m1": 12, "m2": 7}, random_state=0).fit(small_data)
+    m = MHDP(n_iter=20, random_state=0, representation=Representation(resample={"m1": 12, "m2": 7})).fit(small_data)
     ap = ActivePerception(m, n_samples=200, random_state=0, calibrate=False)
     full = small_data.observation(4)
     a = ap.cache(11)
@@ -93,8 +94,9 @@ def test_recognition_cache_resamples_each_modality_once_and_order_free(small_mod
 def test_resamples_are_pooled_and_widen_the_error(small_data):
     """R resamples: the recognition pools K / R samples of each; the plan says how often its choice wins per resample."""
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
 
-    m = MHDP(n_iter=30, resample={k: 5 for k in small_data.modalities}, random_state=0).fit(small_data)
+    m = MHDP(n_iter=30, random_state=0, representation=Representation(resample={k: 5 for k in small_data.modalities})).fit(small_data)
     one = ActivePerception(m, n_samples=400, random_state=0)
     four = ActivePerception(m, n_samples=400, random_state=0, n_resamples=4)
     obs = small_data.observation(0, ["m1"])
@@ -145,6 +147,7 @@ def test_effective_features_see_overdispersion_and_nothing_else(small_model, sma
     from mhdp.active import effective_features
     from mhdp.data import Dataset
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
 
     eff = effective_features(small_model)
     for m in small_model.modalities_:

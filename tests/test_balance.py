@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mhdp._balance import alpha0_ml, balance_targets, round_to_total
+from mhdp._balance import balance_targets, round_to_total
 
 
 @given(st.lists(st.integers(0, 10**6), min_size=1, max_size=12), st.integers(1, 5000))
@@ -46,17 +46,6 @@ def test_balance_targets_only_when_the_sizes_differ_wildly():
     assert balance_targets({"a": np.ones((2, 3))}) == {}
 
 
-def test_alpha0_ml_recovers_the_concentration_of_planted_categories():
-    rng = np.random.default_rng(0)
-    counts = {}
-    assign = np.repeat(np.arange(30), 4)
-    for m, a in (("peaked", 0.05), ("flat", 5.0)):
-        theta = rng.dirichlet(np.full(8, a), size=30)
-        counts[m] = np.stack([rng.multinomial(200, theta[k]) for k in assign])
-    got = alpha0_ml(counts, assign)
-    assert got["peaked"] <= 0.1 and got["flat"] >= 2.0
-
-
 def _lopsided(seed=0, precision=None):
     """The Experiment 2 recipe with one uninformative modality 500 times larger than the others (multinomial, or
     each object's histogram drawn from a Dirichlet-multinomial of ``precision`` around the flat mean)."""
@@ -74,15 +63,19 @@ def _lopsided(seed=0, precision=None):
     return Dataset(ds.modalities + ("big",), counts, ds.object_ids, ds.labels, source="lopsided")
 
 
-def test_auto_balance_recovers_what_a_huge_modality_hides(tmp_path):
+def test_balance_by_hand_recovers_what_a_huge_modality_hides(tmp_path):
     from sklearn.metrics import adjusted_rand_score
 
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
 
     ds = _lopsided()
     pure = ds.labels < 14
-    raw = MHDP(n_iter=100, balance=None, random_state=0).fit(ds)
-    auto = MHDP(n_iter=100, balance="auto", random_state=0).fit(ds)
+    raw = MHDP(n_iter=100, random_state=0, representation=Representation(balance=None)).fit(ds)
+    # the median rule's total (the others' 20 features), set by hand: a flat multinomial modality is worth all its
+    # features, so no worth rule scales it (test_dispersion_balance_...); a cap does
+    assert balance_targets(ds.counts) == {"big": 20}
+    auto = MHDP(n_iter=100, random_state=0, representation=Representation(balance={"big": 20})).fit(ds)
     ari_raw = adjusted_rand_score(ds.labels[pure], raw.training_argmax_[pure])
     ari_auto = adjusted_rand_score(ds.labels[pure], auto.training_argmax_[pure])
     assert auto.balance_ == {**{m: None for m in ds.modalities}, "big": 20} and raw.balance_ == {m: None for m in ds.modalities}
@@ -99,25 +92,17 @@ def test_auto_balance_recovers_what_a_huge_modality_hides(tmp_path):
 @pytest.mark.parametrize("n_iter, hyper", [(5, False), (100, False), (60, True)])
 def test_comparable_modalities_are_left_alone(small_data, n_iter, hyper):
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
 
     # multinomial histograms of comparable sizes: the default's pilot ("worth-median") scales nothing, and the fit is
     # the balance=None fit bit for bit, whether it goes on from the pilot's sweeps (n_iter >= 20 pilot sweeps) or
     # starts afresh (n_iter = 5), with the concentrations resampled or not
     a = MHDP(n_iter=n_iter, resample_hyper=hyper, random_state=0).fit(small_data)
-    b = MHDP(n_iter=n_iter, resample_hyper=hyper, balance=None, random_state=0).fit(small_data)
+    b = MHDP(n_iter=n_iter, resample_hyper=hyper, random_state=0, representation=Representation(balance=None)).fit(small_data)
     np.testing.assert_array_equal(a.category_counts_, b.category_counts_)
     np.testing.assert_array_equal(a.log_joint_, b.log_joint_)
     assert a.lam_ == b.lam_ and a.gamma_ == b.gamma_
     assert all(v is None for v in a.balance_.values())
-
-
-def test_alpha0_ml_in_the_model(small_data):
-    from mhdp.model import MHDP
-
-    m = MHDP(n_iter=40, alpha0="ml", random_state=0).fit(small_data)
-    # the recipe: modality 1 nearly uniform (Dirichlet 10), modality 2 peaked (0.4)
-    assert m.alpha0_["m1"] > m.alpha0_["m2"]
-    assert m.get_params()["alpha0"] == "ml"
 
 
 def test_dm_precision_recovers_a_planted_precision():
@@ -139,6 +124,7 @@ def test_dispersion_balance_scales_an_overdispersed_modality_to_its_worth_and_ke
     from sklearn.metrics import adjusted_rand_score
 
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
 
     noisy = _lopsided(precision=20.0)
     pure = noisy.labels < 14
@@ -146,7 +132,7 @@ def test_dispersion_balance_scales_an_overdispersed_modality_to_its_worth_and_ke
     # worth of 10,000 features of precision 20: about 21, at least the median size 20
     assert 20 <= m.balance_["big"] <= 30 and all(m.balance_[k] is None for k in noisy.modalities if k != "big")
     assert adjusted_rand_score(noisy.labels[pure], m.training_argmax_[pure]) >= 0.9
-    raw = MHDP(n_iter=100, balance=None, random_state=0).fit(noisy)
+    raw = MHDP(n_iter=100, random_state=0, representation=Representation(balance=None)).fit(noisy)
     assert adjusted_rand_score(noisy.labels[pure], raw.training_argmax_[pure]) < 0.5
     loaded = MHDP.load(m.save(tmp_path / "m.npz"))
     assert loaded.balance_ == m.balance_
@@ -159,6 +145,7 @@ def test_worth_balance_tempers_every_overdispersed_modality_and_only_those():
     from mhdp.data import Dataset
     from mhdp.datasets import synthetic
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
 
     ds = synthetic(n_modalities=4, n_features=200, random_state=2)
     rng = np.random.default_rng(2)
@@ -168,16 +155,16 @@ def test_worth_balance_tempers_every_overdispersed_modality_and_only_those():
     cls_mean = {c: counts["m2"][lab == c].sum(axis=0) + 1.0 for c in np.unique(lab)}
     counts["m2"] = np.stack([rng.multinomial(200, rng.dirichlet(10 * cls_mean[c] / cls_mean[c].sum())) for c in lab])
     ds = Dataset(ds.modalities, counts, ds.object_ids, lab, source="overdispersed m2")
-    worth = MHDP(n_iter=40, balance="worth", random_state=0).fit(ds)
-    # N (1 + c) / (N + c) at N = 200, c = 10: about 10 features of m2 are worth keeping. The pilot splits
-    # overdispersed objects finer than the classes, so the spread around its categories is smaller and c comes out
-    # larger (here about 40 features): a known upward bias, hence the bound of a third of N
-    assert 5 <= worth.balance_["m2"] <= 200 // 3, worth.balance_
-    assert all(worth.balance_[m] is None for m in ds.modalities if m != "m2")
+    from mhdp._balance import dispersion_targets
+
+    # N (1 + c) / (N + c) at N = 200, c = 10: about 10 features of m2 are worth keeping (measured against the
+    # classes here; a pilot fit splits overdispersed objects finer and measures a larger c)
+    worth = dispersion_targets(ds.counts, lab, {}, every=True)
+    assert set(worth) == {"m2"} and 5 <= worth["m2"] <= 200 // 3, worth
     # the default ("adaptive": sizes comparable, so "worth-median") floors m2 at the median worth, a whole
     # modality's here (the three multinomial ones are worth all their features): nothing is scaled
     assert MHDP(n_iter=5, random_state=0).fit(ds).balance_ == {m: None for m in ds.modalities}
-    assert MHDP(n_iter=5, balance="dispersion", random_state=0).fit(ds).balance_ == {m: None for m in ds.modalities}
+    assert MHDP(n_iter=5, random_state=0, representation="dispersion").fit(ds).balance_ == {m: None for m in ds.modalities}
 
 
 def _overdispersed(seed, precision, n_classes=4, per_class=10, n_modalities=4, n_bins=8, n_features=60):
@@ -200,9 +187,10 @@ def test_adaptive_balance_recovers_classes_that_overdispersion_splits(seed, tmp_
 
     from mhdp.errors import ModelFileError
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
 
     ds = _overdispersed(seed, precision=20.0)
-    old = MHDP(n_iter=60, balance="dispersion", random_state=0).fit(ds)
+    old = MHDP(n_iter=60, random_state=0, representation="dispersion").fit(ds)
     assert all(v is None for v in old.balance_.values())  # sizes comparable: "dispersion" does nothing
     assert adjusted_rand_score(ds.labels, old.training_argmax_) < 0.7  # and every class is split (13-15 categories)
     new = MHDP(n_iter=60, random_state=0).fit(ds)
@@ -210,17 +198,16 @@ def test_adaptive_balance_recovers_classes_that_overdispersion_splits(seed, tmp_
     # 60 features of precision 20 are worth 60 * 21 / 80 ~ 16; the pilot splits the classes and measures less spread
     # than there is (the upward bias of test_worth_balance_...): 26-33 here, and never the whole 60
     assert all(16 <= v <= 45 for v in new.balance_.values()), new.balance_
-    assert new.get_params()["balance"] == "adaptive"
+    assert new.get_params()["representation"] == "auto"
     path = new.save(tmp_path / "m.npz")
-    with np.load(path, allow_pickle=False) as f:  # a rule older readers do not know: format 5, which they refuse
-        assert json.loads(str(f["meta"]))["format_version"] == 5
     loaded = MHDP.load(path)
     assert loaded.balance_ == new.balance_ and loaded.balance_rule_ == new.balance_rule_ == "worth-median"
     with np.load(path, allow_pickle=False) as f:  # a file naming "adaptive" as the rule applied is refused
         arrays = {k: f[k] for k in f.files}
     meta = json.loads(str(arrays.pop("meta")))
-    np.savez(tmp_path / "bad.npz", **arrays, meta=np.array(json.dumps(dict(meta, balance_rule="adaptive"))))
-    with pytest.raises(ModelFileError, match="balance_rule"):
+    meta["representation"]["rule"] = "adaptive"
+    np.savez(tmp_path / "bad.npz", **arrays, meta=np.array(json.dumps(meta)))
+    with pytest.raises(ModelFileError, match="rule"):
         MHDP.load(tmp_path / "bad.npz")
     x = {m: ds.counts[m][0] for m in ds.modalities}
     np.testing.assert_array_equal(loaded.recognize(x, random_state=1).posterior, new.recognize(x, random_state=1).posterior)
@@ -254,10 +241,11 @@ def test_worth_median_floors_each_modality_at_the_median_worth():
 
 def test_adaptive_is_dispersion_when_the_sizes_differ_tenfold():
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
 
     ds = _lopsided(precision=20.0)
     a = MHDP(n_iter=30, random_state=0).fit(ds)
-    b = MHDP(n_iter=30, balance="dispersion", random_state=0).fit(ds)
+    b = MHDP(n_iter=30, random_state=0, representation="dispersion").fit(ds)
     assert a.balance_ == b.balance_ and a.balance_["big"] is not None
     assert a.balance_rule_ == b.balance_rule_ == "dispersion"
     np.testing.assert_array_equal(a.category_counts_, b.category_counts_)
@@ -301,6 +289,7 @@ def test_cli_fit_says_what_the_balance_scaled(tmp_path, capsys):
 
     from mhdp.cli import main
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
 
     ds = _overdispersed(0, precision=20.0)
     write_generic(tmp_path / "d", ds)
@@ -310,5 +299,6 @@ def test_cli_fit_says_what_the_balance_scaled(tmp_path, capsys):
     assert m.balance_rule_ == "worth-median" and all(v is not None for v in m.balance_.values())
     assert "balance worth-median: histograms scaled down to at most " in err
     assert all(f"{t} ({k})" in err for k, t in m.balance_.items())
-    assert main(["fit", str(tmp_path / "d"), "-o", str(tmp_path / "n.npz"), "--iterations", "40", "--balance", "none"]) == 0
+    assert main(["fit", str(tmp_path / "d"), "-o", str(tmp_path / "n.npz"), "--iterations", "40", "--representation",
+                 "paper"]) == 0
     assert "scaled down" not in capsys.readouterr().err

@@ -45,12 +45,12 @@ def _same_fit(a, b):
 
 
 def test_chains_reproducible_and_independent_of_n_jobs(small):
-    fits = [MHDP(n_iter=15, random_state=11, n_chains=3, n_jobs=nj).fit(small) for nj in (1, 2, 3, None)]
+    fits = [MHDP(n_iter=15, random_state=11).fit(small, n_chains=3, n_jobs=nj) for nj in (1, 2, 3, None)]
     for f in fits[1:]:
         _same_fit(fits[0], f)
-    again = MHDP(n_iter=15, random_state=11, n_chains=3, n_jobs=2).fit(small)
+    again = MHDP(n_iter=15, random_state=11).fit(small, n_chains=3, n_jobs=2)
     _same_fit(fits[0], again)
-    other = MHDP(n_iter=15, random_state=12, n_chains=3, n_jobs=2).fit(small)
+    other = MHDP(n_iter=15, random_state=12).fit(small, n_chains=3, n_jobs=2)
     assert not np.array_equal(other.chain_log_joint_, fits[0].chain_log_joint_)
 
 
@@ -58,7 +58,7 @@ def test_chains_are_distinct_and_seeded_as_documented(small):
     """Chain c is the single chain of default_rng(SeedSequence([seed, c])); the model keeps the one with the best
     mean log joint over the last max(1, n_iter // 10) sweeps."""
     n_iter, seed, n_chains = 20, 5, 4
-    m = MHDP(n_iter=n_iter, random_state=seed, n_chains=n_chains).fit(small)
+    m = MHDP(n_iter=n_iter, random_state=seed).fit(small, n_chains=n_chains)
     mods = small.modalities
     mats = [small.counts[k] for k in mods]
     w = np.ones(len(mods))
@@ -86,7 +86,7 @@ def test_chains_are_distinct_and_seeded_as_documented(small):
 
 def test_best_chain_rule_uses_the_tail_mean(small, monkeypatch):
     """A chain whose last value is highest but whose tail mean is lower is not kept."""
-    m = MHDP(n_iter=30, random_state=2, n_chains=3).fit(small)
+    m = MHDP(n_iter=30, random_state=2).fit(small, n_chains=3)
     assert m.best_chain_ == int(np.argmax(m.chain_score_))
     assert m.chain_score_[m.best_chain_] == pytest.approx(np.mean(m.log_joint_[-3:]), rel=0, abs=0)
     # the rule itself, on made-up traces: chain 1 ends highest, chain 0 has the best tail mean
@@ -105,7 +105,7 @@ def test_best_chain_rule_uses_the_tail_mean(small, monkeypatch):
         return out
 
     monkeypatch.setattr(model_mod.MHDP, "_run_chains", fake_run_chains)
-    f = MHDP(n_iter=30, random_state=0, n_chains=3).fit(small)
+    f = MHDP(n_iter=30, random_state=0).fit(small, n_chains=3)
     assert f.best_chain_ == 0
     assert np.array_equal(f.chain_log_joint_, [-6.0, -4.0, -100.0])
     assert np.array_equal(f.log_joint_, traces[0])
@@ -113,14 +113,14 @@ def test_best_chain_rule_uses_the_tail_mean(small, monkeypatch):
 
 def test_chain_ari_range_and_agreement():
     ds = planted()
-    easy = MHDP(n_iter=40, random_state=0, n_chains=4, alpha0=0.5).fit(ds)
+    easy = MHDP(n_iter=40, random_state=0, alpha0=0.5).fit(ds, n_chains=4)
     assert easy.chain_ari_ == 1.0
     from sklearn.metrics import adjusted_rand_score
 
     assert adjusted_rand_score(ds.labels, easy.training_argmax_) == 1.0
     from mhdp.datasets import synthetic
 
-    hard = MHDP(n_iter=3, random_state=0, n_chains=3, lam=5.0).fit(synthetic(n_pure=6, n_mixed=3, random_state=1))
+    hard = MHDP(n_iter=3, random_state=0, lam=5.0).fit(synthetic(n_pure=6, n_mixed=3, random_state=1), n_chains=3)
     assert -1.0 <= hard.chain_ari_ <= 1.0
     assert hard.chain_ari_ < 1.0  # three sweeps from different seeds do not agree on a hard problem
     single = MHDP(n_iter=3, random_state=0).fit(ds)
@@ -129,25 +129,26 @@ def test_chain_ari_range_and_agreement():
 
 
 def test_save_load_keeps_the_chain_report(small, tmp_path):
-    m = MHDP(n_iter=10, random_state=4, n_chains=3).fit(small)
+    m = MHDP(n_iter=10, random_state=4).fit(small, n_chains=3)
     p = m.save(tmp_path / "m.npz")
     r = MHDP.load(p)
     assert r.n_chains_ == 3 and r.best_chain_ == m.best_chain_ and r.chain_ari_ == m.chain_ari_
     assert np.array_equal(r.chain_log_joint_, m.chain_log_joint_)
     assert np.array_equal(r.chain_score_, m.chain_score_)
-    assert r.get_params()["n_chains"] == 3
     one = MHDP(n_iter=10, random_state=4).fit(small)
     r1 = MHDP.load(one.save(tmp_path / "one.npz"))
     assert r1.n_chains_ == 1 and np.isnan(r1.chain_ari_)
     assert np.array_equal(r1.chain_log_joint_, one.chain_log_joint_)
     with zipfile.ZipFile(tmp_path / "one.npz") as zf:
         meta = json.loads(str(np.load(zf.open("meta.npy"))))
-    assert "chains" not in meta  # one chain: the file is as before
+    assert meta["chains"] == {"n_chains": 1, "best": 0, "ari": None, "log_joint": [float(one.log_joint_[-1])],
+                              "score": [float(one.chain_score_[0])]}  # one chain: written in full, ari null
 
 
-@pytest.mark.parametrize("change", [dict(best="other"), dict(ari=1.5), dict(log_joint=[0.0]), dict(n_chains=1)])
+@pytest.mark.parametrize("change", [dict(best="other"), dict(ari=1.5), dict(log_joint=[0.0]), dict(n_chains=1),
+                                    dict(ari=None)])
 def test_damaged_chain_report_refused(small, tmp_path, change):
-    m = MHDP(n_iter=5, random_state=4, n_chains=2).fit(small)
+    m = MHDP(n_iter=5, random_state=4).fit(small, n_chains=2)
     p = m.save(tmp_path / "m.npz")
     with zipfile.ZipFile(p) as zf:
         members = {n: zf.read(n) for n in zf.namelist()}
@@ -171,7 +172,7 @@ def test_damaged_chain_report_refused(small, tmp_path, change):
 @pytest.mark.parametrize("kw", [dict(n_chains=0), dict(n_chains=1.5), dict(n_jobs=0), dict(n_jobs=-2), dict(n_jobs="x")])
 def test_bad_chain_parameters(small, kw):
     with pytest.raises(InputError):
-        MHDP(n_iter=2, **kw).fit(small)
+        MHDP(n_iter=2).fit(small, **kw)
 
 
 # ---------------------------------------------------------------- the table pool

@@ -61,6 +61,7 @@ def test_same_seed_same_model(data_dir, tmp_path):
     for p in (a, b):
         assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "5", "-q"]) == 0
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
 
     np.testing.assert_array_equal(MHDP.load(a).category_counts_, MHDP.load(b).category_counts_)
 
@@ -94,6 +95,7 @@ def test_plan_and_evaluate(model_file, data_dir, object_dir, tmp_path, capsys):
 def test_actions_from_modalities_toml_reach_the_planner(tmp_path, capsys):
     from mhdp.datasets import bundled_actions
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
 
     ds = bundled_actions(objects_per_class=4, random_state=0)
     d = tmp_path / "data"
@@ -119,9 +121,9 @@ def test_actions_from_modalities_toml_reach_the_planner(tmp_path, capsys):
         (["fit", "/no/such/dir", "-o", "x.npz"], "no such"),
         (["fit", ".", "-o", "x.npz", "--resample", "v=abc"], "--resample"),
         (["fit", ".", "-o", "x.npz", "--weights", "m1=1,m1=2"], "given twice"),
-        (["fit", ".", "-o", "x.npz", "--balance", "bogus"], "none of adaptive, dispersion, worth-median"),
+        (["fit", ".", "-o", "x.npz", "--representation", "bogus"], "choose from 'auto', 'dispersion', 'paper'"),
         (["fit", ".", "-o", "x.npz", "--split-merge", "x"], "--split-merge"),
-        (["fit", ".", "-o", "x.npz", "--variables", "many"], "none of auto"),
+        (["fit", ".", "-o", "x.npz", "--alpha0", "ml"], "--alpha0"),
         (["fit", ".", "-o", "/dev/null"], "not a regular file"),
         (["fit", ".", "-o", "/no/such/dir/x.npz"], "no such directory"),
     ],
@@ -234,6 +236,7 @@ def test_fit_an_ensemble_writes_the_models_of_fit_ensemble(data_dir, tmp_path, c
     from mhdp import load_dataset
     from mhdp.ensemble import fit_ensemble
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
 
     p = tmp_path / "e.npz"
     assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "8", "--seed", "3", "--ensemble", "3"]) == 0
@@ -255,36 +258,40 @@ def test_fit_an_ensemble_writes_the_models_of_fit_ensemble(data_dir, tmp_path, c
     assert "is a directory" in capsys.readouterr().err and not (tmp_path / "x.npz").exists()
 
 
-def test_fit_balance_and_split_merge_options_reach_the_model(data_dir, tmp_path, capsys):
+def test_fit_representation_and_split_merge_options_reach_the_model(data_dir, tmp_path, capsys):
     from mhdp.model import MHDP
 
     p = tmp_path / "m.npz"
-    assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "5", "--balance", "auto", "--split-merge", "0",
-                 "-q"]) == 0
+    assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "5", "--representation", "paper", "-q"]) == 0
     m = MHDP.load(p)
-    assert m.get_params()["balance"] == "auto" and m.get_params()["split_merge"] == 0
-    ref = MHDP(n_iter=5, balance="auto", split_merge=0, random_state=0).fit(__import__("mhdp").load_dataset(data_dir))
+    assert m.get_params()["split_merge"] == 0  # --representation paper is MHDP.paper()
+    ref = MHDP.paper(n_iter=5, random_state=0).fit(__import__("mhdp").load_dataset(data_dir))
     np.testing.assert_array_equal(m.category_counts_, ref.category_counts_)
     assert main(["info", str(p), "--json", str(tmp_path / "i.json")]) == 0
     info = json.loads((tmp_path / "i.json").read_text())
-    assert info["split_merge"] == 0 and info["balance_rule"] == "auto"
-    assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "5", "--balance", "dispersion", "-q"]) == 0
+    assert info["split_merge"] == 0 and info["representation"] == "paper"
+    assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "5", "--representation", "dispersion",
+                 "--split-merge", "3", "-q"]) == 0
+    m = MHDP.load(p)
+    assert m.get_params()["split_merge"] == 3 and m.get_params()["representation"] == "dispersion"
+    assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "5", "-q"]) == 0
     assert MHDP.load(p).get_params()["split_merge"] == MHDP().split_merge  # the library's default
     assert main(["fit", str(data_dir), "-o", str(p), "--split-merge", "-1", "-q"]) == 2
-    # the default "adaptive" says which rule it applied, in text and JSON, and keeps saying it after a reload
+    # the default "auto" says which balance rule it applied, in text and JSON, and keeps saying it after a reload
     assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "25", "-q"]) == 0
     capsys.readouterr()
     assert main(["info", str(p), "--json", "-"]) == 0
     info = json.loads(capsys.readouterr().out)
-    assert info["balance_rule"] == "adaptive" and info["balance_applied"] in ("dispersion", "worth-median")
+    assert info["representation"] == "auto" and info["balance_applied"] in ("dispersion", "worth-median")
     assert info["balance_applied"] == MHDP.load(p).balance_rule_
     assert main(["info", str(p)]) == 0
-    assert f"balance adaptive ({info['balance_applied']} here)" in capsys.readouterr().out
+    assert f"representation auto (balance {info['balance_applied']} here)" in capsys.readouterr().out
 
 
-def test_fit_variables_option_reaches_the_model(tmp_path, capsys):
+def test_fit_finds_the_variables_and_paper_leaves_them(tmp_path, capsys):
     from mhdp.data import Dataset
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
 
     rng = np.random.default_rng(0)
     y = np.repeat([0, 1], 5)
@@ -301,10 +308,11 @@ def test_fit_variables_option_reaches_the_model(tmp_path, capsys):
     assert "variables" in capsys.readouterr().out
     assert main(["info", str(p), "--json", str(tmp_path / "i.json")]) == 0
     assert json.loads((tmp_path / "i.json").read_text())["variables"] == {"q": 3, "h": None}
-    assert main(["fit", str(d), "-o", str(p), "--iterations", "5", "--variables", "none", "-q"]) == 0
+    assert main(["fit", str(d), "-o", str(p), "--iterations", "5", "--representation", "paper", "-q"]) == 0
     assert MHDP.load(p).variables_ == {"q": None, "h": None}
-    assert main(["fit", str(d), "-o", str(p), "--iterations", "5", "--variables", "q=5", "-q"]) == 2
-    assert "do not divide" in capsys.readouterr().err
+    (d / "modalities.toml").write_text("[q]\nvariables = 5\n")
+    assert main(["fit", str(d), "-o", str(p), "--iterations", "5", "-q"]) == 2
+    assert "variables" in capsys.readouterr().err
 
 
 def test_plan_and_evaluate_with_the_label_target(model_file, data_dir, object_dir, capsys):
@@ -360,6 +368,7 @@ def test_plan_with_an_ensemble(model_file, other_model_file, data_dir, object_di
     from mhdp.active import DECISION_MC, ActivePerception, plan
     from mhdp.ensemble import ensemble_seeds
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
 
     other = other_model_file
     capsys.readouterr()
@@ -410,6 +419,7 @@ def test_ensemble_mismatch_is_a_one_line_error(model_file, data_dir, object_dir,
 
 def test_evaluate_with_an_ensemble(model_file, other_model_file, small_data, tmp_path, capsys):
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
     from mhdp.protocol import evaluate
 
     test = small_data.subset([2, 9, 40])

@@ -17,6 +17,7 @@ from mhdp._gibbs import TrainState, resample_concentrations
 from mhdp.errors import InputError, ModelFileError
 from mhdp.data import PAPER_RESAMPLE, load_dataset
 from mhdp.model import MHDP
+from mhdp.representation import Representation
 
 
 # ---------------------------------------------------------------- exact CRF posterior
@@ -465,9 +466,8 @@ def test_sklearn_clone_and_params():
     # the constructor only stores: nothing is validated before fit
     bad = MHDP(lam=-1, alpha0="x")
     assert bad.lam == -1 and sklearn.base.clone(bad).alpha0 == "x"
-    assert set(MHDP().get_params()) == {"n_iter", "lam", "gamma", "alpha0", "weights", "resample", "balance", "resample_hyper",
-                                        "hyper_prior", "random_state", "progress", "n_chains", "n_jobs", "split_merge", "variables",
-                                        "temper"}
+    assert set(MHDP().get_params()) == {"n_iter", "lam", "gamma", "alpha0", "weights", "representation", "split_merge",
+                                        "resample_hyper", "hyper_prior", "random_state"}
 
 
 @pytest.mark.parametrize("make_rs", [lambda: None, lambda: np.random.default_rng(42)], ids=["None", "Generator"])
@@ -501,56 +501,32 @@ def _with_settings(ds, settings):
 def test_modality_settings_caller_then_file_then_default(synthetic_small, key, attr, file_value, caller_number, default):
     """weight, alpha0 and resample are read the same way: the caller's value, else modalities.toml, else the default."""
     param = {"alpha0": "alpha0", "weight": "weights", "resample": "resample"}[key]
+
+    def setting(v):  # resample is the representation's; weights and alpha0 the model's own
+        return {"representation": Representation(resample=v)} if param == "resample" else {param: v}
+
     ds = _with_settings(synthetic_small, {"m1": {key: file_value}, "m2": {key: file_value}})
     from_file = MHDP(n_iter=2, random_state=0).fit(ds)
     got = getattr(from_file, attr)
     assert got["m1"] == got["m2"] == file_value and all(got[m] == default for m in ds.modalities[2:])
     # the file's value is what the sampler used: same fit as passing it explicitly
-    explicit = MHDP(n_iter=2, random_state=0, **{param: {"m1": file_value, "m2": file_value}}).fit(synthetic_small)
+    explicit = MHDP(n_iter=2, random_state=0, **setting({"m1": file_value, "m2": file_value})).fit(synthetic_small)
     np.testing.assert_array_equal(from_file.category_counts_, explicit.category_counts_)
     np.testing.assert_array_equal(from_file.log_joint_, explicit.log_joint_)
     # a dict overrides the modalities it names only; a number overrides every modality
-    part = getattr(MHDP(n_iter=2, random_state=0, **{param: {"m1": caller_number}}).fit(ds), attr)
+    part = getattr(MHDP(n_iter=2, random_state=0, **setting({"m1": caller_number})).fit(ds), attr)
     assert part["m1"] == caller_number and part["m2"] == file_value and part["m3"] == default
-    every = getattr(MHDP(n_iter=2, random_state=0, **{param: caller_number}).fit(ds), attr)
+    every = getattr(MHDP(n_iter=2, random_state=0, **setting(caller_number)).fit(ds), attr)
     assert set(every.values()) == {caller_number}
 
 
-def test_log_likelihood_is_a_deprecated_alias(fitted_synthetic):
-    with pytest.warns(DeprecationWarning, match="log_joint_"):
-        ll = fitted_synthetic.log_likelihood_
-    assert ll is fitted_synthetic.log_joint_
-    with pytest.raises(AttributeError), warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)
-        MHDP().log_likelihood_
-
-
-def test_reads_format_1_model_files(fitted_synthetic, tmp_path):
-    """Files from before seed_ / log_joint (format 1, key log_likelihood) still load."""
-    import json
-
-    p = fitted_synthetic.save(tmp_path / "new.npz")
-    with np.load(p, allow_pickle=False) as z:
-        data = {k: z[k] for k in z.files}
-    meta = json.loads(str(data["meta"]))
-    meta["format_version"] = 1
-    del meta["seed"]
-    data["meta"] = np.array(json.dumps(meta))
-    data["log_likelihood"] = data.pop("log_joint")
-    np.savez(tmp_path / "old.npz", **data)
-    old = MHDP.load(tmp_path / "old.npz")
-    np.testing.assert_array_equal(old.log_joint_, fitted_synthetic.log_joint_)
-    assert old.seed_ == fitted_synthetic.random_state == 1
-
-
-# ---------------------------------------------------------------- the real data
 def test_real_data_categories_and_twins(real_data_dir):
     """Experiment 1: all modalities of each test object land in its training twin's category."""
     tr = load_dataset(real_data_dir)
     te = load_dataset(real_data_dir, split="test")
     hits = []
     for seed in range(3):
-        m = MHDP(n_iter=200, resample=PAPER_RESAMPLE, random_state=seed).fit(tr)
+        m = MHDP(n_iter=200, random_state=seed, representation=Representation(resample=PAPER_RESAMPLE)).fit(tr)
         assert 6 <= len(set(m.training_argmax_)) <= 9
         recs = m.recognize_batch([te.observation(j) for j in range(17)], 500, random_state=seed)
         hits.append(sum(r.argmax == m.training_argmax_[j] for j, r in enumerate(recs)))

@@ -11,7 +11,8 @@ import pytest
 
 from mhdp.data import Dataset
 from mhdp.errors import InputError, ModelFileError
-from mhdp.model import MAX_MEMBER_BYTES, MHDP
+from mhdp._modelfile import MAX_MEMBER_BYTES
+from mhdp.model import MHDP
 
 
 @pytest.fixture(scope="module")
@@ -203,7 +204,22 @@ META = {
     "weight_string": _sub("weights", "m1", "1"),
     "alpha0_missing_modality": lambda meta: {**meta, "alpha0": {"m1": 1.0}},
     "alpha0_zero": _sub("alpha0", "m2", 0.0),
-    "resample_zero": _sub("resample", "m1", 0),
+    "resample_zero": lambda meta: {**meta, "representation": {**meta["representation"],
+                                                              "resample": {**meta["representation"]["resample"], "m1": 0}}},
+    "balance_negative": lambda meta: {**meta, "representation": {**meta["representation"],
+                                                                 "balance": {**meta["representation"]["balance"], "m1": -3}}},
+    "variables_not_dividing": lambda meta: {**meta, "representation": {**meta["representation"],
+                                                                       "variables": {**meta["representation"]["variables"], "m1": 3}}},
+    "rule_unknown": lambda meta: {**meta, "representation": {**meta["representation"], "rule": "auto"}},
+    "representation_extra_key": lambda meta: {**meta, "representation": {**meta["representation"], "temper": 1}},
+    "representation_missing": _del("representation"),
+    "temper_missing": _del("temper"),
+    "temper_zero": _sub("temper", "m1", 0.0),
+    "chains_missing": _del("chains"),
+    "object_ids_repeated": lambda meta: {**meta, "object_ids": [meta["object_ids"][0]] * len(meta["object_ids"])},
+    "param_representation_unknown": _param("representation", "fancy"),
+    "param_representation_bad_balance": _param("representation", {"balance": "worth", "variables": "auto",
+                                                                    "resample": None}),
     "lam_zero": _set("lam", 0.0),
     "lam_huge": _set("lam", 1e7),
     "gamma_string": _set("gamma", "1"),
@@ -385,10 +401,11 @@ def test_huge_training_set_refused(monkeypatch):
         MHDP(n_iter=1).fit(ds)
 
 
-def test_a_file_from_before_split_merge_says_it_was_fitted_without_it(model_file, tmp_path):
+def test_a_file_lacking_a_parameter_is_refused(model_file, tmp_path):
+    """One format, written in full: a file without a parameter (as files of earlier development versions were) is
+    refused, not read with a guessed value."""
     meta, data = _read(model_file)
     del meta["params"]["split_merge"]
-    old = MHDP.load(_write(tmp_path / "old.npz", None, data, raw_meta=json.dumps(meta)))
-    assert old.get_params()["split_merge"] == 0 and MHDP().split_merge > 0
-    np.testing.assert_array_equal(old.category_counts_, MHDP.load(model_file).category_counts_)
+    _assert_refused(_write(tmp_path / "old.npz", None, data, raw_meta=json.dumps(meta)), "split_merge", "missing")
+    meta, data = _read(model_file)
     _assert_refused(_write(tmp_path / "bad.npz", None, data, raw_meta=json.dumps(_param("split_merge", -3)(meta))))

@@ -88,6 +88,7 @@ def test_split_merge_splits_what_gibbs_cannot():
 
     from mhdp.data import Dataset
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
 
     rng = np.random.default_rng(0)
     n_var, n_bins, per_class, n_class = 40, 4, 10, 6
@@ -100,8 +101,8 @@ def test_split_merge_splits_what_gibbs_cannot():
     ds = Dataset(("q",), {"q": x}, [f"o{j}" for j in range(labels.size)], labels)
     # one categorical over all bins (variables=None): the model the moves were built for; with one categorical
     # per variable (the default here) Gibbs alone gets further (ARI 0.66) but not there (tests/test_variables.py)
-    gibbs = MHDP(n_iter=60, split_merge=0, random_state=0, variables=None).fit(ds)
-    sm = MHDP(n_iter=60, split_merge=20, random_state=0, variables=None).fit(ds)
+    gibbs = MHDP(n_iter=60, split_merge=0, random_state=0, representation=Representation(variables=None)).fit(ds)
+    sm = MHDP(n_iter=60, split_merge=20, random_state=0, representation=Representation(variables=None)).fit(ds)
     a_gibbs = adjusted_rand_score(labels, gibbs.training_argmax_)
     a_sm = adjusted_rand_score(labels, sm.training_argmax_)
     assert a_sm >= 0.9 and a_gibbs < 0.5, (a_sm, a_gibbs)
@@ -109,6 +110,7 @@ def test_split_merge_splits_what_gibbs_cannot():
 
 def test_split_merge_is_reproducible_and_off_means_the_old_chain(small_data):
     from mhdp.model import MHDP
+    from mhdp.representation import Representation
 
     a = MHDP(n_iter=10, split_merge=5, random_state=4).fit(small_data)
     b = MHDP(n_iter=10, split_merge=5, random_state=4).fit(small_data)

@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 
-from mhdp._balance import temper_emissions
+from mhdp.labels import temper_emissions
 from mhdp.active import ActivePerception
 from mhdp.cli import main
 from conftest import write_generic
@@ -60,7 +60,7 @@ def test_temper_emissions_flattens_each_categorical():
 def test_temper_leaves_the_fit_alone_and_flattens_what_recognition_and_the_gain_use():
     ds = _planted(0)
     plain = MHDP(n_iter=20, random_state=3).fit(ds)
-    hot = MHDP(n_iter=20, random_state=3, temper={"dup": 0.2}).fit(ds)
+    hot = MHDP(n_iter=20, random_state=3).fit(ds).temper({"dup": 0.2})
     assert plain.temper_ == {"ind": 1.0, "dup": 1.0, "h": 1.0}
     assert hot.temper_ == {"ind": 1.0, "dup": 0.2, "h": 1.0}
     np.testing.assert_array_equal(hot.category_counts_, plain.category_counts_)
@@ -69,7 +69,7 @@ def test_temper_leaves_the_fit_alone_and_flattens_what_recognition_and_the_gain_
         np.testing.assert_array_equal(hot.emissions_[m], plain.emissions_[m])
     np.testing.assert_allclose(hot.emissions_["dup"], temper_emissions(plain.emissions_["dup"], 0.2, 5))
     # temper=1 for all is the untempered model, bit for bit
-    same = MHDP(n_iter=20, random_state=3, temper=1.0).fit(ds)
+    same = MHDP(n_iter=20, random_state=3).fit(ds).temper(1.0)
     for m in ds.modalities:
         np.testing.assert_array_equal(same.emissions_[m], plain.emissions_[m])
     # recognition from the copied measurement is less sure, and its information gain smaller
@@ -118,7 +118,7 @@ def test_loo_loglik_matches_a_loop_over_objects_and_categories(weights):
 def test_fit_temperature_counts_a_copied_measurement_down():
     """One measurement copied five times is five times the evidence it is; five independent ones are not."""
     for seed in range(4):
-        model = MHDP(n_iter=40, random_state=seed, temper="labels").fit(_planted(seed))
+        model = MHDP(n_iter=40, random_state=seed).fit(_planted(seed)).temper("labels")
         assert model.variables_["dup"] == 5 and model.variables_["ind"] == 5
         assert model.temper_["dup"] <= 0.3, (seed, model.temper_)
         assert model.temper_["ind"] >= 0.7, (seed, model.temper_)
@@ -141,41 +141,36 @@ def test_fit_temperature_with_partial_or_uninformative_labels():
     assert fit_temperature(model, labels=np.zeros(60, dtype=np.int64)) == {m: 1.0 for m in ds.modalities}
 
 
-def test_temper_errors(monkeypatch):
+def test_temper_errors():
     ds = _planted(0, n_obj=30)
     unlabelled = Dataset(ds.modalities, ds.counts, ds.object_ids, None)
     with pytest.raises(InputError, match="labels"):
-        MHDP(n_iter=3, temper="labels").fit(unlabelled)
-    for bad, match in [("hot", "temper must be"), (1.5, "temper"), (0.0, "temper"), ({"zzz": 0.5}, "zzz"),
-                       ({"dup": 2.0}, "dup")]:
-        with pytest.raises(InputError, match=match):
-            MHDP(n_iter=3, temper=bad).fit(ds)
+        MHDP(n_iter=3).fit(unlabelled).temper("labels")
     model = MHDP(n_iter=3, random_state=0).fit(ds)
+    before = {m: e.copy() for m, e in model.emissions_.items()}
+    for bad, match in [("hot", "temperature must be"), (1.5, "temperature"), (0.0, "temperature"), ({"zzz": 0.5}, "zzz"),
+                       ({"dup": 2.0}, "dup"), (True, "temperature")]:
+        with pytest.raises(InputError, match=match):
+            model.temper(bad)
+    # a refused temperature leaves the model as it was
+    assert model.temper_ == {m: 1.0 for m in ds.modalities}
+    for m in ds.modalities:
+        np.testing.assert_array_equal(model.emissions_[m], before[m])
     with pytest.raises(InputError):
         fit_temperature(model, grid=[1.0, 2.0])
-    # checked before the sampler starts, not after a long fit
-    import mhdp.model
-
-    def started(*a, **k):
-        raise AssertionError("the sampler started")
-
-    monkeypatch.setattr(mhdp.model.TrainState, "from_counts", started)
-    for bad in ("hot", 2.0, {"zzz": 0.5}):
-        with pytest.raises(InputError):
-            MHDP(n_iter=3, temper=bad).fit(ds)
-    with pytest.raises(InputError, match="labels"):
-        MHDP(n_iter=3, temper="labels").fit(unlabelled)
     with pytest.raises(InputError, match="rule"):
         fit_temperature(model, rule="hottest")
+    with pytest.raises(InputError, match="not fitted"):
+        MHDP().temper(0.5)
 
 
 def test_save_load_keeps_temperatures(tmp_path):
     ds = _planted(2, n_obj=40)
-    model = MHDP(n_iter=10, random_state=0, temper={"dup": 0.25, "h": 0.5}, balance="dispersion").fit(ds)
+    model = MHDP(n_iter=10, random_state=0, representation="dispersion").fit(ds).temper({"dup": 0.25, "h": 0.5})
     path = model.save(tmp_path / "m.npz")
     with np.load(path, allow_pickle=False) as f:
         meta = json.loads(str(f["meta"]))
-    assert meta["format_version"] == 4 and meta["temper"] == {"ind": 1.0, "dup": 0.25, "h": 0.5}
+    assert meta["temper"] == {"ind": 1.0, "dup": 0.25, "h": 0.5}
     back = MHDP.load(path)
     assert back.temper_ == model.temper_
     for m in ds.modalities:
@@ -183,10 +178,10 @@ def test_save_load_keeps_temperatures(tmp_path):
     obs = {m: ds.counts[m][3] for m in ds.modalities}
     np.testing.assert_array_equal(back.recognize(obs, 200, random_state=1).samples,
                                   model.recognize(obs, 200, random_state=1).samples)
-    plain = MHDP(n_iter=10, random_state=0, balance="dispersion").fit(ds).save(tmp_path / "p.npz")
+    plain = MHDP(n_iter=10, random_state=0, representation="dispersion").fit(ds).save(tmp_path / "p.npz")
     with np.load(plain, allow_pickle=False) as f:
         meta_plain = json.loads(str(f["meta"]))
-    assert meta_plain["format_version"] == 3 and "temper" not in meta_plain  # untempered: readable by format-3 readers
+    assert meta_plain["temper"] == {"ind": 1.0, "dup": 1.0, "h": 1.0}  # written in full
     with np.load(path, allow_pickle=False) as f:
         arrays = {k: f[k] for k in f.files}
     for bad in ({"ind": 1.0, "dup": 0.0, "h": 0.5}, {"ind": 1.0, "dup": 1.5, "h": 0.5}, {"ind": 1.0}, [0.5]):
@@ -226,7 +221,7 @@ def test_effective_features_ignore_the_temperature():
     g = np.stack([rng.multinomial(200, rng.dirichlet(20 * means[k])) for k in base.labels])  # overdispersed counts
     ds = Dataset(base.modalities + ("g",), {**base.counts, "g": g}, base.object_ids, base.labels)
     plain = MHDP(n_iter=20, random_state=0).fit(ds)
-    hot = MHDP(n_iter=20, random_state=0, temper={"g": 0.2}).fit(ds)
+    hot = MHDP(n_iter=20, random_state=0).fit(ds).temper({"g": 0.2})
     assert 1 < effective_features(plain)["g"] < 200
     assert effective_features(hot) == effective_features(plain)
     assert not np.allclose(hot.emissions_["g"], plain.emissions_["g"])

@@ -12,12 +12,13 @@ import pytest
 from scipy.special import gammaln
 from sklearn.metrics import adjusted_rand_score
 
-from mhdp._balance import ALPHA0_GRID, _dm_loglik, alpha0_ml, one_per_variable, variable_rows
+from mhdp._balance import _dm_loglik, one_per_variable, variable_rows
 from mhdp.active import ActivePerception
 from mhdp.data import Dataset, load_dataset
 from mhdp.errors import InputError
 from mhdp.labels import label_evidence
 from mhdp.model import MHDP
+from mhdp.representation import Representation
 
 
 def _quantile_like(rng, n_obj, V, b, labels=None, sharp=0.3):
@@ -147,17 +148,6 @@ def test_variables_model_is_the_split_model_bit_for_bit():
     ev, ev_ref = label_evidence(model), label_evidence(ref)
     assert ev["q"] == pytest.approx(sum(ev_ref[f"q.{i}"] for i in range(6)), abs=1e-8)
     assert ev["h"] == pytest.approx(ev_ref["h"], abs=1e-10)
-    # alpha0 by likelihood sees the same per-variable marginals
-    z = model.training_argmax_
-    a = alpha0_ml(model.training_counts_, z, variables=model.variables_)
-
-    def loglik(m, alpha):
-        c = ref.training_counts_[m].astype(float)
-        return _dm_loglik(np.stack([c[z == k].sum(axis=0) for k in np.unique(z)]), alpha)
-
-    ll = [sum(loglik(f"q.{i}", float(g)) for i in range(6)) for g in ALPHA0_GRID]
-    assert a["q"] == float(ALPHA0_GRID[int(np.argmax(ll))])
-    assert a["h"] == alpha0_ml(ref.training_counts_, z)["h"]
 
 
 def test_emissions_are_normalised_per_variable():
@@ -219,7 +209,7 @@ def test_planted_classes_of_many_variables_are_kept_apart():
     for seed in range(8):
         ds, y = make(seed)
         for v in aris:
-            m = MHDP(n_iter=60, random_state=seed, variables=v).fit(ds)
+            m = MHDP(n_iter=60, random_state=seed, representation=Representation(variables=v)).fit(ds)
             assert m.variables_["q"] == (120 if v == "auto" else None)
             aris[v].append(adjusted_rand_score(y, m.training_argmax_))
             cats[v].append(m.n_categories_)
@@ -231,23 +221,23 @@ def test_planted_classes_of_many_variables_are_kept_apart():
 # ------------------------------------------------------------------ settings
 def test_variables_settings_and_errors(tmp_path):
     ds = _data()
-    assert MHDP(n_iter=5, random_state=0, variables=None).fit(ds).variables_ == {"q": None, "h": None, "r": None}
-    m = MHDP(n_iter=5, random_state=0, variables={"q": 1}).fit(ds)
+    assert MHDP(n_iter=5, random_state=0, representation=Representation(variables=None)).fit(ds).variables_ == {"q": None, "h": None, "r": None}
+    m = MHDP(n_iter=5, random_state=0, representation=Representation(variables={"q": 1})).fit(ds)
     assert m.variables_ == {"q": None, "h": None, "r": 3}
-    m = MHDP(n_iter=5, random_state=0, variables={"q": 2, "r": None}).fit(ds)   # 2 variables of 12 bins: allowed
+    m = MHDP(n_iter=5, random_state=0, representation=Representation(variables={"q": 2, "r": None})).fit(ds)   # 2 variables of 12 bins: allowed
     assert m.variables_ == {"q": 2, "h": None, "r": None}
     with pytest.raises(InputError, match="5 variables do not divide its 24 bins"):
-        MHDP(n_iter=5, variables={"q": 5}).fit(ds)
+        MHDP(n_iter=5, representation=Representation(variables={"q": 5})).fit(ds)
     with pytest.raises(InputError, match="unknown modalities"):
-        MHDP(n_iter=5, variables={"zz": 2}).fit(ds)
+        MHDP(n_iter=5, representation=Representation(variables={"zz": 2})).fit(ds)
     with pytest.raises(InputError, match="variables must be"):
-        MHDP(n_iter=5, variables="yes").fit(ds)
+        MHDP(n_iter=5, representation=Representation(variables="yes")).fit(ds)
     with pytest.raises(InputError, match="cannot be resampled"):
-        MHDP(n_iter=5, variables={"q": 6}, resample={"q": 3}).fit(ds)
+        MHDP(n_iter=5, representation=Representation(variables={"q": 6}, resample={"q": 3})).fit(ds)
     # auto leaves a resampled modality alone
-    assert MHDP(n_iter=5, random_state=0, resample={"q": 3}).fit(ds).variables_["q"] is None
+    assert MHDP(n_iter=5, random_state=0, representation=Representation(resample={"q": 3})).fit(ds).variables_["q"] is None
     with pytest.raises(InputError, match="cannot be scaled"):
-        MHDP(n_iter=5, balance={"q": 3}).fit(ds)
+        MHDP(n_iter=5, representation=Representation(balance={"q": 3})).fit(ds)
     # modalities.toml
     d = tmp_path / "data"
     d.mkdir()
@@ -267,32 +257,32 @@ def test_balance_leaves_variables_whole_and_counts_them_in_the_median():
     q = _quantile_like(rng, 12, 8, 4, y)
     big = rng.multinomial(2000, np.ones(10) / 10, size=12)
     ds = Dataset(("q", "big"), {"q": q, "big": big}, None, y)
-    m = MHDP(n_iter=5, random_state=0, balance="auto").fit(ds)
-    assert m.balance_["q"] is None
-    assert m.balance_["big"] == round(np.median([8, 2000]))       # the median of the two sizes, q's included
-    m = MHDP(n_iter=5, random_state=0, balance="worth").fit(ds)
-    assert m.balance_["q"] is None
+    from mhdp._balance import balance_targets
+
+    m = MHDP(n_iter=5, random_state=0).fit(ds)
+    assert m.balance_["q"] is None and m.balance_rule_ == "dispersion"
+    # the median of the two sizes, q's included, is the floor "dispersion" starts from
+    assert balance_targets(ds.counts) == {"big": round(np.median([8, 2000]))}
+    assert m.balance_["big"] is None or m.balance_["big"] >= round(np.median([8, 2000]))
 
 
 def test_save_load_keeps_variables(tmp_path):
     ds = _data()
-    # balance="dispersion": a rule older readers know, so the file is format 3 (the default "adaptive" makes it 5)
-    model = MHDP(n_iter=10, random_state=0, balance="dispersion").fit(ds)
+    model = MHDP(n_iter=10, random_state=0, representation="dispersion").fit(ds)
     path = model.save(tmp_path / "m.npz")
     with np.load(path, allow_pickle=False) as f:
         meta = json.loads(str(f["meta"]))
-    assert meta["format_version"] == 3 and meta["variables"] == {"q": 6, "h": None, "r": 3}
-    assert "balance_rule" not in meta  # a key format-3 readers would refuse; read back from the params
-    assert MHDP.load(path).balance_rule_ == model.balance_rule_ == "dispersion"
+    assert meta["representation"]["variables"] == {"q": 6, "h": None, "r": 3}
+    assert MHDP.load(path).balance_rule_ == model.balance_rule_
     back = MHDP.load(path)
     assert back.variables_ == model.variables_
     obs = {"q": ds.counts["q"][0], "h": ds.counts["h"][0]}
     np.testing.assert_array_equal(back.recognize(obs, 200, random_state=1).samples,
                                   model.recognize(obs, 200, random_state=1).samples)
-    plain = MHDP(n_iter=10, random_state=0, variables=None, balance="dispersion").fit(ds).save(tmp_path / "p.npz")
+    plain = MHDP.paper(n_iter=10, random_state=0).fit(ds).save(tmp_path / "p.npz")
     with np.load(plain, allow_pickle=False) as f:
         meta = json.loads(str(f["meta"]))
-    assert meta["format_version"] == 2 and "variables" not in meta   # readable by format-2 readers
+    assert meta["representation"]["variables"] == {"q": None, "h": None, "r": None}  # written in full
 
 
 @pytest.mark.parametrize("bad", [{"q": 5}, {"q": 1}, {"q": "6"}, ["q"]])
@@ -304,7 +294,8 @@ def test_load_refuses_bad_variables(tmp_path, bad):
     with np.load(path, allow_pickle=False) as f:
         arrays = {k: f[k] for k in f.files}
     meta = json.loads(str(arrays.pop("meta")))
-    meta["variables"] = bad if isinstance(bad, list) else {**meta["variables"], **bad}
+    rep = meta["representation"]
+    rep["variables"] = bad if isinstance(bad, list) else {**rep["variables"], **bad}
     np.savez(tmp_path / "bad.npz", meta=np.array(json.dumps(meta)), **arrays)
     with pytest.raises(ModelFileError):
         MHDP.load(tmp_path / "bad.npz")

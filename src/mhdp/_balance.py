@@ -1,44 +1,27 @@
-"""Balancing modalities of very different sizes, deterministically, and alpha0 from the data.
+"""The representation's workers: balancing histograms deterministically, and finding per-variable modalities.
 
 The MHDP weighs every feature alike: a modality with 10^4 features per object
-next to one with 10 decides every category alone, and each object's own big
-histogram outweighs any category (``shared/notes/findings.md``). The paper
-resampled every histogram at random to hand-set totals N^m. Here:
+next to one with 10 decides every category alone, and with that many features
+each object's own histogram outweighs any category. The paper resampled every
+histogram at random to hand-set totals N^m. :mod:`mhdp.representation` chooses
+with these functions (``docs/representation.md`` has the measurements):
 
 * :func:`round_to_total` scales a histogram to ``n`` features by
   largest-remainder rounding of ``n * h / sum(h)`` -- the expected histogram of
-  the paper's resampling, with no randomness and no data discarded at random
-  (ties broken by bin index);
-* :func:`balance_targets` is the median rule (``MHDP(balance="auto")``, the default before ``"dispersion"``): when
-  the modalities' mean feature counts per object differ by a factor of
-  :data:`AUTO_RATIO` or more, every modality larger than the median of the
-  modalities' mean sizes is scaled *down* to that median; smaller ones are
-  left alone. Histograms are never scaled up: rounding 20 features up to 100
-  multiplies their sampling noise by five, and the sampler then splits every
-  object into a category of its own (measured: the planted classes of a
-  lopsided recipe, ARI 1.0 when the big modality is scaled down to the
-  others' 20 features, 0.24 when everything is scaled to 100);
-* :func:`dispersion_targets` is ``MHDP(balance="dispersion")``: the same
-  rule, but a big modality is scaled down only as far as the spread of its
-  histograms around their categories (a pilot fit's) says its features are
-  worth: its Dirichlet-multinomial precision ``c`` (:func:`dm_precision`)
-  gives an object of N features the information of N (1 + c) / (N + c)
-  multinomial ones; a modality whose histograms vary no more than multinomial
-  noise is left whole. ``"worth"`` scales every modality to its worth, and
-  ``"worth-median"`` does so with a floor at the median of the modalities'
-  worths: one view whose pooled precision is low (a 5-bin haptic histogram that
-  is noisy for most categories yet sets one object apart) is not discounted far
-  below the others. ``"adaptive"`` (the default) is ``"dispersion"`` when the
-  modalities' sizes differ tenfold or more and ``"worth-median"`` when they do
-  not: modalities of comparable sizes whose histograms all vary a lot within a
-  category (windows of a motion sensor, frames of speech) otherwise split every
-  category by the objects' own quirks;
-* :func:`alpha0_ml` picks each modality's Dirichlet alpha0 by the marginal
-  likelihood of the categories' pooled histograms (``MHDP(alpha0="ml")``);
+  the paper's resampling, with no randomness (ties broken by bin index);
+* :func:`balance_targets`: when the modalities' mean feature counts per object
+  differ by a factor of :data:`AUTO_RATIO` or more, every modality larger than
+  the median of the modalities' mean sizes is to be scaled *down* to that
+  median (never up: rounding 20 features up to 100 multiplies their sampling
+  noise by five);
+* :func:`dispersion_targets` refines it by the spread of the histograms around
+  a pilot fit's categories: a Dirichlet-multinomial precision ``c``
+  (:func:`dm_precision`) gives an object of N features the information of
+  N (1 + c) / (N + c) multinomial ones (its *worth*);
 * :func:`one_per_variable` recognises a modality made of V variables, each
   binned into the same number of bins and giving one feature per object (e.g.
-  continuous measurements put in quantile bins), which ``MHDP(variables=...)``
-  models with one categorical per variable (:func:`variable_rows`).
+  continuous measurements put in quantile bins), modelled with one categorical
+  per variable (:func:`variable_rows`, :func:`variable_blocks`).
 """
 
 from __future__ import annotations
@@ -48,16 +31,11 @@ from math import lgamma, log
 import numpy as np
 from scipy.special import gammaln
 
-__all__ = ["BALANCE_RULES", "AUTO_RATIO", "ALPHA0_GRID", "round_to_total", "balance_targets", "alpha0_ml", "dm_precision",
-           "dispersion_targets", "one_per_variable", "variable_rows",
-           "variable_blocks", "temper_emissions", "CHANCE_SHAPE"]
+__all__ = ["AUTO_RATIO", "round_to_total", "balance_targets", "dm_precision", "dispersion_targets", "one_per_variable",
+           "variable_rows", "variable_blocks", "CHANCE_SHAPE"]
 
-#: The named balancing rules of ``MHDP(balance=...)`` (the default first).
-BALANCE_RULES = ("adaptive", "dispersion", "worth-median", "worth", "auto")
-#: ``balance="auto"`` balances when the largest mean feature count per object is at least this many times the smallest.
+#: Modalities are balanced when the largest mean feature count per object is at least this many times the smallest.
 AUTO_RATIO = 10.0
-#: The grid :func:`alpha0_ml` searches.
-ALPHA0_GRID = np.array([0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0])
 
 
 def round_to_total(counts, n: int, *, up: bool = True) -> np.ndarray:
@@ -92,7 +70,7 @@ def round_to_total(counts, n: int, *, up: bool = True) -> np.ndarray:
 
 
 def balance_targets(counts: dict, ratio: float = AUTO_RATIO) -> dict:
-    """The ``balance="auto"`` rule: modality -> the total it is scaled down to; {} when the sizes are comparable.
+    """The median rule: modality -> the total it is scaled down to; {} when the sizes are comparable.
 
     ``counts``: modality -> (J, d_m) training counts. When max / min of the
     modalities' mean features per (observing) object is at least ``ratio``,
@@ -177,45 +155,6 @@ def variable_blocks(a, variables) -> list:
     return [a[:, i * b:(i + 1) * b] for i in range(int(variables))]
 
 
-def temper_emissions(emissions, tau: float, variables=None) -> np.ndarray:
-    """Emissions (C+1, d) flattened to ``theta ** tau``, renormalised per categorical (per variable block).
-
-    ``tau`` = 1 returns them unchanged; the last row (a new category, uniform
-    per block) stays uniform.
-    """
-    e = np.asarray(emissions, dtype=np.float64)
-    if tau == 1.0:
-        return e
-    out = []
-    for block in variable_blocks(e, variables):
-        f = block**tau
-        out.append(f / f.sum(axis=1, keepdims=True))
-    return np.concatenate(out, axis=1)
-
-
-def alpha0_ml(counts: dict, assign: np.ndarray, grid=ALPHA0_GRID, variables=None) -> dict:
-    """Per modality, the alpha0 of ``grid`` maximising the marginal likelihood of the categories' pooled histograms.
-
-    ``counts``: modality -> (J, d_m); ``assign``: (J,) category of each object
-    (e.g. the training argmax of a first fit); ``variables``: modality -> V
-    (or None) for modalities of several variables (one categorical each).
-    """
-    assign = np.asarray(assign)
-    cats = np.unique(assign)
-    variables = variables or {}
-    out = {}
-    for m, c in counts.items():
-        c = np.asarray(c, dtype=np.float64)
-        pooled = variable_rows(np.stack([c[assign == k].sum(axis=0) for k in cats]), variables.get(m))
-        pooled = pooled[pooled.sum(axis=1) > 0]
-        if pooled.size == 0:
-            out[m] = float(grid[len(grid) // 2])
-            continue
-        ll = [_dm_loglik(pooled, float(a)) for a in grid]
-        out[m] = float(grid[int(np.argmax(ll))])
-    return out
-
-
 def dm_precision(counts, assign) -> float:
     """Method-of-moments precision ``c`` of a Dirichlet-multinomial spread of histograms around their categories.
 
@@ -259,10 +198,10 @@ def dispersion_targets(counts: dict, assign, base: dict, every: bool = False, me
     listed) when that is at least N, and always when c is infinite (before
     round 8 such a modality was capped at its rounded mean size, so objects
     above the mean lost a few features).
-    With ``every`` (``balance="worth"``) every modality of ``counts`` is scaled
-    to its worth, with no floor but one feature. With ``median_floor`` as well
-    (``balance="worth-median"``) every modality is scaled to its worth but not
-    below the median of the modalities' worths (nor above its own size): the
+    With ``every`` every modality of ``counts`` is scaled to its worth, with no
+    floor but one feature. With ``median_floor`` as well (the ``"worth-median"``
+    branch of ``balance="adaptive"``) every modality is scaled to its worth but
+    not below the median of the modalities' worths (nor above its own size): the
     floor is in units of information, where ``"dispersion"``'s is in features.
     """
     out = {}

@@ -21,6 +21,8 @@ __all__ = [
     "check_positive",
     "check_real",
     "check_random_state",
+    "MAX_PARAMETER",
+    "per_modality",
     "spawn_seed",
     "default_actions",
     "normalize_actions",
@@ -80,6 +82,32 @@ def check_positive(name: str, value, maximum: float | None = None) -> float:
     if maximum is not None and v > maximum:
         raise InputError(f"{name} must be at most {maximum:g}, got {value!r}")
     return v
+
+
+#: Largest accepted lam, gamma, alpha0 and weight (larger values overflow the sampler's products).
+MAX_PARAMETER = 1e6
+#: Built-in per-modality defaults, used when neither the caller nor ``modalities.toml`` sets them.
+MODALITY_DEFAULTS = {"weight": 1.0, "alpha0": 2.0}
+
+
+def per_modality(name, value, mods, settings, key) -> dict:
+    """One positive setting per modality (``key`` "weight" or "alpha0"): the caller's ``value`` (a number for all
+    modalities or a dict per modality) where given, else ``settings[m][key]`` (``modalities.toml``), else
+    :data:`MODALITY_DEFAULTS`; each finite, positive and at most :data:`MAX_PARAMETER` (raises InputError)."""
+    if isinstance(value, Mapping):
+        unknown = set(value) - set(mods)
+        if unknown:
+            raise InputError(f"{name} names unknown modalities {sorted(map(str, unknown))}; the data has {list(mods)}")
+    out = {}
+    for m in mods:
+        if isinstance(value, Mapping) and m in value:
+            v = value[m]
+        elif value is not None and not isinstance(value, Mapping):
+            v = value
+        else:
+            v = (settings.get(m) or {}).get(key, MODALITY_DEFAULTS[key])
+        out[m] = check_positive(f"{name}[{m!r}]", v, maximum=MAX_PARAMETER)
+    return out
 
 
 def check_random_state(random_state) -> np.random.Generator:

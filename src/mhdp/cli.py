@@ -108,8 +108,6 @@ def _resample_arg(text):
 def _alpha_arg(text):
     if text is None:
         return None
-    if text.strip().lower() == "ml":
-        return "ml"
     try:
         return float(text)
     except ValueError:
@@ -135,20 +133,9 @@ def _rule_arg(text, flag, rules, example, number=int):
     return _kv_list(text, number, flag)
 
 
-def _balance_arg(text):
-    from ._balance import BALANCE_RULES
-
-    return _rule_arg(text, "--balance", BALANCE_RULES, "v=200,h=50")
-
-
 def _temper_arg(text):
     """``--temper``: 'none', 'labels', one temperature in (0, 1] for every modality, or v=0.5,h=0.3."""
     return _rule_arg(text, "--temper", ("labels",), "v=0.5,h=0.3", number=float)
-
-
-def _variables_arg(text):
-    """``--variables``: 'auto', 'none', a number of variables for every modality, or fou=76,kar=64."""
-    return _rule_arg(text, "--variables", ("auto",), "fou=76,kar=64")
 
 
 def _actions_arg(text):
@@ -229,7 +216,9 @@ def _ensemble_outputs(output, n_models: int) -> list:
 
 def cmd_fit(args):
     from .data import load_dataset
-    from .ensemble import fit_ensemble
+    from .ensemble import ensemble_seeds
+    from .model import MHDP
+    from .representation import PRESETS, Representation
     from .util import check_output_file
 
     outputs = _ensemble_outputs(args.output, args.ensemble)
@@ -238,26 +227,30 @@ def cmd_fit(args):
     weights = _kv_list(args.weights, float, "--weights") or None
     resample = _resample_arg(args.resample)
     alpha0 = _alpha_arg(args.alpha0)
-    balance = _balance_arg(args.balance)
-    variables = _variables_arg(args.variables)
     temper = _temper_arg(args.temper)
+    rep = PRESETS[args.representation]
+    if resample is not None:
+        rep = Representation(balance=rep.balance, variables=rep.variables, resample=resample)
     ds = load_dataset(args.data, split=args.split, layout=args.layout)
-    params = dict(n_iter=args.iterations, lam=args.lam, gamma=args.gamma, weights=weights, resample=resample,
-                  balance=balance, variables=variables, temper=temper, resample_hyper=args.resample_hyper, n_chains=args.chains, n_jobs=args.jobs,
-                  progress=not args.quiet, **({} if alpha0 is None else {"alpha0": alpha0}),
-                  **({} if args.split_merge is None else {"split_merge": args.split_merge}))
-    models = fit_ensemble(ds, args.ensemble, args.seed, **params)  # every model fitted before any is written
+    params = dict(n_iter=args.iterations, lam=args.lam, gamma=args.gamma, weights=weights, alpha0=alpha0,
+                  representation=rep, resample_hyper=args.resample_hyper,
+                  split_merge=args.split_merge if args.split_merge is not None
+                  else 0 if args.representation == "paper" else MHDP().split_merge)
+    # every model fitted (and tempered) before any is written
+    models = [MHDP(random_state=s, **params).fit(ds, n_chains=args.chains, n_jobs=args.jobs, progress=not args.quiet)
+              for s in ensemble_seeds(args.ensemble, args.seed)]
+    if temper is not None:
+        for model in models:
+            model.temper(temper)
     for model, path in zip(models, outputs):
         model.save(path)
     if not args.quiet:
         for model, path in zip(models, outputs):
             _log(f"fitted {ds.n_objects} objects, {len(ds.modalities)} modalities ({', '.join(ds.modalities)}): "
                  f"{model.n_categories_} categories, {model.n_tables_} tables; wrote {path}")
-            scaled = {m: t for m, t in (model.balance_ or {}).items() if t is not None}
-            if scaled:
-                _log(f"balance {model.balance_rule_ or 'totals'}: histograms scaled down to at most "
-                     + ", ".join(f"{t} ({_safe(m)})" for m, t in scaled.items())
-                     + " features per object, in training and for new objects (--balance none keeps them whole)")
+            said = model.representation_.describe()
+            if said:
+                _log(f"representation {args.representation}: {_safe(said)}")
             if model.n_chains_ > 1:
                 _log(f"{model.n_chains_} chains, kept chain {model.best_chain_} (best mean log joint over the last 10% of "
                      f"sweeps); agreement between chains: ARI {model.chain_ari_:.3f}")
@@ -320,22 +313,20 @@ def _info_doc(model) -> dict:
         "weights": model.weights_,
         "alpha0": model.alpha0_,
         "resample": model.resample_,
-        "variables": dict(getattr(model, "variables_", None) or {m: None for m in model.modalities_}),
-        "temper": dict(getattr(model, "temper_", None) or {m: 1.0 for m in model.modalities_}),
+        "variables": dict(model.variables_),
+        "temper": dict(model.temper_),
         "actions": model.actions_,
         "lam": model.lam_,
         "gamma": model.gamma_,
         "n_tables": model.n_tables_,
         "category_tables": model.category_tables_.tolist(),
         "objects_per_category": np.bincount(model.training_argmax_, minlength=model.n_categories_).tolist(),
-        "seed": getattr(model, "seed_", None),
+        "seed": model.seed_,
     }
-    trace = getattr(model, "log_joint_", None)
-    if trace is None:
-        trace = model.log_likelihood_
+    trace = model.log_joint_
     doc["final_log_joint"] = float(trace[-1]) if len(trace) else None
     doc["n_iter"] = len(trace)
-    labels = getattr(model, "training_labels_", None)
+    labels = model.training_labels_
     if labels is not None:
         from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
 
@@ -351,13 +342,13 @@ def _info_doc(model) -> dict:
             {str(v): int(c) for v, c in sorted(zip(*np.unique(lab[(am == k) & keep], return_counts=True)),
                                                key=lambda vc: (-vc[1], vc[0]))}
             for k in range(model.n_categories_)]
-    if getattr(model, "n_chains_", 1) > 1:
+    if model.n_chains_ > 1:
         doc.update(n_chains=model.n_chains_, best_chain=model.best_chain_, chain_ari=float(model.chain_ari_),
                    chain_log_joint=[float(x) for x in model.chain_log_joint_])
-    doc["balance"] = getattr(model, "balance_", None)
-    params = model.get_params()
-    doc["balance_rule"] = params["balance"] if isinstance(params["balance"], str) or params["balance"] is None else "totals"
-    doc["balance_applied"] = getattr(model, "balance_rule_", None)  # "adaptive" resolved: the rule this fit applied
+    doc["balance"] = model.balance_
+    params = model._json_params()
+    doc["representation"] = params["representation"]
+    doc["balance_applied"] = model.balance_rule_  # "adaptive" resolved: the rule this fit applied
     doc["split_merge"] = int(params["split_merge"])
     return doc
 
@@ -371,9 +362,7 @@ def cmd_info(args):
         return 0
     print(f"{model.n_categories_} categories over {len(model.object_ids_)} training objects")
     print("modality  bins  weight  alpha0  resampled to  balanced to  N^m (IG)  variables  temper")
-    bal = getattr(model, "balance_", None) or {}
-    var = getattr(model, "variables_", None) or {}
-    temper = getattr(model, "temper_", None) or {}
+    bal, var, temper = model.balance_, model.variables_, model.temper_
     for m in model.modalities_:
         n, b, v = model.resample_.get(m), bal.get(m), var.get(m)
         print(f"  {_safe(m):<8s}{model.dims_[m]:5d}  {model.weights_[m]:6.3g}  {model.alpha0_[m]:6.3g}  "
@@ -383,11 +372,11 @@ def cmd_info(args):
         print("actions: " + "; ".join(f"{_safe(a)} = {'+'.join(map(_safe, v))}" for a, v in model.actions_.items()))
     tail = f", final log joint {doc['final_log_joint']:.1f} after {doc['n_iter']} sweeps" if doc["final_log_joint"] is not None else ""
     print(f"lambda {model.lam_:.4g}, gamma {model.gamma_:.4g}, {model.n_tables_} tables{tail}; seed {doc['seed']}")
+    rep = doc["representation"]
+    rep = rep if isinstance(rep, str) else "custom (" + ", ".join(f"{k} {v}" for k, v in rep.items()) + ")"
     applied = doc["balance_applied"]
-    rule = doc["balance_rule"] or "none"
-    if applied is not None and applied != rule:
-        rule += f" ({applied} here)"
-    print(f"balance {rule}; split-merge proposals per sweep {doc['split_merge']}")
+    print(f"representation {_safe(rep)}{f' (balance {applied} here)' if applied else ''}; split-merge proposals per "
+          f"sweep {doc['split_merge']}")
     if "ari" in doc:
         print(f"agreement with the training labels: ARI {doc['ari']:.3f}, NMI {doc['nmi']:.3f}")
         print("evidence for the labels' partition over the categories found, per modality (nats; < 0: the modality "
@@ -692,26 +681,19 @@ def _parser_fit(sub):
     f.add_argument("-o", "--output", required=True, help="model file to write (.npz)")
     f.add_argument("--iterations", type=_pos_int, default=200, help="Gibbs sweeps (default 200)")
     _add_seed(f)
-    f.add_argument("--resample", default=None, help="resample histograms to fixed totals: v=100,as=80,... or 'paper'")
+    f.add_argument("--representation", default="auto", choices=["auto", "dispersion", "paper"],
+                   help="how histograms become the model's features (mhdp.representation): 'auto' (default: modalities "
+                   "balanced by size and spread, one categorical per quantile-binned variable), 'dispersion' (only "
+                   "lopsided modalities scaled: finer categories), 'paper' (the paper's model: nothing balanced, one "
+                   "categorical per modality, Gibbs moves only)")
+    f.add_argument("--resample", default=None, help="the paper's random resampling of the histograms to N^m features: "
+                   "v=100,as=80,... or 'paper' (Experiment 1's totals)")
     f.add_argument("--weights", default=None, help="modality weights w^m: v=1,h=2")
-    f.add_argument("--alpha0", default=None, help="Dirichlet alpha0: one number, v=2,h=1, or 'ml' (per modality, by the "
-                   "marginal likelihood of a pilot fit's categories); default: modalities.toml, else 2")
-    f.add_argument("--balance", default="adaptive", help="modalities of very different sizes, and histograms that vary "
-                   "more than multinomial noise: 'adaptive' (default: 'dispersion' when the sizes differ tenfold, else "
-                   "'worth-median'), 'dispersion' (those above the median size scaled down, deterministically, as far "
-                   "as the spread of their histograms within a pilot fit's categories says their features are worth), "
-                   "'worth-median' (every modality scaled to its worth, none below the median worth), 'worth' (every "
-                   "modality scaled to its worth), 'auto' (big modalities scaled down to the median size), 'none', a "
-                   "cap N for every modality, or v=200,h=50")
-    f.add_argument("--variables", default="auto", help="modalities made of several variables of their own bins, one "
-                   "feature per variable (e.g. quantile bins): 'auto' (default: modalities.toml's variables, else "
-                   "recognised from the data), 'none' (one categorical per modality, the paper's model), a number, or "
-                   "fou=76,kar=64; each variable then gets a categorical of its own")
-    f.add_argument("--temper", default="none", help="likelihood temperatures for recognition and the information gain: "
-                   "'none' (default, the paper's model), 'labels' (per modality, from the leave-one-out score of the "
-                   "training labels, the largest temperature within one standard error of the best: needs labels.csv; "
-                   "counts down modalities whose features move together), one "
-                   "temperature in (0, 1] for all, or v=0.5,h=0.3")
+    f.add_argument("--alpha0", default=None, help="Dirichlet alpha0: one number or v=2,h=1 (default: modalities.toml, "
+                   "else 2)")
+    f.add_argument("--temper", default="none", help="after the fit, likelihood temperatures for recognition and the "
+                   "information gain (MHDP.temper): 'none' (default), 'labels' (chosen by the training labels' "
+                   "leave-one-out score; needs labels.csv), one temperature in (0, 1] for all, or v=0.5,h=0.3")
     f.add_argument("--split-merge", type=_nonneg_int, default=None,
                    help="split-merge proposals on the categories per sweep (default: MHDP's, see mhdp.MHDP; 0: Gibbs "
                    "moves only, as the paper)")

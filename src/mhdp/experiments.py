@@ -115,7 +115,7 @@ def _exp1_seed(train, test, seed, n_samples, n_iter, resample, progress, log, t_
     acts = _EXP1_ACTIONS
     J = test.n_objects
     _say(log, f"[exp1] seed {seed}: fitting the MHDP on {train.n_objects} objects ({n_iter} sweeps)")
-    model = MHDP(n_iter=n_iter, resample=resample, split_merge=0, variables=None, random_state=seed, progress=progress).fit(train)
+    model = MHDP.paper(resample=resample, n_iter=n_iter, random_state=seed).fit(train, progress=progress)
     pos = {o: i for i, o in enumerate(model.object_ids_)}
     ref = np.array([model.training_argmax_[pos[o]] for o in test.object_ids])
     _say(log, f"[exp1] seed {seed}: sequential selection (greedy, lazy, random, best, worst, average)")
@@ -400,7 +400,7 @@ def exp2(out, seeds: int = 1, n_samples: int = 5000, n_iter: int = 200, progress
         seed = random_state + s
         data = synthetic(random_state=seed)
         _say(log, f"[exp2] seed {seed}: fitting the MHDP on {data.n_objects} synthetic objects, {len(data.modalities)} modalities")
-        model = MHDP(n_iter=n_iter, balance=None, split_merge=0, variables=None, random_state=seed, progress=progress).fit(data)
+        model = MHDP.paper(n_iter=n_iter, random_state=seed).fit(data, progress=progress)
         pure = data.labels < data.n_pure
         ari = adjusted_rand_score(data.labels[pure], model.training_argmax_[pure])
         _say(log, f"[exp2] seed {seed}: {len(set(model.training_argmax_.tolist()))} categories, ARI on pure objects {ari:.3f}; "
@@ -527,7 +527,7 @@ def bundled(out, seeds: int = 3, n_samples: int = 2000, n_iter: int = 200, progr
         seed = random_state + s
         data = bundled_actions(random_state=seed)
         _say(log, f"[bundled] seed {seed}: fitting {data.n_objects} objects, actions {data.actions}")
-        model = MHDP(n_iter=n_iter, balance=None, split_merge=0, variables=None, random_state=seed, progress=progress).fit(data)
+        model = MHDP.paper(n_iter=n_iter, random_state=seed).fit(data, progress=progress)
         rec = {"seed": seed, "n_categories": model.n_categories_}
         for rule in rules:
             ev = evaluate(model, data, ["start"], ["greedy"], actions=data.actions, n_samples=n_samples, random_state=seed,

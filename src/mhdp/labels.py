@@ -20,12 +20,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._balance import _dm_loglik, variable_rows
+from ._balance import _dm_loglik, variable_blocks, variable_rows
 from ._validation import check_int, check_real
 from .errors import InputError
 
 __all__ = ["LabelTable", "label_table", "loo_label_scores", "label_evidence", "mean_label_posterior", "TARGETS",
-           "SMOOTHING_GRID", "TEMPER_GRID", "fit_temperature"]
+           "SMOOTHING_GRID", "TEMPER_GRID", "fit_temperature", "temper_emissions"]
 
 #: What the information gain is about: the object's category (the paper) or its label.
 TARGETS = ("category", "labels")
@@ -35,6 +35,22 @@ SMOOTHING_GRID = (0.01, 0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
 TEMPER_GRID = tuple(float(x) for x in np.exp(np.linspace(0.0, np.log(0.05), 10)))
 #: Elements of the (objects, C + 1, bins) arrays ``fit_temperature`` holds at a time.
 _TEMPER_CHUNK = 2_000_000
+
+
+def temper_emissions(emissions, tau: float, variables=None) -> np.ndarray:
+    """Emissions (C+1, d) flattened to ``theta ** tau``, renormalised per categorical (per variable block).
+
+    ``tau`` = 1 returns them unchanged; the last row (a new category, uniform
+    per block) stays uniform.
+    """
+    e = np.asarray(emissions, dtype=np.float64)
+    if tau == 1.0:
+        return e
+    out = []
+    for block in variable_blocks(e, variables):
+        f = block**tau
+        out.append(f / f.sum(axis=1, keepdims=True))
+    return np.concatenate(out, axis=1)
 
 
 @dataclass(frozen=True)

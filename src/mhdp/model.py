@@ -50,32 +50,33 @@ import copy
 import dataclasses
 import io as _stdio
 import json
-import warnings
+import os
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
-from sklearn.base import BaseEstimator
+from sklearn.base import BaseEstimator, ClusterMixin
+from sklearn.exceptions import NotFittedError
 
-from . import _recognize
+from . import _modelfile, _recognize
+from ._balance import round_to_total, variable_blocks
 from ._gibbs import TrainState
-from ._validation import check_int, check_positive, check_random_state, check_real, is_int, is_real, normalize_actions, spawn_seed
+from ._validation import MAX_PARAMETER, check_int, check_positive, check_random_state, is_int, is_real, per_modality, spawn_seed
 from ._version import __version__
-from .errors import InputError, ModelFileError
-from ._balance import (BALANCE_RULES, alpha0_ml, balance_targets, dispersion_targets, one_per_variable, round_to_total,
-                       temper_emissions, variable_blocks)
-from .data import Dataset, resample_counts, validate_observation
+from .data import Dataset, load_dataset, validate_observation
+from .errors import InputError
+from .labels import fit_temperature, temper_emissions
+from .representation import FittedRepresentation, Representation, resolve_representation
 from .util import atomic_write_bytes
 
-__all__ = ["MHDP", "Recognition", "FORMAT_VERSION", "MAX_PARAMETER"]
+__all__ = ["MHDP", "Recognition", "NotFittedModelError", "MAX_PARAMETER"]
 
-#: Version of the model file format written by :meth:`MHDP.save` (1: before ``seed`` and ``log_joint``).
-FORMAT_VERSION = 5
-#: Largest accepted lam, gamma, alpha0 and weight (larger values overflow the sampler's products).
-MAX_PARAMETER = 1e6
 _U32 = 2**32 - 1
-#: Built-in per-modality defaults, used when neither the caller nor ``modalities.toml`` sets them.
-_MODALITY_DEFAULTS = {"weight": 1.0, "alpha0": 2.0, "resample": None}
+
+
+class NotFittedModelError(InputError, NotFittedError):
+    """A model used before :meth:`MHDP.fit` or :meth:`MHDP.load` (an :class:`InputError` and scikit-learn's
+    ``NotFittedError``)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -107,90 +108,6 @@ class Recognition:
         return int(np.argmax(self.posterior))
 
 
-def _check_known_modalities(name, value, mods) -> None:
-    """A per-modality dict ``value`` of setting ``name`` names only modalities of ``mods`` (raises InputError)."""
-    if isinstance(value, Mapping):
-        unknown = set(value) - set(mods)
-        if unknown:
-            raise InputError(f"{name} names unknown modalities {sorted(map(str, unknown))}; the data has {list(mods)}")
-
-
-def _per_modality(name, value, mods, settings, key):
-    """One setting per modality: the caller's ``value`` (a number for all modalities or a dict per
-    modality) where given, else the dataset's ``modalities.toml`` (``settings[m][key]``), else
-    :data:`_MODALITY_DEFAULTS`. Validated: weights and alpha0 positive and at most
-    :data:`MAX_PARAMETER`, resample an integer >= 1 or None."""
-    _check_known_modalities(name, value, mods)
-    out = {}
-    for m in mods:
-        if isinstance(value, Mapping) and m in value:
-            v = value[m]
-        elif value is not None and not isinstance(value, Mapping):
-            v = value
-        else:
-            v = (settings.get(m) or {}).get(key, _MODALITY_DEFAULTS[key])
-        if key == "resample":
-            out[m] = None if v is None else check_int(f"{name}[{m!r}]", v, minimum=1)
-        else:
-            out[m] = check_positive(f"{name}[{m!r}]", v, maximum=MAX_PARAMETER)
-    return out
-
-
-def _resolve_variables(value, dataset, resample) -> dict:
-    """``MHDP(variables=...)`` per modality: V >= 2 or None (see the class docstring); raises InputError."""
-    mods = dataset.modalities
-    settings = dataset.settings or {}
-    if not (value is None or value == "auto" or is_int(value) or isinstance(value, Mapping)):
-        raise InputError(f"variables must be 'auto', None, a number of variables or a per-modality dict, got {value!r}")
-    _check_known_modalities("variables", value, mods)
-    out = {}
-    for m in mods:
-        d = int(dataset.counts[m].shape[1])
-        v = value.get(m, "auto") if isinstance(value, Mapping) else value
-        if v == "auto":
-            v = (settings.get(m) or {}).get("variables")
-            if v is None:
-                out[m] = None if resample[m] is not None else one_per_variable(dataset.counts[m])
-                continue
-        if v is None:
-            out[m] = None
-            continue
-        v = check_int(f"variables[{m!r}]", v, minimum=1, maximum=d)
-        if d % v:
-            raise InputError(f"modality {m!r}: {v} variables do not divide its {d} bins into equal blocks")
-        if v > 1 and resample[m] is not None:
-            raise InputError(f"modality {m!r} has {v} variables and cannot be resampled (resampling would break its "
-                             "one feature per variable): drop its resample setting or set variables to 1")
-        out[m] = v if v > 1 else None
-    return out
-
-
-def _check_temper(value, dataset):
-    """``temper`` checked before the fit: ``"labels"`` (the data has labels) or modality -> tau in (0, 1]."""
-    mods = dataset.modalities
-    if value is None:
-        return {m: 1.0 for m in mods}
-    if isinstance(value, str):
-        if value != "labels":
-            raise InputError(f"temper must be None, 'labels', a temperature in (0, 1] or a per-modality dict, "
-                             f"got {value!r}")
-        if dataset.labels is None or not np.any(np.asarray(dataset.labels) >= 0):
-            raise InputError("temper='labels' needs the training objects' labels (labels.csv), and the data has none")
-        return "labels"
-
-    def one(name, x):
-        x = check_real(name, x)
-        if not 0.0 < x <= 1.0:
-            raise InputError(f"{name} must be a temperature in (0, 1], got {x!r}")
-        return x
-
-    if isinstance(value, Mapping):
-        _check_known_modalities("temper", value, mods)
-        return {m: one(f"temper[{m!r}]", value.get(m, 1.0)) for m in mods}
-    tau = one("temper", value)
-    return {m: tau for m in mods}
-
-
 def _state_inputs(mats, mods, weights, alpha0, variables):
     """The sampler's count matrices, weights and alpha0: a modality of V variables becomes V blocks of bins,
     each normalised on its own (consecutive blocks, so the global bins and the category counts keep their order)."""
@@ -215,8 +132,6 @@ _FIT_BYTES_PER_TOKEN = 40
 
 def _memory_budget() -> int:
     """Memory a fit or a recognition may use: half of the machine's physical memory (8 GiB if unknown)."""
-    import os
-
     try:
         return int(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")) // 2
     except (AttributeError, ValueError, OSError):
@@ -256,8 +171,6 @@ def _gib(nbytes) -> str:
 
 def _check_n_jobs(n_jobs, n_chains) -> int:
     """Chains run at a time: None -> min(n_chains, cores), -1 -> cores, else an int >= 1."""
-    import os
-
     cores = os.cpu_count() or 1
     if n_jobs is None:
         return max(1, min(check_int("n_chains", n_chains, minimum=1), cores))
@@ -286,21 +199,50 @@ class _FitConfig:
     hyper: tuple
     weights: dict
     alpha0: dict
-    resample: dict
-    alpha0_ml: bool = False
+    split_merge: int
     n_chains: int = 1
     n_jobs: int = 1
-    split_merge: int = 0
+    progress: bool = False
     variables: dict = dataclasses.field(default_factory=dict)
-    temper: object = None  # "labels" or modality -> tau
 
 
-class MHDP(BaseEstimator):
+def _as_dataset(X, y, what: str = "X") -> Dataset:
+    """``fit``'s and ``predict``'s input as a Dataset: a Dataset, a mapping modality -> (J, d_m) counts, a 2-D
+    array of counts (one modality ``"x"``) or a dataset folder; ``y``, when given, the objects' integer labels."""
+    if isinstance(X, Dataset):
+        ds = X
+    elif isinstance(X, (str, os.PathLike)):
+        ds = load_dataset(X)
+    elif isinstance(X, Mapping):
+        mods = [str(m) for m in X]
+        if not mods:
+            raise InputError(f"{what} maps no modality to counts")
+        counts = {str(m): np.asarray(c) for m, c in X.items()}
+        n = {c.shape[0] if c.ndim == 2 else -1 for c in counts.values()}
+        if len(n) != 1 or -1 in n:
+            raise InputError(f"{what} must map every modality to a 2-D array of counts with one row per object")
+        ds = Dataset(mods, counts, [str(j) for j in range(n.pop())], source=what)
+    else:
+        a = np.asarray(X)
+        if a.ndim != 2:
+            raise InputError(f"{what} must be a Dataset, a mapping modality -> counts, a 2-D array of counts or a "
+                             f"dataset folder, got {type(X).__name__}")
+        ds = Dataset(["x"], {"x": a}, [str(j) for j in range(a.shape[0])], source=what)
+    if y is not None:
+        y = np.asarray(y)
+        if y.shape != (len(ds.object_ids),) or y.dtype.kind not in "iub":
+            raise InputError(f"y must hold one integer label per object ({len(ds.object_ids)}; -1 = none), "
+                             f"got shape {y.shape} of {y.dtype}")
+        ds = dataclasses.replace(ds, labels=y.astype(np.int64))
+    return ds
+
+
+class MHDP(ClusterMixin, BaseEstimator):
     """Multimodal Hierarchical Dirichlet Process with a collapsed Gibbs sampler.
 
     A scikit-learn estimator: the constructor only stores its parameters
-    (``sklearn.base.clone``, ``get_params(deep=True)`` and ``set_params``
-    work); they are validated by :meth:`fit`.
+    (``clone``, ``get_params`` and ``set_params`` work); :meth:`fit` validates
+    them. :meth:`paper` is the paper's model.
 
     Parameters
     ----------
@@ -309,8 +251,8 @@ class MHDP(BaseEstimator):
     lam : float, default=0.1
         Concentration lambda of each object's table process (a new table is
         opened with weight lambda). The defaults (lambda 0.1, gamma 1,
-        alpha0 2) were chosen on both the real data of Experiment 1 and the
-        synthetic recipe of Experiment 2 (README, "Defaults").
+        alpha0 2) were chosen on the real data of Experiment 1 and the
+        synthetic recipe of Experiment 2 (``docs/model.md``).
     gamma : float, default=1.0
         Concentration gamma of the dish (category) process.
     alpha0 : float or dict, optional
@@ -319,12 +261,18 @@ class MHDP(BaseEstimator):
         take the dataset's ``modalities.toml`` value, else 2.0.
     weights : float or dict, optional
         Modality weight w^m, read the same way (default: ``modalities.toml``,
-        else 1). See the module docstring on what weights mean.
-    resample : int or dict, optional
-        Modality -> N^m: resample every histogram to N^m features before
-        fitting and recognition, as the paper does (Experiment 1: v=100,
-        as=80, ah=130, h=30). Read the same way (default:
-        ``modalities.toml``, else no resampling).
+        else 1). ``docs/model.md`` says what weights mean for the joint.
+    representation : {"auto", "dispersion", "paper"} or Representation, default="auto"
+        How histograms become the model's features: balancing of modality
+        sizes and of overdispersion, one categorical per quantile-binned
+        variable, the paper's resampling (:mod:`mhdp.representation`). It is
+        fitted with the model and applied to every new object.
+    split_merge : int, default=20
+        Split-merge proposals on the categories after each sweep (Dahl's
+        sequentially allocated split-merge, :mod:`mhdp._splitmerge`): Gibbs
+        moves change one table at a time and cannot split a category whose
+        objects' features do not repeat within an object, nor merge two big
+        ones. 0: Gibbs moves only, as the paper.
     resample_hyper : bool, default=False
         Resample lambda and gamma after each sweep with the auxiliary-variable
         updates of Escobar & West (1995) and Teh et al. (2006), under
@@ -333,81 +281,8 @@ class MHDP(BaseEstimator):
         Shape and rate of the Gamma priors on lambda and gamma.
     random_state : None, int or numpy.random.Generator
         An int seeds the fit. With None or a Generator an int seed is drawn
-        from it first (:func:`mhdp._validation.spawn_seed`); either way the
-        seed used is ``seed_`` and is written to the model file.
-    progress : bool, default=False
-        Show a progress bar while fitting.
-    n_chains : int, default=1
-        Independent training chains. Chain ``c`` is seeded with
-        ``numpy.random.SeedSequence([seed_, c])`` (resampling, when set, is
-        done once from ``seed_`` and shared by all chains). The model keeps
-        the chain with the highest mean log joint over its last
-        ``max(1, n_iter // 10)`` sweeps (the first such chain on ties; a mean
-        is more robust than the last value of a noisy trace) and reports the
-        agreement between chains (``chain_ari_``). With 1 (the default) the
-        fit is the single chain seeded by ``seed_``, as before.
-    n_jobs : int or None, default=None
-        Chains run at the same time, in threads (the compiled sweeps release
-        the GIL). None: ``min(n_chains, os.cpu_count())``; -1: all cores.
-        The result does not depend on it.
-    balance : "adaptive", "dispersion", "worth-median", "worth", "auto", int, dict or None, default="adaptive"
-        Modalities of very different sizes (those without ``resample``), and
-        histograms that vary more within a category than multinomial noise.
-        ``"auto"``: when the modalities' mean sizes differ tenfold, those above
-        the median size are scaled down to it (deterministic largest-remainder
-        rounding, :mod:`mhdp._balance`). ``"dispersion"``: the same, but a big
-        modality is scaled down only as far as its worth: a pilot fit (a
-        quarter of the sweeps) groups the objects, and a modality whose
-        histograms vary around their categories like a Dirichlet-multinomial
-        of precision c keeps N (1 + c) / (N + c) of its N features per object
-        (at least the median size; all of them when they vary no more than
-        multinomial noise); with sizes within tenfold it does nothing.
-        ``"worth"``: every modality, small ones too, scaled to its worth (no
-        floor). ``"worth-median"``: every modality scaled to its worth, but
-        none below the median of the modalities' worths. ``"adaptive"``:
-        ``"dispersion"`` when the sizes differ tenfold or more, else
-        ``"worth-median"``. An int caps every modality, a dict sets a total
-        per modality, None leaves the counts alone. Scaled in training and
-        for new objects alike, never up.
-    split_merge : int, default=20
-        Split-merge proposals on the categories after each sweep (Dahl's
-        sequentially allocated split-merge, :mod:`mhdp._splitmerge`): the
-        Gibbs moves change one table at a time and cannot split a category
-        whose objects' features do not repeat within an object, nor merge two
-        big ones. 0: Gibbs moves only, as the paper (and the reproductions).
-    variables : "auto", None, int or dict, default="auto"
-        Modalities made of several variables, each binned on its own and
-        giving one feature per object (continuous measurements put in quantile
-        bins: V variables of b bins are d = V b bins). One categorical over
-        all d bins treats the V features as exchangeable draws and adds to the
-        likelihood of every category a term for how its features spread over
-        the variables, which rewards merging categories (tens of nats per merge
-        at 50-80 variables); with ``variables`` each variable gets a
-        categorical of its own over its b bins, in training, recognition and
-        the information gain's virtual observations (one feature per
-        variable). ``"auto"``: a modality's ``modalities.toml`` ``variables``
-        where set, else V when no training object has two features in one of
-        V consecutive equal blocks of at least 2 bins, V the largest row total
-        (missing measurements allowed), with enough complete objects that
-        the shape cannot be chance (:func:`mhdp._balance.one_per_variable`;
-        bag-of-features histograms never have it). None: one categorical per modality for all
-        (the paper's model; the reproductions). An int V or a dict modality ->
-        V sets it (1: one categorical); a dict leaves unlisted modalities to
-        ``"auto"``. Such modalities are never balanced or resampled.
-    temper : None, "labels", float or dict, default=None
-        Likelihood temperatures tau^m in (0, 1] for recognition, the
-        information gain and the predictions (not for training): each
-        category's emissions are flattened to ``theta ** tau`` (renormalised
-        per categorical), so that a feature of modality m tells less. The
-        model takes an object's features as independent draws; measurements
-        that move together (several measurements of one thing) then look like
-        more evidence than they are, and greedy active perception favours the
-        modality with the most of them. ``"labels"``: per modality, from the
-        leave-one-out log score of the training labels, the largest
-        temperature within one standard error of the best
-        (:func:`mhdp.labels.fit_temperature`; needs ``labels.csv``).
-        A float or a dict (modality -> tau, the others 1) sets them. None:
-        no tempering (the paper's model).
+        from it first; either way the seed used is ``seed_`` and is written to
+        the model file.
 
     lam, gamma, alpha0 and weights must be finite, positive and at most
     :data:`MAX_PARAMETER` (1e6).
@@ -419,15 +294,20 @@ class MHDP(BaseEstimator):
     modalities_ : tuple of str
     dims_ : dict
         Modality -> number of bins.
-    weights_, alpha0_, resample_ : dict
+    weights_, alpha0_ : dict
         The per-modality settings the fit used.
+    representation_ : FittedRepresentation
+        The representation fitted on the training data (also as
+        ``resample_``, ``balance_``, ``balance_rule_``, ``variables_`` and
+        ``features_``).
     n_categories_ : int
         Number of categories C in the final state.
+    labels_ : ndarray of shape (J,)
+        The most probable category of each training object (``training_argmax_``).
     category_counts_ : ndarray of shape (C, sum of dims)
         Weighted feature counts per category and bin.
     category_posterior_ : ndarray of shape (J, C)
         P(k | X_j) of equation (3) for the training objects, final state.
-    training_argmax_ : ndarray of shape (J,)
     emissions_ : dict
         Modality -> (C+1, d_m) predictive distribution of a feature under each
         category given the training state; the last row is a new category.
@@ -438,43 +318,26 @@ class MHDP(BaseEstimator):
         ``resample_hyper``).
     log_joint_ : ndarray of shape (n_iter,)
         Log joint probability of features, tables and dishes after each sweep
-        (the exact log joint for one common weight; see the module docstring).
-        Was called ``log_likelihood_`` (still readable, deprecated).
+        (the exact log joint for one common weight; ``docs/model.md``).
     lam_trace_, gamma_trace_ : ndarray of shape (n_iter,)
     n_tables_ : int
     object_ids_ : list of str
     training_labels_ : ndarray of shape (J,) or None
-        The training objects' labels (``labels.csv``; -1 = none), kept so that
-        agreement with them (``mhdp info``) and label-based evaluation
-        (:func:`mhdp.protocol.evaluate`, ``reference="labels"``) work after ``load``.
+        The training objects' labels (``labels.csv`` or ``y``; -1 = none).
     training_counts_ : dict
-        Modality -> (J, d_m) counts the fit saw (after resampling).
+        Modality -> (J, d_m) counts the fit saw (after the representation).
     actions_ : dict or None
-        Action name -> modalities, from the dataset's ``modalities.toml``
-        (used by :class:`mhdp.active.ActivePerception` when none are given).
+        Action name -> modalities, from the dataset's ``modalities.toml``.
     temper_ : dict
-        Modality -> the likelihood temperature tau^m the emissions were flattened with (1.0: none).
-    balance_ : dict
-        Modality -> the total its histograms were rounded to (None: left whole), in training and for new objects.
-    balance_rule_ : str or None
-        The named balance rule the fit applied (``"adaptive"`` resolved to ``"dispersion"`` or ``"worth-median"``;
-        None for an int, a dict or None).
-    n_chains_ : int
-        Number of training chains run.
-    best_chain_ : int
-        Index of the chain kept.
-    chain_log_joint_ : ndarray of shape (n_chains_,)
-        Final log joint of each chain.
-    chain_score_ : ndarray of shape (n_chains_,)
-        The selection score of each chain: mean log joint over its last
-        ``max(1, n_iter // 10)`` sweeps.
+        Modality -> the likelihood temperature tau^m of recognition (1.0: none; see :meth:`temper`).
+    n_chains_, best_chain_ : int
+        Training chains run (``fit(n_chains=...)``) and the one kept.
+    chain_log_joint_, chain_score_ : ndarray of shape (n_chains_,)
+        Final log joint of each chain, and its mean over the last
+        ``max(1, n_iter // 10)`` sweeps (the chain with the highest is kept).
     chain_ari_ : float
         Mean pairwise adjusted Rand index between the chains' training
-        argmax (1.0: every chain grouped the objects the same way; NaN with
-        one chain).
-    variables_ : dict
-        Modality -> number of variables V (each its own categorical over
-        d_m / V bins), or None (one categorical over the modality's bins).
+        argmax (NaN with one chain).
     """
 
     def __init__(
@@ -484,44 +347,66 @@ class MHDP(BaseEstimator):
         gamma: float = 1.0,
         alpha0=None,
         weights=None,
-        resample=None,
+        representation="auto",
+        split_merge: int = 20,
         resample_hyper: bool = False,
         hyper_prior: tuple = (1.0, 1.0),
         random_state=None,
-        progress: bool = False,
-        balance="adaptive",
-        n_chains: int = 1,
-        n_jobs=None,
-        split_merge: int = 20,
-        variables="auto",
-        temper=None,
     ):
         self.n_iter = n_iter
         self.lam = lam
         self.gamma = gamma
         self.alpha0 = alpha0
         self.weights = weights
-        self.resample = resample
+        self.representation = representation
+        self.split_merge = split_merge
         self.resample_hyper = resample_hyper
         self.hyper_prior = hyper_prior
         self.random_state = random_state
-        self.progress = progress
-        self.balance = balance
-        self.n_chains = n_chains
-        self.n_jobs = n_jobs
-        self.split_merge = split_merge
-        self.variables = variables
-        self.temper = temper
+
+    @classmethod
+    def paper(cls, resample=None, **params) -> "MHDP":
+        """The paper's model: Gibbs moves only, one categorical per modality, nothing balanced.
+
+        ``resample`` (modality -> N^m) resamples the histograms as the paper
+        does (Experiment 1: :data:`mhdp.data.PAPER_RESAMPLE`); other
+        parameters (``n_iter``, ``random_state``, ...) are passed on.
+        """
+        params.setdefault("split_merge", 0)
+        params.setdefault("representation", Representation(balance=None, variables=None, resample=resample))
+        return cls(**params)
+
+    # ------------------------------------------------ fitted representation
+    @property
+    def resample_(self) -> dict:
+        """Modality -> N^m the histograms are resampled to at random (None: not resampled)."""
+        return self.representation_.resample
 
     @property
-    def log_likelihood_(self):
-        """Deprecated name of :attr:`log_joint_` (it always held the log joint)."""
-        warnings.warn("MHDP.log_likelihood_ is deprecated: it is the log joint, use log_joint_",
-                      DeprecationWarning, stacklevel=2)
-        try:
-            return self.log_joint_
-        except AttributeError:
-            raise AttributeError("log_likelihood_") from None
+    def balance_(self) -> dict:
+        """Modality -> the total its histograms are rounded down to (None: left whole)."""
+        return self.representation_.balance
+
+    @property
+    def balance_rule_(self):
+        """The named balance rule applied (``"dispersion"`` or ``"worth-median"``), or None."""
+        return self.representation_.rule
+
+    @property
+    def variables_(self) -> dict:
+        """Modality -> its number of variables V (each a categorical of its own), or None."""
+        return self.representation_.variables
+
+    @property
+    def features_(self) -> dict:
+        """Modality -> the features of a balanced modality's virtual observation, or None."""
+        return self.representation_.features
+
+    @property
+    def labels_(self) -> np.ndarray:
+        """The most probable category of each training object."""
+        self._check_fitted()
+        return self.training_argmax_
 
     def _json_params(self) -> dict:
         """The constructor parameters as JSON values (a Generator ``random_state`` becomes None: see ``seed_``)."""
@@ -536,16 +421,14 @@ class MHDP(BaseEstimator):
 
         p = self.get_params(deep=False)
         out = {k: plain(v) for k, v in p.items()}
+        out["representation"] = resolve_representation(p["representation"]).to_json()
         out["hyper_prior"] = [plain(x) for x in p["hyper_prior"]]
         out["random_state"] = int(p["random_state"]) if is_int(p["random_state"]) else None
         out["resample_hyper"] = bool(p["resample_hyper"])
-        out["progress"] = bool(p["progress"])
         return out
 
     # --------------------------------------------------------------------- fit
-    def _check_params(self, dataset) -> _FitConfig:
-        if not isinstance(dataset, Dataset):
-            raise InputError(f"fit expects an mhdp.data.Dataset, got {type(dataset).__name__}")
+    def _check_params(self, dataset, n_chains, n_jobs, progress) -> _FitConfig:
         hp = self.hyper_prior
         if isinstance(hp, (str, bytes)) or not isinstance(hp, Sequence) or len(hp) != 2:
             raise InputError(f"hyper_prior must be a pair (shape, rate), got {hp!r}")
@@ -557,16 +440,12 @@ class MHDP(BaseEstimator):
             gamma=check_positive("gamma", self.gamma, maximum=MAX_PARAMETER),
             hyper=(check_positive("hyper_prior[0]", hp[0], maximum=MAX_PARAMETER),
                    check_positive("hyper_prior[1]", hp[1], maximum=MAX_PARAMETER)),
-            weights=_per_modality("weights", self.weights, mods, settings, "weight"),
-            alpha0=_per_modality("alpha0", None if self.alpha0 == "ml" else self.alpha0, mods, settings, "alpha0"),
-            resample=_per_modality("resample", self.resample, mods, settings, "resample"),
-            alpha0_ml=isinstance(self.alpha0, str) and self.alpha0 == "ml",
-            n_chains=check_int("n_chains", self.n_chains, minimum=1),
-            n_jobs=_check_n_jobs(self.n_jobs, self.n_chains),
+            weights=per_modality("weights", self.weights, mods, settings, "weight"),
+            alpha0=per_modality("alpha0", self.alpha0, mods, settings, "alpha0"),
             split_merge=check_int("split_merge", self.split_merge, minimum=0, maximum=10**6),
-            variables=_resolve_variables(self.variables, dataset,
-                                         _per_modality("resample", self.resample, mods, settings, "resample")),
-            temper=_check_temper(self.temper, dataset),
+            n_chains=check_int("n_chains", n_chains, minimum=1),
+            n_jobs=_check_n_jobs(n_jobs, n_chains),
+            progress=bool(progress),
         )
 
     def _fit_rng(self):
@@ -577,27 +456,39 @@ class MHDP(BaseEstimator):
         seed = spawn_seed(check_random_state(rs))
         return seed, np.random.default_rng(seed)
 
-    def fit(self, dataset: Dataset) -> "MHDP":
-        """Run the collapsed Gibbs sampler on a dataset.
+    def fit(self, X, y=None, *, n_chains: int = 1, n_jobs=None, progress: bool = False) -> "MHDP":
+        """Fit the representation, then run the collapsed Gibbs sampler.
 
         Parameters
         ----------
-        dataset : Dataset
-            Training objects (see :func:`mhdp.data.load_dataset`).
+        X : Dataset, mapping, array or path
+            Training objects: a :class:`~mhdp.data.Dataset`, a mapping
+            modality -> (J, d_m) counts, a (J, d) array of counts (one
+            modality ``"x"``) or a dataset folder (:func:`mhdp.data.load_dataset`).
+        y : array of shape (J,), optional
+            The objects' integer labels (-1 = none), kept as
+            ``training_labels_`` (they do not steer the fit).
+        n_chains : int, default=1
+            Independent training chains; chain ``c`` is seeded with
+            ``SeedSequence([seed_, c])`` and the one with the highest mean log
+            joint over its last ``max(1, n_iter // 10)`` sweeps is kept
+            (1: the single chain seeded by ``seed_``).
+        n_jobs : int or None
+            Chains run at a time, in threads (None: ``min(n_chains, cores)``;
+            -1: all cores). The result does not depend on it.
+        progress : bool, default=False
+            Show a progress bar.
 
         Returns
         -------
         self
         """
-        cfg = self._check_params(dataset)
+        dataset = _as_dataset(X, y)
+        rep = resolve_representation(self.representation)
+        cfg = self._check_params(dataset, n_chains, n_jobs, progress)
         seed, rng = self._fit_rng()
         mods = dataset.modalities
-        counts = {m: dataset.counts[m] for m in mods}
-        if any(v is not None for v in cfg.resample.values()):
-            counts = {m: (resample_counts(counts[m], cfg.resample[m], rng) if cfg.resample[m] is not None else counts[m])
-                      for m in mods}
-        balance, features, pilot, rule = self._balance_plan(counts, cfg, rng)
-        counts = {m: round_to_total(counts[m], balance[m], up=False) if balance[m] is not None else counts[m] for m in mods}
+        fitted, counts, run = rep.fit(dataset, rng, lambda c, t, v, cs: self._pilot(c, t, v, cs, cfg, rng))
         tot = sum(counts[m].sum(axis=1) for m in mods)
         if np.any(tot == 0):
             j = int(np.flatnonzero(tot == 0)[0])
@@ -606,17 +497,15 @@ class MHDP(BaseEstimator):
         n_chains = cfg.n_chains
         n_jobs = min(cfg.n_jobs, n_chains)
         _check_fit_memory(n_tok, n_jobs)
+        cfg = dataclasses.replace(cfg, variables=fitted.variables)
         wvec = np.array([cfg.weights[m] for m in mods], dtype=np.float64)
-        if cfg.alpha0_ml:
-            cfg = dataclasses.replace(cfg, alpha0=self._pilot_alpha0(counts, mods, cfg, rng))
         avec = np.array([cfg.alpha0[m] for m in mods], dtype=np.float64)
         mats, wvec, avec = _state_inputs([counts[m] for m in mods], mods, wvec, avec, cfg.variables)
         # the "worth-median" pilot ran on these very counts from a copy of this stream, and scaled nothing: its
         # sweeps are this fit's first sweeps, bit for bit, so the fit goes on from them
-        if (pilot is not None and n_chains == 1 and not cfg.alpha0_ml and pilot.n_iter <= cfg.n_iter
-                and all(balance[m] is None for m in mods)):
-            st, rng = pilot.state, pilot.rng
-            lam, gamma, traces = self._run_sweeps(st, rng, cfg, start=pilot)
+        if run is not None and n_chains == 1 and run.n_iter <= cfg.n_iter:
+            st, rng = run.state, run.rng
+            lam, gamma, traces = self._run_sweeps(st, rng, cfg, start=run)
             chains = [(st.categories(), lam, gamma, traces, int(st.total_tables[0]))]
             del st
         elif n_chains == 1:
@@ -643,11 +532,7 @@ class MHDP(BaseEstimator):
         self.dims_ = {m: int(counts[m].shape[1]) for m in mods}
         self.weights_ = dict(cfg.weights)
         self.alpha0_ = dict(cfg.alpha0)
-        self.resample_ = dict(cfg.resample)
-        self.balance_ = balance
-        self.balance_rule_ = rule
-        self.features_ = features
-        self.variables_ = {m: cfg.variables.get(m) for m in mods}
+        self.representation_ = fitted
         self.lam_ = float(lam)
         self.gamma_ = float(gamma)
         self.category_counts_, self.category_tables_, self.category_posterior_ = cat
@@ -659,108 +544,127 @@ class MHDP(BaseEstimator):
         self.training_counts_ = {m: counts[m].copy() for m in mods}
         self.temper_ = {m: 1.0 for m in mods}
         self._finish()
-        if cfg.temper == "labels":
-            from .labels import fit_temperature
-
-            temper = fit_temperature(self)
-        else:
-            temper = cfg.temper
-        if any(t != 1.0 for t in temper.values()):
-            self.temper_ = temper
-            self._finish()
         return self
 
-    def _balance_plan(self, counts, cfg, rng):
-        """(balance_, features_, pilot, balance_rule_): the total each modality is rounded to (None: left alone),
-        N^m for the IG, the ``"worth-median"`` pilot run on the unscaled counts (a :class:`_PilotRun`, else None),
-        and the named rule applied (``"adaptive"`` resolved; None for an int, a dict or None).
-
-        ``balance`` applies to modalities without ``resample``: ``"auto"`` is
-        :func:`mhdp._balance.balance_targets` (when the modalities' sizes
-        differ tenfold or more, those above the median size are scaled down to
-        it), ``"dispersion"`` / ``"worth"`` / ``"worth-median"`` refine it by a pilot fit
-        (:func:`mhdp._balance.dispersion_targets`), ``"adaptive"`` is
-        ``"dispersion"`` when that rule scales something and ``"worth-median"``
-        otherwise, an int a cap for every
-        modality, a dict per modality, None nothing. Histograms are only ever scaled *down* (largest-remainder
-        rounding, deterministic), in training and for new objects alike; the
-        IG's virtual observations have the median features a training object
-        had, capped by the total.
-        """
-        mods = list(counts)
-        b = self.balance
-        pilot = rule = None
-        sized = {m: counts[m] for m in mods if cfg.resample[m] is None}
-        # modalities of several variables count towards the median size but are never scaled (one feature each)
-        free = {m: c for m, c in sized.items() if not cfg.variables.get(m)}
-        if b is None:
-            target = {}
-        elif isinstance(b, str):
-            if b not in BALANCE_RULES:
-                raise InputError(f"balance must be one of {', '.join(map(repr, BALANCE_RULES))}, None, a positive "
-                                 f"integer or a per-modality dict, got {b!r}")
-            target = {m: t for m, t in balance_targets(sized).items() if m in free}
-            if b == "adaptive":  # lopsided sizes: "dispersion"; comparable ones: "worth-median"
-                b = "dispersion" if target else "worth-median"
-            rule = b
-            if (b == "dispersion" and target) or (b in ("worth", "worth-median") and free):
-                # "worth-median" runs its pilot on a copy of the stream: a fit that scales nothing is then bit for
-                # bit the fit with balance=None (the pilot runs on every data set, not only on lopsided ones)
-                keep = b == "worth-median" and not target  # a pilot on the fit's own counts: kept for the fit
-                pilot_rng = copy.deepcopy(rng) if b == "worth-median" else rng
-                assign, run = self._pilot_assign(counts, target, cfg, pilot_rng)
-                pilot = run if keep else None
-                target = dispersion_targets(free, assign, target, every=b != "dispersion",
-                                            median_floor=b == "worth-median")
-        elif isinstance(b, Mapping):
-            unknown = set(b) - set(mods)
-            if unknown:
-                raise InputError(f"balance names unknown modalities {sorted(map(str, unknown))}; the data has {mods}")
-            target = {m: check_int(f"balance[{m!r}]", v, minimum=1, maximum=10**7) for m, v in b.items() if v is not None}
-            fixed = sorted(m for m in target if cfg.variables.get(m))
-            if fixed:
-                raise InputError(f"balance names modality {fixed[0]!r}, which has {cfg.variables[fixed[0]]} variables "
-                                 "(one feature each) and cannot be scaled")
-        else:
-            n = check_int("balance", b, minimum=1, maximum=10**7)
-            target = {m: n for m in free}
-        balance = {m: (int(target[m]) if m in target and m in free else None) for m in mods}
-        features = {}
-        for m in mods:
-            t = counts[m].sum(axis=1)
-            t = t[t > 0]
-            med = int(np.median(t)) if t.size else 0
-            features[m] = min(med, balance[m]) if balance[m] is not None else None
-        return balance, features, pilot, rule
-
-    def _pilot_run(self, mats, mods, alpha0, cfg, rng) -> "_PilotRun":
-        """A pilot fit (a quarter of the sweeps, at least 20) of the (J, d_m) count matrices ``mats`` of modalities
-        ``mods``, Dirichlet parameters ``alpha0``, the fit's other settings."""
-        pilot = dataclasses.replace(cfg, n_iter=max(20, cfg.n_iter // 4))
-        _check_fit_memory(int(sum(int(np.asarray(x).sum()) for x in mats)), 1, what="the balancing's pilot fit")
-        wvec = np.array([cfg.weights[m] for m in mods], dtype=np.float64)
-        st = TrainState.from_counts(*_state_inputs(mats, mods, wvec, np.asarray(alpha0, dtype=np.float64),
-                                                   cfg.variables), rng)
-        lam, gamma, traces = self._run_sweeps(st, rng, pilot)
-        return _PilotRun(st, rng, pilot.n_iter, lam, gamma, traces)
-
-    def _pilot_categories(self, mats, mods, alpha0, cfg, rng) -> np.ndarray:
-        """The training argmax of a pilot fit (:meth:`_pilot_run`)."""
-        return self._pilot_run(mats, mods, alpha0, cfg, rng).argmax()
-
-    def _pilot_assign(self, counts, target, cfg, rng):
-        """``balance="dispersion"`` / ``"worth"`` / ``"worth-median"``: the pilot categories of the counts scaled
-        down to ``target``, and the pilot run."""
+    def _pilot(self, counts, target, variables, copy_stream, cfg, rng):
+        """The representation's pilot fit: a quarter of the sweeps (at least 20) of ``counts`` scaled down to
+        ``target``, with the modalities' ``variables``; from a copy of the fit's stream when ``copy_stream`` (so
+        that the fit may go on from it). Returns the training argmax and the :class:`_PilotRun`."""
         mods = list(counts)
         mats = [round_to_total(counts[m], target[m], up=False) if m in target else counts[m] for m in mods]
-        run = self._pilot_run(mats, mods, [cfg.alpha0[m] for m in mods], cfg, rng)
+        pilot = dataclasses.replace(cfg, n_iter=max(20, cfg.n_iter // 4), variables=variables)
+        _check_fit_memory(int(sum(int(np.asarray(x).sum()) for x in mats)), 1, what="the balancing's pilot fit")
+        rng = copy.deepcopy(rng) if copy_stream else rng
+        wvec = np.array([cfg.weights[m] for m in mods], dtype=np.float64)
+        avec = np.array([cfg.alpha0[m] for m in mods], dtype=np.float64)
+        st = TrainState.from_counts(*_state_inputs(mats, mods, wvec, avec, variables), rng)
+        lam, gamma, traces = self._run_sweeps(st, rng, pilot)
+        run = _PilotRun(st, rng, pilot.n_iter, lam, gamma, traces)
         return run.argmax(), run
 
-    def _pilot_alpha0(self, counts, mods, cfg, rng) -> dict:
-        """``alpha0="ml"``: a pilot fit with alpha0 2, then each modality's alpha0 by the marginal likelihood of
-        the pilot categories' pooled histograms (:func:`mhdp._balance.alpha0_ml`)."""
-        assign = self._pilot_categories([counts[m] for m in mods], mods, np.full(len(mods), 2.0), cfg, rng)
-        return alpha0_ml(counts, assign, variables=cfg.variables)
+    def temper(self, temperature="labels") -> "MHDP":
+        """Flatten the emissions for recognition and the information gain: a step after the fit.
+
+        Each category's emissions of modality m become ``theta ** tau^m``
+        (renormalised per categorical), so that a feature of m tells less;
+        training is untouched. The model takes an object's features as
+        independent draws, and measurements that move together then look like
+        more evidence than they are.
+
+        Parameters
+        ----------
+        temperature : "labels", float, dict or None, default="labels"
+            ``"labels"``: per modality, the largest temperature within one
+            standard error of the best leave-one-out log score of the training
+            labels (:func:`mhdp.labels.fit_temperature`). A float in (0, 1] for
+            every modality, a dict modality -> tau (the others 1), or None
+            (no tempering).
+
+        Returns
+        -------
+        self
+        """
+        self._check_fitted()
+        mods = self.modalities_
+        if temperature is None:
+            tau = {m: 1.0 for m in mods}
+        elif isinstance(temperature, str):
+            if temperature != "labels":
+                raise InputError(f"temperature must be 'labels', a number in (0, 1], a per-modality dict or None, "
+                                 f"got {temperature!r}")
+            if self.training_labels_ is None or not np.any(self.training_labels_ >= 0):
+                raise InputError("temper('labels') needs the training objects' labels (labels.csv or y), and the "
+                                 "model has none")
+            self.temper_ = {m: 1.0 for m in mods}
+            self._finish()
+            tau = fit_temperature(self)
+        else:
+            if isinstance(temperature, Mapping):
+                unknown = set(temperature) - set(mods)
+                if unknown:
+                    raise InputError(f"temperature names unknown modalities {sorted(map(str, unknown))}; the model "
+                                     f"has {list(mods)}")
+            tau = {}
+            for m in mods:
+                x = temperature.get(m, 1.0) if isinstance(temperature, Mapping) else temperature
+                if not is_real(x) or isinstance(x, bool) or not 0.0 < float(x) <= 1.0:
+                    raise InputError(f"temperature[{m!r}] must be a number in (0, 1], got {x!r}")
+                tau[m] = float(x)
+        self.temper_ = tau
+        self._finish()
+        return self
+
+    # ------------------------------------------------- scikit-learn methods
+    def fit_predict(self, X, y=None, **fit_params) -> np.ndarray:
+        """Fit, then return the most probable category of each training object (``labels_``)."""
+        return self.fit(X, y, **fit_params).labels_
+
+    def predict_proba(self, X, *, n_samples: int = 1000, random_state=0) -> np.ndarray:
+        """P(k | X_j) of new objects, shape (J, C+1) (the last column a not-yet-seen category).
+
+        ``X`` as in :meth:`fit`, with the model's modalities or a subset of
+        them; a modality whose row is all zeros for an object counts as
+        unobserved for that object. Recognition as :meth:`recognize_batch`.
+        """
+        ds = self._new_objects(X)
+        obs = [{m: ds.counts[m][j] for m in ds.modalities if ds.counts[m][j].sum() > 0}
+               for j in range(len(ds.object_ids))]
+        recs = self.recognize_batch(obs, n_samples, random_state=random_state)
+        return np.stack([r.posterior for r in recs])
+
+    def predict(self, X, **kwargs) -> np.ndarray:
+        """The most probable category of new objects (``n_categories_`` = not yet seen); see :meth:`predict_proba`."""
+        return np.argmax(self.predict_proba(X, **kwargs), axis=1)
+
+    def score(self, X, y=None, *, n_samples: int = 1000, random_state=0) -> float:
+        """The adjusted Rand index of :meth:`predict` against ``y`` when given (labels -1 left out), else the
+        mean log predictive probability per feature of the objects' histograms under their category posterior."""
+        from sklearn.metrics import adjusted_rand_score
+
+        ds = self._new_objects(X, y)
+        proba = self.predict_proba(ds, n_samples=n_samples, random_state=random_state)
+        if ds.labels is not None:
+            keep = np.asarray(ds.labels) >= 0
+            if not np.any(keep):
+                raise InputError("score: no object has a label (all -1)")
+            return float(adjusted_rand_score(np.asarray(ds.labels)[keep], np.argmax(proba, axis=1)[keep]))
+        total, n = 0.0, 0
+        for m in ds.modalities:
+            c = np.asarray(ds.counts[m], dtype=np.float64)
+            total += float(np.sum(c * np.log(proba @ self.emissions_[m])))
+            n += float(c.sum())
+        return total / max(n, 1.0)
+
+    def _new_objects(self, X, y=None) -> Dataset:
+        self._check_fitted()
+        ds = _as_dataset(X, y)
+        unknown = [m for m in ds.modalities if m not in self.dims_]
+        if unknown:
+            raise InputError(f"unknown modality {unknown[0]!r}; the model has {list(self.modalities_)}")
+        for m in ds.modalities:
+            if ds.counts[m].shape[1] != self.dims_[m]:
+                raise InputError(f"modality {m!r} has {ds.counts[m].shape[1]} bins, the model {self.dims_[m]}")
+        return ds
 
     def _run_chains(self, seed, mats, wvec, avec, cfg, n_jobs):
         """``n_chains`` independent chains, ``n_jobs`` at a time in threads; one result per chain, in order.
@@ -773,7 +677,7 @@ class MHDP(BaseEstimator):
         from concurrent.futures import ThreadPoolExecutor
 
         bar = None
-        if self.progress:
+        if cfg.progress:
             from tqdm.auto import tqdm
 
             bar = tqdm(total=cfg.n_chains * cfg.n_iter, desc=f"Gibbs sweeps ({cfg.n_chains} chains)", unit="sweep",
@@ -816,7 +720,7 @@ class MHDP(BaseEstimator):
             for out, part in zip((trace, lam_trace, gamma_trace), start.traces):
                 out[:done] = part
         bar = None
-        if self.progress and tick is None:
+        if cfg.progress and tick is None:
             from tqdm.auto import tqdm
 
             bar = tqdm(total=cfg.n_iter, initial=done, desc="Gibbs sweeps", unit="sweep", leave=False, disable=None)
@@ -846,8 +750,8 @@ class MHDP(BaseEstimator):
         C = self.category_counts_.shape[0]
         self.n_categories_ = int(C)
         self.training_argmax_ = np.argmax(self.category_posterior_, axis=1).astype(np.int64)
-        variables = getattr(self, "variables_", None) or {}
-        temper = getattr(self, "temper_", None) or {}
+        variables = self.variables_
+        temper = self.temper_
         em, raw = {}, {}
         for i, m in enumerate(mods):
             v = variables.get(m) or 1  # one categorical per variable, over b = d / V bins each
@@ -872,7 +776,7 @@ class MHDP(BaseEstimator):
 
     def _check_fitted(self):
         if not hasattr(self, "emissions_"):
-            raise InputError("this MHDP is not fitted yet: call fit(dataset) or MHDP.load(path)")
+            raise NotFittedModelError("this MHDP is not fitted yet: call fit(dataset) or MHDP.load(path)")
 
     # -------------------------------------------------------------- recognise
     def prepare_observation(self, observation: Mapping, random_state=None, resample: bool = True) -> dict:
@@ -890,13 +794,8 @@ class MHDP(BaseEstimator):
         """
         self._check_fitted()
         rng = check_random_state(random_state)
-        obs = validate_observation(observation, self.dims_)
-        if resample:
-            obs = {m: (resample_counts(c, self.resample_[m], rng) if self.resample_.get(m) is not None and c.sum() > 0 else c)
-                   for m, c in obs.items()}
-        balance = getattr(self, "balance_", None) or {}
         # balanced modalities: scaled down to the total, never inflated (deterministic, so idempotent)
-        return {m: (round_to_total(c, balance[m], up=False) if balance.get(m) is not None else c) for m, c in obs.items()}
+        return self.representation_.transform(validate_observation(observation, self.dims_), rng, resample)
 
     def _tokens(self, observation, rng, resample: bool, max_tokens=None):
         obs = self.prepare_observation(observation, rng, resample)
@@ -1064,7 +963,7 @@ class MHDP(BaseEstimator):
         if modality not in self.emissions_:
             raise InputError(f"unknown modality {modality!r}; the model has {list(self.modalities_)}")
         n = self.n_features(modality) if n_features is None else int(n_features)
-        v = (getattr(self, "variables_", None) or {}).get(modality)
+        v = self.variables_.get(modality)
         per = max(1, int(round(n / v))) if v else n
         return [(e, per) for e in variable_blocks(self.emissions_[modality], v)]
 
@@ -1073,7 +972,7 @@ class MHDP(BaseEstimator):
         self._check_fitted()
         if self.resample_.get(modality) is not None:
             return int(self.resample_[modality])
-        if (getattr(self, "features_", None) or {}).get(modality) is not None:
+        if self.features_.get(modality) is not None:
             return int(self.features_[modality])
         tot = self.training_counts_[modality].sum(axis=1)
         tot = tot[tot > 0]
@@ -1084,51 +983,39 @@ class MHDP(BaseEstimator):
         """Write the model to ``path`` (``.npz`` + JSON metadata), atomically.
 
         The file holds only numeric arrays and a JSON string: it is read with
-        ``allow_pickle=False``. It records the seed of the fit (``seed``).
-        A model whose state is not finite or not consistent is refused
+        ``allow_pickle=False``. It records the constructor parameters, the
+        seed of the fit and the fitted representation, so that ``load`` gives
+        back the same model and ``MHDP(**params).fit(data)`` refits it. A
+        model whose state is not finite or not consistent is refused
         (:class:`mhdp.errors.InputError`), so a saved file always loads.
         """
         self._check_fitted()
         path = Path(path)
-        variables = getattr(self, "variables_", None) or {}
-        temper = getattr(self, "temper_", None) or {}
-        tempered = any(float(t) != 1.0 for t in temper.values())
+        rep = self.representation_
+        one = self.n_chains_ == 1
         meta = {
-            "format": "mhdp-model",
-            # format 5 only for the balance rules added with it (their name is in the params), 4 with temperatures, 3 with
-            # variables: other files stay readable by older readers
-            "format_version": (FORMAT_VERSION if self.balance in ("adaptive", "worth-median") else 4 if tempered
-                               else 3 if any(variables.values()) else 2),
+            "format": _modelfile.FORMAT,
+            "format_version": _modelfile.FORMAT_VERSION,
             "mhdp_version": __version__,
             "params": self._json_params(),
-            "seed": getattr(self, "seed_", None),
+            "seed": self.seed_,
             "modalities": list(self.modalities_),
             "dims": self.dims_,
             "weights": self.weights_,
             "alpha0": self.alpha0_,
-            "resample": self.resample_,
-            "balance": getattr(self, "balance_", None),
-            "features": getattr(self, "features_", None),
+            "representation": {"resample": rep.resample, "balance": rep.balance, "variables": rep.variables,
+                               "features": rep.features, "rule": rep.rule},
+            "temper": {m: float(self.temper_[m]) for m in self.modalities_},
             "lam": self.lam_,
             "gamma": self.gamma_,
             "n_tables": self.n_tables_,
             "object_ids": self.object_ids_,
             "actions": self.actions_,
+            "chains": {"n_chains": int(self.n_chains_), "best": int(self.best_chain_),
+                       "ari": None if one else float(self.chain_ari_),
+                       "log_joint": [float(x) for x in self.chain_log_joint_],
+                       "score": [float(x) for x in self.chain_score_]},
         }
-        if self.balance in ("adaptive", "worth-median"):  # format 5; older rules are read back from the params
-            meta["balance_rule"] = getattr(self, "balance_rule_", None)
-        if any(variables.values()):
-            meta["variables"] = {m: variables.get(m) for m in self.modalities_}
-        if tempered:
-            meta["temper"] = {m: float(temper.get(m, 1.0)) for m in self.modalities_}
-        if getattr(self, "n_chains_", 1) > 1:
-            meta["chains"] = {
-                "n_chains": int(self.n_chains_),
-                "best": int(self.best_chain_),
-                "ari": float(self.chain_ari_),
-                "log_joint": [float(x) for x in self.chain_log_joint_],
-                "score": [float(x) for x in self.chain_score_],
-            }
         arrays = {
             "category_counts": self.category_counts_,
             "category_tables": self.category_tables_,
@@ -1138,18 +1025,18 @@ class MHDP(BaseEstimator):
             "gamma_trace": self.gamma_trace_,
         }
         for m in self.modalities_:
-            arrays[f"training_counts/{m}"] = self.training_counts_[m]
-        if getattr(self, "training_labels_", None) is not None:
-            arrays[_LABELS] = np.asarray(self.training_labels_, dtype=np.int64)
+            arrays[_modelfile.TRAINING + m] = self.training_counts_[m]
+        if self.training_labels_ is not None:
+            arrays[_modelfile.LABELS] = np.asarray(self.training_labels_, dtype=np.int64)
 
         def refuse(msg):
             raise InputError(f"cannot save {path}: {msg}")
 
         try:
-            checked = _check_model_meta(json.loads(json.dumps(meta)), refuse)
+            checked = _modelfile.check_meta(json.loads(json.dumps(meta)), refuse, self._param_names())
             arrays = {k: np.asarray(v) for k, v in arrays.items()}
-            _check_model_shapes(checked, {k: (a.shape, a.dtype) for k, a in arrays.items()}, refuse)
-            _check_model_values(checked, arrays, refuse)
+            _modelfile.check_shapes(checked, {k: (a.shape, a.dtype) for k, a in arrays.items()}, refuse)
+            _modelfile.check_values(checked, arrays, refuse)
             text = json.dumps(meta, allow_nan=False)
         except (TypeError, ValueError) as exc:
             refuse(f"the model's settings are not JSON numbers and strings ({exc})")
@@ -1162,6 +1049,11 @@ class MHDP(BaseEstimator):
         return path
 
     @classmethod
+    def _param_names(cls) -> dict:
+        """Constructor parameter -> default."""
+        return cls().get_params(deep=False)
+
+    @classmethod
     def load(cls, path) -> "MHDP":
         """Read a model written by :meth:`save`.
 
@@ -1169,408 +1061,35 @@ class MHDP(BaseEstimator):
         the ``.npz`` are read (no pickles, sizes checked before anything is
         decompressed), and every array's shape, dtype and values are checked
         against the metadata and each other before anything reaches a
-        compiled kernel. Any problem raises :class:`mhdp.errors.ModelFileError`.
+        compiled kernel (:mod:`mhdp._modelfile`). Any problem raises
+        :class:`mhdp.errors.ModelFileError`.
         """
-        path = Path(path)
-        if not path.is_file():
-            raise ModelFileError(f"{path}: no such model file")
-
-        def refuse(msg):
-            raise ModelFileError(f"{path}: invalid mhdp model file: {msg}")
-
-        def check_shapes(meta, shapes):
-            meta = _check_model_meta(meta, refuse)
-            _check_model_shapes(meta, shapes, refuse)
-            return meta
-
-        meta, arrays = _read_model_file(path, check_shapes)
-        _check_model_values(meta, arrays, refuse)
+        meta, arrays = _modelfile.read(path, cls._param_names())
         model = cls(**meta["params"])
         model.modalities_ = tuple(meta["modalities"])
         model.dims_ = dict(meta["dims"])
         model.weights_ = dict(meta["weights"])
         model.alpha0_ = dict(meta["alpha0"])
-        model.resample_ = dict(meta["resample"])
-        model.balance_ = meta.get("balance") or {m: None for m in model.modalities_}
-        # files before "adaptive" hold no balance_rule: the rule was the named one of the params, if any
-        rule = meta.get("balance_rule")
-        pb = model.balance
-        model.balance_rule_ = rule if rule is not None else (pb if isinstance(pb, str) and pb != "adaptive" else None)
-        model.features_ = meta.get("features") or {m: None for m in model.modalities_}
-        model.variables_ = meta.get("variables") or {m: None for m in model.modalities_}
-        model.temper_ = meta.get("temper") or {m: 1.0 for m in model.modalities_}
+        model.representation_ = FittedRepresentation(**meta["representation"])
+        model.temper_ = dict(meta["temper"])
         model.lam_ = meta["lam"]
         model.gamma_ = meta["gamma"]
         model.n_tables_ = meta["n_tables"]
         model.object_ids_ = list(meta["object_ids"])
         model.actions_ = meta["actions"]
-        if meta["seed"] is not None:
-            model.seed_ = meta["seed"]
+        model.seed_ = meta["seed"]
         model.category_counts_ = arrays["category_counts"]
         model.category_tables_ = arrays["category_tables"]
         model.category_posterior_ = arrays["category_posterior"]
         model.log_joint_ = arrays["log_joint"]
         model.lam_trace_ = arrays["lam_trace"]
         model.gamma_trace_ = arrays["gamma_trace"]
-        model.training_counts_ = {m: arrays[f"training_counts/{m}"] for m in model.modalities_}
-        model.training_labels_ = arrays.get(_LABELS)
-        ch = meta.get("chains")
-        if ch is None:  # one chain (or a file from before several chains)
-            model.n_chains_, model.best_chain_, model.chain_ari_ = 1, 0, float("nan")
-            model.chain_log_joint_ = model.log_joint_[-1:].copy()
-            tail = max(1, model.log_joint_.shape[0] // 10)
-            model.chain_score_ = np.array([float(np.mean(model.log_joint_[-tail:]))])
-        else:
-            model.n_chains_, model.best_chain_, model.chain_ari_ = ch["n_chains"], ch["best"], ch["ari"]
-            model.chain_log_joint_ = np.array(ch["log_joint"], dtype=np.float64)
-            model.chain_score_ = np.array(ch["score"], dtype=np.float64)
+        model.training_counts_ = {m: arrays[_modelfile.TRAINING + m] for m in model.modalities_}
+        model.training_labels_ = arrays.get(_modelfile.LABELS)
+        ch = meta["chains"]
+        model.n_chains_, model.best_chain_ = ch["n_chains"], ch["best"]
+        model.chain_ari_ = float("nan") if ch["ari"] is None else ch["ari"]
+        model.chain_log_joint_ = np.array(ch["log_joint"], dtype=np.float64)
+        model.chain_score_ = np.array(ch["score"], dtype=np.float64)
         model._finish()
         return model
-
-
-# ---------------------------------------------------------------------------
-# Reading and checking model files
-# ---------------------------------------------------------------------------
-
-#: Largest member of a model file read (uncompressed), whatever the metadata says.
-MAX_MEMBER_BYTES = 2**30
-_MAX_META_BYTES = 2**28
-_META_KEYS = {"format", "format_version", "mhdp_version", "params", "seed", "modalities", "dims", "weights",
-              "alpha0", "resample", "lam", "gamma", "n_tables", "object_ids", "actions", "balance", "features",
-              "chains", "variables", "temper", "balance_rule"}
-_META_OPTIONAL = {"mhdp_version", "seed", "actions", "balance", "features", "chains", "variables", "temper",
-                  "balance_rule"}
-_ARRAY_KINDS = {  # member -> accepted dtype kinds, dtype it is converted to
-    "category_counts": ("iuf", np.float64),
-    "category_tables": ("iu", np.int64),
-    "category_posterior": ("f", np.float64),
-    "log_joint": ("f", np.float64),
-    "lam_trace": ("f", np.float64),
-    "gamma_trace": ("f", np.float64),
-}
-_TRAINING = "training_counts/"
-_LABELS = "training_labels"  # optional: the training objects' labels (-1 = none)
-
-
-def _npy_header(f):
-    """(shape, fortran_order, dtype) of an .npy stream, refusing object dtypes."""
-    version = np.lib.format.read_magic(f)
-    if version == (1, 0):
-        shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
-    elif version == (2, 0):
-        shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
-    else:
-        raise ValueError(f"unsupported .npy version {version}")
-    if dtype.hasobject or dtype.fields is not None or dtype.subdtype is not None:
-        raise ValueError(f"dtype {dtype} is not a plain number or string")
-    return shape, fortran, dtype
-
-
-def _read_model_file(path, check_shapes):
-    """The metadata and the known arrays of a model file, read defensively.
-
-    Every member must be a known ``.npy``; its declared uncompressed size must
-    be at most :data:`MAX_MEMBER_BYTES` and equal its header plus its data.
-    ``check_shapes(meta, shapes)`` gets the parsed metadata and
-    ``{member: (shape, dtype)}`` of the arrays before any array is
-    decompressed (only the headers are), and returns the checked metadata.
-    """
-    import zipfile
-
-    def bad(msg):
-        raise ModelFileError(f"{path}: not an mhdp model file ({msg})")
-
-    try:
-        zf = zipfile.ZipFile(path)
-    except Exception as exc:  # zipfile.BadZipFile, OSError, ValueError, ... from a damaged archive
-        bad(f"not a readable .npz archive: {exc}")
-    with zf:
-        infos = zf.infolist()
-        if len({i.filename for i in infos}) != len(infos):
-            bad("an archive member appears twice")
-        members = {}
-        for info in infos:
-            key = info.filename[:-4] if info.filename.endswith(".npy") else None
-            if key is None or not (key == "meta" or key in _ARRAY_KINDS or key == "log_likelihood" or key == _LABELS
-                                   or (key.startswith(_TRAINING) and len(key) > len(_TRAINING))):
-                bad(f"unknown member {info.filename!r}")
-            cap = _MAX_META_BYTES if key == "meta" else MAX_MEMBER_BYTES
-            if info.file_size > cap:
-                bad(f"member {key!r} declares {info.file_size} bytes, more than the {cap} allowed")
-            members[key] = info
-        if "meta" not in members:
-            bad("no metadata")
-        try:
-            headers = {key: _member_header(zf, info, key, bad) for key, info in members.items()}
-            meta = _parse_meta(_member_data(zf, members["meta"], headers["meta"], "meta", bad), bad)
-            meta = check_shapes(meta, {k: (h[0], h[2]) for k, h in headers.items() if k != "meta"})
-            arrays = {k: _member_data(zf, members[k], h, k, bad) for k, h in headers.items() if k != "meta"}
-        except ModelFileError:
-            raise
-        except Exception as exc:  # anything a damaged archive raises: zipfile, zlib, numpy's header parser
-            bad(f"{type(exc).__name__}: {exc}")
-    return meta, arrays
-
-
-def _member_header(zf, info, key, bad):
-    """(shape, fortran_order, dtype, header length) of a member, its size checked against its header."""
-    with zf.open(info) as f:
-        shape, fortran, dtype = _npy_header(f)
-        nbytes = (int(np.prod(shape, dtype=np.float64)) if shape else 1) * dtype.itemsize
-        if f.tell() + nbytes != info.file_size:
-            bad(f"member {key!r}: its header describes {nbytes} bytes of data, the archive {info.file_size - f.tell()}")
-        return shape, fortran, dtype, f.tell()
-
-
-def _member_data(zf, info, header, key, bad):
-    shape, fortran, dtype, offset = header
-    with zf.open(info) as f:
-        f.read(offset)
-        data = f.read(info.file_size - offset)
-    if len(data) != info.file_size - offset:
-        bad(f"member {key!r} is truncated")
-    return np.frombuffer(data, dtype=dtype).reshape(shape, order="F" if fortran else "C")
-
-
-def _parse_meta(arr, bad):
-    if arr.dtype.kind != "U" or arr.shape != ():
-        bad("the metadata is not a JSON string")
-
-    def no_constants(name):
-        raise ValueError(f"{name} is not a number in JSON")
-
-    try:
-        meta = json.loads(str(arr[()]), parse_constant=no_constants)
-    except ValueError as exc:
-        bad(f"the metadata is not valid JSON: {exc}")
-    if not isinstance(meta, dict) or meta.get("format") != "mhdp-model":
-        bad("the metadata does not say format 'mhdp-model'")
-    return meta
-
-
-def _check_model_meta(meta, fail):
-    """The metadata of a model file, checked (``fail(message)`` raises) and cleaned."""
-    ver = meta.get("format_version")
-    if not is_int(ver) or not 1 <= ver <= FORMAT_VERSION:
-        fail(f"format version {ver!r} is not supported (this mhdp reads 1..{FORMAT_VERSION})")
-    unknown = set(meta) - _META_KEYS
-    if unknown:
-        fail(f"unknown metadata keys {sorted(unknown)}")
-    missing = _META_KEYS - _META_OPTIONAL - set(meta)
-    if missing:
-        fail(f"metadata keys {sorted(missing)} are missing")
-    out = dict(meta)
-    mods = meta["modalities"]
-    if (not isinstance(mods, list) or not mods or not all(isinstance(m, str) and m for m in mods)
-            or len(set(mods)) != len(mods)):
-        fail("'modalities' must be a non-empty list of distinct names")
-    out["modalities"] = mods = tuple(mods)
-    try:
-        out.update(_check_meta_values(meta, mods))
-    except InputError as exc:
-        fail(str(exc))
-    return out
-
-
-def _check_model_shapes(meta, shapes, fail):
-    """The arrays' names, dtypes and shapes against the (checked) metadata and each other.
-
-    ``shapes``: member -> (shape, dtype); a format-1 ``log_likelihood`` is renamed ``log_joint`` in place.
-    """
-    if meta["format_version"] < 2 and "log_likelihood" in shapes and "log_joint" not in shapes:
-        shapes["log_joint"] = shapes.pop("log_likelihood")
-    mods, dims = meta["modalities"], meta["dims"]
-    expected = set(_ARRAY_KINDS) | {_TRAINING + m for m in mods} | ({_LABELS} & set(shapes))
-    if set(shapes) != expected:
-        extra, lack = sorted(set(shapes) - expected), sorted(expected - set(shapes))
-        fail(" ".join(([f"arrays {lack} are missing."] if lack else []) + ([f"unexpected arrays {extra}."] if extra else [])))
-    for key, (shape, dtype) in shapes.items():
-        if dtype.kind not in _ARRAY_KINDS.get(key, ("iu",))[0] or dtype.itemsize > 8:
-            fail(f"array {key!r} has dtype {dtype}")
-    D = sum(dims[m] for m in mods)
-    J = len(meta["object_ids"])
-    tables = shapes["category_tables"][0]
-    if len(tables) != 1 or tables[0] < 1:
-        fail(f"category_tables has shape {tables}, expected (C,) with at least one category")
-    C = tables[0]
-    want = {"category_counts": ((C, D), "categories x bins of all modalities"),
-            "category_posterior": ((J, C), "objects x categories")}
-    want.update({_TRAINING + m: ((J, dims[m]), "objects x bins") for m in mods})
-    if _LABELS in shapes:
-        want[_LABELS] = ((J,), "one label per training object")
-    for key, (shape, what) in want.items():
-        if tuple(shapes[key][0]) != shape:
-            fail(f"{key} has shape {tuple(shapes[key][0])}, expected {shape} ({what})")
-    n = tuple(shapes["log_joint"][0])
-    if len(n) != 1 or n[0] < 1:
-        fail(f"the log-joint trace has shape {n}, expected (n_iter,) with n_iter >= 1")
-    for key in ("lam_trace", "gamma_trace"):
-        if tuple(shapes[key][0]) != n:
-            fail(f"{key} has shape {tuple(shapes[key][0])}, expected {n} like the log-joint trace")
-
-
-def _check_model_values(meta, arrays, fail):
-    """The arrays' values (shapes already checked); converts ``arrays`` in place to float64 / int64."""
-    if meta["format_version"] < 2 and "log_likelihood" in arrays and "log_joint" not in arrays:
-        arrays["log_joint"] = arrays.pop("log_likelihood")
-    for key, a in arrays.items():
-        if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
-            fail(f"array {key!r} holds NaN or infinite values")
-        low = -1 if key == _LABELS else 0
-        if a.dtype.kind in "iu" and a.size and (a.min() < low or a.max() > 2**62):
-            fail(f"array {key!r} holds negative or too large {'labels' if key == _LABELS else 'counts'}")
-        arrays[key] = np.array(a, dtype=_ARRAY_KINDS.get(key, ("iu", np.int64))[1], order="C")
-    tables = arrays["category_tables"]
-    if tables.min() < 1:
-        fail("every category must have at least one table (category_tables >= 1)")
-    if int(tables.sum()) != meta["n_tables"]:
-        fail(f"category_tables sum to {int(tables.sum())}, the metadata says {meta['n_tables']} tables")
-    counts = arrays["category_counts"]
-    if counts.min() < -1e-9 * max(1.0, float(np.abs(counts).max())):
-        fail("category_counts holds negative counts")
-    post = arrays["category_posterior"]
-    if post.min() < -1e-9 or not np.allclose(post.sum(axis=1), 1.0, rtol=0, atol=1e-6):
-        fail("category_posterior rows must be probabilities summing to 1")
-    for key in ("lam_trace", "gamma_trace"):
-        if arrays[key].min() <= 0:
-            fail(f"{key} holds non-positive values")
-
-
-def _check_meta_values(meta, mods):
-    """The metadata's values, checked (raises InputError); ``mods`` already checked."""
-    out = {}
-    dims = meta["dims"]
-    if not isinstance(dims, dict) or set(dims) != set(mods):
-        raise InputError(f"'dims' must give the bins of each modality {list(mods)}")
-    out["dims"] = {m: check_int(f"dims[{m!r}]", dims[m], minimum=1, maximum=2**31 - 1) for m in mods}
-    for key, setting in (("weights", "weight"), ("alpha0", "alpha0"), ("resample", "resample")):
-        v = meta[key]
-        if not isinstance(v, dict) or set(v) != set(mods):
-            raise InputError(f"{key!r} must give a value for each modality {list(mods)}")
-        if setting == "resample" and any(x is None for x in v.values()):
-            v = {m: x for m, x in v.items() if x is not None}
-        out[key] = _per_modality(key, v, mods, {}, setting)
-    for key in ("balance", "features"):  # optional: modality -> int or null
-        v = meta.get(key)
-        if v is None:
-            out[key] = None
-            continue
-        if not isinstance(v, dict) or set(v) != set(mods):
-            raise InputError(f"{key!r} must give a value (or null) for each modality {list(mods)}")
-        out[key] = {m: (None if x is None else check_int(f"{key}[{m!r}]", x, minimum=0 if key == "features" else 1,
-                                                          maximum=10**7)) for m, x in v.items()}
-    v = meta.get("balance_rule")  # optional (format 5): the named balance rule a fit applied, or null
-    if not (v is None or (isinstance(v, str) and v in BALANCE_RULES and v != "adaptive")):
-        raise InputError(f"'balance_rule' must be one of {', '.join(repr(r) for r in BALANCE_RULES if r != 'adaptive')} "
-                         f"or null, got {v!r}")
-    out["balance_rule"] = v
-    v = meta.get("variables")  # optional (format 3): modality -> number of variables or null
-    if v is not None:
-        if not isinstance(v, dict) or set(v) != set(mods):
-            raise InputError(f"'variables' must give a value (or null) for each modality {list(mods)}")
-        out["variables"] = {}
-        for m, x in v.items():
-            x = None if x is None else check_int(f"variables[{m!r}]", x, minimum=2, maximum=out["dims"][m])
-            if x is not None and out["dims"][m] % x:
-                raise InputError(f"variables[{m!r}] = {x} does not divide the modality's {out['dims'][m]} bins")
-            out["variables"][m] = x
-    v = meta.get("temper")  # optional (format 4): modality -> likelihood temperature in (0, 1]
-    if v is not None:
-        if not isinstance(v, dict) or set(v) != set(mods):
-            raise InputError(f"'temper' must give a temperature for each modality {list(mods)}")
-        out["temper"] = {m: check_real(f"temper[{m!r}]", x, minimum=1e-6, maximum=1.0) for m, x in v.items()}
-    out["lam"] = check_positive("lam", meta["lam"], maximum=MAX_PARAMETER)
-    out["gamma"] = check_positive("gamma", meta["gamma"], maximum=MAX_PARAMETER)
-    out["n_tables"] = check_int("n_tables", meta["n_tables"], minimum=1)
-    ids = meta["object_ids"]
-    if not isinstance(ids, list) or not ids or not all(isinstance(i, str) for i in ids):
-        raise InputError("'object_ids' must be a non-empty list of strings")
-    seed = meta.get("seed")
-    out["seed"] = None if seed is None else check_int("seed", seed, minimum=0)
-    actions = meta.get("actions")
-    if actions is not None:
-        if not isinstance(actions, dict) or not actions or not all(
-                isinstance(v, list) and all(isinstance(x, str) for x in v) for v in actions.values()):
-            raise InputError("'actions' must map action names to lists of modalities")
-        actions = {a: list(v) for a, v in normalize_actions(actions, mods).items()}
-    out["actions"] = actions
-    if meta.get("chains") is not None:
-        out["chains"] = _check_chains_meta(meta["chains"])
-    out["params"] = _check_params_json(meta["params"], mods)
-    if out["seed"] is None and is_int(out["params"]["random_state"]):
-        out["seed"] = int(out["params"]["random_state"])  # format 1: the seed was the int random_state
-    return out
-
-
-def _check_chains_meta(ch):
-    """The optional ``chains`` report of a model file (several training chains; raises InputError)."""
-    keys = {"n_chains", "best", "ari", "log_joint", "score"}
-    if not isinstance(ch, dict) or set(ch) != keys:
-        raise InputError(f"'chains' must be an object with the keys {sorted(keys)}")
-    n = check_int("chains n_chains", ch["n_chains"], minimum=2)
-    best = check_int("chains best", ch["best"], minimum=0, maximum=n - 1)
-    ari = check_real("chains ari", ch["ari"], minimum=-1.0, maximum=1.0)
-    out = {"n_chains": n, "best": best, "ari": ari}
-    for key in ("log_joint", "score"):
-        v = ch[key]
-        if not isinstance(v, list) or len(v) != n:
-            raise InputError(f"chains {key} must be a list of {n} numbers")
-        out[key] = [check_real(f"chains {key}", x) for x in v]
-    if max(out["score"]) != out["score"][best]:
-        raise InputError("chains best is not the chain with the highest score")
-    return out
-
-
-#: Constructor parameters added after format 1, with the value that files lacking them were fitted with.
-_PARAMS_BEFORE = {"split_merge": 0, "variables": None, "temper": None}
-
-
-def _check_params_json(params, mods):
-    """The constructor parameters stored in a model file (raises InputError)."""
-    if not isinstance(params, dict):
-        raise InputError("'params' must be a JSON object")
-    known = MHDP().get_params(deep=False)
-    unknown = set(params) - set(known)
-    if unknown:
-        raise InputError(f"unknown parameters {sorted(unknown)}")
-    # files written before a parameter existed were fitted without it: their defaults of that time
-    p = {**known, **_PARAMS_BEFORE, **params}
-    check_int("params n_iter", p["n_iter"], minimum=1)
-    check_positive("params lam", p["lam"], maximum=MAX_PARAMETER)
-    check_positive("params gamma", p["gamma"], maximum=MAX_PARAMETER)
-    b = p["balance"]
-    if not (b is None or b in BALANCE_RULES or (is_int(b) and 1 <= b <= 10**7) or isinstance(b, dict)):
-        raise InputError(f"params balance must be one of {', '.join(map(repr, BALANCE_RULES))}, null, an integer or "
-                         f"a per-modality object, got {b!r}")
-    check_int("params split_merge", p["split_merge"], minimum=0, maximum=10**6)
-    v = p["variables"]
-    if not (v is None or v == "auto" or (is_int(v) and v >= 1) or isinstance(v, dict)):
-        raise InputError(f"params variables must be 'auto', null, a number of variables or a per-modality object, got {v!r}")
-    t = p["temper"]
-    if not (t is None or t == "labels" or (is_real(t) and not isinstance(t, bool) and 0 < t <= 1) or isinstance(t, dict)):
-        raise InputError(f"params temper must be null, 'labels', a temperature in (0, 1] or a per-modality object, got {t!r}")
-    for key, setting in (("alpha0", "alpha0"), ("weights", "weight"), ("resample", "resample")):
-        v = p[key]
-        if key == "alpha0" and v == "ml":
-            continue
-        if v is not None:
-            if isinstance(v, (list, str, bool)):
-                raise InputError(f"params {key} must be a number or a per-modality object, got {v!r}")
-            if isinstance(v, dict) and setting == "resample":
-                v = {m: x for m, x in v.items() if x is not None}
-            _per_modality(f"params {key}", v, mods, {}, setting)
-    for key in ("resample_hyper", "progress"):
-        if not isinstance(p[key], bool):
-            raise InputError(f"params {key} must be true or false, got {p[key]!r}")
-    hp = p["hyper_prior"]
-    if not isinstance(hp, (list, tuple)) or len(hp) != 2:
-        raise InputError(f"params hyper_prior must be a pair, got {hp!r}")
-    p["hyper_prior"] = tuple(check_positive("params hyper_prior", x, maximum=MAX_PARAMETER) for x in hp)
-    if p["random_state"] is not None:
-        check_int("params random_state", p["random_state"], minimum=0)
-    check_int("params n_chains", p["n_chains"], minimum=1)
-    if p["n_jobs"] is not None:
-        _check_n_jobs(p["n_jobs"], p["n_chains"])
-    return p
-
-

@@ -1,0 +1,367 @@
+"""Model files: reading them defensively and checking every value before it reaches a compiled kernel.
+
+A model file (:meth:`mhdp.model.MHDP.save`) is a numpy ``.npz`` archive of plain
+numeric arrays and one JSON string of metadata, read with ``allow_pickle=False``.
+It is input from someone else: only the known members are read, every member's
+size is checked before it is decompressed, and the metadata, the arrays' shapes
+and their values are checked against each other. There is one format, written
+in full: every metadata key is present (``null`` where a value does not apply).
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from ._validation import MAX_PARAMETER, check_int, check_positive, check_real, is_int, normalize_actions, per_modality
+from .errors import InputError, ModelFileError
+from .representation import Representation, resolve_representation
+
+__all__ = ["FORMAT", "FORMAT_VERSION", "MAX_MEMBER_BYTES", "read", "check_meta", "check_shapes", "check_values"]
+
+#: The ``format`` key of the metadata.
+FORMAT = "mhdp-model"
+#: The version of the format written and read.
+FORMAT_VERSION = 1
+#: The balance rules a fitted representation may record.
+_RULES = ("dispersion", "worth-median")
+#: Largest total or feature count a representation may record.
+_MAX_TOTAL = 10**7
+
+
+def read(path, param_names: dict) -> tuple:
+    """``(metadata, arrays)`` of the model file at ``path``, checked; raises :class:`ModelFileError`.
+
+    ``param_names``: the estimator's constructor parameters (name -> default), which ``params`` must list.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ModelFileError(f"{path}: no such model file")
+
+    def refuse(msg):
+        raise ModelFileError(f"{path}: invalid mhdp model file: {msg}")
+
+    def shapes_checked(meta, shapes):
+        meta = check_meta(meta, refuse, param_names)
+        check_shapes(meta, shapes, refuse)
+        return meta
+
+    meta, arrays = _read_archive(path, shapes_checked)
+    check_values(meta, arrays, refuse)
+    return meta, arrays
+
+
+#: Largest member of a model file read (uncompressed), whatever the metadata says.
+MAX_MEMBER_BYTES = 2**30
+_MAX_META_BYTES = 2**28
+_META_KEYS = {"format", "format_version", "mhdp_version", "params", "seed", "modalities", "dims", "weights",
+              "alpha0", "representation", "temper", "lam", "gamma", "n_tables", "object_ids", "actions", "chains"}
+_ARRAY_KINDS = {  # member -> accepted dtype kinds, dtype it is converted to
+    "category_counts": ("iuf", np.float64),
+    "category_tables": ("iu", np.int64),
+    "category_posterior": ("f", np.float64),
+    "log_joint": ("f", np.float64),
+    "lam_trace": ("f", np.float64),
+    "gamma_trace": ("f", np.float64),
+}
+TRAINING = "training_counts/"
+LABELS = "training_labels"  # optional: the training objects' labels (-1 = none)
+
+
+def _npy_header(f):
+    """(shape, fortran_order, dtype) of an .npy stream, refusing object dtypes."""
+    version = np.lib.format.read_magic(f)
+    if version == (1, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)
+    elif version == (2, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_2_0(f)
+    else:
+        raise ValueError(f"unsupported .npy version {version}")
+    if dtype.hasobject or dtype.fields is not None or dtype.subdtype is not None:
+        raise ValueError(f"dtype {dtype} is not a plain number or string")
+    return shape, fortran, dtype
+
+
+def _read_archive(path, check_shapes):
+    """The metadata and the known arrays of a model file, read defensively.
+
+    Every member must be a known ``.npy``; its declared uncompressed size must
+    be at most :data:`MAX_MEMBER_BYTES` and equal its header plus its data.
+    ``check_shapes(meta, shapes)`` gets the parsed metadata and
+    ``{member: (shape, dtype)}`` of the arrays before any array is
+    decompressed (only the headers are), and returns the checked metadata.
+    """
+    def bad(msg):
+        raise ModelFileError(f"{path}: not an mhdp model file ({msg})")
+
+    try:
+        zf = zipfile.ZipFile(path)
+    except Exception as exc:  # zipfile.BadZipFile, OSError, ValueError, ... from a damaged archive
+        bad(f"not a readable .npz archive: {exc}")
+    with zf:
+        infos = zf.infolist()
+        if len({i.filename for i in infos}) != len(infos):
+            bad("an archive member appears twice")
+        members = {}
+        for info in infos:
+            key = info.filename[:-4] if info.filename.endswith(".npy") else None
+            if key is None or not (key == "meta" or key in _ARRAY_KINDS or key == LABELS
+                                   or (key.startswith(TRAINING) and len(key) > len(TRAINING))):
+                bad(f"unknown member {info.filename!r}")
+            cap = _MAX_META_BYTES if key == "meta" else MAX_MEMBER_BYTES
+            if info.file_size > cap:
+                bad(f"member {key!r} declares {info.file_size} bytes, more than the {cap} allowed")
+            members[key] = info
+        if "meta" not in members:
+            bad("no metadata")
+        try:
+            headers = {key: _member_header(zf, info, key, bad) for key, info in members.items()}
+            meta = _parse_meta(_member_data(zf, members["meta"], headers["meta"], "meta", bad), bad)
+            meta = check_shapes(meta, {k: (h[0], h[2]) for k, h in headers.items() if k != "meta"})
+            arrays = {k: _member_data(zf, members[k], h, k, bad) for k, h in headers.items() if k != "meta"}
+        except ModelFileError:
+            raise
+        except Exception as exc:  # anything a damaged archive raises: zipfile, zlib, numpy's header parser
+            bad(f"{type(exc).__name__}: {exc}")
+    return meta, arrays
+
+
+def _member_header(zf, info, key, bad):
+    """(shape, fortran_order, dtype, header length) of a member, its size checked against its header."""
+    with zf.open(info) as f:
+        shape, fortran, dtype = _npy_header(f)
+        nbytes = (int(np.prod(shape, dtype=np.float64)) if shape else 1) * dtype.itemsize
+        if f.tell() + nbytes != info.file_size:
+            bad(f"member {key!r}: its header describes {nbytes} bytes of data, the archive {info.file_size - f.tell()}")
+        return shape, fortran, dtype, f.tell()
+
+
+def _member_data(zf, info, header, key, bad):
+    shape, fortran, dtype, offset = header
+    with zf.open(info) as f:
+        f.read(offset)
+        data = f.read(info.file_size - offset)
+    if len(data) != info.file_size - offset:
+        bad(f"member {key!r} is truncated")
+    return np.frombuffer(data, dtype=dtype).reshape(shape, order="F" if fortran else "C")
+
+
+def _parse_meta(arr, bad):
+    if arr.dtype.kind != "U" or arr.shape != ():
+        bad("the metadata is not a JSON string")
+
+    def no_constants(name):
+        raise ValueError(f"{name} is not a number in JSON")
+
+    try:
+        meta = json.loads(str(arr[()]), parse_constant=no_constants)
+    except ValueError as exc:
+        bad(f"the metadata is not valid JSON: {exc}")
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        bad(f"the metadata does not say format {FORMAT!r}")
+    return meta
+
+
+def check_meta(meta, fail, param_names: dict) -> dict:
+    """The metadata of a model file, checked (``fail(message)`` raises) and cleaned."""
+    ver = meta.get("format_version")
+    if not is_int(ver) or ver != FORMAT_VERSION:
+        fail(f"format version {ver!r} is not supported (this mhdp reads version {FORMAT_VERSION})")
+    unknown = set(meta) - _META_KEYS
+    if unknown:
+        fail(f"unknown metadata keys {sorted(unknown)}")
+    missing = _META_KEYS - set(meta)
+    if missing:
+        fail(f"metadata keys {sorted(missing)} are missing")
+    out = dict(meta)
+    mods = meta["modalities"]
+    if (not isinstance(mods, list) or not mods or not all(isinstance(m, str) and m for m in mods)
+            or len(set(mods)) != len(mods)):
+        fail("'modalities' must be a non-empty list of distinct names")
+    out["modalities"] = mods = tuple(mods)
+    try:
+        out.update(_check_meta_values(meta, mods, param_names))
+    except InputError as exc:
+        fail(str(exc))
+    return out
+
+
+def check_shapes(meta, shapes, fail) -> None:
+    """The arrays' names, dtypes and shapes (``shapes``: member -> (shape, dtype)) against the checked metadata."""
+    mods, dims = meta["modalities"], meta["dims"]
+    expected = set(_ARRAY_KINDS) | {TRAINING + m for m in mods} | ({LABELS} & set(shapes))
+    if set(shapes) != expected:
+        extra, lack = sorted(set(shapes) - expected), sorted(expected - set(shapes))
+        fail(" ".join(([f"arrays {lack} are missing."] if lack else []) + ([f"unexpected arrays {extra}."] if extra else [])))
+    for key, (shape, dtype) in shapes.items():
+        if dtype.kind not in _ARRAY_KINDS.get(key, ("iu",))[0] or dtype.itemsize > 8:
+            fail(f"array {key!r} has dtype {dtype}")
+    D = sum(dims[m] for m in mods)
+    J = len(meta["object_ids"])
+    tables = shapes["category_tables"][0]
+    if len(tables) != 1 or tables[0] < 1:
+        fail(f"category_tables has shape {tables}, expected (C,) with at least one category")
+    C = tables[0]
+    want = {"category_counts": ((C, D), "categories x bins of all modalities"),
+            "category_posterior": ((J, C), "objects x categories")}
+    want.update({TRAINING + m: ((J, dims[m]), "objects x bins") for m in mods})
+    if LABELS in shapes:
+        want[LABELS] = ((J,), "one label per training object")
+    for key, (shape, what) in want.items():
+        if tuple(shapes[key][0]) != shape:
+            fail(f"{key} has shape {tuple(shapes[key][0])}, expected {shape} ({what})")
+    n = tuple(shapes["log_joint"][0])
+    if len(n) != 1 or n[0] < 1:
+        fail(f"the log-joint trace has shape {n}, expected (n_iter,) with n_iter >= 1")
+    for key in ("lam_trace", "gamma_trace"):
+        if tuple(shapes[key][0]) != n:
+            fail(f"{key} has shape {tuple(shapes[key][0])}, expected {n} like the log-joint trace")
+
+
+def check_values(meta, arrays, fail) -> None:
+    """The arrays' values (shapes already checked); converts ``arrays`` in place to float64 / int64."""
+    for key, a in arrays.items():
+        if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+            fail(f"array {key!r} holds NaN or infinite values")
+        low = -1 if key == LABELS else 0
+        if a.dtype.kind in "iu" and a.size and (a.min() < low or a.max() > 2**62):
+            fail(f"array {key!r} holds negative or too large {'labels' if key == LABELS else 'counts'}")
+        arrays[key] = np.array(a, dtype=_ARRAY_KINDS.get(key, ("iu", np.int64))[1], order="C")
+    tables = arrays["category_tables"]
+    if tables.min() < 1:
+        fail("every category must have at least one table (category_tables >= 1)")
+    if int(tables.sum()) != meta["n_tables"]:
+        fail(f"category_tables sum to {int(tables.sum())}, the metadata says {meta['n_tables']} tables")
+    counts = arrays["category_counts"]
+    if counts.min() < -1e-9 * max(1.0, float(np.abs(counts).max())):
+        fail("category_counts holds negative counts")
+    post = arrays["category_posterior"]
+    if post.min() < -1e-9 or not np.allclose(post.sum(axis=1), 1.0, rtol=0, atol=1e-6):
+        fail("category_posterior rows must be probabilities summing to 1")
+    for key in ("lam_trace", "gamma_trace"):
+        if arrays[key].min() <= 0:
+            fail(f"{key} holds non-positive values")
+    if meta["chains"]["n_chains"] == 1 and meta["chains"]["log_joint"] != [float(arrays["log_joint"][-1])]:
+        fail("chains log_joint of a single chain must be the last value of the log-joint trace")
+
+
+def _per_mod(meta, key, mods) -> dict:
+    v = meta[key]
+    if not isinstance(v, dict) or set(v) != set(mods):
+        raise InputError(f"{key!r} must give a value (or null) for each modality {list(mods)}")
+    return v
+
+
+def _check_representation(rep, dims) -> dict:
+    mods = list(dims)
+    keys = {"resample", "balance", "variables", "features", "rule"}
+    if not isinstance(rep, dict) or set(rep) != keys:
+        raise InputError(f"'representation' must be an object with the keys {sorted(keys)}")
+    out = {}
+    for key, low in (("resample", 1), ("balance", 1), ("features", 0), ("variables", 2)):
+        v = _per_mod(rep, key, mods)
+        out[key] = {m: (None if x is None else check_int(f"representation {key}[{m!r}]", x, minimum=low,
+                                                          maximum=dims[m] if key == "variables" else _MAX_TOTAL))
+                    for m, x in v.items()}
+    for m, x in out["variables"].items():
+        if x is not None and dims[m] % x:
+            raise InputError(f"representation variables[{m!r}] = {x} does not divide the modality's {dims[m]} bins")
+        if x is not None and (out["resample"][m] is not None or out["balance"][m] is not None):
+            raise InputError(f"modality {m!r} has {x} variables and cannot be resampled or balanced")
+    rule = rep["rule"]
+    if not (rule is None or (isinstance(rule, str) and rule in _RULES)):
+        raise InputError(f"representation rule must be one of {', '.join(map(repr, _RULES))} or null, got {rule!r}")
+    out["rule"] = rule
+    return out
+
+
+def _check_meta_values(meta, mods, param_names) -> dict:
+    """The metadata's values, checked (raises InputError); ``mods`` already checked."""
+    out = {}
+    dims = meta["dims"]
+    if not isinstance(dims, dict) or set(dims) != set(mods):
+        raise InputError(f"'dims' must give the bins of each modality {list(mods)}")
+    out["dims"] = {m: check_int(f"dims[{m!r}]", dims[m], minimum=1, maximum=2**31 - 1) for m in mods}
+    for key, setting in (("weights", "weight"), ("alpha0", "alpha0")):
+        out[key] = per_modality(key, _per_mod(meta, key, mods), mods, {}, setting)
+    out["representation"] = _check_representation(meta["representation"], out["dims"])
+    out["temper"] = {m: check_real(f"temper[{m!r}]", x, minimum=1e-6, maximum=1.0)
+                     for m, x in _per_mod(meta, "temper", mods).items()}
+    out["lam"] = check_positive("lam", meta["lam"], maximum=MAX_PARAMETER)
+    out["gamma"] = check_positive("gamma", meta["gamma"], maximum=MAX_PARAMETER)
+    out["n_tables"] = check_int("n_tables", meta["n_tables"], minimum=1)
+    ids = meta["object_ids"]
+    if not isinstance(ids, list) or not ids or not all(isinstance(i, str) for i in ids):
+        raise InputError("'object_ids' must be a non-empty list of strings")
+    if len(set(ids)) != len(ids):
+        raise InputError("'object_ids' must be distinct")
+    out["seed"] = check_int("seed", meta["seed"], minimum=0)
+    actions = meta["actions"]
+    if actions is not None:
+        if not isinstance(actions, dict) or not actions or not all(
+                isinstance(v, list) and all(isinstance(x, str) for x in v) for v in actions.values()):
+            raise InputError("'actions' must map action names to lists of modalities")
+        actions = {a: list(v) for a, v in normalize_actions(actions, mods).items()}
+    out["actions"] = actions
+    out["chains"] = _check_chains(meta["chains"])
+    out["params"] = _check_params(meta["params"], mods, param_names)
+    return out
+
+
+def _check_chains(ch) -> dict:
+    """The ``chains`` report of a model file (raises InputError)."""
+    keys = {"n_chains", "best", "ari", "log_joint", "score"}
+    if not isinstance(ch, dict) or set(ch) != keys:
+        raise InputError(f"'chains' must be an object with the keys {sorted(keys)}")
+    n = check_int("chains n_chains", ch["n_chains"], minimum=1, maximum=10**6)
+    best = check_int("chains best", ch["best"], minimum=0, maximum=n - 1)
+    if n == 1:
+        if ch["ari"] is not None:
+            raise InputError("chains ari must be null for a single chain")
+        ari = None
+    else:
+        ari = check_real("chains ari", ch["ari"], minimum=-1.0, maximum=1.0)
+    out = {"n_chains": n, "best": best, "ari": ari}
+    for key in ("log_joint", "score"):
+        v = ch[key]
+        if not isinstance(v, list) or len(v) != n:
+            raise InputError(f"chains {key} must be a list of {n} numbers")
+        out[key] = [check_real(f"chains {key}", x) for x in v]
+    if max(out["score"]) != out["score"][best]:
+        raise InputError("chains best is not the chain with the highest score")
+    return out
+
+
+def _check_params(params, mods, param_names: dict) -> dict:
+    """The constructor parameters stored in a model file, every one present (raises InputError)."""
+    if not isinstance(params, dict):
+        raise InputError("'params' must be a JSON object")
+    if set(params) != set(param_names):
+        unknown, lack = sorted(set(params) - set(param_names)), sorted(set(param_names) - set(params))
+        raise InputError(" ".join(([f"unknown parameters {unknown}."] if unknown else [])
+                                  + ([f"parameters {lack} are missing."] if lack else [])))
+    p = dict(params)
+    check_int("params n_iter", p["n_iter"], minimum=1)
+    check_positive("params lam", p["lam"], maximum=MAX_PARAMETER)
+    check_positive("params gamma", p["gamma"], maximum=MAX_PARAMETER)
+    check_int("params split_merge", p["split_merge"], minimum=0, maximum=10**6)
+    r = p["representation"]  # a preset's name stays a name (as the caller gave it), an object becomes a Representation
+    p["representation"] = resolve_representation(r) and r if isinstance(r, str) else Representation.from_json(r)
+    for key, setting in (("alpha0", "alpha0"), ("weights", "weight")):
+        v = p[key]
+        if v is not None:
+            if isinstance(v, (list, str, bool)):
+                raise InputError(f"params {key} must be a number or a per-modality object, got {v!r}")
+            per_modality(f"params {key}", v, mods, {}, setting)
+    if not isinstance(p["resample_hyper"], bool):
+        raise InputError(f"params resample_hyper must be true or false, got {p['resample_hyper']!r}")
+    hp = p["hyper_prior"]
+    if not isinstance(hp, (list, tuple)) or len(hp) != 2:
+        raise InputError(f"params hyper_prior must be a pair, got {hp!r}")
+    p["hyper_prior"] = tuple(check_positive("params hyper_prior", x, maximum=MAX_PARAMETER) for x in hp)
+    if p["random_state"] is not None:
+        check_int("params random_state", p["random_state"], minimum=0)
+    return p
