@@ -37,6 +37,7 @@ from mhdp.protocol import compare_adaptive_mc
 from mhdp.datasets import synthetic
 from mhdp.data import PAPER_RESAMPLE, load_dataset
 from mhdp.model import MHDP
+from mhdp.representation import Representation
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "active-perception-mhdp"
 
@@ -64,7 +65,7 @@ def main(argv=None):
     if (args.data / "training").is_dir():
         tr = load_dataset(args.data)
         te = load_dataset(args.data, split="test")
-        model = MHDP(resample=PAPER_RESAMPLE, random_state=0).fit(tr)
+        model = MHDP(random_state=0, representation=Representation(resample=PAPER_RESAMPLE)).fit(tr)
         out["exp1"] = compare_adaptive_mc(model, te, ["v"], methods=("greedy",), mc=mc, n_samples=5000, random_state=0)
         report("exp1", out["exp1"])
     else:

@@ -1,4 +1,4 @@
-"""What the default balance rule costs: MHDP(balance="adaptive") against balance="dispersion", in the same run.
+"""What the default balance rule costs: MHDP() (balance "adaptive") against representation="dispersion", in the same run.
 
     PYTHONPATH=src:bench python bench/bench_balance.py [--repeats 5] [--n-iter 100]
 
@@ -15,13 +15,14 @@ import numpy as np
 
 from mhdp import MHDP
 from mhdp.datasets import synthetic
+from mhdp.representation import Representation
 
 
 def _time(ds, balance, n_iter, repeats):
     out, model = [], None
     for r in range(repeats):
         t0 = time.perf_counter()
-        model = MHDP(n_iter=n_iter, balance=balance, random_state=r).fit(ds)
+        model = MHDP(n_iter=n_iter, random_state=r, representation=Representation(balance=balance)).fit(ds)
         out.append(time.perf_counter() - t0)
     return float(np.median(out)), model
 

@@ -35,6 +35,7 @@ import numba
 from mhdp.infogain import information_gain, information_gain_numpy
 from mhdp.data import PAPER_RESAMPLE, load_dataset
 from mhdp.model import MHDP
+from mhdp.representation import Representation
 
 DEFAULT_DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "active-perception-mhdp"
 
@@ -59,7 +60,7 @@ def main(argv=None):
         sys.exit(f"no Experiment 1 data at {args.data}: pass --data (the authors' folder holding training/ and test/)")
     tr = load_dataset(args.data)
     te = load_dataset(args.data, split="test")
-    model = MHDP(resample=PAPER_RESAMPLE, random_state=0).fit(tr)
+    model = MHDP(random_state=0, representation=Representation(resample=PAPER_RESAMPLE)).fit(tr)
     obs = model.prepare_observation(te.observation(args.object - 1, ["v"]), 0)
     acts = ["as", "ah", "h"]
     em = {a: [model.emissions_[a]] for a in acts}

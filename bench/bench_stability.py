@@ -42,6 +42,7 @@ from pathlib import Path
 from mhdp.active import DECISION_MC, AdaptiveMC
 from mhdp.data import PAPER_RESAMPLE, load_dataset
 from mhdp.ensemble import fit_ensemble
+from mhdp.representation import Representation
 from mhdp.session import Session
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "active-perception-mhdp"
@@ -51,7 +52,7 @@ def first_actions(train, test, seeds, n_samples, n_resamples, n_iter, fixed_mode
                   mc=DECISION_MC, stats=None, ensemble=(1,), first="v"):
     """The first action chosen for every test object by every seed, per ensemble size: ``{C: [[action per seed]
     per object]}``; ``stats`` (a dict) collects, per C, timings and ties."""
-    kw = dict(resample=PAPER_RESAMPLE) if paper else {}
+    kw = dict(representation=Representation(resample=PAPER_RESAMPLE)) if paper else {}
     sizes = list(ensemble)
     most = max(sizes)
     if fixed_model:  # one fit (the same for every seed)
@@ -88,7 +89,7 @@ def reference_gains(train, test, n_models, n_samples, n_iter, paper=True, calibr
     Their seeds (:func:`mhdp.ensemble.ensemble_seeds` of 1,000,003) are not those of the decisions' models: the
     reference is the posterior-mean gain of a Bayesian average over training states, measured out of sample.
     """
-    kw = dict(resample=PAPER_RESAMPLE) if paper else {}
+    kw = dict(representation=Representation(resample=PAPER_RESAMPLE)) if paper else {}
     models = fit_ensemble(train, n_models, random_state=1_000_003, n_iter=n_iter, **kw)
     out = []
     for j in range(test.n_objects):

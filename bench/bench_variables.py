@@ -1,4 +1,4 @@
-"""What one categorical per variable costs (MHDP(variables="auto") against variables=None), in the same run.
+"""What one categorical per variable costs (Representation(variables="auto") against variables=None), in the same run.
 
 On the mfeat benchmark (tune part: 200 training objects; four quantile-binned views of 6-76 variables
 beside two histograms), medians of ``--repeats`` runs of:
@@ -20,6 +20,7 @@ import numpy as np
 from bench_infogain import _median_ms
 from mhdp.active import ActivePerception
 from mhdp.model import MHDP
+from mhdp.representation import Representation
 from realdata import builders
 
 
@@ -38,8 +39,8 @@ def main(argv=None):
     obs = b.test.observation(0)
     rows = {}
     for v in ("auto", None):
-        model = MHDP(n_iter=a.n_iter, random_state=0, variables=v).fit(b.train)  # warm the kernels
-        fit = median_time(lambda: MHDP(n_iter=a.n_iter, random_state=0, variables=v).fit(b.train), a.repeats)
+        model = MHDP(n_iter=a.n_iter, random_state=0, representation=Representation(variables=v)).fit(b.train)  # warm the kernels
+        fit = median_time(lambda: MHDP(n_iter=a.n_iter, random_state=0, representation=Representation(variables=v)).fit(b.train), a.repeats)
         ap = ActivePerception(model, n_samples=a.samples, random_state=0)
         r0 = ap.recognize({"mor": obs["mor"]}, random_state=0)
         ig = {m: median_time(lambda m=m: ap.set_gain(r0, [m], random_state=1), a.repeats) for m in ("fou", "kar", "zer")}

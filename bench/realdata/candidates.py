@@ -1,11 +1,17 @@
-"""The candidate settings measured by bench_realdata.py (see bench/README.md)."""
+"""The candidate settings measured by bench_realdata.py (see docs/benchmarks.md).
+
+Candidates of rules the library has since dropped (the median rule ``balance="auto"``, ``"worth"``, ``alpha0="ml"``
+on the library's fit) are gone; their figures stay in docs/benchmarks.md.
+"""
+from mhdp.representation import Representation
+
 from .harness import Candidate
 
 CANDIDATES = {c.name: c for c in [
     Candidate("defaults", defaults=True),
     # the defaults before MHDP(variables="auto"): one categorical per modality, quantile-binned views included
-    Candidate("defaults-novars", defaults=True, lib={"variables": None}),
-    # round 7: likelihood temperatures per modality by the training labels' leave-one-out score (MHDP(temper="labels"))
+    Candidate("defaults-novars", defaults=True, lib={"representation": Representation(variables=None)}),
+    # round 7: likelihood temperatures per modality by the training labels' leave-one-out score (MHDP.temper("labels"))
     Candidate("defaults-temper", defaults=True, lib={"temper": "labels"}),
     # the paper's hyperparameters with random resampling to 200 features where a modality has more
     Candidate("paper", balance="resample", rule="cap200", paper_authors=True),
@@ -69,13 +75,8 @@ for _c in [Candidate("defaults-cal", defaults=True, calibrate=True)]:
 
 # the library's own balancing options, with split-merge moves (MHDP(split_merge=n))
 for _c in [
-    Candidate("median", defaults=True, lib=dict(balance="auto", split_merge=0)),
-    Candidate("median-sm", defaults=True, lib=dict(balance="auto", split_merge=20)),
-    Candidate("disp-sm", defaults=True, lib=dict(balance="dispersion", split_merge=20)),
-    Candidate("disp-sm10", defaults=True, lib=dict(balance="dispersion", split_merge=10)),
-    Candidate("worth-sm", defaults=True, lib=dict(balance="worth", split_merge=20)),
-    Candidate("disp-sm-ml", defaults=True, lib=dict(balance="dispersion", split_merge=20, alpha0="ml")),
-    Candidate("median-sm-ml", defaults=True, lib=dict(balance="auto", split_merge=20, alpha0="ml")),
+    Candidate("disp-sm", defaults=True, lib=dict(representation="dispersion", split_merge=20)),
+    Candidate("disp-sm10", defaults=True, lib=dict(representation="dispersion", split_merge=10)),
 ]:
     CANDIDATES[_c.name] = _c
 
@@ -83,7 +84,6 @@ for _c in [
 for _c in [
     Candidate("defaults-labels", defaults=True, target="labels"),
     Candidate("paper-labels", balance="resample", rule="cap200", paper_authors=True, target="labels"),
-    Candidate("worth-labels", defaults=True, lib=dict(balance="worth"), target="labels"),
     # the label table's smoothing before leave-one-out became the default: one pseudo-object per category
     Candidate("defaults-labels-s1", defaults=True, target="labels", label_smoothing=1.0),
 ]:

@@ -15,12 +15,12 @@ import numpy as np
 
 from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
 
-from mhdp._balance import alpha0_ml as _alpha0_ml
-from mhdp._balance import round_to_total
+from mhdp._balance import _dm_loglik, round_to_total
 from mhdp.active import ActivePerception, kl_divergence
 from mhdp.data import PAPER_RESAMPLE, Dataset
 from mhdp.labels import label_table
 from mhdp.model import MHDP
+from mhdp.representation import Representation
 
 
 # ----------------------------------------------------------------------------- balancing
@@ -101,23 +101,39 @@ ALPHA_GRID = np.exp(np.linspace(np.log(0.01), np.log(20.0), 25))
 
 def alpha0_ml(train: Dataset, assign, grid=ALPHA_GRID):
     """Per modality, the alpha0 of the grid maximising the marginal likelihood of the categories' pooled histograms
-    (the library's :func:`mhdp._balance.alpha0_ml`, on this finer grid)."""
-    return _alpha0_ml({m: train.counts[m] for m in train.modalities}, assign, grid)
+    (``assign``: each object's category, e.g. a first fit's training argmax). Measured in rounds 2-3 and not
+    favoured by any benchmark, so the library dropped it (its ``MHDP(alpha0="ml")``); kept here for the records."""
+    assign = np.asarray(assign)
+    cats = np.unique(assign)
+    out = {}
+    for m in train.modalities:
+        c = np.asarray(train.counts[m], dtype=np.float64)
+        pooled = np.stack([c[assign == k].sum(axis=0) for k in cats])
+        pooled = pooled[pooled.sum(axis=1) > 0]
+        out[m] = (float(grid[len(grid) // 2]) if pooled.size == 0
+                  else float(grid[int(np.argmax([_dm_loglik(pooled, float(a)) for a in grid]))]))
+    return out
 
 
 def fit_candidate(c: Candidate, train: Dataset, n_iter: int, seed: int, authors: bool = False) -> Fitted:
     t0 = time.perf_counter()
     if c.defaults:
-        model = MHDP(n_iter=n_iter, random_state=seed, **c.lib).fit(train)
-        return Fitted(c, model, lambda o: o, time.perf_counter() - t0, log_joint=float(model.log_likelihood_[-1]))
+        lib = dict(c.lib)
+        temper = lib.pop("temper", None)
+        model = MHDP(n_iter=n_iter, random_state=seed, **lib).fit(train)
+        if temper is not None:
+            model.temper(temper)
+        return Fitted(c, model, lambda o: o, time.perf_counter() - t0, log_joint=float(model.log_joint_[-1]))
     nm = PAPER_RESAMPLE if (authors and c.paper_authors) else target_counts(train, c.rule)
     transform = lambda o: o  # noqa: E731
     # the paper's model (one categorical per modality) under every hand-made candidate, as before variables existed
     # and the library's balance rule of the time they were measured ("dispersion", the default until round 8)
-    kw = dict(lam=c.lam, gamma=c.gamma, resample_hyper=c.hyper, variables=None, balance="dispersion")
+    kw = dict(lam=c.lam, gamma=c.gamma, resample_hyper=c.hyper,
+              representation=Representation(balance="dispersion", variables=None))
     data = train
     if c.balance == "resample":
-        kw["resample"] = {m: v for m, v in nm.items() if v is not None} or None
+        kw["representation"] = Representation(balance="dispersion", variables=None,
+                                              resample={m: v for m, v in nm.items() if v is not None} or None)
     elif c.balance == "det":
         data = dataclasses.replace(train, counts={m: det_resample(train.counts[m], nm[m]) for m in train.modalities})
         transform = lambda o: {m: largest_remainder(v, nm[m]) for m, v in o.items()}  # noqa: E731
@@ -133,7 +149,7 @@ def fit_candidate(c: Candidate, train: Dataset, n_iter: int, seed: int, authors:
     models = []
     for ch in range(c.chains):
         models.append(MHDP(n_iter=n_iter, alpha0=alpha0, random_state=seed + 1000 * ch, **kw).fit(data))
-    lj = [float(np.mean(m.log_likelihood_[-max(1, n_iter // 10):])) for m in models]
+    lj = [float(np.mean(m.log_joint_[-max(1, n_iter // 10):])) for m in models]
     best = models[int(np.argmax(lj))]
     chain_ari = None
     if len(models) > 1:
