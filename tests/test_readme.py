@@ -95,7 +95,7 @@ def test_not_run_blocks_are_checked_otherwise():
         for line in body.splitlines():
             cmd = line.split(" #", 1)[0].strip()
             if "-m pytest" in cmd:
-                assert re.search(r"^python3? -m pytest$", ci, re.M), ".ci/run does not run the README's test command"
+                assert re.search(r"^python3? -m pytest(\s|$)", ci, re.M), ".ci/run does not run the README's test command"
             if "-m pdoc" in cmd:
                 pdoc = cmd[cmd.index("-m pdoc"):]
                 assert pdoc in ci, f".ci/run does not run the README's API-reference command:\n  {pdoc}"
