@@ -225,7 +225,7 @@ def test_cli_optimizer_names_are_the_librarys():
 
 def test_fit_with_chains_reports_agreement(data_dir, tmp_path, capsys):
     p = tmp_path / "c.npz"
-    assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "10", "--chains", "2", "--jobs", "2"]) == 0
+    assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "10", "--chains", "2"]) == 0
     assert "agreement between chains" in capsys.readouterr().err
     assert main(["info", str(p), "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)

@@ -237,7 +237,7 @@ def cmd_fit(args):
                   split_merge=args.split_merge if args.split_merge is not None
                   else 0 if args.representation == "paper" else MHDP().split_merge)
     # every model fitted (and tempered) before any is written
-    models = [MHDP(random_state=s, **params).fit(ds, n_chains=args.chains, n_jobs=args.jobs, progress=not args.quiet)
+    models = [MHDP(random_state=s, **params).fit(ds, n_chains=args.chains, progress=not args.quiet)
               for s in ensemble_seeds(args.ensemble, args.seed)]
     if temper is not None:
         for model in models:
@@ -700,9 +700,8 @@ def _parser_fit(sub):
     f.add_argument("--lam", type=_number("--lam", positive=True, maximum=1e6), default=0.1, help="table concentration lambda (default 0.1)")
     f.add_argument("--gamma", type=_number("--gamma", positive=True, maximum=1e6), default=1.0, help="category concentration gamma (default 1)")
     f.add_argument("--resample-hyper", action="store_true", help="resample lambda and gamma during sampling")
-    f.add_argument("--chains", type=_pos_int, default=1, help="independent training chains; the best by log joint is kept "
-                   "and their agreement (ARI) reported (default 1)")
-    f.add_argument("--jobs", type=_pos_int, default=None, help="chains run at a time, in threads (default: min(chains, cores))")
+    f.add_argument("--chains", type=_pos_int, default=1, help="independent training chains, run in threads on the cores; "
+                   "the best by log joint is kept and their agreement (ARI) reported (default 1)")
     f.add_argument("--ensemble", type=_pos_int, default=1, metavar="C",
                    help="fit C models with seeds derived from --seed (mhdp.ensemble.fit_ensemble; the first is --seed's "
                    "own model) and write them to OUTPUT, OUTPUT-1, ..., OUTPUT-(C-1): decisions averaged over them "
