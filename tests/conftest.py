@@ -24,7 +24,6 @@ def synthetic_small():
 @pytest.fixture(scope="session")
 def fitted_synthetic(synthetic_small):
     from mhdp.model import MHDP
-    from mhdp.representation import Representation
 
     return MHDP(n_iter=150, random_state=1).fit(synthetic_small)
 
@@ -50,7 +49,6 @@ def small_data():
 @pytest.fixture(scope="session")
 def small_model(small_data):
     from mhdp.model import MHDP
-    from mhdp.representation import Representation
 
     # the settings the downstream tests were written on (Gibbs moves only; the default fit is tested on its own)
     return MHDP(n_iter=100, random_state=0, split_merge=0).fit(small_data)

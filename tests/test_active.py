@@ -147,7 +147,6 @@ def test_effective_features_see_overdispersion_and_nothing_else(small_model, sma
     from mhdp.active import effective_features
     from mhdp.data import Dataset
     from mhdp.model import MHDP
-    from mhdp.representation import Representation
 
     eff = effective_features(small_model)
     for m in small_model.modalities_:

@@ -145,7 +145,6 @@ def test_worth_balance_tempers_every_overdispersed_modality_and_only_those():
     from mhdp.data import Dataset
     from mhdp.datasets import synthetic
     from mhdp.model import MHDP
-    from mhdp.representation import Representation
 
     ds = synthetic(n_modalities=4, n_features=200, random_state=2)
     rng = np.random.default_rng(2)
@@ -187,7 +186,6 @@ def test_adaptive_balance_recovers_classes_that_overdispersion_splits(seed, tmp_
 
     from mhdp.errors import ModelFileError
     from mhdp.model import MHDP
-    from mhdp.representation import Representation
 
     ds = _overdispersed(seed, precision=20.0)
     old = MHDP(n_iter=60, random_state=0, representation="dispersion").fit(ds)
@@ -241,7 +239,6 @@ def test_worth_median_floors_each_modality_at_the_median_worth():
 
 def test_adaptive_is_dispersion_when_the_sizes_differ_tenfold():
     from mhdp.model import MHDP
-    from mhdp.representation import Representation
 
     ds = _lopsided(precision=20.0)
     a = MHDP(n_iter=30, random_state=0).fit(ds)
@@ -289,7 +286,6 @@ def test_cli_fit_says_what_the_balance_scaled(tmp_path, capsys):
 
     from mhdp.cli import main
     from mhdp.model import MHDP
-    from mhdp.representation import Representation
 
     ds = _overdispersed(0, precision=20.0)
     write_generic(tmp_path / "d", ds)

@@ -61,7 +61,6 @@ def test_same_seed_same_model(data_dir, tmp_path):
     for p in (a, b):
         assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "5", "-q"]) == 0
     from mhdp.model import MHDP
-    from mhdp.representation import Representation
 
     np.testing.assert_array_equal(MHDP.load(a).category_counts_, MHDP.load(b).category_counts_)
 
@@ -95,7 +94,6 @@ def test_plan_and_evaluate(model_file, data_dir, object_dir, tmp_path, capsys):
 def test_actions_from_modalities_toml_reach_the_planner(tmp_path, capsys):
     from mhdp.datasets import bundled_actions
     from mhdp.model import MHDP
-    from mhdp.representation import Representation
 
     ds = bundled_actions(objects_per_class=4, random_state=0)
     d = tmp_path / "data"
@@ -236,7 +234,6 @@ def test_fit_an_ensemble_writes_the_models_of_fit_ensemble(data_dir, tmp_path, c
     from mhdp import load_dataset
     from mhdp.ensemble import fit_ensemble
     from mhdp.model import MHDP
-    from mhdp.representation import Representation
 
     p = tmp_path / "e.npz"
     assert main(["fit", str(data_dir), "-o", str(p), "--iterations", "8", "--seed", "3", "--ensemble", "3"]) == 0
@@ -291,7 +288,6 @@ def test_fit_representation_and_split_merge_options_reach_the_model(data_dir, tm
 def test_fit_finds_the_variables_and_paper_leaves_them(tmp_path, capsys):
     from mhdp.data import Dataset
     from mhdp.model import MHDP
-    from mhdp.representation import Representation
 
     rng = np.random.default_rng(0)
     y = np.repeat([0, 1], 5)
@@ -368,7 +364,6 @@ def test_plan_with_an_ensemble(model_file, other_model_file, data_dir, object_di
     from mhdp.active import DECISION_MC, ActivePerception, plan
     from mhdp.ensemble import ensemble_seeds
     from mhdp.model import MHDP
-    from mhdp.representation import Representation
 
     other = other_model_file
     capsys.readouterr()
@@ -419,7 +414,6 @@ def test_ensemble_mismatch_is_a_one_line_error(model_file, data_dir, object_dir,
 
 def test_evaluate_with_an_ensemble(model_file, other_model_file, small_data, tmp_path, capsys):
     from mhdp.model import MHDP
-    from mhdp.representation import Representation
     from mhdp.protocol import evaluate
 
     test = small_data.subset([2, 9, 40])

@@ -4,7 +4,6 @@ the estimator's conventions and model files."""
 import dataclasses
 import itertools
 import math
-import warnings
 
 import numpy as np
 import pytest

@@ -110,7 +110,6 @@ def test_split_merge_splits_what_gibbs_cannot():
 
 def test_split_merge_is_reproducible_and_off_means_the_old_chain(small_data):
     from mhdp.model import MHDP
-    from mhdp.representation import Representation
 
     a = MHDP(n_iter=10, split_merge=5, random_state=4).fit(small_data)
     b = MHDP(n_iter=10, split_merge=5, random_state=4).fit(small_data)

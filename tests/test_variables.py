@@ -12,7 +12,7 @@ import pytest
 from scipy.special import gammaln
 from sklearn.metrics import adjusted_rand_score
 
-from mhdp._balance import _dm_loglik, one_per_variable, variable_rows
+from mhdp._balance import one_per_variable, variable_rows
 from mhdp.active import ActivePerception
 from mhdp.data import Dataset, load_dataset
 from mhdp.errors import InputError

@@ -22,6 +22,7 @@ __all__ = [
     "check_real",
     "check_random_state",
     "MAX_PARAMETER",
+    "check_known_modalities",
     "per_modality",
     "spawn_seed",
     "default_actions",
@@ -90,14 +91,23 @@ MAX_PARAMETER = 1e6
 MODALITY_DEFAULTS = {"weight": 1.0, "alpha0": 2.0}
 
 
-def per_modality(name, value, mods, settings, key) -> dict:
-    """One positive setting per modality (``key`` "weight" or "alpha0"): the caller's ``value`` (a number for all
-    modalities or a dict per modality) where given, else ``settings[m][key]`` (``modalities.toml``), else
-    :data:`MODALITY_DEFAULTS`; each finite, positive and at most :data:`MAX_PARAMETER` (raises InputError)."""
+def check_known_modalities(name, value, mods) -> None:
+    """A per-modality dict ``value`` of setting ``name`` names only modalities of ``mods`` (raises InputError)."""
     if isinstance(value, Mapping):
         unknown = set(value) - set(mods)
         if unknown:
             raise InputError(f"{name} names unknown modalities {sorted(map(str, unknown))}; the data has {list(mods)}")
+
+
+def per_modality(name, value, mods, settings, key, check=None) -> dict:
+    """One setting per modality: the caller's ``value`` (a number for all modalities or a dict per modality) where
+    given, else ``settings[m][key]`` (``modalities.toml``), else :data:`MODALITY_DEFAULTS` (None for a key it does
+    not list). Each value goes through ``check(label, value)``; by default it must be finite, positive and at most
+    :data:`MAX_PARAMETER` (raises InputError)."""
+    check_known_modalities(name, value, mods)
+    if check is None:
+        def check(label, v):
+            return check_positive(label, v, maximum=MAX_PARAMETER)
     out = {}
     for m in mods:
         if isinstance(value, Mapping) and m in value:
@@ -105,8 +115,8 @@ def per_modality(name, value, mods, settings, key) -> dict:
         elif value is not None and not isinstance(value, Mapping):
             v = value
         else:
-            v = (settings.get(m) or {}).get(key, MODALITY_DEFAULTS[key])
-        out[m] = check_positive(f"{name}[{m!r}]", v, maximum=MAX_PARAMETER)
+            v = (settings.get(m) or {}).get(key, MODALITY_DEFAULTS.get(key))
+        out[m] = check(f"{name}[{m!r}]", v)
     return out
 
 

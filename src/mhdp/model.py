@@ -61,7 +61,7 @@ from sklearn.exceptions import NotFittedError
 from . import _modelfile, _recognize
 from ._balance import round_to_total, variable_blocks
 from ._gibbs import TrainState
-from ._validation import MAX_PARAMETER, check_int, check_positive, check_random_state, is_int, is_real, per_modality, spawn_seed
+from ._validation import MAX_PARAMETER, check_int, check_known_modalities, check_positive, check_random_state, is_int, is_real, per_modality, spawn_seed
 from ._version import __version__
 from .data import Dataset, load_dataset, validate_observation
 from .errors import InputError
@@ -599,11 +599,7 @@ class MHDP(ClusterMixin, BaseEstimator):
             self._finish()
             tau = fit_temperature(self)
         else:
-            if isinstance(temperature, Mapping):
-                unknown = set(temperature) - set(mods)
-                if unknown:
-                    raise InputError(f"temperature names unknown modalities {sorted(map(str, unknown))}; the model "
-                                     f"has {list(mods)}")
+            check_known_modalities("temperature", temperature, mods)
             tau = {}
             for m in mods:
                 x = temperature.get(m, 1.0) if isinstance(temperature, Mapping) else temperature

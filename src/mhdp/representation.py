@@ -35,7 +35,7 @@ from typing import Callable, Mapping
 import numpy as np
 
 from ._balance import balance_targets, dispersion_targets, one_per_variable, round_to_total
-from ._validation import check_int, check_random_state, is_int
+from ._validation import check_int, check_known_modalities, check_random_state, is_int, per_modality
 from .data import resample_counts
 from .errors import InputError
 
@@ -127,7 +127,7 @@ class Representation:
         """
         mods = list(dataset.modalities)
         settings = dataset.settings or {}
-        resample = _per_modality_totals("resample", self.resample, mods, settings)
+        resample = per_modality("resample", self.resample, mods, settings, "resample", check=_total)
         variables = self._variables(dataset, resample)
         counts = {m: dataset.counts[m] for m in mods}
         if any(v is not None for v in resample.values()):
@@ -149,7 +149,7 @@ class Representation:
         mods = dataset.modalities
         settings = dataset.settings or {}
         value = self.variables
-        _check_known("variables", value, mods)
+        check_known_modalities("variables", value, mods)
         out = {}
         for m in mods:
             d = int(dataset.counts[m].shape[1])
@@ -192,7 +192,7 @@ class Representation:
                 run = pilot_run if worth else None
                 target = dispersion_targets(free, assign, target, every=worth, median_floor=worth)
         else:
-            _check_known("balance", b, mods)
+            check_known_modalities("balance", b, mods)
             target = {m: check_int(f"balance[{m!r}]", v, minimum=1, maximum=MAX_TOTAL) for m, v in b.items()
                       if v is not None}
             fixed = sorted(m for m in target if variables.get(m))
@@ -281,23 +281,7 @@ def _plain(v):
     return v
 
 
-def _check_known(name, value, mods) -> None:
-    if isinstance(value, Mapping):
-        unknown = set(value) - set(mods)
-        if unknown:
-            raise InputError(f"{name} names unknown modalities {sorted(map(str, unknown))}; the data has {list(mods)}")
+def _total(label, v):
+    """A resample count N^m: None or an integer from 1 to :data:`MAX_TOTAL`."""
+    return None if v is None else check_int(label, v, minimum=1, maximum=MAX_TOTAL)
 
-
-def _per_modality_totals(name, value, mods, settings) -> dict:
-    """Modality -> N^m or None: the caller's ``value`` (a number for all or a dict), else ``modalities.toml``."""
-    _check_known(name, value, mods)
-    out = {}
-    for m in mods:
-        if isinstance(value, Mapping) and m in value:
-            v = value[m]
-        elif value is not None and not isinstance(value, Mapping):
-            v = value
-        else:
-            v = (settings.get(m) or {}).get("resample")
-        out[m] = None if v is None else check_int(f"{name}[{m!r}]", v, minimum=1, maximum=MAX_TOTAL)
-    return out
