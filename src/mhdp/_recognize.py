@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from ._gibbs import _categorical
+from ._crf import _categorical
 
 __all__ = ["recognize_many"]
 

@@ -53,7 +53,7 @@ import math
 import numpy as np
 from numba import njit
 
-from ._gibbs import _new_dish, _rand, _remove_dish, _reset_dish, _rng_seed
+from ._crf import _new_dish, _rand, _remove_dish, _reset_dish, _rng_seed
 
 
 @njit(cache=True)
