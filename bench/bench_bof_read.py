@@ -3,8 +3,8 @@
     PYTHONPATH=src python bench/bench_bof_read.py [--rows 100000] [--dim 32] [--repeats 5]
 
 Writes a clean comma-separated table of ``--rows`` feature vectors (100 objects) to a temporary folder, then times
-:func:`mhdp.data.read_feature_table` (which takes the vectorised path on such a file) and the checked row-by-row
-reader it falls back to on anything unusual (``mhdp.data._feature_rows_checked``, the only path before). Both give
+:func:`mhdp.rawdata.read_feature_table` (which takes the vectorised path on such a file) and the checked row-by-row
+reader it falls back to on anything unusual (``mhdp.rawdata._feature_rows_checked``, the only path before). Both give
 the same ids, rows and values (checked here, and by a property test in tests/test_bof_cli.py). Medians of
 ``--repeats``; the ratio is checked / vectorised.
 """
@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mhdp.data import _feature_rows_checked, _read_text, read_feature_table
+from mhdp._textio import _read_text
+from mhdp.rawdata import _feature_rows_checked, read_feature_table
 
 
 def main(argv=None):

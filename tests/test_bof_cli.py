@@ -1,4 +1,4 @@
-"""Raw feature tables to histograms: mhdp.data.read_feature_folder, mhdp.bof.FeatureEncoder, `mhdp bof`."""
+"""Raw feature tables to histograms: mhdp.rawdata.read_feature_folder, mhdp.bof.FeatureEncoder, `mhdp bof`."""
 
 import json
 
@@ -7,8 +7,9 @@ import pytest
 
 from mhdp.bof import BagOfFeatures, FeatureEncoder, QuantileBins
 from mhdp.cli import main
-from mhdp.data import load_dataset, read_feature_folder
+from mhdp.data import load_dataset
 from mhdp.errors import DataError, InputError, ModelFileError
+from mhdp.rawdata import read_feature_folder
 
 
 def _write_raw(folder, n_objects=12, seed=0, skip_v=(), labels=True, objects_txt=False):
@@ -184,7 +185,7 @@ def test_the_fast_reader_agrees_with_the_checked_one():
     from hypothesis import given, settings
     from hypothesis import strategies as st
 
-    from mhdp.data import _feature_rows_checked, _feature_rows_fast
+    from mhdp.rawdata import _feature_rows_checked, _feature_rows_fast
 
     good = ["1", "-2.5", "+.5", "3.", "1e3", "2E-2", " 4 ", "7", "0"]
     token = st.sampled_from(good * 4 + ["nan", "inf", "1_0", "", "x", "1e400", "0x1", "--1", "1.2.3"])

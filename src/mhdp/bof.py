@@ -826,7 +826,7 @@ class FeatureEncoder(BaseEstimator):
 
     Notes
     -----
-    ``tables`` (as :func:`mhdp.data.read_feature_folder` returns them) map modality -> object id -> ``(n, D)``
+    ``tables`` (as :func:`mhdp.rawdata.read_feature_folder` returns them) map modality -> object id -> ``(n, D)``
     rows. An object without rows in a modality is unobserved there: an all-zero histogram. A quantile modality
     takes exactly one row per observed object.
     """

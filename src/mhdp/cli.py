@@ -894,7 +894,7 @@ def _words_arg(text):
 
 def cmd_bof_fit(args):
     from .bof import FeatureEncoder
-    from .data import read_feature_folder
+    from .rawdata import read_feature_folder
     from .util import check_output_file
 
     check_output_file(args.output)
@@ -918,7 +918,7 @@ def cmd_bof_fit(args):
 def cmd_bof_transform(args):
     from .bof import FeatureEncoder
     from .util import write_folder_atomically
-    from .data import read_feature_folder
+    from .rawdata import read_feature_folder
 
     enc = FeatureEncoder.load(args.encoder)
     tables, ids, labels = read_feature_folder(args.raw, modalities=enc.modalities_,
