@@ -40,9 +40,11 @@ to confirm), each split per class into training and test objects.
 - ``appliances`` (round 8, the last check of ``balance="adaptive"``, built after it was fixed): aeon's ACSF1, a day
   of power draw of 10 appliance types, 100 / 100; three descriptors of the same 20-sample windows (``appliances``).
 - ``authors``: the authors' Experiment 1 data (17 objects, v/as/ah/h), read in place, not
-  resampled. No labels are published: the labels are the 7-group reference partition of
-  /work/shared/notes/findings.md ({1},{2,3,4},{5,6,7},{8},{9,10,11},{12,13,14},{15,16,17});
-  the test objects are the authors' second observations (twins) of the same objects.
+  resampled. No labels are published: the labels are a 7-group reference partition
+  ({1},{2,3,4},{5,6,7},{8},{9,10,11},{12,13,14},{15,16,17}; object 8 alone fits the paper's "metal cup"),
+  the categories the MHDP finds in most runs with settings near lambda = 0.1, gamma = 1, alpha0 = 2
+  (alpha0 <= 0.5 or gamma = 5 oversplit into 9-12 categories); the test objects are the authors' second
+  observations (twins) of the same objects.
 """
 from __future__ import annotations
 
@@ -193,7 +195,7 @@ def wine(part="tune", n_train=12, n_test=12, seed=0, n_bins=4) -> Benchmark:
 
 
 def authors(part="tune", data_dir=None) -> Benchmark:
-    """The authors' Experiment 1 data, no resampling; labels = the findings' 7-group partition."""
+    """The authors' Experiment 1 data, no resampling; labels = the 7-group reference partition (AUTHORS_GROUPS)."""
     root = Path(data_dir) if data_dir is not None else AUTHORS_DIR
     train = load_dataset(root, "training")
     test = load_dataset(root, "test")
@@ -204,7 +206,7 @@ def authors(part="tune", data_dir=None) -> Benchmark:
     train = dataclasses.replace(train, labels=lab)
     pos = {o: i for i, o in enumerate(train.object_ids)}
     test = dataclasses.replace(test, labels=np.array([lab[pos[o]] for o in test.object_ids], dtype=np.int64))
-    return Benchmark("authors", "all", train, test, first="v", note="labels: findings.md 7-group partition; test = twins")
+    return Benchmark("authors", "all", train, test, first="v", note="labels: 7-group reference partition; test = twins")
 
 
 def _aeon_dir(name) -> Path:
