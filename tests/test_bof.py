@@ -336,7 +336,7 @@ def test_state_dict_round_trip_npz(tmp_path):
     assert loaded.modalities_ == ["v", "h"]
     for m in feats:
         assert np.array_equal(loaded.codebooks_[m].cluster_centers_, bof.codebooks_[m].cluster_centers_)
-    assert BagOfFeatures.from_arrays(bof.to_arrays()).modalities_ == ["v", "h"]
+    assert BagOfFeatures.from_state_dict(bof.state_dict()).modalities_ == ["v", "h"]
 
 
 def test_from_state_dict_bad_state():

@@ -669,10 +669,6 @@ class BagOfFeatures(BaseEstimator):
         bof.modalities_ = names
         return bof
 
-    # sklearn-style aliases named in the project brief
-    to_arrays = state_dict
-    from_arrays = from_state_dict
-
 
 # --------------------------------------------------------------------------- quantile bins
 
