@@ -14,6 +14,7 @@ def exp1_small(tmp_path_factory, real_data_dir):
     return out, exp1(real_data_dir, out, seeds=2, n_samples=1000, n_iter=150, sd_repeats=10, sd_ks=(100, 2000), progress=False)
 
 
+@pytest.mark.slow
 def test_exp1_outputs(exp1_small):
     out, res = exp1_small
     doc = json.loads((out / "results.json").read_text())
@@ -28,6 +29,7 @@ def test_exp1_outputs(exp1_small):
     assert "| paper | 8 | 11 | 15 | 16 | 17 |" in report
 
 
+@pytest.mark.slow
 def test_exp1_qualitative_claims(exp1_small):
     _, res = exp1_small
     kl = res["mean_kl_after"]
@@ -43,6 +45,7 @@ def test_exp1_qualitative_claims(exp1_small):
         assert sd[a][-1] < sd[a][0]
 
 
+@pytest.mark.slow
 def test_exp2_small(tmp_path):
     res = exp2(tmp_path, seeds=1, n_samples=400, n_iter=150, progress=False, objects=list(range(0, 63, 5)))
     doc = json.loads((tmp_path / "results.json").read_text())
@@ -57,6 +60,7 @@ def test_exp2_small(tmp_path):
     assert set(doc["figures"]) == {"fig13", "fig14", "fig15"}
 
 
+@pytest.mark.slow
 def test_bundled_and_demo_write_their_files(tmp_path):
     res = bundled(tmp_path / "b", seeds=1, n_samples=200, n_iter=40, progress=False)
     assert (tmp_path / "b" / "report.md").read_text() == res["report"]

@@ -62,6 +62,7 @@ def test_processes_identical_with_costs_and_adaptive_mc(small_model, small_data)
     assert _doc(a) == _doc(b)
 
 
+@pytest.mark.slow
 def test_a_killed_worker_has_its_task_rerun(small_model, small_data, serial, tmp_path, monkeypatch):
     marker = tmp_path / "died"
     monkeypatch.setenv(_parallel.CRASH_HOOK, f"3:{marker}")
@@ -136,6 +137,7 @@ def _tagged_pids(tag):
     return pids
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc/self/environ").exists(), reason="needs /proc to find the workers")
 @pytest.mark.parametrize("backend", ["processes", "ray"])
 def test_ctrl_c_stops_the_workers(tmp_path, backend):
@@ -208,6 +210,7 @@ def cli_files(tmp_path_factory, small_data):
     return model, test
 
 
+@pytest.mark.slow
 def test_cli_evaluate_workers_same_json(cli_files, tmp_path):
     from mhdp.cli import main
 
@@ -251,6 +254,7 @@ def test_cli_workers_and_ray_reach_the_experiments(monkeypatch, tmp_path):
     assert cli._execution(args) == {"workers": None, "backend": "ray", "ray_address": None, "threads": None}
 
 
+@pytest.mark.slow
 def test_exp2_with_workers_same_results(tmp_path):
     from mhdp.experiments import exp2
 

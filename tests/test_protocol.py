@@ -102,6 +102,7 @@ def test_stopping_rules(small_model, small_data):
     assert all(len(s) == 0 for s in r3["random"].sequences)
 
 
+@pytest.mark.slow
 def test_joint_ig_beats_separate_modalities_on_bundled_actions():
     """Where an action's two modalities are redundant, adding their single IGs overrates it."""
     from mhdp.datasets import bundled_actions

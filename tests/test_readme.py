@@ -30,6 +30,7 @@ def test_readme_has_runnable_snippets():
     assert langs.count("python") >= 2 and langs.count("bash") >= 1
 
 
+@pytest.mark.slow
 def test_readme_snippets_run(tmp_path, monkeypatch):
     have_data = (SHARED_DATA / "training").is_dir()
     monkeypatch.chdir(tmp_path)
