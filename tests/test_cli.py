@@ -26,6 +26,12 @@ def model_file(tmp_path_factory, data_dir):
 
 
 @pytest.fixture(scope="module")
+def eval_dir(tmp_path_factory, small_data):
+    """Nine of the training objects as a test folder: what the evaluate tests check needs no more."""
+    return write_generic(tmp_path_factory.mktemp("eval"), small_data.subset(range(0, 63, 7)))
+
+
+@pytest.fixture(scope="module")
 def object_dir(tmp_path_factory, small_data):
     d = tmp_path_factory.mktemp("obj") / "thing"
     d.mkdir()
@@ -65,7 +71,7 @@ def test_same_seed_same_model(data_dir, tmp_path):
     np.testing.assert_array_equal(MHDP.load(a).category_counts_, MHDP.load(b).category_counts_)
 
 
-def test_plan_and_evaluate(model_file, data_dir, object_dir, tmp_path, capsys):
+def test_plan_and_evaluate(model_file, eval_dir, object_dir, tmp_path, capsys):
     capsys.readouterr()
     assert main(["plan", str(model_file), str(object_dir), "--observed", "m1", "--budget", "2", "--samples", "400", "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
@@ -76,13 +82,13 @@ def test_plan_and_evaluate(model_file, data_dir, object_dir, tmp_path, capsys):
     assert main(["plan", str(model_file), str(object_dir), "--observed", "m1", "--stop-gain", "100", "--samples", "200"]) == 0
     assert "stop: stop_gain" in capsys.readouterr().out
     out = tmp_path / "ev.json"
-    assert main(["evaluate", str(model_file), str(data_dir), "--observed", "m1", "--methods", "greedy,lazy,best",
+    assert main(["evaluate", str(model_file), str(eval_dir), "--observed", "m1", "--methods", "greedy,lazy,best",
                  "--samples", "200", "--json", str(out), "-q"]) == 0
     res = json.loads(out.read_text())
     for m in ("greedy", "lazy", "best"):
         assert {"kl", "kl_per_object", "accuracy", "sequences", "ig_evaluations"} <= set(res[m])
     assert "KL@0" in capsys.readouterr().out
-    assert main(["evaluate", str(model_file), str(data_dir), "--initial", "m1", "--methods", "greedy", "--samples", "100",
+    assert main(["evaluate", str(model_file), str(eval_dir), "--initial", "m1", "--methods", "greedy", "--samples", "100",
                  "--costs", "m2=30,m3=30,m4=40,m5=10", "--time-budget", "60", "--adaptive-mc", "0.05", "--json", "-q"]) == 0
     res = json.loads(capsys.readouterr().out)  # --json alone: stdout, nothing else
     assert "vs_time" in res["greedy"] and "stopping" in res["greedy"]
@@ -307,7 +313,7 @@ def test_fit_variables_option_reaches_the_model(tmp_path, capsys):
     assert "do not divide" in capsys.readouterr().err
 
 
-def test_plan_and_evaluate_with_the_label_target(model_file, data_dir, object_dir, capsys):
+def test_plan_and_evaluate_with_the_label_target(model_file, eval_dir, object_dir, capsys):
     assert main(["plan", str(model_file), str(object_dir), "--observed", "m1", "--samples", "200", "--target", "labels",
                  "--json"]) == 0
     lab = json.loads(capsys.readouterr().out)
@@ -315,20 +321,20 @@ def test_plan_and_evaluate_with_the_label_target(model_file, data_dir, object_di
     cat = json.loads(capsys.readouterr().out)
     assert lab["target"] == "labels" and cat["target"] == "category"
     assert all(lab["information_gain"][a]["value"] < cat["information_gain"][a]["value"] for a in cat["information_gain"])
-    assert main(["evaluate", str(model_file), str(data_dir), "--observed", "m1", "--methods", "greedy", "--samples", "100",
+    assert main(["evaluate", str(model_file), str(eval_dir), "--observed", "m1", "--methods", "greedy", "--samples", "100",
                  "--target", "labels", "--reference", "label-posterior", "--json", "-q"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert res["reference_rule"] == "label-posterior" and len(res["greedy"]["accuracy"]) == 5
     assert main(["plan", str(model_file), str(object_dir), "--observed", "m1", "--target", "label"]) == 2
 
 
-def test_indifference_option(model_file, data_dir, object_dir, capsys):
+def test_indifference_option(model_file, eval_dir, object_dir, capsys):
     base = ["plan", str(model_file), str(object_dir), "--observed", "m1", "--samples", "200", "--json"]
     assert main(base + ["--indifference", "0.99"]) == 0  # every action within 99% of the best: the first is taken
     assert json.loads(capsys.readouterr().out)["plan"] == ["m2"]
     assert main(base + ["--indifference", "-0.1"]) == 2
     assert "indifference" in capsys.readouterr().err
-    assert main(["evaluate", str(model_file), str(data_dir), "--observed", "m1", "--methods", "greedy", "--samples",
+    assert main(["evaluate", str(model_file), str(eval_dir), "--observed", "m1", "--methods", "greedy", "--samples",
                  "100", "--indifference", "0.99", "--json", "-q"]) == 0
     res = json.loads(capsys.readouterr().out)
     assert all(seq[0] == "m2" for seq in res["greedy"]["sequences"])
@@ -428,14 +434,14 @@ def test_evaluate_with_an_ensemble(model_file, other_model_file, small_data, tmp
     assert "an ensemble of 2 models" in capsys.readouterr().out
 
 
-def test_calibration_command(model_file, data_dir, tmp_path, capsys):
-    assert main(["calibration", str(model_file), str(data_dir), "--observed", "m1", "--samples", "200", "-q"]) == 0
+def test_calibration_command(model_file, eval_dir, tmp_path, capsys):
+    assert main(["calibration", str(model_file), str(eval_dir), "--observed", "m1", "--samples", "200", "-q"]) == 0
     out = capsys.readouterr().out
     assert "realised" in out and "ratio" in out and "m2" in out
     j = tmp_path / "c.json"
-    assert main(["calibration", str(model_file), str(data_dir), "--observed", "m1", "--samples", "200", "-q",
+    assert main(["calibration", str(model_file), str(eval_dir), "--observed", "m1", "--samples", "200", "-q",
                  "--json", str(j)]) == 0
     doc = json.loads(j.read_text())
     assert doc["initial"] == ["m1"] and set(doc["actions"]) >= {"m2"} and doc["actions"]["m2"]["n"] > 0
-    assert main(["calibration", str(model_file), str(data_dir), "--observed", "zz", "-q"]) == 2
+    assert main(["calibration", str(model_file), str(eval_dir), "--observed", "zz", "-q"]) == 2
     assert "unknown initial modality" in capsys.readouterr().err

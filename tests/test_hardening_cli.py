@@ -28,6 +28,13 @@ def model_file(tmp_path_factory, data_dir):
 
 
 @pytest.fixture(scope="module")
+def eval_dir(tmp_path_factory, small_data):
+    """Nine objects of ``data_dir`` as a test folder (enough for what evaluate is checked for here)."""
+    return write_generic(tmp_path_factory.mktemp("heval"), small_data.subset(range(0, 63, 7)), small_data.modalities[:3],
+                         labels=False)
+
+
+@pytest.fixture(scope="module")
 def one_object(tmp_path_factory, small_data):
     d = tmp_path_factory.mktemp("hobj") / "obj"
     d.mkdir()
@@ -79,8 +86,8 @@ def test_read_only_destination_is_refused_before_fitting(data_dir, tmp_path, cap
 
 
 @pytest.mark.parametrize("command", ["evaluate", "info", "recognize", "plan"])
-def test_json_targets_are_checked_first_and_dash_is_stdout(command, model_file, data_dir, one_object, tmp_path, capsys):
-    args = {"evaluate": ["evaluate", str(model_file), str(data_dir), "--observed", "m1", "--methods", "greedy", "-q"],
+def test_json_targets_are_checked_first_and_dash_is_stdout(command, model_file, eval_dir, one_object, tmp_path, capsys):
+    args = {"evaluate": ["evaluate", str(model_file), str(eval_dir), "--observed", "m1", "--methods", "greedy", "-q"],
             "info": ["info", str(model_file)],
             "recognize": ["recognize", str(model_file), str(one_object)],
             "plan": ["plan", str(model_file), str(one_object), "--observed", "m1"]}[command] + ["--samples", "100"] * (command != "info")
