@@ -669,10 +669,6 @@ class BagOfFeatures(BaseEstimator):
         bof.modalities_ = names
         return bof
 
-    # sklearn-style aliases named in the project brief
-    to_arrays = state_dict
-    from_arrays = from_state_dict
-
 
 # --------------------------------------------------------------------------- quantile bins
 
@@ -826,7 +822,7 @@ class FeatureEncoder(BaseEstimator):
 
     Notes
     -----
-    ``tables`` (as :func:`mhdp.data.read_feature_folder` returns them) map modality -> object id -> ``(n, D)``
+    ``tables`` (as :func:`mhdp.rawdata.read_feature_folder` returns them) map modality -> object id -> ``(n, D)``
     rows. An object without rows in a modality is unobserved there: an all-zero histogram. A quantile modality
     takes exactly one row per observed object.
     """
