@@ -5,7 +5,7 @@ Run ``python bench/bench_adaptive_mc.py [--exp2-objects N] [--target-se SE] [--j
 For Experiment 1 (the authors' data, if present at ``../shared/data/active-perception-mhdp``;
 vision first, all 17 test objects) and Experiment 2 (the synthetic recipe, modality 1 first, a
 subset of the 63 objects), every decision that greedy takes with fixed K = 5,000 is replayed from
-the same posterior samples (:func:`mhdp.protocol.compare_adaptive_mc`; a single decision of lazy
+the same posterior samples (:func:`mhdp.diagnostics.compare_adaptive_mc`; a single decision of lazy
 greedy from fresh values is the same as greedy's, so greedy stands for both):
 
 * with adaptive Monte Carlo (``AdaptiveMC(target_se)``: 500 samples first, doubled until the
@@ -32,8 +32,8 @@ try:
 except ImportError:  # running from a source checkout
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from mhdp.active import AdaptiveMC
-from mhdp.protocol import compare_adaptive_mc
+from mhdp.decision import AdaptiveMC
+from mhdp.diagnostics import compare_adaptive_mc
 from mhdp.datasets import synthetic
 from mhdp.data import PAPER_RESAMPLE, load_dataset
 from mhdp.model import MHDP

@@ -5,8 +5,8 @@ For each benchmark of ``bench/realdata`` (held-out part by default), fit the lib
 and run the simulated protocol (:func:`mhdp.protocol.evaluate`, the weak first view observed, K samples,
 accuracy by the category rule, ``reference="labels"``) for three settings:
 
-- ``one``: the first model, :data:`mhdp.active.DECISION_MC` (the library's default);
-- ``one-stable``: the first model, :data:`mhdp.active.STABLE_MC` (actions within 5% of the best tie);
+- ``one``: the first model, :data:`mhdp.decision.DECISION_MC` (the library's default);
+- ``one-stable``: the first model, :data:`mhdp.decision.STABLE_MC` (actions within 5% of the best tie);
 - ``ens-C``: the C models, ``STABLE_MC`` (the setting whose first actions agree across seeds,
   ``bench_stability.py``).
 
@@ -36,7 +36,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import numpy as np  # noqa: E402
 
-from mhdp.active import DECISION_MC, STABLE_MC  # noqa: E402
+from mhdp.decision import DECISION_MC, STABLE_MC  # noqa: E402
 from mhdp.ensemble import fit_ensemble  # noqa: E402
 from mhdp.protocol import evaluate  # noqa: E402
 from realdata import BUILDERS  # noqa: E402

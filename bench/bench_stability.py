@@ -24,7 +24,7 @@ maximising the information gain averaged over the C models. The last column is t
 relative to C = 1 in the same run. ``--regret M`` adds the mean (and largest) regret of the choices: the gain
 lost against the best action under a reference, the gain averaged over M further fits (seeds of their own).
 
-Decisions use the library's default adaptive budget (:data:`mhdp.active.DECISION_MC`: up to 16
+Decisions use the library's default adaptive budget (:data:`mhdp.decision.DECISION_MC`: up to 16
 recognitions for near-ties, then the tie rule) unless ``--max-draws 1`` (one recognition, the highest
 estimate wins) or other ``--max-draws`` / ``--z`` / ``--z-stop`` / ``--no-tie-rule`` are given. Besides agreement it
 prints the median and mean seconds per decision (the first ``suggest()``, recognition included), the share of
@@ -39,7 +39,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from mhdp.active import DECISION_MC, AdaptiveMC
+from mhdp.decision import DECISION_MC, AdaptiveMC
 from mhdp.data import PAPER_RESAMPLE, load_dataset
 from mhdp.ensemble import fit_ensemble
 from mhdp.session import Session

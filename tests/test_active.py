@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from mhdp.active import ActivePerception, RecognitionCache, kl_divergence, plan
+from mhdp.active import ActivePerception, RecognitionCache, kl_divergence
+from mhdp.session import plan
 from mhdp.errors import InputError
 from mhdp.infogain import information_gain
 from mhdp.objectives import AdaptiveObjective
@@ -108,7 +109,8 @@ def test_resamples_are_pooled_and_widen_the_error(small_data):
     parts = c4.per_resample(["m1"])
     assert len(parts) == 4 and all(p.samples.shape[0] == 100 for p in parts)
     np.testing.assert_allclose(np.mean([p.posterior for p in parts], axis=0), r4.posterior)
-    from mhdp.active import plan, resample_agreement
+    from mhdp.active import resample_agreement
+    from mhdp.session import plan
 
     res, single, rec = plan(four, obs, budget=1, cache=c4, random_state=0)
     share = resample_agreement(four, c4, res.sequence[0], list(single), random_state=0)

@@ -357,7 +357,9 @@ def other_model_file(tmp_path_factory, data_dir):
 
 
 def test_plan_with_an_ensemble(model_file, other_model_file, data_dir, object_dir, tmp_path, capsys):
-    from mhdp.active import DECISION_MC, ActivePerception, plan
+    from mhdp.active import ActivePerception
+    from mhdp.decision import DECISION_MC
+    from mhdp.session import plan
     from mhdp.ensemble import ensemble_seeds
     from mhdp.model import MHDP
 

@@ -6,7 +6,9 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from mhdp.active import DECISION_MC, ActivePerception, AdaptiveMC, plan, set_code
+from mhdp.active import ActivePerception, set_code
+from mhdp.decision import DECISION_MC, AdaptiveMC
+from mhdp.session import plan
 from mhdp.errors import InputError
 from mhdp.session import Session
 

@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from mhdp.active import DECISION_MC, ActivePerception, set_code
+from mhdp.active import ActivePerception, set_code
+from mhdp.decision import DECISION_MC
 from mhdp.ensemble import EnsembleObjective, check_ensemble, decide_ensemble, ensemble_seeds, fit_ensemble
 from mhdp.errors import InputError
 from mhdp.model import MHDP
@@ -314,7 +315,7 @@ def test_evaluate_refuses_mismatched_ensembles(models, small_data):
 
 
 # ---------------------------------------------------------------------------
-# Planning several actions over an ensemble (mhdp.active.plan(aps, ...), EnsemblePlanObjective)
+# Planning several actions over an ensemble (mhdp.session.plan(aps, ...), EnsemblePlanObjective)
 # ---------------------------------------------------------------------------
 
 CAND = ["m2", "m3", "m4", "m5"]
@@ -338,7 +339,7 @@ def _same_plan(a, b):
 
 @pytest.mark.parametrize("method", ["greedy", "lazy"])
 def test_plan_on_an_ensemble_of_one_is_plan(small_model, small_data, method):
-    from mhdp.active import plan
+    from mhdp.session import plan
 
     _, v = first_view(small_data)
     ap = ActivePerception(small_model, n_samples=K)
@@ -395,7 +396,7 @@ def test_ensemble_plan_values_are_the_mean_of_the_models_values(models, small_da
 
 def test_plan_on_an_ensemble_follows_the_averaged_marginal_gains(models, small_data):
     """Greedy over plan(aps, ...) (mc=None): each step the best mean marginal gain, from the documented seeds."""
-    from mhdp.active import plan
+    from mhdp.session import plan
     from mhdp.objectives import PlanObjective
 
     _, v = first_view(small_data)
@@ -420,7 +421,7 @@ def test_plan_on_an_ensemble_follows_the_averaged_marginal_gains(models, small_d
 
 
 def test_plan_on_an_ensemble_refines_the_first_action_by_the_averaged_gains(models, small_data):
-    from mhdp.active import plan
+    from mhdp.session import plan
     from mhdp.objectives import PlanObjective
 
     for j in range(small_data.n_objects):
@@ -444,7 +445,7 @@ def test_plan_on_an_ensemble_refines_the_first_action_by_the_averaged_gains(mode
 
 
 def test_plan_refuses_mismatched_ensembles(models, small_data):
-    from mhdp.active import plan
+    from mhdp.session import plan
 
     _, v = first_view(small_data)
     aps, caches = _plan_parts(models, v)

@@ -53,7 +53,7 @@ def test_processes_identical_to_serial(small_model, small_data, serial):
 
 
 def test_processes_identical_with_costs_and_adaptive_mc(small_model, small_data):
-    from mhdp.active import AdaptiveMC
+    from mhdp.decision import AdaptiveMC
 
     kw = dict(n_samples=300, objects=OBJECTS[:4], random_state=1, costs={"m2": 3.0, "m3": 1.0, "m4": 2.0, "m5": 1.0},
               time_budget=5.0, mc=AdaptiveMC(target_se=0.05, k_min=50))

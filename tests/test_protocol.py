@@ -5,10 +5,12 @@ import json
 import numpy as np
 import pytest
 
-from mhdp.active import ActivePerception, AdaptiveMC, kl_divergence
+from mhdp.active import ActivePerception, kl_divergence
+from mhdp.decision import AdaptiveMC
 from mhdp.data import Dataset
 from mhdp.errors import InputError
-from mhdp.protocol import compare_adaptive_mc, evaluate, reference_categories
+from mhdp.diagnostics import compare_adaptive_mc
+from mhdp.protocol import evaluate, reference_categories
 
 OBJECTS = list(range(0, 63, 7))  # pure and mixed objects
 
@@ -275,7 +277,7 @@ def test_information_calibration_on_objects_that_follow_the_model():
     the realised KL is an unbiased draw of the information gain, so the means agree within their standard errors."""
     from mhdp import synthetic
     from mhdp.model import MHDP
-    from mhdp.protocol import information_calibration
+    from mhdp.diagnostics import information_calibration
 
     train, test = _halves(synthetic(n_pure=6, n_mixed=0, objects_per_class=20, n_modalities=4, random_state=0))
     model = MHDP(n_iter=100, random_state=0).fit(train)
@@ -293,7 +295,7 @@ def test_information_calibration_on_objects_that_follow_the_model():
 def test_information_calibration_is_the_hand_computation(small_model, small_data):
     from mhdp._validation import check_random_state, spawn_seed
     from mhdp.labels import label_table
-    from mhdp.protocol import information_calibration
+    from mhdp.diagnostics import information_calibration
 
     objs = [3, 7]
     r = information_calibration(small_model, small_data, ["m1"], n_samples=300, objects=objs, random_state=5)

@@ -58,13 +58,17 @@ for the tests only.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import hashlib
 import os
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from ._tasks import Setup, perceivers, run_task
+from .decision import AdaptiveMC
+from .errors import InputError
+from .model import MHDP
 
 __all__ = ["BACKENDS", "available_cores", "cluster", "default_threads", "run_tasks"]
 
@@ -112,10 +116,6 @@ def _set_threads(threads) -> None:
 
 def _build_setup(spec: dict):
     """The protocol's setup from the plain spec (the models read from their .npz, allow_pickle=False)."""
-    from .active import AdaptiveMC
-    from .model import MHDP
-    from .protocol import _perceivers, _Setup
-
     if spec.get("model_paths") is not None:
         models = [MHDP.load(p) for p in spec["model_paths"]]
     else:
@@ -127,10 +127,10 @@ def _build_setup(spec: dict):
                 models.append(MHDP.load(path))
     opt = dict(spec["options"])
     opt["mc"] = None if opt["mc"] is None else AdaptiveMC(**opt["mc"])
-    aps = _perceivers(models, {a: tuple(v) for a, v in spec["actions"].items()}, n_samples=spec["n_samples"],
+    aps = perceivers(models, {a: tuple(v) for a, v in spec["actions"].items()}, n_samples=spec["n_samples"],
                       burn_in=spec["burn_in"], n_chains=spec["n_chains"], n_resamples=spec["n_resamples"],
                       calibrate=spec["calibrate"], target=spec.get("target", "category"))
-    return _Setup(aps, tuple(spec["initial"]), tuple(spec["methods"]), list(spec["cand"]), opt)
+    return Setup(aps, tuple(spec["initial"]), tuple(spec["methods"]), list(spec["cand"]), opt)
 
 
 def _setup_for(spec: dict):
@@ -151,27 +151,6 @@ def _crash_hook(index: int) -> None:
     if which.strip() == str(index) and marker and not os.path.exists(marker):
         Path(marker).write_text(str(os.getpid()))
         os._exit(70)
-
-
-def run_task(setup, counts: dict, task: tuple) -> dict:
-    """One task ``(index, row, reference, object seed, keep details)`` on a setup: plain results.
-
-    ``counts[m][row]`` are the object's counts in modality ``m``. Returns
-    ``{"index", "runs": {method: dict of a _Run's fields}, "full": posterior, "seconds"}``,
-    or ``{"index", "row", "error": message}`` for bad input (the parent names the object).
-    """
-    from .errors import InputError
-    from .protocol import _object_runs
-
-    index, row, ref_j, seed, keep = task
-    obs = {m: c[row].copy() for m, c in counts.items()}
-    t0 = time.perf_counter()
-    try:
-        res = _object_runs(setup, obs, ref_j, seed, keep)
-    except InputError as exc:
-        return {"index": index, "row": row, "error": str(exc)}
-    return {"index": index, "runs": {m: dataclasses.asdict(r) for m, r in res["runs"].items()}, "full": res["full"],
-            "seconds": time.perf_counter() - t0}
 
 
 def _init_process_worker(spec: dict, threads) -> None:
@@ -341,7 +320,6 @@ def _import_ray():
     try:
         import ray
     except ImportError:
-        from .errors import InputError
 
         raise InputError("backend 'ray' needs Ray: pip install 'mhdp[ray]'") from None
     return ray

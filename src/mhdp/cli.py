@@ -442,7 +442,9 @@ def _models(args, model) -> list:
 
 def cmd_plan(args):
     from ._validation import normalize_actions, remaining_actions
-    from .active import DECISION_MC, ActivePerception, plan, resample_agreement
+    from .active import ActivePerception, resample_agreement
+    from .decision import DECISION_MC
+    from .session import plan
     from .ensemble import ensemble_seeds
 
     target = _json_target(args.json)
@@ -506,7 +508,7 @@ def cmd_plan(args):
 
 def cmd_evaluate(args):
     from ._validation import normalize_actions, remaining_actions
-    from .active import DECISION_MC, AdaptiveMC
+    from .decision import DECISION_MC, AdaptiveMC
     from .data import load_dataset
     from .protocol import evaluate
 
@@ -532,7 +534,7 @@ def cmd_evaluate(args):
 
 def cmd_calibration(args):
     from .data import load_dataset
-    from .protocol import information_calibration
+    from .diagnostics import information_calibration
 
     target = _json_target(args.json)
     model = _load_model(args.model)
@@ -608,7 +610,7 @@ def _reproduce(args, ex, log):
 def cmd_serve(args):
     from .serve import serve
 
-    from .active import DECISION_MC
+    from .decision import DECISION_MC
 
     models = [_load_model(m) for m in args.model]
     mc = dataclasses.replace(DECISION_MC, indifference=args.indifference)
@@ -819,7 +821,7 @@ def _parser_plan_evaluate(sub):
     c = sub.add_parser("calibration", help="predicted information gain against what each action really told, on a "
                        "held-out test set", description="Each action's predicted information gain beside the information "
                        "it really gave (KL of the posterior after it from the posterior before), on held-out objects, "
-                       "with label accuracy when both sides have labels (mhdp.protocol.information_calibration).")
+                       "with label accuracy when both sides have labels (mhdp.diagnostics.information_calibration).")
     c.add_argument("model", help="model file (.npz)")
     c.add_argument("testdata", help="held-out test dataset directory")
     _observed_option(c, True, ["--initial"])

@@ -25,10 +25,10 @@ independent between models, so its standard error is combined the same way.
   tie rule;
 * :class:`EnsemblePlanObjective` -- :class:`mhdp.objectives.PlanObjective`
   over C models (planning several actions from the observed modalities only:
-  ``mhdp.active.plan(aps, ...)``).
+  ``mhdp.session.plan(aps, ...)``).
 
 :class:`mhdp.session.Session`, :func:`mhdp.protocol.evaluate` and
-:func:`mhdp.active.plan` accept a sequence of models (of ActivePerceptions
+:func:`mhdp.session.plan` accept a sequence of models (of ActivePerceptions
 for ``plan``) in place of one and use these.
 
 Categories are not aligned across models (category 3 of one model need not
@@ -39,15 +39,16 @@ first model's posterior and category, and every model's in
 
 from __future__ import annotations
 
-import math
 from typing import Mapping, Sequence
 
 import numpy as np
 
 from ._validation import check_int, check_random_state, is_int, spawn_seed
-from .active import Decided, _contenders, _difference, _mean_estimate, decision_loop, set_code
+from .active import set_code
+from .decision import Decided, combine, contenders, decision_loop, draw_value, ensemble_difference, mean_estimate
 from .errors import InputError
 from .infogain import IGEstimate
+from .model import MHDP
 from .objectives import PlanObjective, SetFunctionObjective, record_decision
 
 __all__ = ["fit_ensemble", "ensemble_seeds", "check_ensemble", "as_models", "as_caches", "EnsembleObjective",
@@ -95,8 +96,6 @@ def fit_ensemble(dataset, n_models: int, random_state=None, **mhdp_params) -> li
         The fitted models, in seed order (their seeds are their
         ``random_state`` parameters).
     """
-    from .model import MHDP
-
     seeds = ensemble_seeds(n_models, random_state)
     return [MHDP(random_state=s, **mhdp_params).fit(dataset) for s in seeds]
 
@@ -157,42 +156,6 @@ def as_caches(cache, models) -> list:
     return caches
 
 
-def _combine(ests) -> IGEstimate:
-    """The mean of independent estimates (one per model): SE = sqrt(sum se_c^2) / C."""
-    if len(ests) == 1:
-        return ests[0]
-    c = len(ests)
-    return IGEstimate(float(sum(e.value for e in ests) / c), float(math.sqrt(sum(e.stderr**2 for e in ests)) / c),
-                      int(sum(e.n_samples for e in ests)), int(max(e.n_distinct for e in ests)))
-
-
-def _draw_difference(ea, eb, wa, wb):
-    """One draw's ``wa * IG_bar(a) - wb * IG_bar(b)`` and its standard error (paired within each model)."""
-    parts = [_difference([pa], [pb], wa, wb) for pa, pb in zip(ea, eb)]
-    c = len(parts)
-    if c == 1:
-        return parts[0]
-    return sum(d for d, _ in parts) / c, math.sqrt(sum(s * s for _, s in parts)) / c
-
-
-def _ensemble_difference(da, db, wa, wb):
-    """Mean and standard error of the weighted difference over the common draws (as :func:`mhdp.active._difference`)."""
-    n = min(len(da), len(db))
-    per = [_draw_difference(ea, eb, wa, wb) for ea, eb in zip(da[:n], db[:n])]
-    diffs = [d for d, _ in per]
-    se = math.sqrt(sum(s * s for _, s in per)) / n
-    if n >= 2:
-        se = max(se, float(np.std(diffs, ddof=1)) / math.sqrt(n))
-    return float(np.mean(diffs)), se
-
-
-def _draw_value(entry) -> float:
-    """IG_bar of one draw: the mean over the models."""
-    if len(entry) == 1:
-        return entry[0][0].value
-    return sum(e[0].value for e in entry) / len(entry)
-
-
 def decide_ensemble(aps: Sequence, caches: Sequence, actions: Sequence[str], mc, *, modalities=None, costs=None,
                     first: Sequence | None = None, memos: Sequence | None = None) -> Decided:
     """:meth:`mhdp.active.ActivePerception.decide` over C models: the best action by the gain averaged over them.
@@ -206,7 +169,7 @@ def decide_ensemble(aps: Sequence, caches: Sequence, actions: Sequence[str], mc,
     standard error, and that of a difference of two actions (paired within
     each model), is ``sqrt(sum_c se_c^2) / C``. Refinement (more draws for
     the actions in contention), the cap and the tie rule are those of
-    :class:`mhdp.active.AdaptiveMC`; a draw adds one recognition *per model*.
+    :class:`mhdp.decision.AdaptiveMC`; a draw adds one recognition *per model*.
 
     Parameters
     ----------
@@ -275,16 +238,16 @@ def decide_ensemble(aps: Sequence, caches: Sequence, actions: Sequence[str], mc,
         evaluate(a, 0)
 
     def result(choice, best, tied, gaps):
-        est = {a: _mean_estimate([(_combine([e[0] for e in entry]),) for entry in d]) for a, d in draws.items()}
+        est = {a: mean_estimate([(combine([e[0] for e in entry]),) for entry in d]) for a, d in draws.items()}
         return Decided(choice, est, {a: len(d) for a, d in draws.items()}, tied, gaps, best)
 
     def exact(group):
         return all(e[0].stderr == 0 for a in group for e in draws[a][-1])
 
-    def contenders(z):
-        return _contenders(actions, draws, w, z, value=_draw_value, difference=_ensemble_difference)
+    def top(z):
+        return contenders(actions, draws, w, z, value=draw_value, difference=ensemble_difference)
 
-    return decision_loop(actions, mc, costs, draws, evaluate, contenders, exact, result)
+    return decision_loop(actions, mc, costs, draws, evaluate, top, exact, result)
 
 
 def _model_objectives(objectives, what: str, key) -> list:
@@ -372,7 +335,7 @@ class EnsembleObjective:
             if e is None or e.value != value:  # combine="sum"/"max" keeps no estimate
                 e = IGEstimate(float(value), float(err), 0, 0)
             ests.append(e)
-        est = _combine(ests)
+        est = combine(ests)
         self.estimates[action] = est
         return est.value, est.stderr
 
@@ -463,7 +426,7 @@ class EnsemblePlanObjective(PlanObjective):
         def fn(subset: frozenset) -> float:
             if not subset:
                 return 0.0
-            est = _combine([IGEstimate(o.value(subset), o.errors[subset], o.ap.n_samples, 0) for o in self.objectives])
+            est = combine([IGEstimate(o.value(subset), o.errors[subset], o.ap.n_samples, 0) for o in self.objectives])
             self.errors[subset] = est.stderr
             return est.value
 

@@ -45,7 +45,7 @@ Optional members, used when present:
     first step) once its choice is fresh: the objective may refine the
     near-ties among them by more Monte Carlo draws and break a statistical
     tie by a rule (:meth:`mhdp.active.ActivePerception.decide`); the returned
-    :class:`mhdp.active.Decided` replaces their gains and the choice
+    :class:`mhdp.decision.Decided` replaces their gains and the choice
     (``Decision.tied``, ``SelectionResult.ties``). Lazy greedy accepts it
     when the refined best is still above every stale bound, else evaluates
     the highest stale action and asks again. None leaves the step as it is.
@@ -71,7 +71,8 @@ from ._validation import check_random_state, remaining_actions, spawn_seed
 from .errors import InputError
 
 if TYPE_CHECKING:  # annotations only: objectives do not import the active-perception layer
-    from .active import ActivePerception, AdaptiveMC
+    from .active import ActivePerception
+    from .decision import AdaptiveMC
 
 __all__ = ["Objective", "SetFunctionObjective", "PlanObjective", "AdaptiveObjective", "check_action_names"]
 
@@ -308,7 +309,7 @@ class AdaptiveObjective:
     def settle(self, actions: Sequence[str], costs: Mapping | None = None):
         """The step's choice among ``actions`` (all just evaluated), more draws for near-ties (``mc.max_draws > 1``).
 
-        Returns a :class:`mhdp.active.Decided` (its estimates replace the
+        Returns a :class:`mhdp.decision.Decided` (its estimates replace the
         step's), or None when the objective does not refine decisions (no
         ``mc``, ``mc.max_draws == 1``, or ``combine`` other than ``"joint"``).
         """
@@ -369,7 +370,7 @@ class AdaptiveObjective:
 
 
 def record_decision(d, estimates: dict, samples_used: list, decisions: list):
-    """Keep a :class:`mhdp.active.Decided`: its estimates replace the step's, its extra samples are counted."""
+    """Keep a :class:`mhdp.decision.Decided`: its estimates replace the step's, its extra samples are counted."""
     for a, est in d.estimates.items():
         estimates[a] = est
         if d.draws[a] > 1:  # the samples of the extra draws (the first is counted already)
@@ -442,7 +443,7 @@ class PlanObjective(SetFunctionObjective):
 
     @property
     def decided(self):
-        """The :class:`mhdp.active.Decided` of the first step, or None when it was not refined."""
+        """The :class:`mhdp.decision.Decided` of the first step, or None when it was not refined."""
         return self._decided[0]
 
     def copy(self) -> "PlanObjective":

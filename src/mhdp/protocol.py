@@ -15,32 +15,28 @@ scores stay the first model's.
 :func:`evaluate` returns an :class:`EvaluationResult` (``to_json()``,
 ``to_text()``); with ``workers=N`` or ``backend="ray"`` its tasks (one object
 for one seed, every method) run on worker processes or a Ray cluster
-(:mod:`mhdp._parallel`) with the same result bit for bit; :func:`stopping_analysis` replays stopping rules on greedy's
-runs; :func:`compare_adaptive_mc` compares adaptive Monte Carlo with fixed K
-decision by decision; :func:`information_calibration` sets each action's
-predicted information gain beside what it really told on held-out objects;
-:func:`reference_categories` says which category counts as correct for each
+(:mod:`mhdp._parallel`; the tasks themselves are in :mod:`mhdp._tasks`) with the same result bit for bit;
+the diagnostics (stopping rules replayed, adaptive Monte Carlo against fixed K, calibration of the information
+gain) are in :mod:`mhdp.diagnostics`; :func:`reference_categories` says which category counts as correct for each
 test object.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import time as _time
 from typing import Sequence
 
 import numpy as np
 
 from . import _parallel as _par
-from . import selection as _sel
-from ._validation import EVAL_METHODS, REFERENCES, check_int, check_random_state, normalize_actions, remaining_actions, spawn_seed
-from .active import DECISION_MC, ActivePerception, AdaptiveMC, kl_divergence
-from .ensemble import EnsembleObjective, as_models, ensemble_seeds
+from ._tasks import ADAPTIVE_METHODS, Run, make_setup, run_task
+from ._validation import EVAL_METHODS, REFERENCES, check_int, check_random_state, spawn_seed
+from .decision import DECISION_MC, AdaptiveMC
+from .diagnostics import stopping_analysis
+from .ensemble import as_models
 from .errors import InputError
-from .labels import LabelTable, check_label_tables, label_table, mean_label_posterior
-from .objectives import AdaptiveObjective
-from .session import Session
+from .labels import check_label_tables, label_table
 
 __all__ = [
     "EVAL_METHODS",
@@ -49,12 +45,7 @@ __all__ = [
     "MethodResult",
     "evaluate",
     "reference_categories",
-    "stopping_analysis",
-    "compare_adaptive_mc",
-    "information_calibration",
 ]
-
-ADAPTIVE_METHODS = ("greedy", "lazy", "random")
 
 
 # ---------------------------------------------------------------------------
@@ -159,7 +150,7 @@ class MethodResult:
     ``stopping`` (see :func:`stopping_analysis`). For greedy and lazy,
     ``ties`` holds the first seed's steps per object where the tie rule of
     ``mc`` chose (step index -> the tied actions; see
-    :class:`mhdp.active.AdaptiveMC`) and ``tie_rule_share`` the share of all
+    :class:`mhdp.decision.AdaptiveMC`) and ``tie_rule_share`` the share of all
     actions taken (every seed and object) that the tie rule chose.
     """
 
@@ -273,201 +264,9 @@ def _strict(x):
 # ---------------------------------------------------------------------------
 
 
-@dataclasses.dataclass
-class _Run:
-    """One method on one object for one seed: per step KL, correctness and cost spent."""
-
-    kl: np.ndarray
-    acc: np.ndarray
-    spent: np.ndarray
-    sequence: list | None
-    n_evaluations: int = 0
-    samples: int = 0
-    gains: list | None = None
-    posteriors: list | None = None
-    ties: dict | None = None
-
-
-@dataclasses.dataclass
-class _Setup:
-    """What every object's runs share: one ActivePerception per model (the first scores)."""
-
-    aps: tuple
-    initial: tuple
-    methods: tuple
-    cand: list
-    options: dict
-
-    @property
-    def ap(self) -> ActivePerception:
-        """The first model's (the one that scores)."""
-        return self.aps[0]
-
-
-def _perceivers(models, actions, **settings) -> tuple:
-    """One :class:`~mhdp.active.ActivePerception` per model, on the same actions and recognition settings."""
-    return tuple(ActivePerception(m, actions, **settings) for m in models)
-
-
-def _object_caches(aps, full_obs: dict, object_seed: int) -> list:
-    """The object's recognition caches, one per model, seeded as a :class:`~mhdp.session.Session` of ``object_seed`` seeds its own."""
-    caches = [ap.cache(s) for ap, s in zip(aps, ensemble_seeds(len(aps), object_seed))]
-    for c in caches:
-        c.add(full_obs)
-    return caches
-
-
-def _object_runs(setup: _Setup, full_obs: dict, ref_j: int, object_seed: int, keep_details: bool) -> dict:
-    """Every method on one object (paired: they share its recognitions, one cache per model)."""
-    ap = setup.ap
-    caches = _object_caches(setup.aps, full_obs, object_seed)
-    cache = caches[0]
-    present = set(cache.observed)
-    lacking = [m for m in setup.initial if m not in present]
-    if lacking:
-        raise InputError(f"the object has no {lacking[0]!r} histogram to start from")
-    cand = [a for a in setup.cand if set(ap.actions[a]) <= present]  # actions this object can reveal
-    n_steps = len(setup.cand)
-    p_full = cache(frozenset(present)).posterior
-    init = frozenset(setup.initial)
-
-    def state(taken) -> frozenset:
-        return init | frozenset(m for a in taken for m in ap.actions[a])
-
-    tables = setup.options.get("label_tables")
-    if tables is not None:
-        tables = [LabelTable(np.asarray(t["labels"], dtype=np.int64), np.asarray(t["prob"], dtype=np.float64)) for t in tables]
-
-    def score(mods):
-        rec = cache(mods)
-        if tables is None:
-            guess = np.argmax(rec.posterior)
-        else:  # the ensemble's label posterior (labels are shared by the models)
-            guess = np.argmax(mean_label_posterior(tables, [rec] + [k(mods) for k in caches[1:]]))
-        return kl_divergence(p_full, rec.posterior), float(guess == ref_j)
-
-    def curves(path, costs):
-        """KL, correctness and cost after each step of ``path`` (held after the last action)."""
-        kl, acc, spent = np.empty(n_steps + 1), np.empty(n_steps + 1), np.empty(n_steps + 1)
-        total = 0.0
-        for step in range(n_steps + 1):
-            if 0 < step <= len(path):
-                total += costs[path[step - 1]] if costs else 1.0
-            kl[step], acc[step] = score(state(path[:step]))
-            spent[step] = total
-        return kl, acc, spent
-
-    out = {}
-    for meth in setup.methods:
-        if meth in ADAPTIVE_METHODS:
-            out[meth] = _adaptive_run(setup, meth, caches, cand, object_seed, curves, keep_details)
-            if keep_details:
-                seq = out[meth].sequence
-                out[meth].posteriors = [cache(state(seq[:step])).posterior.tolist() for step in range(n_steps + 1)]
-        else:
-            out[meth] = _exhaustive_run(meth, cand, n_steps, lambda A: score(state(A)))
-    return {"runs": out, "full": p_full}
-
-
-def _adaptive_run(setup, meth, caches, cand, object_seed, curves, keep_details) -> _Run:
-    opt = setup.options
-    s = Session([ap.model for ap in setup.aps], list(setup.initial), method=meth, actions={a: setup.ap.actions[a] for a in cand},
-                costs=opt["costs"], time_budget=opt["time_budget"], stop_gain=opt["stop_gain_below"],
-                stop_confidence=opt["stop_confidence_above"], n_samples=setup.ap.n_samples,
-                n_chains=setup.ap.n_chains, burn_in=setup.ap.burn_in, n_resamples=setup.ap.n_resamples,
-                mc=opt["mc"], combine=opt["combine"], calibrate=setup.ap.calibrate, random_state=object_seed, cache=caches,
-                target=setup.ap.target)
-    while True:
-        sug = s.suggest()
-        if sug.action is None:
-            break
-        s.observe(sug.action)
-    res = s.result()
-    seq = list(res.sequence)
-    kl, acc, spent = curves(seq, opt["costs"])
-    run = _Run(kl, acc, spent, seq, res.n_evaluations, int(sum(s._objective.samples_used)),
-               ties={int(k): list(v) for k, v in res.ties.items()})
-    if keep_details:
-        run.gains = [{a: float(v) for a, v in g.items()} for g in res.gains]
-    return run
-
-
-def _exhaustive_run(meth, cand, n_steps, score) -> _Run:
-    """best / worst: the set of each size with the lowest / highest KL; average: the mean over all sets of each size."""
-    kl_of = {}
-
-    def kl_only(A):
-        key = frozenset(A)
-        if key not in kl_of:
-            kl_of[key] = score(A)
-        return kl_of[key][0]
-
-    bf = _sel.brute_force(kl_only, cand)
-    pad = n_steps + 1 - len(bf.best)  # actions this object cannot reveal: its state stays the final one
-    if meth == "average":
-        kl = np.array(bf.average + [bf.average[-1]] * pad)
-        acc = [np.mean([kl_of[frozenset(c)][1] for c in itertools.combinations(cand, L)]) for L in range(len(cand) + 1)]
-        seq = None
-    else:
-        sets = bf.best_sets if meth == "best" else bf.worst_sets
-        kl = np.array((bf.best if meth == "best" else bf.worst) + [bf.best[-1]] * pad)
-        acc = [kl_of[A][1] for A in sets]
-        seq = [sorted(A) for A in sets]
-    acc = np.array(acc + [acc[-1]] * pad)
-    return _Run(kl, acc, np.arange(n_steps + 1, dtype=float), seq, 0, 0)
-
-
 # ---------------------------------------------------------------------------
 # The protocol
 # ---------------------------------------------------------------------------
-
-
-def _check_methods(methods) -> tuple:
-    methods = tuple(methods)
-    if not methods:
-        raise InputError(f"name at least one method: {', '.join(EVAL_METHODS)}")
-    for m in methods:
-        if m not in EVAL_METHODS:
-            raise InputError(f"unknown method {m!r}; choose from {', '.join(EVAL_METHODS)}")
-    if len(set(methods)) != len(methods):
-        raise InputError(f"a method is named twice: {list(methods)}")
-    return methods
-
-
-def _setup(models, test, initial, methods, actions, n_samples, n_chains, burn_in, n_resamples, options,
-           calibrate=True, target="category") -> _Setup:
-    model = models[0]  # the models are checked alike (check_ensemble)
-    model._check_fitted()
-    methods = _check_methods(methods)
-    initial = tuple(initial)
-    if not initial:
-        raise InputError("name at least one initial (observed) modality")
-    for m in initial:
-        if m not in model.modalities_:
-            raise InputError(f"unknown initial modality {m!r}; the model has {list(model.modalities_)}")
-    unknown = [m for m in test.modalities if m not in model.modalities_]
-    if unknown:
-        raise InputError(f"the test data has modality {unknown[0]!r}, which the model does not know ({list(model.modalities_)})")
-    wrong = [m for m in test.modalities if test.dims[m] != model.dims_[m]]
-    if wrong:
-        raise InputError(f"the test data's modality {wrong[0]!r} has {test.dims[wrong[0]]} bins, the model {model.dims_[wrong[0]]}")
-    aps = _perceivers(models, actions, n_samples=n_samples, burn_in=burn_in, n_chains=n_chains, n_resamples=n_resamples,
-                      calibrate=calibrate, target=target)
-    ap = aps[0]
-    cand = remaining_actions(ap.actions, initial)
-    if not cand:
-        raise InputError(f"nothing to choose: the initial modalities {list(initial)} are all that the actions yield")
-    if any(m in ("best", "worst", "average") for m in methods) and len(cand) > 12:
-        raise InputError(f"best/worst/average enumerate all 2^{len(cand)} sets of actions: too many; leave them out")
-    costs = options["costs"]
-    if costs is not None:
-        unknown = [a for a in costs if a not in ap.actions]
-        if unknown:
-            raise InputError(f"costs name unknown action {unknown[0]!r}; the actions are {list(ap.actions)}")
-        missing = [a for a in cand if a not in costs]
-        if missing:
-            raise InputError(f"no cost given for action {missing[0]!r}")
-    return _Setup(aps, initial, methods, cand, options)
 
 
 def _summarise(meth: str, runs: list, n_seeds: int, costs, cand) -> MethodResult:
@@ -564,7 +363,7 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
         Indices of the test objects to evaluate (default: all).
     costs, time_budget, stop_gain_below, stop_confidence_above, mc, combine, calibrate, target
         As for :class:`mhdp.session.Session` (``stop_gain``, ``stop_confidence``); ``mc``
-        defaults to :data:`mhdp.active.DECISION_MC` (near-ties draw more
+        defaults to :data:`mhdp.decision.DECISION_MC` (near-ties draw more
         recognitions, then a tie rule; the reproductions of
         :mod:`mhdp.experiments` pass ``mc=None``, the paper's single estimate).
     progress : bool
@@ -600,7 +399,7 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
     seeds = check_int("seeds", seeds, minimum=1)
     options = {"costs": None if costs is None else dict(costs), "time_budget": time_budget, "stop_gain_below": stop_gain_below,
                "stop_confidence_above": stop_confidence_above, "mc": mc, "combine": combine, "label_tables": None}
-    setup = _setup(models, test, initial, methods, actions, n_samples, n_chains, burn_in, n_resamples, options, calibrate,
+    setup = make_setup(models, test, initial, methods, actions, n_samples, n_chains, burn_in, n_resamples, options, calibrate,
                    target)
     ref, rule = reference_categories(model, test, reference)
     if rule == "label-posterior":  # accuracy by the most probable label (plain data: it travels to the workers)
@@ -672,10 +471,10 @@ def _run_tasks(setup, models, counts, tasks, workers, backend, threads, ray_addr
         try:
             out = []
             for task in tasks:
-                res = _par.run_task(setup, counts, task)
+                res = run_task(setup, counts, task)
                 if "error" in res:
                     raise _par._TaskError(res["row"], res["error"])
-                res["runs"] = {m: _Run(**d) for m, d in res["runs"].items()}
+                res["runs"] = {m: Run(**d) for m, d in res["runs"].items()}
                 out.append(res)
                 tick(res)
             return out
@@ -690,7 +489,7 @@ def _run_tasks(setup, models, counts, tasks, workers, backend, threads, ray_addr
     out = _par.run_tasks(spec, models, tasks, workers=workers, backend=backend, threads=threads, ray_address=ray_address,
                          on_result=tick)
     for res in out:
-        res["runs"] = {m: _Run(**d) for m, d in res["runs"].items()}
+        res["runs"] = {m: Run(**d) for m, d in res["runs"].items()}
     return out
 
 
@@ -708,307 +507,3 @@ def _curves_vs_time(tm, kl, acc, costs, cand):
         kl_t.append(float(np.mean(k[np.arange(k.shape[0]), i])))
         acc_t.append(float(np.mean(a[np.arange(a.shape[0]), i])))
     return {"time": grid.tolist(), "kl": kl_t, "accuracy": acc_t}
-
-
-def stopping_analysis(entry: dict, kl_first_seed, acc_first_seed, costs=None, gain_thresholds=(0.01, 0.05, 0.1, 0.2, 0.5),
-                      confidence_thresholds=(0.8, 0.9, 0.95, 0.99)) -> dict:
-    """What stopping rules would have saved along greedy's runs, and what they would have given up.
-
-    Greedy evaluates every remaining action at every step, so the rule
-    "stop when the best remaining IG is below tau" and the rule "stop when
-    the top category's probability exceeds p" can be replayed exactly on its
-    recorded trajectory (first seed): the run stops at the first step where
-    the rule fires, and its KL and accuracy are those of that step.
-
-    Returns, per rule and threshold, the mean number of actions (and
-    seconds, with costs) saved, the mean final KL, and the accuracy, beside
-    those of running to the end.
-    """
-    gains = entry["gains"]
-    posts = entry["posteriors"]
-    seqs = entry["sequences"][: len(gains)]
-    klo = np.asarray(kl_first_seed)
-    acco = np.asarray(acc_first_seed)
-    n = len(gains)
-    if n == 0:
-        return {}
-    n_steps = klo.shape[1] - 1
-
-    def replay(stop_at):
-        steps = np.array([stop_at(j) for j in range(n)])
-        saved = n_steps - steps
-        res = {"actions_saved": float(saved.mean()), "kl": float(np.mean(klo[np.arange(n), steps])),
-               "accuracy": float(np.mean(acco[np.arange(n), steps]))}
-        if costs:
-            res["seconds_saved"] = float(np.mean([sum(costs[a] for a in seqs[j][steps[j]:]) for j in range(n)]))
-        return res
-
-    def by_gain(tau):
-        def stop_at(j):
-            for step, g in enumerate(gains[j][:n_steps]):
-                if g and max(g.values()) < tau:
-                    return step
-            return n_steps
-        return stop_at
-
-    def by_conf(p):
-        def stop_at(j):
-            for step in range(n_steps):
-                if max(posts[j][step]) > p:
-                    return step
-            return n_steps
-        return stop_at
-
-    out = {"run_to_end": {"actions_saved": 0.0, "kl": float(klo[:, -1].mean()), "accuracy": float(acco[:, -1].mean())},
-           "gain_below": {str(t): replay(by_gain(t)) for t in gain_thresholds},
-           "confidence_above": {str(p): replay(by_conf(p)) for p in confidence_thresholds}}
-    return out
-
-
-def compare_adaptive_mc(model, test, initial, methods=("greedy", "lazy"), mc: AdaptiveMC | None = None, *, actions=None,
-                        n_samples: int = 5000, n_chains: int = 4, objects=None, random_state=0, progress: bool = False,
-                        calibrate: bool = True) -> dict:
-    """Adaptive Monte Carlo against fixed K, decision by decision, on the states of the fixed-K runs.
-
-    For every object, the fixed-K run of each method is replayed; at every
-    step, from the same recognition (same posterior samples), the decision is
-    taken again (a) with adaptive Monte Carlo and (b) with fixed K but a
-    different stream of virtual observations, and (c) with fixed K on a new
-    recognition chain (how often fixed K agrees with itself). Returns the
-    shares of decisions that agree with the fixed-K choice, the regret of each
-    choice against an independent K-sample scoring of every candidate, the IG
-    evaluation time of each, and the samples used.
-
-    ``model`` may be an ensemble (a sequence of models, as for
-    :func:`evaluate`): every decision is then the ensemble's
-    (:class:`mhdp.ensemble.EnsembleObjective`, model ``c`` recognising from its
-    own cache seeded ``ensemble_seeds(C, object_seed)[c]``) and the
-    independent scoring is the mean of the models' gains. An ensemble of one
-    model gives the single model's result.
-    """
-    models = as_models(model)
-    mc = mc or AdaptiveMC()
-    rng = check_random_state(random_state)
-    aps = tuple(ActivePerception(m, actions, n_samples=n_samples, n_chains=n_chains, random_state=rng, calibrate=calibrate)
-                for m in models)
-    cand = remaining_actions(aps[0].actions, initial)
-    idx = list(range(test.n_objects)) if objects is None else list(objects)
-    seed = spawn_seed(rng)
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=len(idx) * len(methods), desc="adaptive MC vs fixed K", leave=False, disable=None)
-    out = {}
-    try:
-        for meth in methods:
-            tally = _McTally()
-            for j in idx:
-                _compare_object(aps, test.observation(j), initial, cand, meth, mc, [seed, j], tally)
-                if bar is not None:
-                    bar.update(1)
-            out[meth] = tally.summary()
-    finally:
-        if bar is not None:
-            bar.close()
-    return {"n_samples": n_samples, "mc": dataclasses.asdict(mc), "initial": list(initial), "n_models": len(models),
-            "objects": [test.object_ids[j] for j in idx], **out}
-
-
-@dataclasses.dataclass
-class _McTally:
-    decisions: int = 0
-    same_as_fixed: int = 0
-    fixed_rerun_same: int = 0
-    fixed_new_chain_same: int = 0
-    within_2se: int = 0
-    regret_fixed: list = dataclasses.field(default_factory=list)
-    regret_adaptive: list = dataclasses.field(default_factory=list)
-    t_fixed: float = 0.0
-    t_adaptive: float = 0.0
-    t_recognition: float = 0.0
-    samples: list = dataclasses.field(default_factory=list)
-
-    def summary(self) -> dict:
-        n = max(self.decisions, 1)
-        return {"decisions": self.decisions, "share_same_as_fixed": self.same_as_fixed / n,
-                "share_fixed_rerun_same": self.fixed_rerun_same / n, "share_fixed_new_chain_same": self.fixed_new_chain_same / n,
-                "regret_fixed": float(np.mean(self.regret_fixed)) if self.regret_fixed else 0.0,
-                "regret_adaptive": float(np.mean(self.regret_adaptive)) if self.regret_adaptive else 0.0,
-                "share_adaptive_within_2se_of_best": self.within_2se / n,
-                "ig_seconds_fixed": self.t_fixed, "ig_seconds_adaptive": self.t_adaptive,
-                "time_ratio": self.t_adaptive / max(self.t_fixed, 1e-12), "recognition_seconds": self.t_recognition,
-                "mean_samples_per_evaluation": float(np.mean(self.samples)) if self.samples else 0.0}
-
-
-def _compare_object(aps, full_obs, initial, cand, meth, mc, seed, tally: _McTally) -> None:
-    C = len(aps)
-    object_seed = int(np.random.SeedSequence(seed).generate_state(1)[0])
-    caches = [ap.cache(s) for ap, s in zip(aps, ensemble_seeds(C, object_seed))]
-    for cache in caches:
-        cache.add(full_obs)
-    method = "greedy" if meth == "greedy" else "lazy"
-    ap0 = aps[0]
-    remaining = list(cand)
-
-    def streams(*tag):
-        """One generator per model: the single model's stream for model 0, so an ensemble of one is that model."""
-        return [np.random.default_rng([*seed, *tag] + ([c] if c else [])) for c in range(C)]
-
-    for step in range(len(cand) - 1):  # the last action is no decision
-        key = frozenset(initial) | frozenset(m for a in cand if a not in remaining for m in ap0.actions[a])
-        t0 = _time.perf_counter()
-        for cache in caches:
-            cache(key)
-        tally.t_recognition += _time.perf_counter() - t0
-
-        def decide(tag, mc_=None, with_caches=caches):
-            objs = [AdaptiveObjective(ap, key, None, candidates=remaining, random_state=r, mc=mc_, cache=k)
-                    for ap, k, r in zip(aps, with_caches, streams(step, tag))]
-            obj = objs[0] if C == 1 else EnsembleObjective(objs)
-            t1 = _time.perf_counter()
-            res = _sel.select(obj, method, 1, evaluate_last=True)
-            return res.sequence[0], _time.perf_counter() - t1, obj.samples_used
-
-        ref, dt, _ = decide(1)
-        tally.t_fixed += dt
-        again, _, _ = decide(2)
-        # fixed K with new recognition chains: how much the chains alone move the decision
-        fresh_seed = int(np.random.SeedSequence([*seed, step, 4]).generate_state(1)[0])
-        fresh = [k.rechain(s) for k, s in zip(caches, ensemble_seeds(C, fresh_seed))]
-        tally.fixed_new_chain_same += decide(5, with_caches=fresh)[0] == ref
-        choice, dt, used = decide(3, mc)
-        tally.t_adaptive += dt
-        tally.samples.extend(used)
-        tally.fixed_rerun_same += again == ref
-        tally.same_as_fixed += choice == ref
-        # near-ties: an independent K-sample evaluation of every candidate (the mean over the models) scores both
-        rrs = streams(step, 6)
-        vals = {}
-        for a in remaining:
-            ests = [ap.set_gain(k(key), [a], random_state=r) for ap, k, r in zip(aps, caches, rrs)]
-            vals[a] = (float(np.mean([e.value for e in ests])), float(np.sqrt(sum(e.stderr ** 2 for e in ests))) / C)
-        best = max(v for v, _ in vals.values())
-        tally.regret_fixed.append(best - vals[ref][0])
-        tally.regret_adaptive.append(best - vals[choice][0])
-        tally.within_2se += (best - vals[choice][0]) <= 2 * vals[choice][1]
-        tally.decisions += 1
-        remaining.remove(ref)
-
-
-# ---------------------------------------------------------------------------
-# Calibration of the information gain on held-out objects
-# ---------------------------------------------------------------------------
-
-
-def information_calibration(model, test, initial, *, actions=None, n_samples: int = 1000, n_chains: int = 4,
-                            burn_in: int = 100, calibrate: bool = True, target: str = "category", objects=None,
-                            random_state=0, progress: bool = False) -> dict:
-    """Each action's predicted information gain beside what it really told, on objects the model has not seen.
-
-    For every test object, recognised from the ``initial`` modalities, and
-    every other action ``a`` whose modalities the object has: the predicted
-    gain IG(a) (the estimate decisions use) and the information really
-    gained, KL(P(k | initial, a) || P(k | initial)) -- the information gain is
-    the expected value of that KL under the model, so on objects that follow
-    the model the two agree on average (``ratio`` near 1); above 1 the model
-    under-predicts what the action tells, below 1 it over-predicts. With
-    ``target="labels"`` both are about the label (the label posterior's KL).
-    With labels on both sides (``model.training_labels_`` and ``test.labels``)
-    also the label-posterior accuracy before and after each action. Every
-    action sees the same recognition from ``initial`` (one
-    :class:`~mhdp.active.RecognitionCache` per object, seeded from
-    ``random_state``).
-
-    Parameters
-    ----------
-    model : MHDP
-    test : Dataset
-        Held-out objects with the modalities to compare.
-    initial : sequence of str
-        The modalities observed first.
-    actions, n_samples, n_chains, burn_in, calibrate, target
-        As for :class:`~mhdp.active.ActivePerception`.
-    objects : sequence of int, optional
-        Test objects to use (default all).
-    random_state : None, int or numpy.random.Generator
-    progress : bool
-
-    Returns
-    -------
-    dict
-        ``actions``: per action ``n`` (objects), ``predicted`` and
-        ``realised`` (means, with standard errors ``predicted_se``,
-        ``realised_se``), ``ratio`` (realised / predicted) and, with labels,
-        ``accuracy_after``; ``accuracy_before``; ``top_agreement`` (the share
-        of objects with two or more actions for which the action with the
-        highest predicted gain also told the most); ``initial``, ``target``,
-        ``objects``.
-    """
-    setup = _setup((model,), test, initial, ("random",), actions, n_samples, n_chains, burn_in, 1, {"costs": None},
-                   calibrate=calibrate, target=target)
-    ap, initial, cand = setup.ap, setup.initial, setup.cand
-    rng = check_random_state(random_state)
-    idx = list(range(test.n_objects)) if objects is None else [check_int("object", j, minimum=0, maximum=test.n_objects - 1)
-                                                               for j in objects]
-    labelled = getattr(model, "training_labels_", None) is not None and test.labels is not None
-    table = (ap.label_table if ap.label_table is not None else label_table(model)) if (labelled or target == "labels") else None
-    pred = {a: [] for a in cand}
-    real = {a: [] for a in cand}
-    right = {a: [] for a in cand}
-    before, top = [], []
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=len(idx), desc="information gain vs realised", leave=False, disable=None)
-    try:
-        for j in idx:
-            seed = spawn_seed(rng)
-            full = test.observation(j)
-            if not all(m in full for m in initial):
-                continue
-            cache = ap.cache(seed)
-            cache.add(full)
-            r0 = cache(frozenset(initial))
-            lab = int(test.labels[j]) if labelled else -1
-            if lab >= 0:
-                before.append(float(table.predict(r0) == lab))
-            gains = {}
-            for i, a in enumerate(cand):
-                mods = frozenset(ap.actions[a])
-                if not mods <= set(cache.observed):
-                    continue
-                g = ap.set_gain(r0, [a], random_state=np.random.default_rng([seed, i])).value
-                r1 = cache(frozenset(initial) | mods)
-                if target == "labels":
-                    k = kl_divergence(table.posterior(r1), table.posterior(r0))
-                else:
-                    k = kl_divergence(r1.posterior, r0.posterior)
-                pred[a].append(g)
-                real[a].append(k)
-                gains[a] = (g, k)
-                if lab >= 0:
-                    right[a].append(float(table.predict(r1) == lab))
-            if len(gains) >= 2:
-                top.append(float(max(gains, key=lambda a: gains[a][0]) == max(gains, key=lambda a: gains[a][1])))
-            if bar is not None:
-                bar.update(1)
-    finally:
-        if bar is not None:
-            bar.close()
-
-    def mean_se(v):
-        v = np.asarray(v, dtype=np.float64)
-        if v.size == 0:
-            return None, None
-        return float(v.mean()), (float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else None)
-
-    out = {}
-    for a in cand:
-        p, pse = mean_se(pred[a])
-        r, rse = mean_se(real[a])
-        out[a] = {"n": len(pred[a]), "predicted": p, "predicted_se": pse, "realised": r, "realised_se": rse,
-                  "ratio": (r / p) if p else None, "accuracy_after": mean_se(right[a])[0]}
-    return {"initial": list(initial), "target": target, "objects": [test.object_ids[j] for j in idx], "actions": out,
-            "accuracy_before": mean_se(before)[0], "top_agreement": mean_se(top)[0]}

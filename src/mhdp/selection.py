@@ -118,7 +118,7 @@ class SelectionResult:
     ties : dict
         Index into ``sequence`` -> the actions the objective could not tell
         apart at that step (optional objective member ``settle``, see
-        :class:`mhdp.active.AdaptiveMC`), among which its tie rule chose;
+        :class:`mhdp.decision.AdaptiveMC`), among which its tie rule chose;
         only the steps where the tie rule fired.
     """
 

@@ -41,16 +41,18 @@ from typing import Mapping
 
 import numpy as np
 
-from ._validation import check_random_state, is_int, spawn_seed
-from .active import DECISION_MC, ActivePerception, AdaptiveMC
-from .ensemble import EnsembleObjective, as_caches, as_models, ensemble_seeds
+from ._validation import check_random_state, is_int, remaining_actions, spawn_seed
+from . import selection as _sel
+from .active import ActivePerception
+from .decision import DECISION_MC, AdaptiveMC
+from .ensemble import EnsembleObjective, EnsemblePlanObjective, as_caches, as_models, check_ensemble, ensemble_seeds
 from .errors import InputError
 from .infogain import IGEstimate
 from .labels import label_table, mean_label_posterior
-from .objectives import AdaptiveObjective
+from .objectives import AdaptiveObjective, PlanObjective
 from .selection import Engine
 
-__all__ = ["Session", "Suggestion", "STOP_REASONS"]
+__all__ = ["Session", "Suggestion", "STOP_REASONS", "plan"]
 
 #: What :attr:`Suggestion.reason` may say when the session should stop.
 STOP_REASONS = ("stop_gain", "stop_confidence", "budget", "no_actions")
@@ -86,7 +88,7 @@ class Suggestion:
         Empty, or the actions whose gains could not be told apart within
         ``mc.z`` standard errors even after ``mc.max_draws`` recognitions:
         ``action`` is the tie rule's choice among them (the cheapest, then the
-        first in the action order; see :class:`mhdp.active.AdaptiveMC`).
+        first in the action order; see :class:`mhdp.decision.AdaptiveMC`).
     """
 
     action: str | None
@@ -154,8 +156,8 @@ class Session:
         Independent resamples of each observation pooled in every
         recognition (see :class:`mhdp.active.ActivePerception`).
     mc : AdaptiveMC or None, default=DECISION_MC
-        Adaptive Monte Carlo (:class:`mhdp.active.AdaptiveMC`). The default,
-        :data:`mhdp.active.DECISION_MC`, evaluates every gain on all K
+        Adaptive Monte Carlo (:class:`mhdp.decision.AdaptiveMC`). The default,
+        :data:`mhdp.decision.DECISION_MC`, evaluates every gain on all K
         samples and, when the best two actions of a step (for lazy greedy:
         of those evaluated at the step) are not 2 standard errors apart (3
         before the cap), draws up to 16
@@ -421,3 +423,78 @@ class Session:
     def __repr__(self) -> str:
         return (f"Session(method={self._params['method']!r}, observed={list(self.observed_modalities)}, "
                 f"history={self.history}, category={self.category})")
+
+
+def plan(ap, observation: Mapping, budget: int = 1, method: str = "lazy", random_state=None, *,
+         cache=None, mc: AdaptiveMC | None = DECISION_MC, **options):
+    """Choose the next ``budget`` actions from the observed modalities only (no observation revealed).
+
+    Parameters
+    ----------
+    ap : ActivePerception or sequence of ActivePerception
+        One model's, or an ensemble's: one per model (models fitted on the
+        same data with different seeds, the same actions; checked by
+        :func:`mhdp.ensemble.check_ensemble`). An ensemble plans over
+        :class:`mhdp.ensemble.EnsemblePlanObjective`: the value of a set is
+        the mean of the models' values, its standard error
+        ``sqrt(sum_c se_c^2) / C``, and the first action's near-ties are
+        refined by :func:`mhdp.ensemble.decide_ensemble`. A sequence of one
+        is that one bit for bit.
+    observation : mapping
+        Modality -> counts observed (not used with ``cache``).
+    budget : int, default=1
+        Actions to plan (None: as many as ``time_budget`` or the stopping
+        rules allow).
+    method : {"greedy", "lazy", "random"}, default="lazy"
+    random_state : None, int or numpy.random.Generator
+        Drawn from, in order: the seed of the object's cache (without
+        ``cache``; an ensemble's caches are seeded
+        :func:`mhdp.ensemble.ensemble_seeds` of it), the virtual-observation
+        seed of each model's :class:`~mhdp.objectives.PlanObjective`, in
+        model order, then the optimizer.
+    cache : RecognitionCache or sequence of RecognitionCache, optional
+        The object's recognitions (one cache per model for an ensemble,
+        ``cache[c].ap.model`` that of ``ap[c]``): the plan is made from
+        their recognitions of everything they hold and ``observation`` is
+        not used.
+    mc : AdaptiveMC or None, default=DECISION_MC
+        Only its decision part is used: the first action's near-ties draw
+        more recognitions and a remaining tie is broken by rule
+        (:meth:`ActivePerception.decide`; the result's ``ties``); the single
+        IGs returned are then the means over the draws. None: one
+        recognition.
+    **options
+        ``costs``, ``time_budget``, ``stop_gain_below`` ... of :func:`mhdp.selection.select`.
+
+    Returns
+    -------
+    (SelectionResult, dict, Recognition)
+        The plan; the IG of every candidate action on its own (an
+        :class:`~mhdp.infogain.IGEstimate` each; for an ensemble the mean
+        over the models, ``n_samples`` every model's); and the recognition
+        the plan was made from (the first model's).
+    """
+    rng = check_random_state(random_state)
+    aps = list(ap) if isinstance(ap, (list, tuple)) else [ap]
+    if isinstance(ap, (list, tuple)):
+        check_ensemble([getattr(a, "model", None) for a in aps])
+        wrong = [c for c, a in enumerate(aps) if a.actions != aps[0].actions]
+        if wrong:
+            raise InputError(f"ActivePerception {wrong[0]} of the ensemble has other actions than the first")
+    if cache is None:
+        caches = [a.cache(s) for a, s in zip(aps, ensemble_seeds(len(aps), spawn_seed(rng)))]
+        for c in caches:
+            c.add(observation)
+    else:
+        caches = as_caches(cache, [a.model for a in aps])
+    candidates = remaining_actions(aps[0].actions, caches[0].observed)
+    if not candidates:
+        raise InputError("every action's modalities are observed already: nothing to plan")
+    objs = [PlanObjective(a, c(c.observed), candidates, random_state=rng, cache=c, mc=mc) for a, c in zip(aps, caches)]
+    obj = objs[0] if len(objs) == 1 else EnsemblePlanObjective(objs)
+    n_samples = sum(a.n_samples for a in aps)
+    single = {a: IGEstimate(obj.value([a]), obj.errors[frozenset([a])], n_samples, 0) for a in candidates}
+    res = _sel.select(obj, method, budget, random_state=rng, **options)
+    if obj.decided is not None:
+        single.update(obj.decided.estimates)
+    return res, single, objs[0].recognition

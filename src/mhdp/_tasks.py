@@ -1,0 +1,237 @@
+"""The protocol's tasks: one object for one seed, every method on it (:func:`mhdp.protocol.evaluate`).
+
+What the parent process (:mod:`mhdp.protocol`) and the workers (:mod:`mhdp._parallel`) share: the
+:class:`Setup` of a run (one :class:`~mhdp.active.ActivePerception` per model, the methods and options),
+:func:`make_setup` that checks and builds it, and :func:`run_task` / :func:`object_runs` that run every method
+on one object (paired: the methods share its recognitions). Both import this module; it imports neither.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import time
+
+import numpy as np
+
+from . import selection as _sel
+from ._validation import EVAL_METHODS, remaining_actions
+from .active import ActivePerception, kl_divergence
+from .ensemble import ensemble_seeds
+from .errors import InputError
+from .labels import LabelTable, mean_label_posterior
+from .session import Session
+
+__all__ = ["ADAPTIVE_METHODS", "Run", "Setup", "make_setup", "object_runs", "run_task"]
+
+ADAPTIVE_METHODS = ("greedy", "lazy", "random")
+
+
+@dataclasses.dataclass
+class Run:
+    """One method on one object for one seed: per step KL, correctness and cost spent."""
+
+    kl: np.ndarray
+    acc: np.ndarray
+    spent: np.ndarray
+    sequence: list | None
+    n_evaluations: int = 0
+    samples: int = 0
+    gains: list | None = None
+    posteriors: list | None = None
+    ties: dict | None = None
+
+
+@dataclasses.dataclass
+class Setup:
+    """What every object's runs share: one ActivePerception per model (the first scores)."""
+
+    aps: tuple
+    initial: tuple
+    methods: tuple
+    cand: list
+    options: dict
+
+    @property
+    def ap(self) -> ActivePerception:
+        """The first model's (the one that scores)."""
+        return self.aps[0]
+
+
+def perceivers(models, actions, **settings) -> tuple:
+    """One :class:`~mhdp.active.ActivePerception` per model, on the same actions and recognition settings."""
+    return tuple(ActivePerception(m, actions, **settings) for m in models)
+
+
+def object_caches(aps, full_obs: dict, object_seed: int) -> list:
+    """The object's recognition caches, one per model, seeded as a :class:`~mhdp.session.Session` of ``object_seed`` seeds its own."""
+    caches = [ap.cache(s) for ap, s in zip(aps, ensemble_seeds(len(aps), object_seed))]
+    for c in caches:
+        c.add(full_obs)
+    return caches
+
+
+def object_runs(setup: Setup, full_obs: dict, ref_j: int, object_seed: int, keep_details: bool) -> dict:
+    """Every method on one object (paired: they share its recognitions, one cache per model)."""
+    ap = setup.ap
+    caches = object_caches(setup.aps, full_obs, object_seed)
+    cache = caches[0]
+    present = set(cache.observed)
+    lacking = [m for m in setup.initial if m not in present]
+    if lacking:
+        raise InputError(f"the object has no {lacking[0]!r} histogram to start from")
+    cand = [a for a in setup.cand if set(ap.actions[a]) <= present]  # actions this object can reveal
+    n_steps = len(setup.cand)
+    p_full = cache(frozenset(present)).posterior
+    init = frozenset(setup.initial)
+
+    def state(taken) -> frozenset:
+        return init | frozenset(m for a in taken for m in ap.actions[a])
+
+    tables = setup.options.get("label_tables")
+    if tables is not None:
+        tables = [LabelTable(np.asarray(t["labels"], dtype=np.int64), np.asarray(t["prob"], dtype=np.float64)) for t in tables]
+
+    def score(mods):
+        rec = cache(mods)
+        if tables is None:
+            guess = np.argmax(rec.posterior)
+        else:  # the ensemble's label posterior (labels are shared by the models)
+            guess = np.argmax(mean_label_posterior(tables, [rec] + [k(mods) for k in caches[1:]]))
+        return kl_divergence(p_full, rec.posterior), float(guess == ref_j)
+
+    def curves(path, costs):
+        """KL, correctness and cost after each step of ``path`` (held after the last action)."""
+        kl, acc, spent = np.empty(n_steps + 1), np.empty(n_steps + 1), np.empty(n_steps + 1)
+        total = 0.0
+        for step in range(n_steps + 1):
+            if 0 < step <= len(path):
+                total += costs[path[step - 1]] if costs else 1.0
+            kl[step], acc[step] = score(state(path[:step]))
+            spent[step] = total
+        return kl, acc, spent
+
+    out = {}
+    for meth in setup.methods:
+        if meth in ADAPTIVE_METHODS:
+            out[meth] = adaptive_run(setup, meth, caches, cand, object_seed, curves, keep_details)
+            if keep_details:
+                seq = out[meth].sequence
+                out[meth].posteriors = [cache(state(seq[:step])).posterior.tolist() for step in range(n_steps + 1)]
+        else:
+            out[meth] = exhaustive_run(meth, cand, n_steps, lambda A: score(state(A)))
+    return {"runs": out, "full": p_full}
+
+
+def adaptive_run(setup, meth, caches, cand, object_seed, curves, keep_details) -> Run:
+    opt = setup.options
+    s = Session([ap.model for ap in setup.aps], list(setup.initial), method=meth, actions={a: setup.ap.actions[a] for a in cand},
+                costs=opt["costs"], time_budget=opt["time_budget"], stop_gain=opt["stop_gain_below"],
+                stop_confidence=opt["stop_confidence_above"], n_samples=setup.ap.n_samples,
+                n_chains=setup.ap.n_chains, burn_in=setup.ap.burn_in, n_resamples=setup.ap.n_resamples,
+                mc=opt["mc"], combine=opt["combine"], calibrate=setup.ap.calibrate, random_state=object_seed, cache=caches,
+                target=setup.ap.target)
+    while True:
+        sug = s.suggest()
+        if sug.action is None:
+            break
+        s.observe(sug.action)
+    res = s.result()
+    seq = list(res.sequence)
+    kl, acc, spent = curves(seq, opt["costs"])
+    run = Run(kl, acc, spent, seq, res.n_evaluations, int(sum(s._objective.samples_used)),
+               ties={int(k): list(v) for k, v in res.ties.items()})
+    if keep_details:
+        run.gains = [{a: float(v) for a, v in g.items()} for g in res.gains]
+    return run
+
+
+def exhaustive_run(meth, cand, n_steps, score) -> Run:
+    """best / worst: the set of each size with the lowest / highest KL; average: the mean over all sets of each size."""
+    kl_of = {}
+
+    def kl_only(A):
+        key = frozenset(A)
+        if key not in kl_of:
+            kl_of[key] = score(A)
+        return kl_of[key][0]
+
+    bf = _sel.brute_force(kl_only, cand)
+    pad = n_steps + 1 - len(bf.best)  # actions this object cannot reveal: its state stays the final one
+    if meth == "average":
+        kl = np.array(bf.average + [bf.average[-1]] * pad)
+        acc = [np.mean([kl_of[frozenset(c)][1] for c in itertools.combinations(cand, L)]) for L in range(len(cand) + 1)]
+        seq = None
+    else:
+        sets = bf.best_sets if meth == "best" else bf.worst_sets
+        kl = np.array((bf.best if meth == "best" else bf.worst) + [bf.best[-1]] * pad)
+        acc = [kl_of[A][1] for A in sets]
+        seq = [sorted(A) for A in sets]
+    acc = np.array(acc + [acc[-1]] * pad)
+    return Run(kl, acc, np.arange(n_steps + 1, dtype=float), seq, 0, 0)
+
+
+def check_methods(methods) -> tuple:
+    methods = tuple(methods)
+    if not methods:
+        raise InputError(f"name at least one method: {', '.join(EVAL_METHODS)}")
+    for m in methods:
+        if m not in EVAL_METHODS:
+            raise InputError(f"unknown method {m!r}; choose from {', '.join(EVAL_METHODS)}")
+    if len(set(methods)) != len(methods):
+        raise InputError(f"a method is named twice: {list(methods)}")
+    return methods
+
+
+def make_setup(models, test, initial, methods, actions, n_samples, n_chains, burn_in, n_resamples, options,
+           calibrate=True, target="category") -> Setup:
+    model = models[0]  # the models are checked alike (check_ensemble)
+    model._check_fitted()
+    methods = check_methods(methods)
+    initial = tuple(initial)
+    if not initial:
+        raise InputError("name at least one initial (observed) modality")
+    for m in initial:
+        if m not in model.modalities_:
+            raise InputError(f"unknown initial modality {m!r}; the model has {list(model.modalities_)}")
+    unknown = [m for m in test.modalities if m not in model.modalities_]
+    if unknown:
+        raise InputError(f"the test data has modality {unknown[0]!r}, which the model does not know ({list(model.modalities_)})")
+    wrong = [m for m in test.modalities if test.dims[m] != model.dims_[m]]
+    if wrong:
+        raise InputError(f"the test data's modality {wrong[0]!r} has {test.dims[wrong[0]]} bins, the model {model.dims_[wrong[0]]}")
+    aps = perceivers(models, actions, n_samples=n_samples, burn_in=burn_in, n_chains=n_chains, n_resamples=n_resamples,
+                      calibrate=calibrate, target=target)
+    ap = aps[0]
+    cand = remaining_actions(ap.actions, initial)
+    if not cand:
+        raise InputError(f"nothing to choose: the initial modalities {list(initial)} are all that the actions yield")
+    if any(m in ("best", "worst", "average") for m in methods) and len(cand) > 12:
+        raise InputError(f"best/worst/average enumerate all 2^{len(cand)} sets of actions: too many; leave them out")
+    costs = options["costs"]
+    if costs is not None:
+        unknown = [a for a in costs if a not in ap.actions]
+        if unknown:
+            raise InputError(f"costs name unknown action {unknown[0]!r}; the actions are {list(ap.actions)}")
+        missing = [a for a in cand if a not in costs]
+        if missing:
+            raise InputError(f"no cost given for action {missing[0]!r}")
+    return Setup(aps, initial, methods, cand, options)
+
+
+def run_task(setup, counts: dict, task: tuple) -> dict:
+    """One task ``(index, row, reference, object seed, keep details)`` on a setup: plain results.
+
+    ``counts[m][row]`` are the object's counts in modality ``m``. Returns
+    ``{"index", "runs": {method: dict of a Run's fields}, "full": posterior, "seconds"}``,
+    or ``{"index", "row", "error": message}`` for bad input (the parent names the object).
+    """
+    index, row, ref_j, seed, keep = task
+    obs = {m: c[row].copy() for m, c in counts.items()}
+    t0 = time.perf_counter()
+    try:
+        res = object_runs(setup, obs, ref_j, seed, keep)
+    except InputError as exc:
+        return {"index": index, "row": row, "error": str(exc)}
+    return {"index": index, "runs": {m: dataclasses.asdict(r) for m, r in res["runs"].items()}, "full": res["full"],
+            "seconds": time.perf_counter() - t0}

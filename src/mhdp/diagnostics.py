@@ -1,0 +1,330 @@
+"""Diagnostics of the protocol: stopping rules replayed, adaptive Monte Carlo against fixed K, calibration.
+
+* :func:`stopping_analysis` -- stopping rules replayed on greedy's runs (part of every
+  :func:`mhdp.protocol.evaluate` result);
+* :func:`compare_adaptive_mc` -- adaptive Monte Carlo against fixed K, decision by decision;
+* :func:`information_calibration` -- each action's predicted information gain beside what it really told
+  on held-out objects (``mhdp calibration``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time as _time
+
+import numpy as np
+
+from . import selection as _sel
+from ._tasks import make_setup
+from ._validation import check_int, check_random_state, remaining_actions, spawn_seed
+from .active import ActivePerception, kl_divergence
+from .decision import AdaptiveMC
+from .ensemble import EnsembleObjective, as_models, ensemble_seeds
+from .labels import label_table
+from .objectives import AdaptiveObjective
+
+__all__ = ["stopping_analysis", "compare_adaptive_mc", "information_calibration"]
+
+
+def stopping_analysis(entry: dict, kl_first_seed, acc_first_seed, costs=None, gain_thresholds=(0.01, 0.05, 0.1, 0.2, 0.5),
+                      confidence_thresholds=(0.8, 0.9, 0.95, 0.99)) -> dict:
+    """What stopping rules would have saved along greedy's runs, and what they would have given up.
+
+    Greedy evaluates every remaining action at every step, so the rule
+    "stop when the best remaining IG is below tau" and the rule "stop when
+    the top category's probability exceeds p" can be replayed exactly on its
+    recorded trajectory (first seed): the run stops at the first step where
+    the rule fires, and its KL and accuracy are those of that step.
+
+    Returns, per rule and threshold, the mean number of actions (and
+    seconds, with costs) saved, the mean final KL, and the accuracy, beside
+    those of running to the end.
+    """
+    gains = entry["gains"]
+    posts = entry["posteriors"]
+    seqs = entry["sequences"][: len(gains)]
+    klo = np.asarray(kl_first_seed)
+    acco = np.asarray(acc_first_seed)
+    n = len(gains)
+    if n == 0:
+        return {}
+    n_steps = klo.shape[1] - 1
+
+    def replay(stop_at):
+        steps = np.array([stop_at(j) for j in range(n)])
+        saved = n_steps - steps
+        res = {"actions_saved": float(saved.mean()), "kl": float(np.mean(klo[np.arange(n), steps])),
+               "accuracy": float(np.mean(acco[np.arange(n), steps]))}
+        if costs:
+            res["seconds_saved"] = float(np.mean([sum(costs[a] for a in seqs[j][steps[j]:]) for j in range(n)]))
+        return res
+
+    def by_gain(tau):
+        def stop_at(j):
+            for step, g in enumerate(gains[j][:n_steps]):
+                if g and max(g.values()) < tau:
+                    return step
+            return n_steps
+        return stop_at
+
+    def by_conf(p):
+        def stop_at(j):
+            for step in range(n_steps):
+                if max(posts[j][step]) > p:
+                    return step
+            return n_steps
+        return stop_at
+
+    out = {"run_to_end": {"actions_saved": 0.0, "kl": float(klo[:, -1].mean()), "accuracy": float(acco[:, -1].mean())},
+           "gain_below": {str(t): replay(by_gain(t)) for t in gain_thresholds},
+           "confidence_above": {str(p): replay(by_conf(p)) for p in confidence_thresholds}}
+    return out
+
+
+def compare_adaptive_mc(model, test, initial, methods=("greedy", "lazy"), mc: AdaptiveMC | None = None, *, actions=None,
+                        n_samples: int = 5000, n_chains: int = 4, objects=None, random_state=0, progress: bool = False,
+                        calibrate: bool = True) -> dict:
+    """Adaptive Monte Carlo against fixed K, decision by decision, on the states of the fixed-K runs.
+
+    For every object, the fixed-K run of each method is replayed; at every
+    step, from the same recognition (same posterior samples), the decision is
+    taken again (a) with adaptive Monte Carlo and (b) with fixed K but a
+    different stream of virtual observations, and (c) with fixed K on a new
+    recognition chain (how often fixed K agrees with itself). Returns the
+    shares of decisions that agree with the fixed-K choice, the regret of each
+    choice against an independent K-sample scoring of every candidate, the IG
+    evaluation time of each, and the samples used.
+
+    ``model`` may be an ensemble (a sequence of models, as for
+    :func:`evaluate`): every decision is then the ensemble's
+    (:class:`mhdp.ensemble.EnsembleObjective`, model ``c`` recognising from its
+    own cache seeded ``ensemble_seeds(C, object_seed)[c]``) and the
+    independent scoring is the mean of the models' gains. An ensemble of one
+    model gives the single model's result.
+    """
+    models = as_models(model)
+    mc = mc or AdaptiveMC()
+    rng = check_random_state(random_state)
+    aps = tuple(ActivePerception(m, actions, n_samples=n_samples, n_chains=n_chains, random_state=rng, calibrate=calibrate)
+                for m in models)
+    cand = remaining_actions(aps[0].actions, initial)
+    idx = list(range(test.n_objects)) if objects is None else list(objects)
+    seed = spawn_seed(rng)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(idx) * len(methods), desc="adaptive MC vs fixed K", leave=False, disable=None)
+    out = {}
+    try:
+        for meth in methods:
+            tally = _McTally()
+            for j in idx:
+                _compare_object(aps, test.observation(j), initial, cand, meth, mc, [seed, j], tally)
+                if bar is not None:
+                    bar.update(1)
+            out[meth] = tally.summary()
+    finally:
+        if bar is not None:
+            bar.close()
+    return {"n_samples": n_samples, "mc": dataclasses.asdict(mc), "initial": list(initial), "n_models": len(models),
+            "objects": [test.object_ids[j] for j in idx], **out}
+
+
+@dataclasses.dataclass
+class _McTally:
+    decisions: int = 0
+    same_as_fixed: int = 0
+    fixed_rerun_same: int = 0
+    fixed_new_chain_same: int = 0
+    within_2se: int = 0
+    regret_fixed: list = dataclasses.field(default_factory=list)
+    regret_adaptive: list = dataclasses.field(default_factory=list)
+    t_fixed: float = 0.0
+    t_adaptive: float = 0.0
+    t_recognition: float = 0.0
+    samples: list = dataclasses.field(default_factory=list)
+
+    def summary(self) -> dict:
+        n = max(self.decisions, 1)
+        return {"decisions": self.decisions, "share_same_as_fixed": self.same_as_fixed / n,
+                "share_fixed_rerun_same": self.fixed_rerun_same / n, "share_fixed_new_chain_same": self.fixed_new_chain_same / n,
+                "regret_fixed": float(np.mean(self.regret_fixed)) if self.regret_fixed else 0.0,
+                "regret_adaptive": float(np.mean(self.regret_adaptive)) if self.regret_adaptive else 0.0,
+                "share_adaptive_within_2se_of_best": self.within_2se / n,
+                "ig_seconds_fixed": self.t_fixed, "ig_seconds_adaptive": self.t_adaptive,
+                "time_ratio": self.t_adaptive / max(self.t_fixed, 1e-12), "recognition_seconds": self.t_recognition,
+                "mean_samples_per_evaluation": float(np.mean(self.samples)) if self.samples else 0.0}
+
+
+def _compare_object(aps, full_obs, initial, cand, meth, mc, seed, tally: _McTally) -> None:
+    C = len(aps)
+    object_seed = int(np.random.SeedSequence(seed).generate_state(1)[0])
+    caches = [ap.cache(s) for ap, s in zip(aps, ensemble_seeds(C, object_seed))]
+    for cache in caches:
+        cache.add(full_obs)
+    method = "greedy" if meth == "greedy" else "lazy"
+    ap0 = aps[0]
+    remaining = list(cand)
+
+    def streams(*tag):
+        """One generator per model: the single model's stream for model 0, so an ensemble of one is that model."""
+        return [np.random.default_rng([*seed, *tag] + ([c] if c else [])) for c in range(C)]
+
+    for step in range(len(cand) - 1):  # the last action is no decision
+        key = frozenset(initial) | frozenset(m for a in cand if a not in remaining for m in ap0.actions[a])
+        t0 = _time.perf_counter()
+        for cache in caches:
+            cache(key)
+        tally.t_recognition += _time.perf_counter() - t0
+
+        def decide(tag, mc_=None, with_caches=caches):
+            objs = [AdaptiveObjective(ap, key, None, candidates=remaining, random_state=r, mc=mc_, cache=k)
+                    for ap, k, r in zip(aps, with_caches, streams(step, tag))]
+            obj = objs[0] if C == 1 else EnsembleObjective(objs)
+            t1 = _time.perf_counter()
+            res = _sel.select(obj, method, 1, evaluate_last=True)
+            return res.sequence[0], _time.perf_counter() - t1, obj.samples_used
+
+        ref, dt, _ = decide(1)
+        tally.t_fixed += dt
+        again, _, _ = decide(2)
+        # fixed K with new recognition chains: how much the chains alone move the decision
+        fresh_seed = int(np.random.SeedSequence([*seed, step, 4]).generate_state(1)[0])
+        fresh = [k.rechain(s) for k, s in zip(caches, ensemble_seeds(C, fresh_seed))]
+        tally.fixed_new_chain_same += decide(5, with_caches=fresh)[0] == ref
+        choice, dt, used = decide(3, mc)
+        tally.t_adaptive += dt
+        tally.samples.extend(used)
+        tally.fixed_rerun_same += again == ref
+        tally.same_as_fixed += choice == ref
+        # near-ties: an independent K-sample evaluation of every candidate (the mean over the models) scores both
+        rrs = streams(step, 6)
+        vals = {}
+        for a in remaining:
+            ests = [ap.set_gain(k(key), [a], random_state=r) for ap, k, r in zip(aps, caches, rrs)]
+            vals[a] = (float(np.mean([e.value for e in ests])), float(np.sqrt(sum(e.stderr ** 2 for e in ests))) / C)
+        best = max(v for v, _ in vals.values())
+        tally.regret_fixed.append(best - vals[ref][0])
+        tally.regret_adaptive.append(best - vals[choice][0])
+        tally.within_2se += (best - vals[choice][0]) <= 2 * vals[choice][1]
+        tally.decisions += 1
+        remaining.remove(ref)
+
+
+# ---------------------------------------------------------------------------
+# Calibration of the information gain on held-out objects
+# ---------------------------------------------------------------------------
+
+
+def information_calibration(model, test, initial, *, actions=None, n_samples: int = 1000, n_chains: int = 4,
+                            burn_in: int = 100, calibrate: bool = True, target: str = "category", objects=None,
+                            random_state=0, progress: bool = False) -> dict:
+    """Each action's predicted information gain beside what it really told, on objects the model has not seen.
+
+    For every test object, recognised from the ``initial`` modalities, and
+    every other action ``a`` whose modalities the object has: the predicted
+    gain IG(a) (the estimate decisions use) and the information really
+    gained, KL(P(k | initial, a) || P(k | initial)) -- the information gain is
+    the expected value of that KL under the model, so on objects that follow
+    the model the two agree on average (``ratio`` near 1); above 1 the model
+    under-predicts what the action tells, below 1 it over-predicts. With
+    ``target="labels"`` both are about the label (the label posterior's KL).
+    With labels on both sides (``model.training_labels_`` and ``test.labels``)
+    also the label-posterior accuracy before and after each action. Every
+    action sees the same recognition from ``initial`` (one
+    :class:`~mhdp.active.RecognitionCache` per object, seeded from
+    ``random_state``).
+
+    Parameters
+    ----------
+    model : MHDP
+    test : Dataset
+        Held-out objects with the modalities to compare.
+    initial : sequence of str
+        The modalities observed first.
+    actions, n_samples, n_chains, burn_in, calibrate, target
+        As for :class:`~mhdp.active.ActivePerception`.
+    objects : sequence of int, optional
+        Test objects to use (default all).
+    random_state : None, int or numpy.random.Generator
+    progress : bool
+
+    Returns
+    -------
+    dict
+        ``actions``: per action ``n`` (objects), ``predicted`` and
+        ``realised`` (means, with standard errors ``predicted_se``,
+        ``realised_se``), ``ratio`` (realised / predicted) and, with labels,
+        ``accuracy_after``; ``accuracy_before``; ``top_agreement`` (the share
+        of objects with two or more actions for which the action with the
+        highest predicted gain also told the most); ``initial``, ``target``,
+        ``objects``.
+    """
+    setup = make_setup((model,), test, initial, ("random",), actions, n_samples, n_chains, burn_in, 1, {"costs": None},
+                   calibrate=calibrate, target=target)
+    ap, initial, cand = setup.ap, setup.initial, setup.cand
+    rng = check_random_state(random_state)
+    idx = list(range(test.n_objects)) if objects is None else [check_int("object", j, minimum=0, maximum=test.n_objects - 1)
+                                                               for j in objects]
+    labelled = getattr(model, "training_labels_", None) is not None and test.labels is not None
+    table = (ap.label_table if ap.label_table is not None else label_table(model)) if (labelled or target == "labels") else None
+    pred = {a: [] for a in cand}
+    real = {a: [] for a in cand}
+    right = {a: [] for a in cand}
+    before, top = [], []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(idx), desc="information gain vs realised", leave=False, disable=None)
+    try:
+        for j in idx:
+            seed = spawn_seed(rng)
+            full = test.observation(j)
+            if not all(m in full for m in initial):
+                continue
+            cache = ap.cache(seed)
+            cache.add(full)
+            r0 = cache(frozenset(initial))
+            lab = int(test.labels[j]) if labelled else -1
+            if lab >= 0:
+                before.append(float(table.predict(r0) == lab))
+            gains = {}
+            for i, a in enumerate(cand):
+                mods = frozenset(ap.actions[a])
+                if not mods <= set(cache.observed):
+                    continue
+                g = ap.set_gain(r0, [a], random_state=np.random.default_rng([seed, i])).value
+                r1 = cache(frozenset(initial) | mods)
+                if target == "labels":
+                    k = kl_divergence(table.posterior(r1), table.posterior(r0))
+                else:
+                    k = kl_divergence(r1.posterior, r0.posterior)
+                pred[a].append(g)
+                real[a].append(k)
+                gains[a] = (g, k)
+                if lab >= 0:
+                    right[a].append(float(table.predict(r1) == lab))
+            if len(gains) >= 2:
+                top.append(float(max(gains, key=lambda a: gains[a][0]) == max(gains, key=lambda a: gains[a][1])))
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+
+    def mean_se(v):
+        v = np.asarray(v, dtype=np.float64)
+        if v.size == 0:
+            return None, None
+        return float(v.mean()), (float(v.std(ddof=1) / np.sqrt(v.size)) if v.size > 1 else None)
+
+    out = {}
+    for a in cand:
+        p, pse = mean_se(pred[a])
+        r, rse = mean_se(real[a])
+        out[a] = {"n": len(pred[a]), "predicted": p, "predicted_se": pse, "realised": r, "realised_se": rse,
+                  "ratio": (r / p) if p else None, "accuracy_after": mean_se(right[a])[0]}
+    return {"initial": list(initial), "target": target, "objects": [test.object_ids[j] for j in idx], "actions": out,
+            "accuracy_before": mean_se(before)[0], "top_agreement": mean_se(top)[0]}
