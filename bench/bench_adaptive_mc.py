@@ -32,6 +32,7 @@ try:
 except ImportError:  # running from a source checkout
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
+from mhdp.active import RecognitionSettings
 from mhdp.decision import AdaptiveMC
 from mhdp.diagnostics import compare_adaptive_mc
 from mhdp.datasets import synthetic
@@ -65,7 +66,7 @@ def main(argv=None):
         tr = load_dataset(args.data)
         te = load_dataset(args.data, split="test")
         model = MHDP(resample=PAPER_RESAMPLE, random_state=0).fit(tr)
-        out["exp1"] = compare_adaptive_mc(model, te, ["v"], methods=("greedy",), mc=mc, n_samples=5000, random_state=0)
+        out["exp1"] = compare_adaptive_mc(model, te, ["v"], methods=("greedy",), mc=mc, settings=RecognitionSettings(n_samples=5000), random_state=0)
         report("exp1", out["exp1"])
     else:
         print(f"(no Experiment 1 data at {args.data}: skipped)")
@@ -73,7 +74,7 @@ def main(argv=None):
     model = MHDP(random_state=0).fit(ds)
     step = max(1, 63 // args.exp2_objects)
     objs = list(range(0, 63, step))[: args.exp2_objects]
-    out["exp2"] = compare_adaptive_mc(model, ds, ["m1"], methods=("greedy",), mc=mc, n_samples=5000, objects=objs, random_state=0)
+    out["exp2"] = compare_adaptive_mc(model, ds, ["m1"], methods=("greedy",), mc=mc, settings=RecognitionSettings(n_samples=5000), objects=objs, random_state=0)
     report("exp2", out["exp2"])
     if args.json:
         args.json.write_text(json.dumps(out, indent=1) + "\n")

@@ -1,6 +1,6 @@
 """Prototype: the IG's virtual-observation size per view fitted by cross-fitting on the training objects.
 
-The library's calibration (``ActivePerception(calibrate=True)``) sets the virtual observations' size N_eff^m from
+The library's calibration (``RecognitionSettings(calibrate=True)``) sets the virtual observations' size N_eff^m from
 the overdispersion of the training histograms, and cannot scale up views that vary *less* than multinomial noise
 (quantile bins: mfeat, cancer), where the IG is under-predicted. Here, for each benchmark (its weak first view
 known), the training objects are split in two folds; a model fitted on one fold (library defaults) recognises the
@@ -27,15 +27,15 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import numpy as np  # noqa: E402
 
 import realdata.harness as H  # noqa: E402
-from mhdp.active import ActivePerception, kl_divergence  # noqa: E402
+from mhdp.active import ModelPerception, RecognitionSettings, kl_divergence  # noqa: E402
 from mhdp.data import Dataset  # noqa: E402
 from mhdp.model import MHDP  # noqa: E402
 from realdata import BUILDERS  # noqa: E402
 from realdata.candidates import CANDIDATES  # noqa: E402
 
 
-class ScaledAP(ActivePerception):
-    """ActivePerception whose IG (only) uses N_eff^m x ``scales[m]`` features per virtual observation."""
+class ScaledAP(ModelPerception):
+    """ModelPerception whose IG (only) uses N_eff^m x ``scales[m]`` features per virtual observation."""
 
     scales: dict = {}
 
@@ -62,7 +62,7 @@ def fit_scales(train, first, n_iter=100, seed=0, folds=2):
     for f in range(folds):
         held = np.sort(order[f::folds]); rest = np.sort(np.setdiff1d(np.arange(J), held))
         mdl = MHDP(n_iter=n_iter, random_state=seed).fit(subset(train, rest))
-        ap = ActivePerception(mdl, n_samples=K, random_state=seed)
+        ap = ModelPerception(mdl, settings=RecognitionSettings(n_samples=K), random_state=seed)
         base = dict(ap.features)
         cands = [m for m in mdl.modalities_ if m != first]
         rng = np.random.default_rng(seed + 1)
@@ -99,11 +99,11 @@ def run(name, part, n_objects=100):
     f = H.fit_candidate(CANDIDATES["defaults"], B.train, 100, 0, authors=(name == "authors"))
     for tag, scales in (("library", {}), ("cv", {m: v[0] for m, v in sc.items()})):
         ScaledAP.scales = scales
-        H.ActivePerception = ScaledAP  # the harness builds its ActivePerception from this name
+        H.ModelPerception = ScaledAP  # the harness builds its ModelPerception from this name
         try:
             r = H.active_perception(f, B.train.labels, B.test, B.first, n_objects, K, 0)
         finally:
-            H.ActivePerception = ActivePerception
+            H.ModelPerception = ModelPerception
         ratios = {m: round(v["ratio"], 2) for m, v in r["calibration"].items()}
         print(f"   {tag:8s} acc g/r {r['g_acc1']:.3f}/{r['r_acc1']:.3f} ({100*(r['g_acc1']-r['r_acc1']):+.1f}, se {100*r['se_diff_acc1']:.1f})"
               f" lacc g/r {r['g_lacc1']:.3f}/{r['r_lacc1']:.3f} KL g/r {r['g_kl1']:.3f}/{r['r_kl1']:.3f} ({100*(r['g_kl1']/r['r_kl1']-1):+.0f}%)"

@@ -36,6 +36,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
 import numpy as np  # noqa: E402
 
+from mhdp.active import RecognitionSettings  # noqa: E402
 from mhdp.decision import DECISION_MC, STABLE_MC  # noqa: E402
 from mhdp.ensemble import fit_ensemble  # noqa: E402
 from mhdp.protocol import evaluate  # noqa: E402
@@ -70,11 +71,11 @@ def main(argv=None):
                     f"ens-{a.models}": (models, STABLE_MC)}
         out, secs, first = {}, {}, {}
         # the average over all sets is scored on the first model whatever decides: enumerated once, untimed
-        baseline = evaluate(models[0], B.test, [B.first], methods=("average",), n_samples=a.samples,
+        baseline = evaluate(models[0], B.test, [B.first], methods=("average",), settings=RecognitionSettings(n_samples=a.samples),
                             random_state=a.seed, reference="labels", objects=idx.tolist())
         for tag, (model, mc) in settings.items():
             t0 = time.perf_counter()
-            res = evaluate(model, B.test, [B.first], methods=("greedy",), n_samples=a.samples,
+            res = evaluate(model, B.test, [B.first], methods=("greedy",), settings=RecognitionSettings(n_samples=a.samples),
                            random_state=a.seed, reference="labels", objects=idx.tolist(), mc=mc)
             secs[tag] = (time.perf_counter() - t0) / idx.size
             out[tag] = res

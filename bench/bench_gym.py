@@ -44,6 +44,7 @@ except ImportError:
     sys.exit("bench_gym needs gymnasium: pip install -e '.[gym]'")
 
 import mhdp.envs  # noqa: F401  (registers the environment)
+from mhdp.active import RecognitionSettings  # noqa: E402
 from mhdp.datasets import synthetic
 from mhdp.envs import ENV_ID, FixedOrderPolicy, GreedyIGPolicy, RandomPolicy, fit_fixed_order, run_episode
 from mhdp.model import MHDP
@@ -76,7 +77,8 @@ def main(argv=None):
     model = MHDP(n_iter=args.n_iter, random_state=args.seed).fit(train)
     print(f"synthetic recipe, seed {args.seed}: {train.n_objects} training / {test.n_objects} test objects, "
           f"{model.n_categories_} categories, fit {time.perf_counter() - t0:.1f} s")
-    kw = dict(model=model, initial=["m1"], reward=args.reward, n_samples=args.samples, max_steps=args.steps)
+    kw = dict(perceiver=model, initial=["m1"], reward=args.reward, settings=RecognitionSettings(n_samples=args.samples),
+              max_steps=args.steps)
     env = gym.make(ENV_ID, dataset=test, train_labels=train.labels, **kw)
     policies = {"greedy": GreedyIGPolicy(env), "random": RandomPolicy(random_state=args.seed)}
     if not args.no_fixed:

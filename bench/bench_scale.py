@@ -39,6 +39,7 @@ import numba  # noqa: E402
 
 from mhdp.datasets import synthetic  # noqa: E402
 from mhdp.model import MHDP  # noqa: E402
+from mhdp.active import RecognitionSettings  # noqa: E402
 from mhdp.protocol import evaluate  # noqa: E402
 
 
@@ -69,7 +70,7 @@ def main(argv=None) -> int:
     data = synthetic(300, n_modalities=6, n_features=30, random_state=0)
     model = MHDP(n_iter=50, random_state=0).fit(data)
     objects = list(range(min(args.objects, data.n_objects)))
-    kw = dict(n_samples=args.samples, objects=objects, random_state=0)
+    kw = dict(settings=RecognitionSettings(n_samples=args.samples), objects=objects, random_state=0)
     methods = ["greedy", "random"]
     nt = numba.config.NUMBA_NUM_THREADS
     evaluate(model, data, ["m1"], methods, **dict(kw, objects=objects[:2]))  # warm-up: kernels from the cache

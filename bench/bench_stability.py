@@ -39,6 +39,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from mhdp.active import RecognitionSettings
 from mhdp.decision import DECISION_MC, AdaptiveMC
 from mhdp.data import PAPER_RESAMPLE, load_dataset
 from mhdp.ensemble import fit_ensemble
@@ -69,8 +70,8 @@ def first_actions(train, test, seeds, n_samples, n_resamples, n_iter, fixed_mode
             for c in sizes:
                 st = stats[c]
                 t0 = time.perf_counter()
-                sess = Session(ms[0] if c == 1 else ms[:c], v, n_samples=n_samples, n_resamples=n_resamples,
-                               random_state=s, calibrate=calibrate, mc=mc)
+                sess = Session(ms[0] if c == 1 else ms[:c], v, settings=RecognitionSettings(n_samples=n_samples, n_resamples=n_resamples, calibrate=calibrate),
+                               random_state=s, mc=mc)
                 sug = sess.suggest()
                 st["seconds"].append(time.perf_counter() - t0)
                 st["refined"] += any(e.n_samples > c * n_samples for e in sug.gains.values())  # more than one recognition
@@ -93,7 +94,7 @@ def reference_gains(train, test, n_models, n_samples, n_iter, paper=True, calibr
     out = []
     for j in range(test.n_objects):
         v = test.observation(j, [first])
-        per = [Session(m, v, n_samples=n_samples, random_state=m.random_state, calibrate=calibrate, mc=None).suggest()
+        per = [Session(m, v, settings=RecognitionSettings(n_samples=n_samples, calibrate=calibrate), random_state=m.random_state, mc=None).suggest()
                for m in models]
         out.append({a: statistics.fmean(p.gains[a].value for p in per) for a in per[0].gains})
     return out

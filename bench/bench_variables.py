@@ -18,7 +18,7 @@ import argparse
 import numpy as np
 
 from bench_infogain import _median_ms
-from mhdp.active import ActivePerception
+from mhdp.active import ModelPerception, RecognitionSettings
 from mhdp.model import MHDP
 from realdata import builders
 
@@ -40,7 +40,7 @@ def main(argv=None):
     for v in ("auto", None):
         model = MHDP(n_iter=a.n_iter, random_state=0, variables=v).fit(b.train)  # warm the kernels
         fit = median_time(lambda: MHDP(n_iter=a.n_iter, random_state=0, variables=v).fit(b.train), a.repeats)
-        ap = ActivePerception(model, n_samples=a.samples, random_state=0)
+        ap = ModelPerception(model, settings=RecognitionSettings(n_samples=a.samples), random_state=0)
         r0 = ap.recognize({"mor": obs["mor"]}, random_state=0)
         ig = {m: median_time(lambda m=m: ap.set_gain(r0, [m], random_state=1), a.repeats) for m in ("fou", "kar", "zer")}
         rec = median_time(lambda: model.recognize(obs, a.samples, random_state=0), a.repeats)

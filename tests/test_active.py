@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from mhdp.active import ActivePerception, RecognitionCache, kl_divergence
+from mhdp.active import ActivePerception, ModelPerception, RecognitionCache, RecognitionSettings, kl_divergence
 from mhdp.session import plan
 from mhdp.errors import InputError
 from mhdp.infogain import information_gain
@@ -19,7 +19,7 @@ def test_kl_divergence():
 
 def test_informative_modalities_have_more_ig(fitted_synthetic, synthetic_small):
     """Planted: modality 2 (Dirichlet 0.4, peaked) is far more informative than modality 20 (7.6, flat)."""
-    ap = ActivePerception(fitted_synthetic, n_samples=1000, random_state=0)
+    ap = ActivePerception(fitted_synthetic, settings=RecognitionSettings(n_samples=1000), random_state=0)
     wins = 0
     objs = range(0, 42, 6)
     for j in objs:
@@ -32,7 +32,7 @@ def test_informative_modalities_have_more_ig(fitted_synthetic, synthetic_small):
 
 def test_set_gain_is_the_estimator_on_recognition_samples(small_model, small_data):
     # K = 600 over 4 chains: the model's batches (5 per chain = 20) differ from the estimator's default (isqrt(600) = 24)
-    ap = ActivePerception(small_model, n_samples=600, random_state=0, calibrate=False)
+    ap = ModelPerception(small_model, settings=RecognitionSettings(n_samples=600, calibrate=False), random_state=0)
     rec = ap.recognize(small_data.observation(3, ["m1"]), random_state=1)
     a = ap.set_gain(rec, ["m2", "m3"], random_state=5)
     m = small_model
@@ -44,7 +44,7 @@ def test_set_gain_is_the_estimator_on_recognition_samples(small_model, small_dat
 
 
 def test_joint_action_yields_several_modalities(small_model, small_data):
-    ap = ActivePerception(small_model, actions={"pair": ("m2", "m3"), "m2": ("m2",), "m3": ("m3",)}, n_samples=1000, random_state=0)
+    ap = ModelPerception(small_model, actions={"pair": ("m2", "m3"), "m2": ("m2",), "m3": ("m3",)}, settings=RecognitionSettings(n_samples=1000), random_state=0)
     rec = ap.recognize(small_data.observation(10, ["m1"]), random_state=2)
     joint = ap.set_gain(rec, ["pair"], random_state=3)
     single = [ap.set_gain(rec, [a], random_state=3) for a in ("m2", "m3")]
@@ -55,7 +55,7 @@ def test_joint_action_yields_several_modalities(small_model, small_data):
 
 
 def test_plan_picks_the_best_single_action(small_model, small_data):
-    ap = ActivePerception(small_model, n_samples=500, random_state=0)
+    ap = ActivePerception(small_model, settings=RecognitionSettings(n_samples=500), random_state=0)
     obs = small_data.observation(20, ["m1"])
     res, single, rec = plan(ap, obs, budget=3, method="greedy", random_state=4)
     assert len(res.sequence) == 3 and len(set(res.sequence)) == 3
@@ -71,7 +71,7 @@ def test_recognition_cache_resamples_each_modality_once_and_order_free(small_mod
     from mhdp.model import MHDP
 
     m = MHDP(n_iter=20, resample={"m1": 12, "m2": 7}, random_state=0).fit(small_data)
-    ap = ActivePerception(m, n_samples=200, random_state=0, calibrate=False)
+    ap = ModelPerception(m, settings=RecognitionSettings(n_samples=200, calibrate=False), random_state=0)
     full = small_data.observation(4)
     a = ap.cache(11)
     a.add(full)
@@ -96,10 +96,10 @@ def test_resamples_are_pooled_and_widen_the_error(small_data):
     from mhdp.model import MHDP
 
     m = MHDP(n_iter=30, resample={k: 5 for k in small_data.modalities}, random_state=0).fit(small_data)
-    one = ActivePerception(m, n_samples=400, random_state=0)
-    four = ActivePerception(m, n_samples=400, random_state=0, n_resamples=4)
+    one = ActivePerception(m, settings=RecognitionSettings(n_samples=400), random_state=0)
+    four = ActivePerception(m, settings=RecognitionSettings(n_samples=400, n_resamples=4), random_state=0)
     obs = small_data.observation(0, ["m1"])
-    c1, c4 = one.cache(3), four.cache(3)
+    c1, c4 = one.caches(3)[0], four.caches(3)[0]
     c1.add(obs)
     c4.add(obs)
     r1, r4 = c1(["m1"]), c4(["m1"])
@@ -113,17 +113,17 @@ def test_resamples_are_pooled_and_widen_the_error(small_data):
     from mhdp.session import plan
 
     res, single, rec = plan(four, obs, budget=1, cache=c4, random_state=0)
-    share = resample_agreement(four, c4, res.sequence[0], list(single), random_state=0)
+    share = resample_agreement(four.members[0], c4, res.sequence[0], list(single), random_state=0)
     assert share in (0.0, 0.25, 0.5, 0.75, 1.0)
-    assert resample_agreement(one, c1, res.sequence[0], list(single)) == 1.0
+    assert resample_agreement(one.members[0], c1, res.sequence[0], list(single)) == 1.0
     with pytest.raises(InputError, match="multiple of n_resamples"):
-        ActivePerception(m, n_samples=402, n_resamples=4)
+        ActivePerception(m, settings=RecognitionSettings(n_samples=402, n_resamples=4))
 
 
 def test_adaptive_objective_reveals_through_a_callback(small_model, small_data):
     from mhdp.selection import select
 
-    ap = ActivePerception(small_model, n_samples=200, random_state=0)
+    ap = ActivePerception(small_model, settings=RecognitionSettings(n_samples=200), random_state=0)
     full = small_data.observation(5)
     calls = []
 
@@ -162,5 +162,5 @@ def test_effective_features_see_overdispersion_and_nothing_else(small_model, sma
     # Dirichlet-multinomial: N (1 + c) / (N + c) = 19 with c = 20 against the true classes; the fitted categories
     # split the classes somewhat and absorb part of the spread, so the estimate is larger, but far below N
     assert n_eff < 0.5 * m.n_features("a")
-    ap = ActivePerception(m, n_samples=200, calibrate=True, random_state=0)
+    ap = ModelPerception(m, settings=RecognitionSettings(n_samples=200, calibrate=True), random_state=0)
     assert ap.features["a"] == n_eff and ap.prepare({"a": over.counts["a"][0]})["a"].sum() == n_eff

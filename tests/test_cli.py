@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from conftest import write_generic
+from mhdp.active import RecognitionSettings
 from mhdp.cli import main
 
 
@@ -54,6 +55,18 @@ def test_fit_info_recognize(model_file, data_dir, object_dir, capsys):
     got = capsys.readouterr()
     assert got.out, got.err
     assert len(json.loads(got.out)) == 63
+
+
+def test_recognize_and_plan_report_the_same_posterior(model_file, object_dir, capsys):
+    """The same object, seed and recognition options: mhdp recognize and mhdp plan believe the same."""
+    capsys.readouterr()
+    for extra in ([], ["--no-calibrate", "--resamples", "2", "--seed", "3"]):
+        opts = ["--observed", "m1", "--samples", "300", "--json", *extra]
+        assert main(["recognize", str(model_file), str(object_dir), *opts]) == 0
+        rec = json.loads(capsys.readouterr().out)
+        assert main(["plan", str(model_file), str(object_dir), *opts]) == 0
+        planned = json.loads(capsys.readouterr().out)
+        assert rec["posterior"] == planned["posterior"]
 
 
 def test_same_seed_same_model(data_dir, tmp_path):
@@ -360,7 +373,6 @@ def test_plan_with_an_ensemble(model_file, other_model_file, data_dir, object_di
     from mhdp.active import ActivePerception
     from mhdp.decision import DECISION_MC
     from mhdp.session import plan
-    from mhdp.ensemble import ensemble_seeds
     from mhdp.model import MHDP
 
     other = other_model_file
@@ -372,11 +384,11 @@ def test_plan_with_an_ensemble(model_file, other_model_file, data_dir, object_di
     # the library's plan over the two models, from caches seeded as the command's
     models = [MHDP.load(model_file), MHDP.load(other)]
     obs = {"m1": np.loadtxt(object_dir / "m1.csv", delimiter=",", dtype=np.int64).ravel()}
-    aps = [ActivePerception(m, n_samples=200) for m in models]
-    caches = [ap.cache(s) for ap, s in zip(aps, ensemble_seeds(2, 0))]
+    ap = ActivePerception(models, settings=RecognitionSettings(n_samples=200))
+    caches = ap.caches(0)
     for c in caches:
         c.add(obs)
-    res, single, rec = plan(aps, obs, 3, "greedy", random_state=0, cache=caches, mc=DECISION_MC)
+    res, single, rec = plan(ap, obs, 3, "greedy", random_state=0, cache=caches, mc=DECISION_MC)
     assert doc["ensemble"] == 2 and len(doc["plan"]) == 3 and doc["plan"] == res.sequence
     assert doc["gains"] == [float(g) for g in res.chosen_gains]
     assert {a: v["value"] for a, v in doc["information_gain"].items()} == {a: e.value for a, e in single.items()}
@@ -422,7 +434,7 @@ def test_evaluate_with_an_ensemble(model_file, other_model_file, small_data, tmp
     assert main(argv + ["--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
     models = [MHDP.load(model_file), MHDP.load(other_model_file)]
-    want = evaluate(models, test, ["m1"], ["greedy", "lazy", "best"], n_samples=100, random_state=3).to_json()
+    want = evaluate(models, test, ["m1"], ["greedy", "lazy", "best"], settings=RecognitionSettings(n_samples=100), random_state=3).to_json()
     assert doc["n_models"] == 2
     for key in ("greedy", "lazy", "best", "object_seeds", "full_posterior"):
         assert doc[key] == want[key]

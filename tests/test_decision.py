@@ -6,7 +6,7 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from mhdp.active import ActivePerception, set_code
+from mhdp.active import ActivePerception, RecognitionSettings, set_code
 from mhdp.decision import DECISION_MC, AdaptiveMC
 from mhdp.session import plan
 from mhdp.errors import InputError
@@ -25,11 +25,11 @@ def _obs(data, j):
 def test_large_gaps_are_unanimous_and_settled_at_once(small_model, small_data):
     for j in CLEAR:
         # the reference: the gap of single-recognition estimates over independent seeds
-        ref = [Session(small_model, _obs(small_data, j), n_samples=K, random_state=100 + s, mc=None).suggest().gains
+        ref = [Session(small_model, _obs(small_data, j), settings=RecognitionSettings(n_samples=K), random_state=100 + s, mc=None).suggest().gains
                for s in range(6)]
         gap = np.array([g["m3"].value - max(e.value for a, e in g.items() if a != "m3") for g in ref])
         assert gap.mean() > 2 * gap.std(ddof=1)
-        sugs = [Session(small_model, _obs(small_data, j), n_samples=K, random_state=s).suggest() for s in range(5)]
+        sugs = [Session(small_model, _obs(small_data, j), settings=RecognitionSettings(n_samples=K), random_state=s).suggest() for s in range(5)]
         assert [s.action for s in sugs] == ["m3"] * 5
         assert all(s.tied == () for s in sugs)
 
@@ -40,7 +40,7 @@ def test_the_default_is_more_stable_than_one_recognition(small_model, small_data
     def agreement(mc):
         n = 0
         for j in objects:
-            acts = [Session(small_model, _obs(small_data, j), n_samples=K, random_state=s, mc=mc).suggest().action
+            acts = [Session(small_model, _obs(small_data, j), settings=RecognitionSettings(n_samples=K), random_state=s, mc=mc).suggest().action
                     for s in range(5)]
             n += Counter(acts).most_common(1)[0][1]
         return n / (5 * len(objects))
@@ -49,12 +49,12 @@ def test_the_default_is_more_stable_than_one_recognition(small_model, small_data
 
 
 def test_tie_rule_fires_only_within_z_standard_errors(small_model, small_data):
-    ap = ActivePerception(small_model, n_samples=K)
+    ap = ActivePerception(small_model, settings=RecognitionSettings(n_samples=K))
     mc = DECISION_MC
     fired = 0
     for j in [0, 3, 9, 42]:
         for seed in range(3):
-            cache = ap.cache(seed)
+            cache = ap.caches(seed)[0]
             cache.add(_obs(small_data, j))
             d = ap.decide(cache, ["m2", "m3", "m4", "m5"], mc)
             assert d.best == max(d.estimates, key=lambda a: d.estimates[a].value)
@@ -79,8 +79,8 @@ def test_tie_rule_fires_only_within_z_standard_errors(small_model, small_data):
 
 def test_identical_actions_are_a_tie_broken_by_cost_then_order(small_model, small_data):
     actions = {"a": ["m2"], "b": ["m2"], "c": ["m5"]}
-    ap = ActivePerception(small_model, actions, n_samples=K)
-    cache = ap.cache(3)
+    ap = ActivePerception(small_model, actions, settings=RecognitionSettings(n_samples=K))
+    cache = ap.caches(3)[0]
     cache.add(_obs(small_data, 9))
     d = ap.decide(cache, ["a", "b", "c"], DECISION_MC)
     # same modality, same recognitions, same virtual observations (seeded by the modalities): exactly equal
@@ -99,7 +99,7 @@ def test_identical_actions_are_a_tie_broken_by_cost_then_order(small_model, smal
     no_rule = ap.decide(cache, ["b", "a", "c"], AdaptiveMC(k_min=None, max_draws=16, break_ties=False))
     assert no_rule.action == no_rule.best == "b"  # the first of exactly equal estimates
     # through a session: the first draws differ (the session's own stream), the tie remains
-    s = Session(small_model, _obs(small_data, 9), actions=actions, n_samples=K, random_state=3)
+    s = Session(small_model, _obs(small_data, 9), actions=actions, settings=RecognitionSettings(n_samples=K), random_state=3)
     sug = s.suggest()
     assert set(sug.tied) >= {"a", "b"} and sug.action == "a"
     assert s.result().ties == {0: sug.tied}
@@ -108,8 +108,8 @@ def test_identical_actions_are_a_tie_broken_by_cost_then_order(small_model, smal
 
 
 def test_mean_over_draws_and_its_error_include_the_spread(small_model, small_data):
-    ap = ActivePerception(small_model, n_samples=K)
-    cache = ap.cache(0)
+    ap = ActivePerception(small_model, settings=RecognitionSettings(n_samples=K))
+    cache = ap.caches(0)[0]
     cache.add(_obs(small_data, 0))
     d = ap.decide(cache, ["m2", "m3", "m4", "m5"], DECISION_MC)
     refined = [a for a, n in d.draws.items() if n > 1]
@@ -121,7 +121,7 @@ def test_mean_over_draws_and_its_error_include_the_spread(small_model, small_dat
             rec = cache(mods) if r == 0 else cache.redraw(mods, r)
             rng = np.random.default_rng([0, 1 + set_code(small_model.modalities_, mods), r,
                                          1 + set_code(small_model.modalities_, [a])])
-            e = ap.set_gain(rec, [a], random_state=rng)
+            e = ap.members[0].set_gain(rec, [a], random_state=rng)
             vals.append(e.value)
             ses.append(e.stderr)
         n = len(vals)
@@ -138,7 +138,7 @@ def test_mean_over_draws_and_its_error_include_the_spread(small_model, small_dat
 
 def test_same_seed_same_decision_bit_for_bit(small_model, small_data):
     def run():
-        s = Session(small_model, _obs(small_data, 0), n_samples=K, random_state=7)
+        s = Session(small_model, _obs(small_data, 0), settings=RecognitionSettings(n_samples=K), random_state=7)
         return s, s.suggest()
 
     s1, a = run()
@@ -150,7 +150,7 @@ def test_same_seed_same_decision_bit_for_bit(small_model, small_data):
 
 def test_one_recognition_is_the_highest_estimate(small_model, small_data):
     for mc in (None, AdaptiveMC(k_min=None)):
-        s = Session(small_model, _obs(small_data, 0), n_samples=K, random_state=2, mc=mc)
+        s = Session(small_model, _obs(small_data, 0), settings=RecognitionSettings(n_samples=K), random_state=2, mc=mc)
         sug = s.suggest()
         assert sug.tied == () and sug.action == max(sug.gains, key=lambda a: sug.gains[a].value)
         assert all(e.n_samples == K for e in sug.gains.values())
@@ -169,7 +169,7 @@ def test_every_step_chooses_the_best_known_gain_or_a_tie_with_it(small_model, sm
     n_refined_later = 0
     for j in [0, 9, 60]:
         full = small_data.observation(j)
-        s = Session(small_model, {"m1": full["m1"]}, method=method, n_samples=K, random_state=j)
+        s = Session(small_model, {"m1": full["m1"]}, method=method, settings=RecognitionSettings(n_samples=K), random_state=j)
         while True:
             sug = s.suggest()
             if sug.action is None:
@@ -188,8 +188,8 @@ def test_every_step_chooses_the_best_known_gain_or_a_tie_with_it(small_model, sm
 
 def test_plan_with_costs_refines_its_first_step_too(small_model, small_data):
     actions = {"a": ["m2"], "b": ["m2"], "c": ["m5"]}
-    ap = ActivePerception(small_model, actions, n_samples=K)
-    cache = ap.cache(3)
+    ap = ActivePerception(small_model, actions, settings=RecognitionSettings(n_samples=K))
+    cache = ap.caches(3)[0]
     cache.add(_obs(small_data, 9))
     res, single, _ = plan(ap, {}, cache=cache, random_state=1, method="greedy", costs={"a": 1.0, "b": 1.0, "c": 1.0})
     assert res.ties[0][:2] == ("a", "b") and res.sequence[0] == "a"
@@ -201,10 +201,10 @@ def test_plan_with_costs_refines_its_first_step_too(small_model, small_data):
 def test_indifference_ties_close_gains_without_more_draws(small_model, small_data):
     import dataclasses
 
-    ap = ActivePerception(small_model, n_samples=K)
+    ap = ActivePerception(small_model, settings=RecognitionSettings(n_samples=K))
     acts = ["m5", "m4", "m3", "m2"]  # m3 is best for the CLEAR objects: the order puts it third
     for j in CLEAR:
-        cache = ap.cache(1)
+        cache = ap.caches(1)[0]
         cache.add(_obs(small_data, j))
         d0 = ap.decide(cache, acts, DECISION_MC)
         zero = ap.decide(cache, acts, dataclasses.replace(DECISION_MC, indifference=0.0))

@@ -5,13 +5,11 @@ import math
 import numpy as np
 import pytest
 
-from mhdp.active import ActivePerception, set_code
+from mhdp.active import ActivePerception, ModelPerception, RecognitionSettings, set_code
 from mhdp.decision import DECISION_MC
-from mhdp.ensemble import EnsembleObjective, check_ensemble, decide_ensemble, ensemble_seeds, fit_ensemble
+from mhdp.ensemble import check_ensemble, ensemble_seeds, fit_ensemble
 from mhdp.errors import InputError
 from mhdp.model import MHDP
-from mhdp.objectives import AdaptiveObjective
-from mhdp.selection import Engine
 from mhdp.session import Session
 
 OBJ = 9
@@ -59,8 +57,8 @@ def test_ensemble_seeds():
 
 def test_an_ensemble_of_one_is_the_single_model(small_model, small_data):
     full, v = first_view(small_data)
-    a = Session(small_model, v, n_samples=K, random_state=5)
-    b = Session([small_model], v, n_samples=K, random_state=5)
+    a = Session(small_model, v, settings=RecognitionSettings(n_samples=K), random_state=5)
+    b = Session([small_model], v, settings=RecognitionSettings(n_samples=K), random_state=5)
     for _ in range(2):
         sa, sb = a.suggest(), b.suggest()
         assert sa == sb
@@ -70,36 +68,12 @@ def test_an_ensemble_of_one_is_the_single_model(small_model, small_data):
     assert a.to_json() == b.to_json()
 
 
-def test_ensemble_machinery_with_one_model_matches_the_single_path(small_model, small_data):
-    """EnsembleObjective and decide_ensemble over one model reproduce AdaptiveObjective and ActivePerception.decide."""
-    _, v = first_view(small_data)
-
-    def objective(seed):
-        ap = ActivePerception(small_model, n_samples=K)
-        cache = ap.cache(seed)
-        cache.add(v)
-        return AdaptiveObjective(ap, list(v), None, random_state=np.random.default_rng([seed, 17]), mc=DECISION_MC,
-                                 cache=cache)
-
-    single, ens = objective(5), EnsembleObjective([objective(5)])
-    da = Engine(single, "greedy").next_decision()
-    db = Engine(ens, "greedy").next_decision()
-    assert (da.action, da.gain, da.known, da.errors, da.tied) == (db.action, db.gain, db.known, db.errors, db.tied)
-    assert len(single.decisions) == len(ens.decisions) == 1
-    assert single.decisions[0] == ens.decisions[0]
-    assert max(single.decisions[0].draws.values()) > 1  # the near-tie path was exercised
-    # decide_ensemble on one model from scratch (no draw 0 given) is ActivePerception.decide
-    o1, o2 = objective(11), objective(11)
-    acts = list(o1.actions)
-    assert o1.ap.decide(o1.cache, acts, DECISION_MC) == decide_ensemble([o2.ap], [o2.cache], acts, DECISION_MC)
-
-
 def test_gains_are_the_mean_over_the_models(models, small_data):
     _, v = first_view(small_data)
-    s = Session(models, v, n_samples=K, random_state=5, mc=None)
+    s = Session(models, v, settings=RecognitionSettings(n_samples=K), random_state=5, mc=None)
     assert s.seeds == tuple(ensemble_seeds(2, 5)) and s.models == tuple(models) and s.model is models[0]
     sug = s.suggest()
-    per = [Session(m, v, n_samples=K, random_state=seed, mc=None).suggest() for m, seed in zip(models, s.seeds)]
+    per = [Session(m, v, settings=RecognitionSettings(n_samples=K), random_state=seed, mc=None).suggest() for m, seed in zip(models, s.seeds)]
     for a, est in sug.gains.items():
         vals = [p.gains[a].value for p in per]
         ses = [p.gains[a].stderr for p in per]
@@ -117,7 +91,7 @@ def test_refined_decisions_average_every_draw_of_every_model(models, small_data)
     found = None
     for j in range(small_data.n_objects):
         _, v = first_view(small_data, j)
-        s = Session(models, v, n_samples=K, random_state=3)
+        s = Session(models, v, settings=RecognitionSettings(n_samples=K), random_state=3)
         s.suggest()
         d = s._objective.decisions[0]
         if max(d.draws.values()) > 1:
@@ -125,7 +99,7 @@ def test_refined_decisions_average_every_draw_of_every_model(models, small_data)
             break
     assert found is not None, "no object of the small problem had a near-tie"
     v, s, d = found
-    singles = [Session(m, v, n_samples=K, random_state=seed, mc=None).suggest() for m, seed in zip(models, s.seeds)]
+    singles = [Session(m, v, settings=RecognitionSettings(n_samples=K), random_state=seed, mc=None).suggest() for m, seed in zip(models, s.seeds)]
     mods = frozenset(v)
     for a, n in d.draws.items():
         per_draw = []
@@ -135,7 +109,7 @@ def test_refined_decisions_average_every_draw_of_every_model(models, small_data)
                 if r == 0:
                     vals.append(singles[c].gains[a].value)
                     continue
-                ap = ActivePerception(m, n_samples=K)
+                ap = ModelPerception(m, settings=RecognitionSettings(n_samples=K))
                 cache = ap.cache(seed)
                 cache.add(v)
                 rng = np.random.default_rng([seed, 1 + set_code(m.modalities_, mods), r,
@@ -149,11 +123,11 @@ def test_refined_decisions_average_every_draw_of_every_model(models, small_data)
 
 def test_observations_reach_every_model(models, small_data):
     full, v = first_view(small_data)
-    s = Session(models, v, n_samples=K, random_state=5, method="lazy")
+    s = Session(models, v, settings=RecognitionSettings(n_samples=K), random_state=5, method="lazy")
     sug = s.suggest()
     s.observe(sug.action, {m: full[m] for m in s.actions[sug.action]})
     for c, (m, seed) in enumerate(zip(models, s.seeds)):
-        t = Session(m, v, n_samples=K, random_state=seed, method="lazy")
+        t = Session(m, v, settings=RecognitionSettings(n_samples=K), random_state=seed, method="lazy")
         t.suggest()
         t.observe(sug.action, {k: full[k] for k in t.actions[sug.action]})
         np.testing.assert_array_equal(s.posteriors[c], t.posterior)
@@ -171,9 +145,9 @@ def test_observations_reach_every_model(models, small_data):
 
 def test_the_same_seed_gives_the_same_ensemble_session(models, small_data):
     _, v = first_view(small_data)
-    a = Session(models, v, n_samples=K, random_state=8).suggest()
-    b = Session(models, v, n_samples=K, random_state=8).suggest()
-    c = Session(models, v, n_samples=K, random_state=9).suggest()
+    a = Session(models, v, settings=RecognitionSettings(n_samples=K), random_state=8).suggest()
+    b = Session(models, v, settings=RecognitionSettings(n_samples=K), random_state=8).suggest()
+    c = Session(models, v, settings=RecognitionSettings(n_samples=K), random_state=9).suggest()
     assert a == b and a.gains != c.gains
 
 
@@ -181,17 +155,17 @@ def test_mismatched_models_raise(models, small_data):
     _, v = first_view(small_data)
     fewer = MHDP(n_iter=5, split_merge=0, random_state=0).fit(small_data.subset(modalities=["m1", "m2", "m3"]))
     with pytest.raises(InputError, match="model 1 of the ensemble has modalities"):
-        Session([models[0], fewer], v, n_samples=K)
+        Session([models[0], fewer], v, settings=RecognitionSettings(n_samples=K))
     with pytest.raises(InputError, match="modalities"):
         check_ensemble([models[0], fewer])
     with pytest.raises(InputError, match="at least one"):
-        Session([], v, n_samples=K)
+        Session([], v, settings=RecognitionSettings(n_samples=K))
     with pytest.raises(InputError, match="not an MHDP"):
         check_ensemble([models[0], "model"])
     with pytest.raises(InputError, match="one recognition cache per model"):
-        Session(models, ["m1"], n_samples=K, cache=ActivePerception(models[0], n_samples=K).cache(0))
+        Session(models, ["m1"], settings=RecognitionSettings(n_samples=K), cache=ModelPerception(models[0], settings=RecognitionSettings(n_samples=K)).cache(0))
     with pytest.raises(InputError, match="cache 1 is not one of model 1"):
-        Session(models, ["m1"], n_samples=K, cache=[ActivePerception(models[0], n_samples=K).cache(c) for c in range(2)])
+        Session(models, ["m1"], settings=RecognitionSettings(n_samples=K), cache=[ModelPerception(models[0], settings=RecognitionSettings(n_samples=K)).cache(c) for c in range(2)])
 
 
 # ---------------------------------------------------------------------------
@@ -199,7 +173,7 @@ def test_mismatched_models_raise(models, small_data):
 # ---------------------------------------------------------------------------
 
 EVAL_OBJECTS = [2, OBJ]
-EVAL_KW = dict(n_samples=200, objects=EVAL_OBJECTS, random_state=4)
+EVAL_KW = dict(settings=RecognitionSettings(n_samples=200), objects=EVAL_OBJECTS, random_state=4)
 
 
 def _doc(res):
@@ -233,7 +207,7 @@ def test_evaluate_decides_as_an_ensemble_session(models, small_data, ensemble_ev
     for oi, j in enumerate(EVAL_OBJECTS):
         full = small_data.observation(j)
         for method in ("greedy", "lazy"):
-            s = Session(models, {"m1": full["m1"]}, method=method, n_samples=200, random_state=r.object_seeds[0][oi])
+            s = Session(models, {"m1": full["m1"]}, method=method, settings=RecognitionSettings(n_samples=200), random_state=r.object_seeds[0][oi])
             seq = []
             while (sug := s.suggest()).action is not None:
                 s.observe(sug.action, {m: full[m] for m in s.actions[sug.action]})
@@ -282,13 +256,13 @@ def test_evaluate_ensemble_label_posterior_is_the_averaged_one(models, small_dat
     from mhdp.protocol import evaluate
 
     objects = [0, 4, 10, 33, 50, 61]
-    r = evaluate(models, small_data, ["m1"], ["greedy"], n_samples=200, objects=objects, random_state=1,
+    r = evaluate(models, small_data, ["m1"], ["greedy"], settings=RecognitionSettings(n_samples=200), objects=objects, random_state=1,
                  reference="label-posterior", mc=None)
     values = label_table(models[0]).labels
     mismatch = 0
     for oi, j in enumerate(objects):
         full = small_data.observation(j)
-        s = Session(models, {"m1": full["m1"]}, n_samples=200, random_state=r.object_seeds[0][oi], mc=None)
+        s = Session(models, {"m1": full["m1"]}, settings=RecognitionSettings(n_samples=200), random_state=r.object_seeds[0][oi], mc=None)
         want = []
         while True:
             lp = s.label_posterior
@@ -309,24 +283,25 @@ def test_evaluate_refuses_mismatched_ensembles(models, small_data):
 
     fewer = MHDP(n_iter=5, split_merge=0, random_state=0).fit(small_data.subset(modalities=["m1", "m2", "m3"]))
     with pytest.raises(InputError, match="model 1 of the ensemble has modalities"):
-        evaluate([models[0], fewer], small_data, ["m1"], ["greedy"], n_samples=100, objects=[0])
+        evaluate([models[0], fewer], small_data, ["m1"], ["greedy"], settings=RecognitionSettings(n_samples=100), objects=[0])
     with pytest.raises(InputError, match="at least one"):
-        evaluate([], small_data, ["m1"], ["greedy"], n_samples=100, objects=[0])
+        evaluate([], small_data, ["m1"], ["greedy"], settings=RecognitionSettings(n_samples=100), objects=[0])
 
 
 # ---------------------------------------------------------------------------
-# Planning several actions over an ensemble (mhdp.session.plan(aps, ...), EnsemblePlanObjective)
+# Planning several actions over an ensemble (mhdp.session.plan(ActivePerception(models), ...))
 # ---------------------------------------------------------------------------
 
 CAND = ["m2", "m3", "m4", "m5"]
+SETTINGS = RecognitionSettings(n_samples=K)
 
 
 def _plan_parts(models, v, seed=0):
-    aps = [ActivePerception(m, n_samples=K) for m in models]
-    caches = [ap.cache(s) for ap, s in zip(aps, ensemble_seeds(len(models), seed))]
+    ap = ActivePerception(models, settings=SETTINGS)
+    caches = ap.caches(seed)
     for c in caches:
         c.add(v)
-    return aps, caches
+    return ap, caches
 
 
 def _same_plan(a, b):
@@ -342,48 +317,24 @@ def test_plan_on_an_ensemble_of_one_is_plan(small_model, small_data, method):
     from mhdp.session import plan
 
     _, v = first_view(small_data)
-    ap = ActivePerception(small_model, n_samples=K)
-    _same_plan(plan([ap], v, 3, method, random_state=4), plan(ap, v, 3, method, random_state=4))
+    one = ActivePerception([small_model], settings=SETTINGS)
+    ap = ActivePerception(small_model, settings=SETTINGS)
+    _same_plan(plan(one, v, 3, method, random_state=4), plan(ap, v, 3, method, random_state=4))
     (ca,), (cb,) = _plan_parts([small_model], v, 2)[1], _plan_parts([small_model], v, 2)[1]
-    _same_plan(plan([ap], v, 3, method, random_state=4, cache=[ca]), plan(ap, v, 3, method, random_state=4, cache=cb))
-
-
-def test_ensemble_plan_objective_of_one_is_the_plan_objective(small_model, small_data):
-    """The wrapper itself (values, errors, the refined first step through decide_ensemble) over one model."""
-    from mhdp.ensemble import EnsemblePlanObjective
-    from mhdp.objectives import PlanObjective
-    from mhdp.selection import select
-
-    for j in range(small_data.n_objects):
-        _, v = first_view(small_data, j)
-        (ap,), (cache,) = _plan_parts([small_model], v, j)
-        po = PlanObjective(ap, cache(cache.observed), CAND, random_state=1, cache=cache, mc=DECISION_MC)
-        ra = select(po, "lazy", 3)
-        if po.decided is not None and max(po.decided.draws.values()) > 1:
-            break
-    else:
-        pytest.fail("no object of the small problem had a near-tie to refine")
-    (ap,), (cache,) = _plan_parts([small_model], v, j)
-    ens = EnsemblePlanObjective([PlanObjective(ap, cache(cache.observed), CAND, random_state=1, cache=cache, mc=DECISION_MC)])
-    rb = select(ens, "lazy", 3)
-    assert ra.sequence == rb.sequence and ra.gains == rb.gains and ra.ties == rb.ties
-    assert ens.decided.estimates == po.decided.estimates and ens.decided.draws == po.decided.draws
-    assert ens.errors == po.errors
+    _same_plan(plan(one, v, 3, method, random_state=4, cache=[ca]), plan(ap, v, 3, method, random_state=4, cache=cb))
 
 
 def test_ensemble_plan_values_are_the_mean_of_the_models_values(models, small_data):
     import itertools
 
-    from mhdp.ensemble import EnsemblePlanObjective
     from mhdp.objectives import PlanObjective
 
     _, v = first_view(small_data)
-    aps, caches = _plan_parts(models, v, 3)
-
-    def objectives():
-        return [PlanObjective(ap, c(c.observed), CAND, random_state=10 + i) for i, (ap, c) in enumerate(zip(aps, caches))]
-
-    ens, twins = EnsemblePlanObjective(objectives()), objectives()
+    ap, caches = _plan_parts(models, v, 3)
+    ens = PlanObjective(ap, [c(c.observed) for c in caches], CAND, random_state=np.random.default_rng(10))
+    rng = np.random.default_rng(10)  # the seeds of the models' parts are drawn in model order
+    twins = [PlanObjective(ActivePerception(m, settings=SETTINGS), c(c.observed), CAND, random_state=rng)
+             for m, c in zip(models, caches)]
     for L in range(1, len(CAND) + 1):
         for A in itertools.combinations(CAND, L):
             vals = [t.value(A) for t in twins]
@@ -395,15 +346,16 @@ def test_ensemble_plan_values_are_the_mean_of_the_models_values(models, small_da
 
 
 def test_plan_on_an_ensemble_follows_the_averaged_marginal_gains(models, small_data):
-    """Greedy over plan(aps, ...) (mc=None): each step the best mean marginal gain, from the documented seeds."""
+    """Greedy over plan(ActivePerception(models), ...) (mc=None): each step the best mean marginal gain, from the documented seeds."""
     from mhdp.session import plan
     from mhdp.objectives import PlanObjective
 
     _, v = first_view(small_data)
-    aps, caches = _plan_parts(models, v, 3)
-    res, single, rec = plan(aps, v, 3, "greedy", random_state=5, cache=caches, mc=None)
-    rng = np.random.default_rng(5)  # the objectives draw their seeds from random_state in model order
-    twins = [PlanObjective(ap, c(c.observed), CAND, random_state=rng) for ap, c in zip(aps, caches)]
+    ap, caches = _plan_parts(models, v, 3)
+    res, single, rec = plan(ap, v, 3, "greedy", random_state=5, cache=caches, mc=None)
+    rng = np.random.default_rng(5)  # the objective draws its models' seeds from random_state in model order
+    twins = [PlanObjective(ActivePerception(m, settings=SETTINGS), c(c.observed), CAND, random_state=rng)
+             for m, c in zip(models, caches)]
 
     def mean(A):
         return sum(t.value(A) for t in twins) / len(twins)
@@ -426,16 +378,15 @@ def test_plan_on_an_ensemble_refines_the_first_action_by_the_averaged_gains(mode
 
     for j in range(small_data.n_objects):
         _, v = first_view(small_data, j)
-        aps, caches = _plan_parts(models, v, j)
-        res, single, _ = plan(aps, v, 2, "lazy", random_state=j, cache=caches)
-        twin_aps, twin_caches = _plan_parts(models, v, j)
-        # draw 0 from the plan's own estimates (the objectives' seeds), the others from the documented draws
-        rng = np.random.default_rng(j)
-        twins = [PlanObjective(ap, c(c.observed), CAND, random_state=rng, cache=c) for ap, c in zip(twin_aps, twin_caches)]
-        for t in twins:
-            for a in CAND:
-                t.value([a])
-        d = decide_ensemble(twin_aps, twin_caches, CAND, DECISION_MC, first=[dict(t._terms) for t in twins])
+        ap, caches = _plan_parts(models, v, j)
+        res, single, _ = plan(ap, v, 2, "lazy", random_state=j, cache=caches)
+        twin_ap, twin_caches = _plan_parts(models, v, j)
+        # draw 0 from the plan's own estimates (the objective's seeds), the others from the documented draws
+        twin = PlanObjective(twin_ap, [c(c.observed) for c in twin_caches], CAND, random_state=np.random.default_rng(j),
+                             caches=twin_caches)
+        for a in CAND:
+            twin.value([a])
+        d = twin_ap.decide(twin_caches, CAND, DECISION_MC, first=[dict(t) for t in twin._terms])
         if max(d.draws.values()) > 1:
             break
     else:
@@ -446,22 +397,16 @@ def test_plan_on_an_ensemble_refines_the_first_action_by_the_averaged_gains(mode
 
 def test_plan_refuses_mismatched_ensembles(models, small_data):
     from mhdp.session import plan
-
-    _, v = first_view(small_data)
-    aps, caches = _plan_parts(models, v)
-    with pytest.raises(InputError, match="one recognition cache per model"):
-        plan(aps, v, 2, cache=caches[:1])
-    with pytest.raises(InputError, match="one recognition cache per model"):
-        plan(aps, v, 2, cache=caches[::-1])
-    with pytest.raises(InputError, match="other actions"):
-        plan([aps[0], ActivePerception(models[1], {"a": ["m2", "m3"], "b": ["m4"]}, n_samples=K)], v, 2)
-    with pytest.raises(InputError, match="not an MHDP"):
-        plan([aps[0], "ap"], v, 2)
-    from mhdp.ensemble import EnsemblePlanObjective
     from mhdp.objectives import PlanObjective
 
+    _, v = first_view(small_data)
+    ap, caches = _plan_parts(models, v)
+    with pytest.raises(InputError, match="one recognition cache per model"):
+        plan(ap, v, 2, cache=caches[:1])
+    with pytest.raises(InputError, match="one recognition cache per model"):
+        plan(ap, v, 2, cache=caches[::-1])
+    with pytest.raises(InputError, match="not an MHDP"):
+        plan([models[0], "ap"], v, 2)
     recs = [c(c.observed) for c in caches]
-    with pytest.raises(InputError, match="other candidate actions"):
-        EnsemblePlanObjective([PlanObjective(aps[0], recs[0], CAND), PlanObjective(aps[1], recs[1], CAND[:2])])
-    with pytest.raises(InputError, match="at least one"):
-        EnsemblePlanObjective([])
+    with pytest.raises(InputError, match="one recognition per model"):
+        PlanObjective(ap, recs[:1], CAND)

@@ -14,7 +14,7 @@ import mhdp.envs  # noqa: E402,F401
 from mhdp.data import Dataset  # noqa: E402
 from mhdp.envs import ENV_ID, ActivePerceptionEnv, FixedOrderPolicy, GreedyIGPolicy, PosteriorPrediction, RandomPolicy, run_episode  # noqa: E402
 from mhdp.envs.active_perception import reference_categories  # noqa: E402
-from mhdp.active import kl_divergence  # noqa: E402
+from mhdp.active import RecognitionSettings, kl_divergence  # noqa: E402
 from mhdp.errors import InputError  # noqa: E402
 
 K = 200  # posterior samples: enough for the mechanics tested here
@@ -29,8 +29,8 @@ def small(fitted_synthetic, synthetic_small):
 def make(small, **kw):
     model, test = small
     kw.setdefault("initial", ["m1"])
-    kw.setdefault("n_samples", K)
-    return gym.make(ENV_ID, model=model, dataset=test, **kw)
+    kw.setdefault("settings", RecognitionSettings(n_samples=K))
+    return gym.make(ENV_ID, perceiver=model, dataset=test, **kw)
 
 
 def test_registered_and_spaces(small):
@@ -145,8 +145,8 @@ def test_reference_by_labels(small):
     unlabelled = Dataset(test.modalities, test.counts, test.object_ids, None)
     assert reference_categories(model, unlabelled, None) is None
     with pytest.raises(InputError, match="reference"):
-        gym.make(ENV_ID, model=model, dataset=unlabelled, initial=["m1"], reward="accuracy", n_samples=K)
-    env = gym.make(ENV_ID, model=model, dataset=test, initial=["m1"], reward="accuracy", n_samples=K,
+        gym.make(ENV_ID, perceiver=model, dataset=unlabelled, initial=["m1"], reward="accuracy", settings=RecognitionSettings(n_samples=K))
+    env = gym.make(ENV_ID, perceiver=model, dataset=test, initial=["m1"], reward="accuracy", settings=RecognitionSettings(n_samples=K),
                    train_labels=full.labels)
     _, info = env.reset(seed=0, options={"object": 1})
     assert info["reference"] == ref[1]
@@ -220,8 +220,8 @@ def test_bad_arguments(small):
     model, test = small
     for kw, match in [({"reward": "x"}, "reward"), ({"observation": "x"}, "observation"),
                       ({"initial": ["nope"]}, "initial"), ({"costs": {"m1": 1.0}}, "costs"),
-                      ({"n_samples": 0}, "n_samples"), ({"cost_weight": -1}, "cost_weight"),
-                      ({"max_steps": 0}, "max_steps"), ({"session_options": {"n_samples": 3}}, "session_options")]:
+                      ({"settings": {"n_samples": K}}, "settings"), ({"cost_weight": -1}, "cost_weight"),
+                      ({"max_steps": 0}, "max_steps"), ({"session_options": {"settings": RecognitionSettings(n_samples=3)}}, "session_options")]:
         with pytest.raises(InputError, match=match):
             make(small, **kw)
     env = make(small)

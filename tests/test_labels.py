@@ -7,7 +7,7 @@ import pytest
 from scipy.special import logsumexp
 from scipy.stats import multinomial
 
-from mhdp.active import ActivePerception
+from mhdp.active import ModelPerception, RecognitionSettings
 from mhdp.errors import InputError
 from mhdp.infogain import (_prepare, exact_information_gain, exact_label_information_gain, information_gain,
                            label_information_gain)
@@ -151,7 +151,7 @@ def test_label_posterior_of_training_objects_follows_their_categories(small_mode
     # recognising a training object (all modalities) recovers its training category, and the label posterior
     # then names the label that category holds most of; 17 categories for 21 classes bound the accuracy by 0.76
     t = label_table(small_model)
-    ap = ActivePerception(small_model, n_samples=200, random_state=0)
+    ap = ModelPerception(small_model, settings=RecognitionSettings(n_samples=200), random_state=0)
     js = range(0, small_data.n_objects, 3)
     pred = [t.predict(ap.recognize(small_data.observation(j), random_state=j)) for j in js]
     by_category = [t.labels[np.argmax(t.prob[small_model.training_argmax_[j]])] for j in js]
@@ -170,17 +170,17 @@ def test_label_table_errors(small_model):
 
 def test_active_perception_label_target(small_model, small_data):
     obs = small_data.observation(0, ["m1"])
-    ap = ActivePerception(small_model, n_samples=400, random_state=0, target="labels")
+    ap = ModelPerception(small_model, settings=RecognitionSettings(n_samples=400, target="labels"), random_state=0)
     rec = ap.recognize(obs, random_state=1)
     got = ap.set_gain(rec, ["m2"], random_state=3)
     em = [small_model.emissions_["m2"]]
     want = label_information_gain(rec.samples, ap.label_table.prob, em, [ap.features["m2"]], n_samples=None,
                                   random_state=3, n_batches=5 * rec.n_chains)
     assert got == want
-    cat = ActivePerception(small_model, n_samples=400, random_state=0).set_gain(rec, ["m2"], random_state=3)
+    cat = ModelPerception(small_model, settings=RecognitionSettings(n_samples=400), random_state=0).set_gain(rec, ["m2"], random_state=3)
     assert got.value <= cat.value + 3 * np.hypot(got.stderr, cat.stderr)
     with pytest.raises(InputError, match="target"):
-        ActivePerception(small_model, target="label")
+        ModelPerception(small_model, settings=RecognitionSettings(target="label"))
 
 
 def test_label_target_needs_labels(small_model):
@@ -189,7 +189,7 @@ def test_label_target_needs_labels(small_model):
     m = copy.copy(small_model)
     m.training_labels_ = None
     with pytest.raises(InputError, match="labels.csv"):
-        ActivePerception(m, target="labels")
+        ModelPerception(m, settings=RecognitionSettings(target="labels"))
 
 
 def test_label_target_through_session_and_evaluate(small_model, small_data):
@@ -197,17 +197,17 @@ def test_label_target_through_session_and_evaluate(small_model, small_data):
     from mhdp.session import Session
 
     obs = small_data.observation(5, ["m1"])
-    lab = Session(small_model, obs, n_samples=400, random_state=2, target="labels", mc=None).suggest()
-    cat = Session(small_model, obs, n_samples=400, random_state=2, mc=None).suggest()
+    lab = Session(small_model, obs, settings=RecognitionSettings(n_samples=400, target="labels"), random_state=2, mc=None).suggest()
+    cat = Session(small_model, obs, settings=RecognitionSettings(n_samples=400), random_state=2, mc=None).suggest()
     for a in cat.gains:  # 21 labels seen through 17 categories: less to learn about the label than the category
         assert lab.gains[a].value < cat.gains[a].value
-    s = Session(small_model, obs, n_samples=200, random_state=2, target="labels", mc=None)
+    s = Session(small_model, obs, settings=RecognitionSettings(n_samples=200, target="labels"), random_state=2, mc=None)
     s.suggest()
     back = Session.from_json(small_model, s.to_json())
-    assert back._ap.target == "labels"
+    assert back.perceiver.settings.target == "labels"
     assert {a: e.value for a, e in back.suggest().gains.items()} == {a: e.value for a, e in s.suggest().gains.items()}
-    r1 = evaluate(small_model, small_data, ["m1"], ["greedy"], n_samples=200, objects=[0, 7], target="labels", mc=None)
-    r0 = evaluate(small_model, small_data, ["m1"], ["greedy"], n_samples=200, objects=[0, 7], mc=None)
+    r1 = evaluate(small_model, small_data, ["m1"], ["greedy"], settings=RecognitionSettings(n_samples=200, target="labels"), objects=[0, 7], mc=None)
+    r0 = evaluate(small_model, small_data, ["m1"], ["greedy"], settings=RecognitionSettings(n_samples=200), objects=[0, 7], mc=None)
     for g1, g0 in zip(r1["greedy"].gains, r0["greedy"].gains):  # the first step's gains, per object
         assert all(g1[0][a] < g0[0][a] for a in g0[0])
 
@@ -233,13 +233,13 @@ def test_session_label_posterior(small_model, small_data):
     from mhdp.session import Session
 
     obs = small_data.observation(9)
-    s = Session(small_model, obs, n_samples=200, random_state=0, mc=None)
+    s = Session(small_model, obs, settings=RecognitionSettings(n_samples=200), random_state=0, mc=None)
     lp = s.label_posterior
     table = label_table(small_model)
     assert list(lp) == list(table.labels) and sum(lp.values()) == pytest.approx(1.0)
     assert np.allclose(list(lp.values()), table.posterior(s.recognition))
     models = fit_ensemble(small_data, 2, random_state=0, n_iter=30, split_merge=0)
-    e = Session(models, obs, n_samples=200, random_state=0, mc=None)
+    e = Session(models, obs, settings=RecognitionSettings(n_samples=200), random_state=0, mc=None)
     each = [label_table(m).posterior(p) for m, p in zip(models, e.posteriors)]
     assert np.allclose(list(e.label_posterior.values()), np.mean(each, axis=0))
 

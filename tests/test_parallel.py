@@ -18,13 +18,14 @@ import numpy as np
 import pytest
 
 from mhdp import _parallel
+from mhdp.active import RecognitionSettings
 from mhdp.errors import InputError
 from mhdp.protocol import evaluate
 
 ROOT = Path(__file__).resolve().parents[1]
 OBJECTS = [0, 5, 11, 20, 33, 50]
 METHODS = ["greedy", "lazy", "random", "best"]
-KW = dict(n_samples=200, objects=OBJECTS, seeds=2, random_state=7)
+KW = dict(settings=RecognitionSettings(n_samples=200), objects=OBJECTS, seeds=2, random_state=7)
 
 
 def _doc(res):
@@ -55,7 +56,7 @@ def test_processes_identical_to_serial(small_model, small_data, serial):
 def test_processes_identical_with_costs_and_adaptive_mc(small_model, small_data):
     from mhdp.decision import AdaptiveMC
 
-    kw = dict(n_samples=300, objects=OBJECTS[:4], random_state=1, costs={"m2": 3.0, "m3": 1.0, "m4": 2.0, "m5": 1.0},
+    kw = dict(settings=RecognitionSettings(n_samples=300), objects=OBJECTS[:4], random_state=1, costs={"m2": 3.0, "m3": 1.0, "m4": 2.0, "m5": 1.0},
               time_budget=5.0, mc=AdaptiveMC(target_se=0.05, k_min=50))
     a = evaluate(small_model, small_data, ["m1"], ["greedy", "lazy"], **kw)
     b = evaluate(small_model, small_data, ["m1"], ["greedy", "lazy"], workers=3, threads=1, **kw)
@@ -86,16 +87,16 @@ def test_bad_object_error_names_it_from_a_worker(small_model, small_data):
     data = Dataset(small_data.modalities, counts, small_data.object_ids[:3])
     for w in (1, 2):
         with pytest.raises(InputError, match=repr(small_data.object_ids[1])):
-            evaluate(small_model, data, ["m1"], ["random"], n_samples=100, workers=w, reference=[0, 0, 0])
+            evaluate(small_model, data, ["m1"], ["random"], settings=RecognitionSettings(n_samples=100), workers=w, reference=[0, 0, 0])
 
 
 def test_execution_options_are_checked(small_model, small_data):
     with pytest.raises(InputError, match="backend"):
-        evaluate(small_model, small_data, ["m1"], ["random"], n_samples=100, objects=[0], backend="mpi")
+        evaluate(small_model, small_data, ["m1"], ["random"], settings=RecognitionSettings(n_samples=100), objects=[0], backend="mpi")
     with pytest.raises(InputError, match="workers"):
-        evaluate(small_model, small_data, ["m1"], ["random"], n_samples=100, objects=[0], workers=0)
+        evaluate(small_model, small_data, ["m1"], ["random"], settings=RecognitionSettings(n_samples=100), objects=[0], workers=0)
     with pytest.raises(InputError, match="workers=None"):
-        evaluate(small_model, small_data, ["m1"], ["random"], n_samples=100, objects=[0], workers=None)
+        evaluate(small_model, small_data, ["m1"], ["random"], settings=RecognitionSettings(n_samples=100), objects=[0], workers=None)
 
 
 def test_default_threads_share_the_cores():
@@ -109,13 +110,14 @@ def test_default_threads_share_the_cores():
 _CTRL_C_SCRIPT = """
 import sys, time
 from mhdp.datasets import synthetic
+from mhdp.active import RecognitionSettings
 from mhdp.model import MHDP
 from mhdp.protocol import evaluate
 data = synthetic(n_modalities=5, n_bins=8, n_features=30, random_state=3)
 model = MHDP(n_iter=20, random_state=0).fit(data)
 print("start", flush=True)
 try:
-    evaluate(model, data, ["m1"], ["greedy"], n_samples=2000, seeds=50, workers=2, backend=sys.argv[1])
+    evaluate(model, data, ["m1"], ["greedy"], settings=RecognitionSettings(n_samples=2000), seeds=50, workers=2, backend=sys.argv[1])
 except KeyboardInterrupt:
     print("interrupted", flush=True)
     sys.exit(130)
@@ -185,7 +187,7 @@ def test_ray_identical_to_serial_even_when_a_worker_dies(small_model, small_data
 def test_ray_missing_is_a_clear_error(small_model, small_data, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # as if not installed
     with pytest.raises(InputError, match="pip install"):
-        evaluate(small_model, small_data, ["m1"], ["random"], n_samples=100, objects=[0], backend="ray", workers=1)
+        evaluate(small_model, small_data, ["m1"], ["random"], settings=RecognitionSettings(n_samples=100), objects=[0], backend="ray", workers=1)
 
 
 # --------------------------------------------------------------------------- CLI and experiments

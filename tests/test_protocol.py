@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from mhdp.active import ActivePerception, kl_divergence
+from mhdp.active import ModelPerception, RecognitionSettings, kl_divergence
 from mhdp.decision import AdaptiveMC
 from mhdp.data import Dataset
 from mhdp.errors import InputError
@@ -18,7 +18,7 @@ OBJECTS = list(range(0, 63, 7))  # pure and mixed objects
 @pytest.fixture(scope="module")
 def all_methods(small_model, small_data):
     return evaluate(small_model, small_data, ["m1"], ["greedy", "lazy", "random", "best", "worst", "average"],
-                    n_samples=400, objects=OBJECTS, random_state=0)
+                    settings=RecognitionSettings(n_samples=400), objects=OBJECTS, random_state=0)
 
 
 def test_protocol_invariants(all_methods):
@@ -57,15 +57,15 @@ def test_greedy_beats_random_and_worst(all_methods):
 
 
 def test_same_seed_same_result(small_model, small_data):
-    a = evaluate(small_model, small_data, ["m1"], ["lazy"], n_samples=200, objects=[1, 2], random_state=3).to_json()
-    b = evaluate(small_model, small_data, ["m1"], ["lazy"], n_samples=200, objects=[1, 2], random_state=3).to_json()
+    a = evaluate(small_model, small_data, ["m1"], ["lazy"], settings=RecognitionSettings(n_samples=200), objects=[1, 2], random_state=3).to_json()
+    b = evaluate(small_model, small_data, ["m1"], ["lazy"], settings=RecognitionSettings(n_samples=200), objects=[1, 2], random_state=3).to_json()
     a.pop("wall"), b.pop("wall")
     assert a == b
 
 
 def test_time_budget_is_never_exceeded(small_model, small_data):
     costs = {"m2": 30.0, "m3": 30.0, "m4": 40.0, "m5": 20.0}
-    r = evaluate(small_model, small_data, ["m1"], ["greedy", "lazy", "random"], n_samples=300, costs=costs, time_budget=60.0,
+    r = evaluate(small_model, small_data, ["m1"], ["greedy", "lazy", "random"], settings=RecognitionSettings(n_samples=300), costs=costs, time_budget=60.0,
                  objects=OBJECTS[:5], random_state=0)
     for m in ("greedy", "lazy", "random"):
         for seq in r[m].sequences:
@@ -78,8 +78,8 @@ def test_time_budget_is_never_exceeded(small_model, small_data):
 def test_costs_reorder_by_gain_per_cost(small_model, small_data):
     """An action made very expensive waits until the cheap ones have (almost) nothing left to give."""
     costs = {"m2": 1000.0, "m3": 1.0, "m4": 1.0, "m5": 1.0}
-    r = evaluate(small_model, small_data, ["m1"], ["greedy"], n_samples=300, costs=costs, objects=OBJECTS[:4], random_state=0)
-    plain = evaluate(small_model, small_data, ["m1"], ["greedy"], n_samples=300, objects=OBJECTS[:4], random_state=0)
+    r = evaluate(small_model, small_data, ["m1"], ["greedy"], settings=RecognitionSettings(n_samples=300), costs=costs, objects=OBJECTS[:4], random_state=0)
+    plain = evaluate(small_model, small_data, ["m1"], ["greedy"], settings=RecognitionSettings(n_samples=300), objects=OBJECTS[:4], random_state=0)
     assert any(s[0] == "m2" for s in plain["greedy"].sequences)  # without costs it is often the best first action
     for seq, gains in zip(r["greedy"].sequences, r["greedy"].gains):
         assert "m2" not in seq[:2]
@@ -88,7 +88,7 @@ def test_costs_reorder_by_gain_per_cost(small_model, small_data):
 
 
 def test_stopping_rules(small_model, small_data):
-    r = evaluate(small_model, small_data, ["m1"], ["greedy"], n_samples=300, objects=OBJECTS, random_state=0)
+    r = evaluate(small_model, small_data, ["m1"], ["greedy"], settings=RecognitionSettings(n_samples=300), objects=OBJECTS, random_state=0)
     st = r["greedy"].stopping
     saved = [st["gain_below"][k]["actions_saved"] for k in sorted(st["gain_below"], key=float)]
     assert saved == sorted(saved)  # a higher threshold stops earlier
@@ -96,10 +96,10 @@ def test_stopping_rules(small_model, small_data):
     conf = [st["confidence_above"][k]["actions_saved"] for k in sorted(st["confidence_above"], key=float)]
     assert conf == sorted(conf, reverse=True)  # a stricter confidence stops later
     # the rules applied for real
-    r2 = evaluate(small_model, small_data, ["m1"], ["greedy", "lazy"], n_samples=300, objects=[0, 4], stop_gain_below=100.0,
+    r2 = evaluate(small_model, small_data, ["m1"], ["greedy", "lazy"], settings=RecognitionSettings(n_samples=300), objects=[0, 4], stop_gain_below=100.0,
                   random_state=0)
     assert all(len(s) == 0 for m in ("greedy", "lazy") for s in r2[m].sequences)
-    r3 = evaluate(small_model, small_data, ["m1"], ["random"], n_samples=300, objects=[0, 4], stop_confidence_above=1e-9,
+    r3 = evaluate(small_model, small_data, ["m1"], ["random"], settings=RecognitionSettings(n_samples=300), objects=[0, 4], stop_confidence_above=1e-9,
                   random_state=0)
     assert all(len(s) == 0 for s in r3["random"].sequences)
 
@@ -115,7 +115,7 @@ def test_joint_ig_beats_separate_modalities_on_bundled_actions():
         ds = bundled_actions(random_state=seed)
         m = MHDP(n_iter=150, random_state=seed, split_merge=0).fit(ds)  # the bundled experiment's setting
         for rule in kl1:
-            r = evaluate(m, ds, ["start"], ["greedy"], actions=ds.actions, n_samples=400, combine=rule, random_state=seed)
+            r = evaluate(m, ds, ["start"], ["greedy"], actions=ds.actions, settings=RecognitionSettings(n_samples=400), combine=rule, random_state=seed)
             kl1[rule].append(r["greedy"].kl[1])
             if rule == "sum":
                 tap_first.append(np.mean([s[0] == "tap" for s in r["greedy"].sequences]))
@@ -127,12 +127,12 @@ def test_joint_ig_beats_separate_modalities_on_bundled_actions():
 
 def test_adaptive_mc_agrees_and_uses_fewer_samples(small_model, small_data):
     r = compare_adaptive_mc(small_model, small_data, ["m1"], methods=("lazy",), mc=AdaptiveMC(target_se=0.02, k_min=200),
-                            n_samples=1600, objects=OBJECTS[:5], random_state=0)
+                            settings=RecognitionSettings(n_samples=1600), objects=OBJECTS[:5], random_state=0)
     e = r["lazy"]
     assert e["decisions"] == 15
     assert e["share_same_as_fixed"] >= 0.6
     assert e["mean_samples_per_evaluation"] < 1600
-    ev = evaluate(small_model, small_data, ["m1"], ["greedy"], n_samples=800, objects=[0, 1], mc=AdaptiveMC(0.05, k_min=100),
+    ev = evaluate(small_model, small_data, ["m1"], ["greedy"], settings=RecognitionSettings(n_samples=800), objects=[0, 1], mc=AdaptiveMC(0.05, k_min=100),
                   random_state=0)
     assert ev["greedy"].ig_samples_per_object < 10 * 800
 
@@ -144,7 +144,7 @@ def test_adaptive_mc_comparison_of_an_ensemble(small_model, small_data):
         return {k: ({x: y for x, y in v.items() if "seconds" not in x and "time" not in x} if isinstance(v, dict) else v)
                 for k, v in r.items() if k != "n_models"}
 
-    kw = dict(methods=("lazy",), mc=AdaptiveMC(target_se=0.02, k_min=200), n_samples=800, objects=OBJECTS[:3],
+    kw = dict(methods=("lazy",), mc=AdaptiveMC(target_se=0.02, k_min=200), settings=RecognitionSettings(n_samples=800), objects=OBJECTS[:3],
               random_state=0)
     one = compare_adaptive_mc(small_model, small_data, ["m1"], **kw)
     ens1 = compare_adaptive_mc([small_model], small_data, ["m1"], **kw)
@@ -161,7 +161,7 @@ def test_adaptive_mc_comparison_of_an_ensemble(small_model, small_data):
 
 
 def test_adaptive_mc_reaches_the_target_or_uses_everything(small_model, small_data):
-    ap = ActivePerception(small_model, n_samples=2000, random_state=0)
+    ap = ModelPerception(small_model, settings=RecognitionSettings(n_samples=2000), random_state=0)
     rec = ap.recognize(ap.prepare(small_data.observation(14, ["m1"]), 0), prepared=True)
     est = ap.adaptive_gain(rec, ["m3"], AdaptiveMC(target_se=0.05, k_min=200))
     assert est.stderr <= 0.05 or est.n_samples == 2000
@@ -195,13 +195,13 @@ def test_reference_categories_never_by_position(small_model, small_data):
 def test_missing_modality_is_never_revealed(small_model, small_data):
     """An object lacking a modality: its final state is what it has (KL 0 at the end), the others unchanged."""
     test = _test_set(small_data, [0, 1, 2], drop=(1, "m3"))
-    r = evaluate(small_model, test, ["m1"], ["greedy", "best"], n_samples=300, random_state=0)
+    r = evaluate(small_model, test, ["m1"], ["greedy", "best"], settings=RecognitionSettings(n_samples=300), random_state=0)
     assert "m3" not in r["greedy"].sequences[1] and len(r["greedy"].sequences[1]) == 3
     assert r["greedy"].kl_per_object[1][-1] == pytest.approx(0.0, abs=1e-12)
     assert r["best"].kl_per_object[1][-1] == pytest.approx(0.0, abs=1e-12)
     missing_start = _test_set(small_data, [0, 1], drop=(0, "m1"))
     with pytest.raises(InputError, match="object01.*no 'm1'"):
-        evaluate(small_model, missing_start, ["m1"], ["greedy"], n_samples=100)
+        evaluate(small_model, missing_start, ["m1"], ["greedy"], settings=RecognitionSettings(n_samples=100))
 
 
 @pytest.mark.parametrize("kwargs, needle", [
@@ -217,7 +217,7 @@ def test_missing_modality_is_never_revealed(small_model, small_data):
 ])
 def test_bad_protocol_arguments(small_model, small_data, kwargs, needle):
     with pytest.raises(InputError, match=needle):
-        evaluate(small_model, small_data, n_samples=100, objects=[0], **kwargs)
+        evaluate(small_model, small_data, settings=RecognitionSettings(n_samples=100), objects=[0], **kwargs)
 
 
 def test_labels_are_kept_and_map_test_labels_to_categories(small_model, small_data, tmp_path):
@@ -236,7 +236,7 @@ def test_labels_are_kept_and_map_test_labels_to_categories(small_model, small_da
     odd = Dataset(test.modalities, test.counts, test.object_ids, np.array([99, -1, 0]), source="t")
     ref, _ = reference_categories(loaded, odd, "labels")
     assert ref[0] == small_model.n_categories_ and ref[1] == -1  # unseen label -> not-yet-seen; no label -> never right
-    r = evaluate(loaded, test, ["m1"], ["greedy"], n_samples=200, random_state=0)
+    r = evaluate(loaded, test, ["m1"], ["greedy"], settings=RecognitionSettings(n_samples=200), random_state=0)
     assert r.reference_rule == "labels" and r.reference == reference_categories(loaded, test)[0].tolist()
 
 
@@ -250,14 +250,14 @@ def test_label_posterior_reference_scores_the_most_probable_label(small_model, s
     assert rule == "label-posterior" and list(table.labels[ref]) == list(small_data.labels[idx])
     odd = Dataset(test.modalities, test.counts, test.object_ids, np.array([99, -1, 0, 1, 2, 3]), source="t")
     assert list(reference_categories(small_model, odd, "label-posterior")[0][:2]) == [-1, -1]
-    r = evaluate(small_model, test, ["m1"], ["greedy", "random"], n_samples=200, random_state=0,
+    r = evaluate(small_model, test, ["m1"], ["greedy", "random"], settings=RecognitionSettings(n_samples=200), random_state=0,
                  reference="label-posterior", mc=None)
     # every action taken at the end: the accuracy is that of the full posterior's most probable label
     want = np.mean([np.argmax(np.asarray(p) @ table.prob) == k for p, k in zip(r.full_posterior, ref)])
     assert r["greedy"].accuracy[-1] == pytest.approx(want)
     assert r["random"].accuracy[-1] == pytest.approx(want)
     assert r.reference == ref.tolist() and "label-posterior" in r.to_text()
-    cat = evaluate(small_model, test, ["m1"], ["greedy"], n_samples=200, random_state=0, mc=None)
+    cat = evaluate(small_model, test, ["m1"], ["greedy"], settings=RecognitionSettings(n_samples=200), random_state=0, mc=None)
     assert cat["greedy"].kl == r["greedy"].kl  # the reference changes the score, never the decisions
 
 
@@ -281,7 +281,7 @@ def test_information_calibration_on_objects_that_follow_the_model():
 
     train, test = _halves(synthetic(n_pure=6, n_mixed=0, objects_per_class=20, n_modalities=4, random_state=0))
     model = MHDP(n_iter=100, random_state=0).fit(train)
-    r = information_calibration(model, test, ["m1"], n_samples=1000, random_state=0)
+    r = information_calibration(model, test, ["m1"], settings=RecognitionSettings(n_samples=1000), random_state=0)
     assert set(r["actions"]) == {"m2", "m3", "m4"} and len(r["objects"]) == test.n_objects
     for a, v in r["actions"].items():
         assert v["n"] == test.n_objects
@@ -298,8 +298,8 @@ def test_information_calibration_is_the_hand_computation(small_model, small_data
     from mhdp.diagnostics import information_calibration
 
     objs = [3, 7]
-    r = information_calibration(small_model, small_data, ["m1"], n_samples=300, objects=objs, random_state=5)
-    ap = ActivePerception(small_model, n_samples=300, n_chains=4, burn_in=100)
+    r = information_calibration(small_model, small_data, ["m1"], settings=RecognitionSettings(n_samples=300), objects=objs, random_state=5)
+    ap = ModelPerception(small_model, settings=RecognitionSettings(n_samples=300, n_chains=4, burn_in=100))
     rng = check_random_state(5)
     table = label_table(small_model)
     pred, real, acc = {}, {}, {}
@@ -318,12 +318,11 @@ def test_information_calibration_is_the_hand_computation(small_model, small_data
         assert v["realised"] == pytest.approx(np.mean(real[a]), rel=1e-12)
         assert v["accuracy_after"] == np.mean(acc[a])
     # labels: the label posterior's KL; no labels on the test side: no accuracy
-    lab = information_calibration(small_model, small_data, ["m1"], n_samples=300, objects=objs, random_state=5,
-                                  target="labels")
+    lab = information_calibration(small_model, small_data, ["m1"], settings=RecognitionSettings(n_samples=300, target="labels"), objects=objs, random_state=5)
     assert lab["target"] == "labels" and all(v["realised"] >= 0 for v in lab["actions"].values())
     import dataclasses
     unlabelled = dataclasses.replace(small_data, labels=None)
-    u = information_calibration(small_model, unlabelled, ["m1"], n_samples=300, objects=objs, random_state=5)
+    u = information_calibration(small_model, unlabelled, ["m1"], settings=RecognitionSettings(n_samples=300), objects=objs, random_state=5)
     assert u["accuracy_before"] is None and all(v["accuracy_after"] is None for v in u["actions"].values())
     with pytest.raises(InputError, match="unknown initial modality"):
         information_calibration(small_model, small_data, ["zz"])

@@ -8,6 +8,7 @@ import pytest
 
 import mhdp.session as session_mod  # noqa: E402
 
+from mhdp.active import RecognitionSettings  # noqa: E402
 from mhdp.serve import serve  # noqa: E402
 
 K = 200
@@ -51,7 +52,7 @@ def test_loop_agrees_with_a_session(model, synthetic_small):
     assert [a["ok"] for a in ans] == [True] * 5
     assert [a["op"] for a in ans] == ["start", "suggest", "observe", "posterior", "end"]
     assert all(a["id"] == "a" for a in ans)
-    s = session_mod.Session(model, {"m1": ds.counts["m1"][3]}, n_samples=K, random_state=5)
+    s = session_mod.Session(model, {"m1": ds.counts["m1"][3]}, settings=RecognitionSettings(n_samples=K), random_state=5)
     np.testing.assert_allclose(ans[0]["posterior"], s.posterior, rtol=0, atol=1e-15)
     assert ans[0]["category"] == s.category and ans[0]["history"] == [] and ans[0]["actions"]["m2"] == ["m2"]
     sug = s.suggest()
@@ -73,9 +74,9 @@ def test_sessions_by_id_do_not_mix(model, synthetic_small):
     start = lambda i, j: {"op": "start", "id": i, "observe": {"m1": counts(ds, j, "m1")}, "seed": 1}  # noqa: E731
     obs = lambda i, j: {"op": "observe", "id": i, "action": "m3", "counts": {"m3": counts(ds, j, "m3")}}  # noqa: E731
     post = lambda i: {"op": "posterior", "id": i}  # noqa: E731
-    together = run(model, [start("x", 0), start(7, 40), obs(7, 40), obs("x", 0), post("x"), post(7)], n_samples=K)
-    alone_x = run(model, [start("x", 0), obs("x", 0), post("x")], n_samples=K)
-    alone_7 = run(model, [start(7, 40), obs(7, 40), post(7)], n_samples=K)
+    together = run(model, [start("x", 0), start(7, 40), obs(7, 40), obs("x", 0), post("x"), post(7)], settings=RecognitionSettings(n_samples=K))
+    alone_x = run(model, [start("x", 0), obs("x", 0), post("x")], settings=RecognitionSettings(n_samples=K))
+    alone_7 = run(model, [start(7, 40), obs(7, 40), post(7)], settings=RecognitionSettings(n_samples=K))
     assert together[4]["posterior"] == alone_x[2]["posterior"]
     assert together[5]["posterior"] == alone_7[2]["posterior"]
     assert together[5]["id"] == 7
@@ -111,7 +112,7 @@ def test_every_error_class_answers_and_the_server_goes_on(model, synthetic_small
         {"op": "end", "id": "a"},
         {"op": "posterior", "id": "a"},                           # ended
     ]
-    ans = run(model, reqs, n_samples=K)
+    ans = run(model, reqs, settings=RecognitionSettings(n_samples=K))
     assert len(ans) == len(reqs)
     oks = [a["ok"] for a in ans]
     ok_at = {8, 21, 22}
@@ -131,7 +132,7 @@ def test_every_error_class_answers_and_the_server_goes_on(model, synthetic_small
 def test_stop_reason_and_nulls(model, synthetic_small):
     ds = synthetic_small
     obs = {m: counts(ds, 2, m) for m in ds.modalities}  # everything seen: nothing left to do
-    ans = run(model, [{"op": "start", "id": 1, "observe": obs, "seed": 0}, {"op": "suggest", "id": 1}], n_samples=K)
+    ans = run(model, [{"op": "start", "id": 1, "observe": obs, "seed": 0}, {"op": "suggest", "id": 1}], settings=RecognitionSettings(n_samples=K))
     assert ans[1]["ok"] and ans[1]["action"] is None and ans[1]["reason"] == "no_actions"
     assert ans[1]["gain"] is None and ans[1]["stderr"] is None
     assert ans[0]["remaining"] == []
@@ -143,12 +144,12 @@ def test_save_and_resume(model, synthetic_small):
         {"op": "start", "id": "a", "observe": {"m1": counts(ds, 5, "m1")}, "seed": 2},
         {"op": "observe", "id": "a", "action": "m4", "counts": {"m4": counts(ds, 5, "m4")}},
         {"op": "save", "id": "a"},
-    ], n_samples=K)
+    ], settings=RecognitionSettings(n_samples=K))
     state = ans[2]["state"]
     assert isinstance(state, str)
     res = run(model, [{"op": "start", "id": "b", "state": state}, {"op": "posterior", "id": "b"},
                       {"op": "start", "id": "c", "state": "{}"}, {"op": "start", "id": "d", "state": state, "seed": 1}],
-              n_samples=K)
+              settings=RecognitionSettings(n_samples=K))
     assert res[0]["ok"] and res[1]["posterior"] == ans[1]["posterior"] and res[1]["history"] == ["m4"]
     assert not res[2]["ok"] and not res[3]["ok"]
 
@@ -173,7 +174,7 @@ def test_each_answer_flushed_in_order_and_blank_lines_skipped(model, synthetic_s
         "oops",
     ]) + "\n"
     out = _Flushes()
-    n = serve(model, io.StringIO(inp), out, n_samples=K)
+    n = serve(model, io.StringIO(inp), out, settings=RecognitionSettings(n_samples=K))
     assert n == 3
     assert out.flushed_at[:3] == [1, 2, 3]
     ans = _strict(out.getvalue())
@@ -187,7 +188,7 @@ def test_label_target(model, synthetic_small):
     a = run(model, [{"op": "start", "id": 1, "observe": obs, "target": "labels", "n_samples": K},
                     {"op": "suggest", "id": 1},
                     {"op": "start", "id": 2, "observe": obs, "target": "label"}])
-    s = Session(model, {"m1": np.array(obs["m1"])}, n_samples=K, random_state=0, target="labels")
+    s = Session(model, {"m1": np.array(obs["m1"])}, settings=RecognitionSettings(n_samples=K, target="labels"), random_state=0)
     want = s.label_posterior
     assert a[0]["ok"] and a[0]["label_posterior"] == pytest.approx({str(k): v for k, v in want.items()})
     assert a[1]["action"] == s.suggest().action
@@ -205,7 +206,7 @@ def test_an_ensemble_behind_the_server(synthetic_small, tmp_path, capsys, monkey
     reqs = [{"op": "start", "id": "e", "observe": obs, "n_samples": K, "seed": 3}, {"op": "suggest", "id": "e"},
             {"op": "save", "id": "e"}]
     a = run(models, reqs)
-    s = Session(models, {"m1": np.array(obs["m1"])}, n_samples=K, random_state=3)
+    s = Session(models, {"m1": np.array(obs["m1"])}, settings=RecognitionSettings(n_samples=K), random_state=3)
     sug = s.suggest()
     assert a[1]["action"] == sug.action and a[1]["gain"] == pytest.approx(sug.gain)
     resumed = run(models, [{"op": "start", "id": "r", "state": a[2]["state"]}, {"op": "suggest", "id": "r"}])

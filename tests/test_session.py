@@ -5,6 +5,7 @@ import threading
 import numpy as np
 import pytest
 
+from mhdp.active import RecognitionSettings
 from mhdp.errors import InputError
 from mhdp.protocol import evaluate
 from mhdp.session import STOP_REASONS, Session
@@ -25,9 +26,9 @@ def run(session, full, limit=None):
 
 @pytest.mark.parametrize("method", ["greedy", "lazy", "random"])
 def test_session_makes_the_protocols_choices(small_model, small_data, method):
-    r = evaluate(small_model, small_data, ["m1"], [method], n_samples=300, objects=[OBJ, 2], random_state=4)
+    r = evaluate(small_model, small_data, ["m1"], [method], settings=RecognitionSettings(n_samples=300), objects=[OBJ, 2], random_state=4)
     full = small_data.observation(OBJ)
-    s = Session(small_model, {"m1": full["m1"]}, method=method, n_samples=300, random_state=r.object_seeds[0][0])
+    s = Session(small_model, {"m1": full["m1"]}, method=method, settings=RecognitionSettings(n_samples=300), random_state=r.object_seeds[0][0])
     seq, last = run(s, full)
     assert seq == r[method].sequences[0]
     assert s.n_evaluations == r[method].ig_evaluations["per_object"][0]
@@ -38,7 +39,7 @@ def test_session_makes_the_protocols_choices(small_model, small_data, method):
 
 def test_suggestion_contents_and_reuse(small_model, small_data):
     full = small_data.observation(OBJ)
-    s = Session(small_model, {"m1": full["m1"]}, method="greedy", n_samples=300, random_state=1)
+    s = Session(small_model, {"m1": full["m1"]}, method="greedy", settings=RecognitionSettings(n_samples=300), random_state=1)
     a = s.suggest()
     assert s.suggest() is not a and s.suggest() == a  # computed once per step
     assert s.n_evaluations == 4
@@ -53,7 +54,7 @@ def test_suggestion_contents_and_reuse(small_model, small_data):
 
 def test_to_json_resumes_the_same_session(small_model, small_data):
     full = small_data.observation(OBJ)
-    s = Session(small_model, {"m1": full["m1"]}, method="lazy", n_samples=300, random_state=2)
+    s = Session(small_model, {"m1": full["m1"]}, method="lazy", settings=RecognitionSettings(n_samples=300), random_state=2)
     run(s, full, limit=2)
     text = s.to_json()
     t = Session.from_json(small_model, text)
@@ -71,7 +72,7 @@ def test_to_json_resumes_the_same_session(small_model, small_data):
 def test_the_robot_may_take_another_action(small_model, small_data):
     full = small_data.observation(OBJ)
     for method in ("greedy", "lazy"):
-        s = Session(small_model, {"m1": full["m1"]}, method=method, n_samples=300, random_state=3)
+        s = Session(small_model, {"m1": full["m1"]}, method=method, settings=RecognitionSettings(n_samples=300), random_state=3)
         sug = s.suggest()
         other = next(a for a in ("m2", "m3", "m4", "m5") if a != sug.action)
         s.observe(other, {other: full[other]})
@@ -80,7 +81,7 @@ def test_the_robot_may_take_another_action(small_model, small_data):
         assert s.history == [other]
         seq, last = run(s, full)
         assert sorted([other, *seq]) == ["m2", "m3", "m4", "m5"]
-    s = Session(small_model, {"m1": full["m1"]}, n_samples=200, random_state=3)
+    s = Session(small_model, {"m1": full["m1"]}, settings=RecognitionSettings(n_samples=200), random_state=3)
     s.observe("m3", {"m3": full["m3"]})  # before any suggestion
     assert "m3" not in s.suggest().gains
     with pytest.raises(InputError, match="taken already"):
@@ -99,7 +100,7 @@ def test_the_robot_may_take_another_action(small_model, small_data):
 ])
 def test_stop_reasons(small_model, small_data, kwargs, reason, n):
     full = small_data.observation(OBJ)
-    s = Session(small_model, {"m1": full["m1"]}, method="lazy", n_samples=200, random_state=0, **kwargs)
+    s = Session(small_model, {"m1": full["m1"]}, method="lazy", settings=RecognitionSettings(n_samples=200), random_state=0, **kwargs)
     seq, last = run(s, full)
     assert last.action is None and last.reason == reason and reason in STOP_REASONS and len(seq) == n
     if seq != ["m2", "m3", "m4", "m5"]:  # after a stop the robot may still act: the belief updates
@@ -112,7 +113,7 @@ def test_stop_reasons(small_model, small_data, kwargs, reason, n):
 def test_bundled_actions_and_costs(small_model, small_data):
     full = small_data.observation(OBJ)
     acts = {"shake": ["m2", "m3"], "hit": ["m4"], "look": ["m5"]}
-    s = Session(small_model, {"m1": full["m1"]}, actions=acts, costs={"shake": 2.0, "hit": 1.0, "look": 1.0}, n_samples=200)
+    s = Session(small_model, {"m1": full["m1"]}, actions=acts, costs={"shake": 2.0, "hit": 1.0, "look": 1.0}, settings=RecognitionSettings(n_samples=200))
     sug = s.suggest()
     assert set(sug.gains) == {"shake", "hit", "look"}
     s.observe(sug.action, {m: full[m] for m in acts[sug.action]})
@@ -132,12 +133,12 @@ def test_bad_sessions(small_model, small_data):
 
 def test_separate_sessions_in_threads_match_serial(small_model, small_data):
     objs = [1, 5, 9, 13]
-    serial = [run(Session(small_model, {"m1": small_data.counts["m1"][j]}, method="lazy", n_samples=200, random_state=j),
+    serial = [run(Session(small_model, {"m1": small_data.counts["m1"][j]}, method="lazy", settings=RecognitionSettings(n_samples=200), random_state=j),
                   small_data.observation(j))[0] for j in objs]
     out = {}
 
     def work(j):
-        out[j] = run(Session(small_model, {"m1": small_data.counts["m1"][j]}, method="lazy", n_samples=200, random_state=j),
+        out[j] = run(Session(small_model, {"m1": small_data.counts["m1"][j]}, method="lazy", settings=RecognitionSettings(n_samples=200), random_state=j),
                      small_data.observation(j))[0]
 
     threads = [threading.Thread(target=work, args=(j,)) for j in objs]
@@ -146,3 +147,21 @@ def test_separate_sessions_in_threads_match_serial(small_model, small_data):
     for t in threads:
         t.join()
     assert [out[j] for j in objs] == serial
+
+
+def test_recognize_plan_and_a_session_give_the_same_posterior(small_model, small_data):
+    """One object, one seed, one set of recognition settings: the same posterior whichever asks."""
+    from mhdp.active import ActivePerception
+    from mhdp.session import plan
+
+    settings = RecognitionSettings(n_samples=300, n_resamples=3)
+    ap = ActivePerception(small_model, settings=settings)
+    obs = small_data.observation(OBJ, ["m1", "m2"])
+    for seed in (0, 7):
+        rec = ap.recognize(obs, random_state=seed)
+        _, _, planned = plan(ap, obs, 1, random_state=seed, mc=None)
+        s = Session(small_model, obs, settings=settings, random_state=seed, mc=None)
+        np.testing.assert_array_equal(rec.posterior, planned.posterior)
+        np.testing.assert_array_equal(rec.posterior, s.posterior)
+        np.testing.assert_array_equal(rec.samples, s.recognition.samples)
+    assert not np.array_equal(ap.recognize(obs, 0).posterior, ap.recognize(obs, 7).posterior)  # the seed matters

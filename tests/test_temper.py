@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from mhdp._balance import temper_emissions
-from mhdp.active import ActivePerception
+from mhdp.active import ModelPerception, RecognitionSettings
 from mhdp.cli import main
 from conftest import write_generic
 from mhdp.data import Dataset
@@ -80,7 +80,7 @@ def test_temper_leaves_the_fit_alone_and_flattens_what_recognition_and_the_gain_
     assert ent(p_hot) > ent(p_plain)
     gains = []
     for model in (plain, hot):
-        ap = ActivePerception(model, n_samples=400, random_state=0)
+        ap = ModelPerception(model, settings=RecognitionSettings(n_samples=400), random_state=0)
         rec = ap.recognize({"h": obs["h"]}, prepared=True, random_state=2)
         gains.append(ap.set_gain(rec, ["dup"], random_state=5).value)
     assert gains[1] < gains[0]

@@ -13,7 +13,7 @@ from scipy.special import gammaln
 from sklearn.metrics import adjusted_rand_score
 
 from mhdp._balance import ALPHA0_GRID, _dm_loglik, alpha0_ml, one_per_variable, variable_rows
-from mhdp.active import ActivePerception
+from mhdp.active import ModelPerception, RecognitionSettings
 from mhdp.data import Dataset, load_dataset
 from mhdp.errors import InputError
 from mhdp.labels import label_evidence
@@ -134,9 +134,8 @@ def test_variables_model_is_the_split_model_bit_for_bit():
     r = model.recognize(obs, 400, random_state=5)
     r_ref = ref.recognize(sobs, 400, random_state=5)
     np.testing.assert_array_equal(r.samples, r_ref.samples)
-    ap = ActivePerception(model, n_samples=400, random_state=0, calibrate=False)
-    ap_ref = ActivePerception(ref, actions=_split(ds, model.variables_).actions, n_samples=400, random_state=0,
-                              calibrate=False)
+    ap = ModelPerception(model, settings=RecognitionSettings(n_samples=400, calibrate=False), random_state=0)
+    ap_ref = ModelPerception(ref, actions=_split(ds, model.variables_).actions, settings=RecognitionSettings(n_samples=400, calibrate=False), random_state=0)
     r0 = ap.recognize({"h": obs["h"]}, random_state=7)
     r0_ref = ap_ref.recognize({"h": obs["h"]}, random_state=7)
     for action in ("q", "r"):
@@ -367,14 +366,14 @@ def test_protocol_and_session_with_variables():
     ds = _data(5)
     model = MHDP(n_iter=20, random_state=1).fit(ds)
     assert model.variables_["q"] == 6
-    r = evaluate(model, ds, ["h"], ["greedy", "lazy", "random"], n_samples=300, objects=[0, 4, 9], random_state=2,
+    r = evaluate(model, ds, ["h"], ["greedy", "lazy", "random"], settings=RecognitionSettings(n_samples=300), objects=[0, 4, 9], random_state=2,
                  reference="labels")
     for meth in ("greedy", "lazy", "random"):
         assert all(sorted(seq) == ["q", "r"] for seq in r[meth].sequences)
         kl = np.asarray(r[meth].kl)
         assert np.all(np.isfinite(kl)) and kl[-1] == pytest.approx(0.0, abs=1e-12)  # mean KL per step
     full = ds.observation(4)
-    s = Session(model, {"h": full["h"]}, method="greedy", n_samples=300, random_state=r.object_seeds[0][1])
+    s = Session(model, {"h": full["h"]}, method="greedy", settings=RecognitionSettings(n_samples=300), random_state=r.object_seeds[0][1])
     seq = []
     while True:
         sug = s.suggest()

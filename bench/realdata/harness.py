@@ -17,7 +17,7 @@ from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
 
 from mhdp._balance import alpha0_ml as _alpha0_ml
 from mhdp._balance import round_to_total
-from mhdp.active import ActivePerception, kl_divergence
+from mhdp.active import ModelPerception, RecognitionSettings, kl_divergence
 from mhdp.data import PAPER_RESAMPLE, Dataset
 from mhdp.labels import label_table
 from mhdp.model import MHDP
@@ -78,9 +78,9 @@ class Candidate:
     paper_authors: bool = False  # on the authors' data use PAPER_RESAMPLE instead of the rule
     defaults: bool = False  # MHDP() with no options at all (besides n_iter / random_state)
     recog_rule: str | None = None  # N^m rule for recognition / IG (det only): fit on `rule`, recognise on this one
-    calibrate: bool | None = None  # ActivePerception(calibrate=...): effective feature counts from the overdispersion;
+    calibrate: bool | None = None  # RecognitionSettings(calibrate=...): effective feature counts from the overdispersion;
     # None: the library's default (True) for defaults=True, else False (the paper's estimator)
-    target: str = "category"  # ActivePerception(target=...): IG about the category (the paper) or the label
+    target: str = "category"  # RecognitionSettings(target=...): IG about the category (the paper) or the label
     lib: dict = dataclasses.field(default_factory=dict)  # with defaults=True: MHDP(**lib) settings of the library
     label_smoothing: object = "loo"  # mhdp.labels.label_table(smoothing=...): for lacc, the label KL and target="labels"
 
@@ -232,7 +232,7 @@ def active_perception(fitted: Fitted, train_labels, test: Dataset, first: str, n
     """
     model = fitted.model
     cal = fitted.cand.defaults if fitted.cand.calibrate is None else fitted.cand.calibrate
-    ap = ActivePerception(model, n_samples=n_samples, random_state=seed, calibrate=cal, target=fitted.cand.target)
+    ap = ModelPerception(model, settings=RecognitionSettings(n_samples=n_samples, calibrate=cal, target=fitted.cand.target), random_state=seed)
     table = label_table(model, np.asarray(train_labels), smoothing=fitted.cand.label_smoothing)
     if ap.label_table is not None:  # target="labels": the objective's table is the one scored
         ap.label_table = table
@@ -351,7 +351,7 @@ def first_action_agreement(cand: Candidate, bench, seeds, n_iter, n_samples, fix
     f0 = fit_candidate(cand, bench.train, n_iter, 0, authors=True) if fixed_fit else None
     for s in seeds:
         f = f0 if fixed_fit else fit_candidate(cand, bench.train, n_iter, s, authors=True)
-        ap = ActivePerception(f.model, n_samples=n_samples, random_state=s)
+        ap = ModelPerception(f.model, settings=RecognitionSettings(n_samples=n_samples), random_state=s)
         rng = np.random.default_rng(s)
         cands = [m for m in f.model.modalities_ if m != bench.first]
         row = []

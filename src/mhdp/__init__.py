@@ -5,7 +5,8 @@ Main entry points:
 * :class:`MHDP` — the model (fit, recognize, save/load);
 * :func:`load_dataset` — read the generic or the authors' data layout;
 * :class:`Session` — the robot's ask/tell loop: suggest the next action, observe it;
-* :class:`ActivePerception` — information gain of actions on a fitted model;
+* :class:`ActivePerception` — information gain of actions and decisions on one fitted model or an ensemble
+  (:class:`RecognitionSettings`: how it recognises);
 * :func:`evaluate` — the paper's simulated protocol on a labelled test set;
 * :func:`information_gain`, :func:`exact_information_gain` — the estimator itself;
 * :mod:`mhdp.selection` — greedy, lazy greedy, random and brute-force optimizers.
@@ -31,6 +32,7 @@ _EXPORTS = {
     "load_dataset": "data",
     "synthetic": "datasets",
     "ActivePerception": "active",
+    "RecognitionSettings": "active",
     "AdaptiveMC": "decision",
     "plan": "session",
     "Session": "session",

@@ -65,7 +65,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from ._tasks import Setup, perceivers, run_task
+from ._tasks import Setup, run_task
+from .active import ActivePerception, RecognitionSettings
 from .decision import AdaptiveMC
 from .errors import InputError
 from .model import MHDP
@@ -127,10 +128,8 @@ def _build_setup(spec: dict):
                 models.append(MHDP.load(path))
     opt = dict(spec["options"])
     opt["mc"] = None if opt["mc"] is None else AdaptiveMC(**opt["mc"])
-    aps = perceivers(models, {a: tuple(v) for a, v in spec["actions"].items()}, n_samples=spec["n_samples"],
-                      burn_in=spec["burn_in"], n_chains=spec["n_chains"], n_resamples=spec["n_resamples"],
-                      calibrate=spec["calibrate"], target=spec.get("target", "category"))
-    return Setup(aps, tuple(spec["initial"]), tuple(spec["methods"]), list(spec["cand"]), opt)
+    ap = ActivePerception(models, {a: tuple(v) for a, v in spec["actions"].items()}, RecognitionSettings(**spec["settings"]))
+    return Setup(ap, tuple(spec["initial"]), tuple(spec["methods"]), list(spec["cand"]), opt)
 
 
 def _setup_for(spec: dict):

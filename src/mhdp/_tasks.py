@@ -17,7 +17,6 @@ import numpy as np
 from . import selection as _sel
 from ._validation import EVAL_METHODS, remaining_actions
 from .active import ActivePerception, kl_divergence
-from .ensemble import ensemble_seeds
 from .errors import InputError
 from .labels import LabelTable, mean_label_posterior
 from .session import Session
@@ -44,28 +43,18 @@ class Run:
 
 @dataclasses.dataclass
 class Setup:
-    """What every object's runs share: one ActivePerception per model (the first scores)."""
+    """What every object's runs share: the perceiver (its first model scores), the methods and options."""
 
-    aps: tuple
+    ap: ActivePerception
     initial: tuple
     methods: tuple
     cand: list
     options: dict
 
-    @property
-    def ap(self) -> ActivePerception:
-        """The first model's (the one that scores)."""
-        return self.aps[0]
 
-
-def perceivers(models, actions, **settings) -> tuple:
-    """One :class:`~mhdp.active.ActivePerception` per model, on the same actions and recognition settings."""
-    return tuple(ActivePerception(m, actions, **settings) for m in models)
-
-
-def object_caches(aps, full_obs: dict, object_seed: int) -> list:
+def object_caches(ap: ActivePerception, full_obs: dict, object_seed: int) -> list:
     """The object's recognition caches, one per model, seeded as a :class:`~mhdp.session.Session` of ``object_seed`` seeds its own."""
-    caches = [ap.cache(s) for ap, s in zip(aps, ensemble_seeds(len(aps), object_seed))]
+    caches = ap.caches(object_seed)
     for c in caches:
         c.add(full_obs)
     return caches
@@ -74,7 +63,7 @@ def object_caches(aps, full_obs: dict, object_seed: int) -> list:
 def object_runs(setup: Setup, full_obs: dict, ref_j: int, object_seed: int, keep_details: bool) -> dict:
     """Every method on one object (paired: they share its recognitions, one cache per model)."""
     ap = setup.ap
-    caches = object_caches(setup.aps, full_obs, object_seed)
+    caches = object_caches(ap, full_obs, object_seed)
     cache = caches[0]
     present = set(cache.observed)
     lacking = [m for m in setup.initial if m not in present]
@@ -125,12 +114,10 @@ def object_runs(setup: Setup, full_obs: dict, ref_j: int, object_seed: int, keep
 
 def adaptive_run(setup, meth, caches, cand, object_seed, curves, keep_details) -> Run:
     opt = setup.options
-    s = Session([ap.model for ap in setup.aps], list(setup.initial), method=meth, actions={a: setup.ap.actions[a] for a in cand},
+    s = Session(setup.ap, list(setup.initial), method=meth, actions={a: setup.ap.actions[a] for a in cand},
                 costs=opt["costs"], time_budget=opt["time_budget"], stop_gain=opt["stop_gain_below"],
-                stop_confidence=opt["stop_confidence_above"], n_samples=setup.ap.n_samples,
-                n_chains=setup.ap.n_chains, burn_in=setup.ap.burn_in, n_resamples=setup.ap.n_resamples,
-                mc=opt["mc"], combine=opt["combine"], calibrate=setup.ap.calibrate, random_state=object_seed, cache=caches,
-                target=setup.ap.target)
+                stop_confidence=opt["stop_confidence_above"], mc=opt["mc"], combine=opt["combine"],
+                random_state=object_seed, cache=caches)
     while True:
         sug = s.suggest()
         if sug.action is None:
@@ -183,9 +170,9 @@ def check_methods(methods) -> tuple:
     return methods
 
 
-def make_setup(models, test, initial, methods, actions, n_samples, n_chains, burn_in, n_resamples, options,
-           calibrate=True, target="category") -> Setup:
-    model = models[0]  # the models are checked alike (check_ensemble)
+def make_setup(ap: ActivePerception, test, initial, methods, options) -> Setup:
+    """The run's :class:`Setup`, checked against the test data (``ap``'s models are checked alike by check_ensemble)."""
+    model = ap.model
     model._check_fitted()
     methods = check_methods(methods)
     initial = tuple(initial)
@@ -200,9 +187,6 @@ def make_setup(models, test, initial, methods, actions, n_samples, n_chains, bur
     wrong = [m for m in test.modalities if test.dims[m] != model.dims_[m]]
     if wrong:
         raise InputError(f"the test data's modality {wrong[0]!r} has {test.dims[wrong[0]]} bins, the model {model.dims_[wrong[0]]}")
-    aps = perceivers(models, actions, n_samples=n_samples, burn_in=burn_in, n_chains=n_chains, n_resamples=n_resamples,
-                      calibrate=calibrate, target=target)
-    ap = aps[0]
     cand = remaining_actions(ap.actions, initial)
     if not cand:
         raise InputError(f"nothing to choose: the initial modalities {list(initial)} are all that the actions yield")
@@ -216,7 +200,7 @@ def make_setup(models, test, initial, methods, actions, n_samples, n_chains, bur
         missing = [a for a in cand if a not in costs]
         if missing:
             raise InputError(f"no cost given for action {missing[0]!r}")
-    return Setup(aps, initial, methods, cand, options)
+    return Setup(ap, initial, methods, cand, options)
 
 
 def run_task(setup, counts: dict, task: tuple) -> dict:

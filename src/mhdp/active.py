@@ -32,17 +32,19 @@ the simulated protocol of the paper in :mod:`mhdp.protocol`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 from typing import Mapping, Sequence
 
 import numpy as np
 
-from ._validation import check_int, check_random_state, normalize_actions, remaining_actions
+from ._validation import check_int, check_random_state, is_int, normalize_actions, remaining_actions, spawn_seed
 from ._balance import round_to_total
 from .data import resample_counts
 from .errors import InputError
-from .decision import AdaptiveMC, Decided, contenders, decision_loop, mean_estimate
+from .decision import AdaptiveMC, Decided, combine, contenders, decision_loop, draw_value, ensemble_difference, mean_estimate
+from .ensemble import as_caches, as_models, ensemble_seeds
 from .infogain import IGEstimate, _information_gain_terms, _label_information_gain_terms
 from .labels import TARGETS, label_table
 from .model import Recognition
@@ -122,17 +124,17 @@ def kl_divergence(p, q, floor: float = _KL_FLOOR) -> float:
 
 
 
-class ActivePerception:
-    """Information gain of actions for new objects, on a fitted :class:`~mhdp.model.MHDP`.
+@dataclasses.dataclass(frozen=True)
+class RecognitionSettings:
+    """How an object is recognised and its information gains estimated: one set of settings for every perceiver.
+
+    Held by :class:`ActivePerception` (``perceiver.settings``); :class:`mhdp.session.Session`,
+    :func:`mhdp.session.plan`, :func:`mhdp.protocol.evaluate`, the server and the Gymnasium environment take
+    a perceiver or build one from these (:func:`as_perceiver`), so the same object with the same seed gets the
+    same posterior whichever of them recognises it.
 
     Parameters
     ----------
-    model : MHDP
-        A fitted model.
-    actions : dict, optional
-        Action name -> modalities it yields. Default: the model's
-        ``actions_`` (from the data's ``modalities.toml``), else one action
-        per modality.
     n_samples : int, default=5000
         K, the posterior samples used by the Monte Carlo estimator (the paper
         uses 5,000).
@@ -160,7 +162,6 @@ class ActivePerception:
         categoricals allow; on data the model fits (multinomial histograms)
         N_eff^m is close to N^m and little changes. False is the paper's
         estimator (the reproductions use it).
-    random_state : None, int or numpy.random.Generator
     target : {"category", "labels"}, default="category"
         What the information gain is about. ``"category"`` is the paper's
         ``I(z; X^A)``. ``"labels"`` needs the training labels
@@ -169,33 +170,89 @@ class ActivePerception:
         (:func:`mhdp.infogain.label_information_gain`): when the categories
         are finer than the labels, an action that only tells two categories
         of one label apart gains nothing.
+
+    See Also
+    --------
+    RecognitionSettings.paper : the paper's estimator (``calibrate=False``), used by the reproductions.
     """
 
     #: Largest K accepted (the samples are a K x (C+1) float array).
     MAX_SAMPLES = 1_000_000
 
-    def __init__(self, model, actions=None, n_samples: int = 5000, burn_in: int = 100, n_chains: int = 4,
-                 random_state=None, n_resamples: int = 1, calibrate: bool = True, target: str = "category"):
+    n_samples: int = 5000
+    n_chains: int = 4
+    burn_in: int = 100
+    n_resamples: int = 1
+    calibrate: bool = True
+    target: str = "category"
+
+    def __post_init__(self):
+        n_samples = check_int("n_samples", self.n_samples, minimum=2, maximum=self.MAX_SAMPLES)
+        check_int("burn_in", self.burn_in, minimum=0)
+        check_int("n_chains", self.n_chains, minimum=1)
+        n_resamples = check_int("n_resamples", self.n_resamples, minimum=1, maximum=64)
+        if n_samples % n_resamples:
+            raise InputError(f"n_samples ({n_samples}) must be a multiple of n_resamples ({n_resamples})")
+        if self.target not in TARGETS:
+            raise InputError(f"target must be one of {', '.join(TARGETS)}, got {self.target!r}")
+
+    @classmethod
+    def paper(cls, **changes) -> "RecognitionSettings":
+        """The paper's estimator: no calibration (the reproductions of :mod:`mhdp.experiments`); ``changes`` as the fields."""
+        return cls(**{"calibrate": False, **changes})
+
+    def to_dict(self) -> dict:
+        """The settings as plain data (JSON-ready)."""
+        return dataclasses.asdict(self)
+
+
+class ModelPerception:
+    """One fitted model's recognition and information-gain estimator (one member of an :class:`ActivePerception`).
+
+    Parameters
+    ----------
+    model : MHDP
+        A fitted model.
+    actions : dict, optional
+        Action name -> modalities it yields. Default: the model's
+        ``actions_`` (from the data's ``modalities.toml``), else one action
+        per modality.
+    settings : RecognitionSettings, optional
+        Default: ``RecognitionSettings()``.
+    random_state : None, int or numpy.random.Generator
+        The stream used when a method is called without one.
+
+    Attributes
+    ----------
+    n_chains : int
+        The chains the K samples are split over: the largest divisor of
+        ``K / n_resamples`` up to ``settings.n_chains``.
+    features : dict
+        N_eff^m (``settings.calibrate``, :func:`effective_features`), else N^m.
+    label_table : LabelTable or None
+        P(label | category) when ``settings.target == "labels"``.
+    """
+
+    def __init__(self, model, actions=None, settings: RecognitionSettings | None = None, random_state=None):
         model._check_fitted()
-        if target not in TARGETS:
-            raise InputError(f"target must be one of {', '.join(TARGETS)}, got {target!r}")
-        self.target = target
+        settings = RecognitionSettings() if settings is None else settings
+        if not isinstance(settings, RecognitionSettings):
+            raise InputError(f"settings must be a RecognitionSettings, got {type(settings).__name__}")
+        self.settings = settings
+        self.target = settings.target
         #: P(label | category) when ``target="labels"``, else None
-        self.label_table = label_table(model) if target == "labels" else None
+        self.label_table = label_table(model) if settings.target == "labels" else None
         self.model = model
         if actions is None:
             actions = getattr(model, "actions_", None)
         self.actions = normalize_actions(actions, model.modalities_)
-        self.n_samples = check_int("n_samples", n_samples, minimum=2, maximum=self.MAX_SAMPLES)
-        self.burn_in = check_int("burn_in", burn_in, minimum=0)
-        n_chains = check_int("n_chains", n_chains, minimum=1)
-        self.n_resamples = check_int("n_resamples", n_resamples, minimum=1, maximum=64)
-        if self.n_samples % self.n_resamples:
-            raise InputError(f"n_samples ({self.n_samples}) must be a multiple of n_resamples ({self.n_resamples})")
+        self.n_samples = int(settings.n_samples)
+        self.burn_in = int(settings.burn_in)
+        self.n_resamples = int(settings.n_resamples)
         # the samples are split evenly: the largest chain count <= n_chains that divides K (per resample)
-        self.n_chains = math.gcd(self.n_samples // self.n_resamples, n_chains)
+        self.n_chains = math.gcd(self.n_samples // self.n_resamples, int(settings.n_chains))
         self.rng = check_random_state(random_state)
-        self.calibrate = bool(calibrate)
+        self.calibrate = bool(settings.calibrate)
         self.features = effective_features(model) if self.calibrate else {m: model.n_features(m) for m in model.modalities_}
 
     def temper(self, counts: Mapping) -> dict:
@@ -286,79 +343,6 @@ class ActivePerception:
                                                          random_state=rng, n_batches=n_batches, check_rows=False)
         return est, (phi, n_batches)
 
-    def decide(self, cache: "RecognitionCache", actions: Sequence[str], mc: AdaptiveMC, *, modalities=None, costs=None,
-               first: Mapping | None = None, memo: dict | None = None) -> Decided:
-        """The best of ``actions`` given the observed ``modalities``, with more recognitions for near-ties.
-
-        See :class:`AdaptiveMC` (``max_draws``, ``z``, ``break_ties``). Draw
-        ``r`` is the cache's :meth:`RecognitionCache.redraw` ``(modalities,
-        r)`` (draw 0 is the cache's own recognition); the virtual
-        observations of action ``a`` in draw ``r`` are seeded
-        ``[seed, 1 + set_code(modalities), r, 1 + set_code(modalities of a)]``,
-        so the result depends neither on the order of the calls nor on the
-        other candidates. With ``costs`` the gains per unit cost are
-        compared.
-
-        Parameters
-        ----------
-        cache : RecognitionCache
-        actions : sequence of str
-            The candidates, in tie-breaking order.
-        mc : AdaptiveMC
-        modalities : iterable of str, optional
-            The observed set to condition on (default: all the cache holds).
-        costs : dict, optional
-            Action -> cost > 0.
-        first : mapping, optional
-            Action -> ``(IGEstimate, terms)`` already computed on draw 0
-            (``terms`` as kept by :class:`mhdp.objectives.AdaptiveObjective`);
-            the others are computed here.
-        memo : dict, optional
-            Keeps the evaluations of the extra draws between calls (a caller
-            deciding again among a growing set of actions passes the same dict).
-
-        Returns
-        -------
-        Decided
-        """
-        actions = list(actions)
-        if not actions:
-            raise InputError("decide needs at least one candidate action")
-        mods = frozenset(cache.observed if modalities is None else modalities)
-        code = 1 + set_code(self.model.modalities_, mods)
-        mcode = {a: 1 + set_code(self.model.modalities_, self.actions[a]) for a in actions}
-        w = {a: 1.0 / float(costs[a]) if costs is not None else 1.0 for a in actions}
-        draws = {a: [] for a in actions}  # action -> [(IGEstimate, phi, n_batches)] per draw
-
-        memo = {} if memo is None else memo
-
-        def evaluate(a, r):
-            key = (cache.seed, mods, tuple(self.actions[a]), r)
-            if key not in memo:
-                rec = cache(mods) if r == 0 else cache.redraw(mods, r)
-                est, (phi, nb) = self._gain_terms(rec, [a], random_state=np.random.default_rng([cache.seed, code, r, mcode[a]]))
-                memo[key] = (est, phi, nb)
-            draws[a].append(memo[key])
-
-        for a in actions:
-            got = (first or {}).get(a)
-            if got is not None and got[1][0] is not None and got[0].n_samples == cache(mods).samples.shape[0]:
-                draws[a].append((got[0], got[1][0], got[1][1]))
-            elif got is not None and got[1][0] is None and got[0].stderr == 0:
-                draws[a].append((got[0], None, got[1][1]))  # an exact value
-            else:
-                evaluate(a, 0)
-
-        def result(choice, best, tied, gaps):
-            return Decided(choice, {a: mean_estimate(d) for a, d in draws.items()}, {a: len(d) for a, d in draws.items()},
-                           tied, gaps, best)
-
-        def exact(group):
-            return all(draws[a][-1][0].stderr == 0 for a in group)
-
-        return decision_loop(actions, mc, costs, draws, evaluate, lambda z: contenders(actions, draws, w, z), exact,
-                             result)
-
     def adaptive_gain(self, recognition, actions: Sequence[str], mc: AdaptiveMC, threshold: float | None = None,
                       random_state=None) -> IGEstimate:
         """IG of a set of actions with as few posterior samples as the target error allows (see :class:`AdaptiveMC`)."""
@@ -389,6 +373,224 @@ class ActivePerception:
         if candidates is None:
             candidates = remaining_actions(self.actions, observation)
         return {a: self.set_gain(rec, [a], random_state=rng) for a in candidates}
+
+
+
+
+class ActivePerception:
+    """Active perception on C >= 1 fitted models: recognitions, information gains and decisions among actions.
+
+    One fitted :class:`~mhdp.model.MHDP`, or an ensemble: several models fitted
+    on the same data with different seeds (:func:`mhdp.ensemble.fit_ensemble`;
+    the same modalities, bins and actions, checked by
+    :func:`mhdp.ensemble.check_ensemble`). Every decision is by the gain
+    averaged over the models, IG_bar(a) = mean_c IG_c(a), with standard error
+    sqrt(sum_c se_c^2) / C (:mod:`mhdp.ensemble`); with one model that is the
+    model's own gain bit for bit. Each model recognises with its own
+    :class:`ModelPerception` (:attr:`members`) and its own recognition cache
+    (:meth:`caches`).
+
+    Parameters
+    ----------
+    model : MHDP or sequence of MHDP
+    actions : dict, optional
+        Action name -> modalities it yields (default: the model's actions,
+        else one per modality).
+    settings : RecognitionSettings, optional
+        How every model recognises (default ``RecognitionSettings()``).
+    random_state : None, int or numpy.random.Generator
+        Each member's stream for calls without one (the same value passed to
+        every member).
+    """
+
+    def __init__(self, model, actions=None, settings: RecognitionSettings | None = None, random_state=None):
+        models = as_models(model)
+        self.members = tuple(ModelPerception(m, actions, settings, random_state=random_state) for m in models)
+        self.settings = self.members[0].settings
+
+    @property
+    def models(self) -> tuple:
+        """The fitted models (one unless it is an ensemble)."""
+        return tuple(m.model for m in self.members)
+
+    @property
+    def model(self):
+        """The first model (categories are not aligned across models: posteriors are reported per model)."""
+        return self.members[0].model
+
+    @property
+    def n_models(self) -> int:
+        return len(self.members)
+
+    @property
+    def actions(self) -> dict:
+        """Action name -> the modalities it yields (the same for every model)."""
+        return self.members[0].actions
+
+    @property
+    def n_samples(self) -> int:
+        """K of every recognition of every model."""
+        return self.members[0].n_samples
+
+    def recognize(self, observation: Mapping, random_state=0):
+        """The first model's recognition of an object from everything in ``observation``.
+
+        Seeded as :class:`mhdp.session.Session` and :func:`mhdp.session.plan`
+        of the same ``random_state`` recognise it (``caches(object_seed(random_state))``):
+        the same object with the same seed has the same posterior whichever of them is asked.
+        """
+        cache = self.caches(object_seed(random_state))[0]
+        if not cache.add(observation):
+            raise InputError("nothing observed: a recognition needs at least one observed modality with counts")
+        return cache(cache.observed)
+
+    def caches(self, seed: int) -> list:
+        """One new :class:`RecognitionCache` per model for one object, seeded ``ensemble_seeds(C, seed)`` (the first ``seed``)."""
+        return [m.cache(s) for m, s in zip(self.members, ensemble_seeds(self.n_models, seed))]
+
+    def check_caches(self, cache) -> list:
+        """``cache`` (one :class:`RecognitionCache` or a sequence) as one cache per model, each of its model, checked."""
+        return as_caches(cache, self.models)
+
+    def streams(self, random_state) -> list:
+        """One generator per model from ``random_state``: a sequence gives one each; one value gives the first
+        model that stream and the others streams seeded from it."""
+        if isinstance(random_state, (list, tuple)):
+            if len(random_state) != self.n_models:
+                raise InputError(f"one random_state per model is needed: {self.n_models} models, {len(random_state)} given")
+            return [check_random_state(r) for r in random_state]
+        rng = check_random_state(random_state)
+        return [rng] + [np.random.default_rng(spawn_seed(rng)) for _ in self.members[1:]]
+
+    def gains(self, observation: Mapping, candidates: Sequence[str] | None = None, random_state=None) -> dict:
+        """IG of each candidate action given the observed modalities of ``observation`` (the mean over the models).
+
+        See :meth:`ModelPerception.gains`; model ``c`` draws from
+        ``streams(random_state)[c]`` (a None ``random_state`` uses each member's own stream).
+        """
+        rngs = [None] * self.n_models if random_state is None else self.streams(random_state)
+        per = [m.gains(observation, candidates, random_state=r) for m, r in zip(self.members, rngs)]
+        return {a: combine([p[a] for p in per]) for a in per[0]}
+
+    def decide(self, caches, actions: Sequence[str], mc: AdaptiveMC, *, modalities=None, costs=None,
+               first: Sequence | None = None, memos: Sequence | None = None) -> Decided:
+        """The best of ``actions`` given the observed ``modalities``, with more recognitions for near-ties.
+
+        See :class:`mhdp.decision.AdaptiveMC` (``max_draws``, ``z``,
+        ``break_ties``). Draw ``r`` of model ``c`` is
+        ``caches[c].redraw(modalities, r)`` (draw 0 is the cache's own
+        recognition); the virtual observations of action ``a`` in draw ``r``
+        are seeded ``[seed_c, 1 + set_code(modalities), r, 1 +
+        set_code(modalities of a)]``, so the result depends neither on the
+        order of the calls nor on the other candidates. The gain of an action
+        in a draw is the mean over the models, its standard error, and that of
+        a difference of two actions (paired within each model), ``sqrt(sum_c
+        se_c^2) / C``; a draw adds one recognition per model. With ``costs``
+        the gains per unit cost are compared.
+
+        Parameters
+        ----------
+        caches : RecognitionCache or sequence of RecognitionCache
+            The object's recognitions, one cache per model.
+        actions : sequence of str
+            The candidates, in tie-breaking order.
+        mc : AdaptiveMC
+        modalities : iterable of str, optional
+            The observed set to condition on (default: all the first cache holds).
+        costs : dict, optional
+            Action -> cost > 0.
+        first : sequence of mapping, optional
+            Per model, action -> ``(IGEstimate, terms)`` already computed on
+            draw 0 (as kept by :class:`mhdp.objectives.AdaptiveObjective`); the
+            others are computed here.
+        memos : sequence of dict, optional
+            Per model, the evaluations of the draws kept between calls (a
+            caller deciding again among a growing set of actions passes the same dicts).
+
+        Returns
+        -------
+        Decided
+            ``estimates`` are the averaged gains (mean over the draws of the
+            per-draw means over the models; ``n_samples`` counts every sample
+            of every model), ``draws`` the recognitions per model.
+        """
+        caches = self.check_caches(caches)
+        actions = list(actions)
+        if not actions:
+            raise InputError("decide needs at least one candidate action")
+        C = self.n_models
+        first = [{} for _ in range(C)] if first is None else [dict(f or {}) for f in first]
+        memos = [{} for _ in range(C)] if memos is None else list(memos)
+        if len(first) != C or len(memos) != C:
+            raise InputError(f"decide needs first and memos per model ({C})")
+        mods = frozenset(caches[0].observed if modalities is None else modalities)
+        modalities_ = self.model.modalities_
+        code = 1 + set_code(modalities_, mods)
+        mcode = {a: 1 + set_code(modalities_, self.actions[a]) for a in actions}
+        w = {a: 1.0 / float(costs[a]) if costs is not None else 1.0 for a in actions}
+        draws = {a: [] for a in actions}  # action -> per draw, a tuple over the models of (IGEstimate, phi, n_batches)
+
+        def one(c, a, r):
+            member, cache, memo = self.members[c], caches[c], memos[c]
+            if r == 0:
+                got = first[c].get(a)
+                if got is not None and got[1][0] is not None and got[0].n_samples == cache(mods).samples.shape[0]:
+                    return got[0], got[1][0], got[1][1]
+                if got is not None and got[1][0] is None and got[0].stderr == 0:
+                    return got[0], None, got[1][1]  # an exact value
+            key = (cache.seed, mods, tuple(self.actions[a]), r)
+            if key not in memo:
+                rec = cache(mods) if r == 0 else cache.redraw(mods, r)
+                est, (phi, nb) = member._gain_terms(rec, [a], random_state=np.random.default_rng([cache.seed, code, r, mcode[a]]))
+                memo[key] = (est, phi, nb)
+            return memo[key]
+
+        def evaluate(a, r):
+            draws[a].append(tuple(one(c, a, r) for c in range(C)))
+
+        for a in actions:
+            evaluate(a, 0)
+
+        def result(choice, best, tied, gaps):
+            est = {a: mean_estimate([(combine([e[0] for e in entry]),) for entry in d]) for a, d in draws.items()}
+            return Decided(choice, est, {a: len(d) for a, d in draws.items()}, tied, gaps, best)
+
+        def exact(group):
+            return all(e[0].stderr == 0 for a in group for e in draws[a][-1])
+
+        def top(z):
+            return contenders(actions, draws, w, z, value=draw_value, difference=ensemble_difference)
+
+        return decision_loop(actions, mc, costs, draws, evaluate, top, exact, result)
+
+    def __repr__(self) -> str:
+        return f"ActivePerception(n_models={self.n_models}, actions={list(self.actions)}, settings={self.settings})"
+
+
+def object_seed(random_state) -> int:
+    """The seed of an object's recognition caches: an int >= 0 is the seed itself, a Generator or None draws one."""
+    if is_int(random_state) and int(random_state) >= 0:
+        return int(random_state)
+    return spawn_seed(check_random_state(random_state))
+
+
+def as_perceiver(perceiver, actions=None, settings: RecognitionSettings | None = None) -> ActivePerception:
+    """The one way a session, a plan, the protocol, the server and the environment get their :class:`ActivePerception`.
+
+    ``perceiver`` is an :class:`ActivePerception` (used as it is; ``settings``
+    must then be None or its own, and other ``actions`` give a perceiver of
+    the same models and settings on those actions), a fitted model, or a
+    sequence of models (an ensemble), from which one is built with
+    ``actions`` and ``settings``.
+    """
+    if isinstance(perceiver, ActivePerception):
+        if settings is not None and settings != perceiver.settings:
+            raise InputError("give the recognition settings to the ActivePerception, not again beside it "
+                             f"({settings} differs from its {perceiver.settings})")
+        if actions is None or normalize_actions(actions, perceiver.model.modalities_) == perceiver.actions:
+            return perceiver
+        return ActivePerception(perceiver.models, actions, perceiver.settings)
+    return ActivePerception(perceiver, actions, settings)
 
 
 def _chain_prefix(recognition, n_samples):

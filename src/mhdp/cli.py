@@ -293,13 +293,24 @@ def _pick(model, name, obs, mods):
     return {m: obs[m] for m in mods}
 
 
+def _settings(args):
+    """The RecognitionSettings of ``--samples``, ``--resamples``, ``--calibrate`` and ``--target``."""
+    from .active import RecognitionSettings
+
+    return RecognitionSettings(n_samples=args.samples, n_resamples=args.resamples, calibrate=args.calibrate,
+                               target=getattr(args, "target", "category"))
+
+
 def cmd_recognize(args):
+    from .active import ActivePerception
+
     target = _json_target(args.json)
     model = _load_model(args.model)
     objs = _load_new_objects(args.objects, model.dims_)
     mods = None if args.observed is None else _names(args.observed, "--observed")
-    out = [(name, model.recognize(_pick(model, name, obs, mods), n_samples=args.samples, random_state=args.seed))
-           for name, obs in objs]
+    ap = ActivePerception(model, settings=_settings(args))
+    # recognised as mhdp plan, mhdp serve and a Session of the same seed recognise the object
+    out = [(name, ap.recognize(_pick(model, name, obs, mods), random_state=args.seed)) for name, obs in objs]
     if target is not None:
         docs = [{"object": n, "posterior": r.posterior.tolist(), "argmax": r.argmax, "modalities": list(r.modalities)}
                 for n, r in out]
@@ -445,7 +456,6 @@ def cmd_plan(args):
     from .active import ActivePerception, resample_agreement
     from .decision import DECISION_MC
     from .session import plan
-    from .ensemble import ensemble_seeds
 
     target = _json_target(args.json)
     model = _load_model(args.model)
@@ -464,17 +474,17 @@ def cmd_plan(args):
     if opts["stop_confidence_above"] is not None:
         raise InputError("--stop-confidence needs observations revealed as actions are taken: use mhdp evaluate or mhdp serve")
     mc = dataclasses.replace(DECISION_MC, indifference=args.indifference)
-    aps = [ActivePerception(m, actions, n_samples=args.samples, random_state=args.seed, n_resamples=args.resamples,
-                            calibrate=args.calibrate, target=args.target) for m in models]
+    ap = ActivePerception(models, actions, _settings(args), random_state=args.seed)
     budget = None if opts["time_budget"] is not None else args.budget
-    caches = [ap.cache(s) for ap, s in zip(aps, ensemble_seeds(len(aps), args.seed))]
+    caches = ap.caches(args.seed)
     for cache in caches:
         cache.add(obs)
     one = len(models) == 1
-    res, single, rec = plan(aps[0] if one else aps, obs, budget=budget, method=args.method, random_state=args.seed,
-                            cache=caches[0] if one else caches, mc=mc, **opts)
+    res, single, rec = plan(ap, obs, budget=budget, method=args.method, random_state=args.seed, cache=caches, mc=mc,
+                            **opts)
     # how often the first action wins over the object's resamples (one model: the resamples are its cache's)
-    agree = resample_agreement(aps[0], caches[0], res.sequence[0], cand, random_state=args.seed) if res.sequence and one else None
+    agree = (resample_agreement(ap.members[0], caches[0], res.sequence[0], cand, random_state=args.seed)
+             if res.sequence and one else None)
     stop = {"gain": "stop_gain", "time": "budget", "budget": None, "exhausted": None, None: None}.get(res.stopped_by)
     doc = {"object": name, "observed": observed, "method": args.method, "plan": list(res.sequence),
            "gains": [float(g) for g in res.chosen_gains],
@@ -508,6 +518,7 @@ def cmd_plan(args):
 
 def cmd_evaluate(args):
     from ._validation import normalize_actions, remaining_actions
+    from .active import ActivePerception
     from .decision import DECISION_MC, AdaptiveMC
     from .data import load_dataset
     from .protocol import evaluate
@@ -522,9 +533,9 @@ def cmd_evaluate(args):
     opts = _cost_opts(args, actions, remaining_actions(actions, initial))
     mc = DECISION_MC if args.adaptive_mc is None else AdaptiveMC(target_se=args.adaptive_mc, max_draws=DECISION_MC.max_draws)
     mc = dataclasses.replace(mc, indifference=args.indifference)
-    res = evaluate(models if len(models) > 1 else model, test, initial, methods, actions=actions, n_samples=args.samples, seeds=args.seeds,
-                   random_state=args.seed, reference=args.reference, progress=not args.quiet, mc=mc,
-                   n_resamples=args.resamples, calibrate=args.calibrate, target=args.target, **opts, **_execution(args))
+    res = evaluate(ActivePerception(models, actions, _settings(args)), test, initial, methods, seeds=args.seeds,
+                   random_state=args.seed, reference=args.reference, progress=not args.quiet, mc=mc, **opts,
+                   **_execution(args))
     if target is not None:
         _emit_json(res.to_json(), target)
     if target != "-":
@@ -540,8 +551,8 @@ def cmd_calibration(args):
     model = _load_model(args.model)
     test = load_dataset(args.testdata, split="test", dims=model.dims_)
     initial = _names(args.observed, "--observed")
-    res = information_calibration(model, test, initial, n_samples=args.samples, calibrate=args.calibrate,
-                                  target=args.target, random_state=args.seed, progress=not args.quiet)
+    res = information_calibration(model, test, initial, settings=_settings(args), random_state=args.seed,
+                                  progress=not args.quiet)
     if target is not None:
         _emit_json(res, target)
     if target == "-":
@@ -608,13 +619,13 @@ def _reproduce(args, ex, log):
 
 
 def cmd_serve(args):
-    from .serve import serve
-
+    from .active import ActivePerception
     from .decision import DECISION_MC
+    from .serve import serve
 
     models = [_load_model(m) for m in args.model]
     mc = dataclasses.replace(DECISION_MC, indifference=args.indifference)
-    serve(models[0] if len(models) == 1 else models, sys.stdin, sys.stdout, n_samples=args.samples, mc=mc)
+    serve(ActivePerception(models, settings=_settings(args)), sys.stdin, sys.stdout, mc=mc)
     return 0
 
 
@@ -662,16 +673,17 @@ def _add_samples(p, default):
     p.add_argument("--samples", type=_pos_int, default=default, help=f"posterior samples K (default {default})")
 
 
-def _add_calibrate(p):
-    p.add_argument("--calibrate", action=argparse.BooleanOptionalAction, default=True,
-                   help="calibrated information gain: effective feature counts from the categories' overdispersion "
-                        "(default); --no-calibrate is the paper's estimator")
-
-
-def _add_resamples(p):
+def _add_recognition(p, target=True):
+    """The recognition settings (mhdp.active.RecognitionSettings): the same options and defaults in every command."""
+    _add_samples(p, 5000)
     p.add_argument("--resamples", type=_pos_int, default=1, metavar="R",
                    help="pool R independent resamples of each observation (when the model resamples to N^m), "
                         "K/R samples each, so a decision does not hang on one resample (default 1)")
+    p.add_argument("--calibrate", action=argparse.BooleanOptionalAction, default=True,
+                   help="calibrated information gain: effective feature counts from the categories' overdispersion "
+                        "(default); --no-calibrate is the paper's estimator")
+    if target:
+        _add_target(p)
 
 
 def _add_cost_options(p):
@@ -740,7 +752,7 @@ def _parser_recognize_info(sub):
     r.add_argument("objects", nargs="+", metavar="OBJECT",
                    help="files <name>_<modality>.csv, folders of <modality>.csv, or a folder of several objects")
     _observed_option(r, False, ["--modalities"])
-    _add_samples(r, 1000)
+    _add_recognition(r, target=False)
     _add_seed(r)
     _add_json(r)
     r.set_defaults(func=cmd_recognize)
@@ -779,10 +791,7 @@ def _parser_plan_evaluate(sub):
     _observed_option(p, True, [])
     p.add_argument("--budget", type=_pos_int, default=1, help="number of actions to plan (default 1)")
     p.add_argument("--method", default="lazy", choices=sorted(OPTIMIZERS), help="optimizer (default lazy)")
-    _add_samples(p, 5000)
-    _add_resamples(p)
-    _add_calibrate(p)
-    _add_target(p)
+    _add_recognition(p)
     _add_indifference(p)
     _add_ensemble(p, "actions planned by the information gain averaged over all the models")
     _add_seed(p)
@@ -796,10 +805,7 @@ def _parser_plan_evaluate(sub):
     e.add_argument("testdata", help="test dataset directory (e.g. the authors' test/ folder)")
     _observed_option(e, True, ["--initial"])
     e.add_argument("--methods", default="greedy,lazy,random", help=f"comma list of {','.join(EVAL_METHODS)} (default greedy,lazy,random)")
-    _add_samples(e, 5000)
-    _add_resamples(e)
-    _add_calibrate(e)
-    _add_target(e)
+    _add_recognition(e)
     _add_indifference(e)
     _add_ensemble(e, "greedy and lazy decide by the information gain averaged over all the models; the scores "
                      "(KL, accuracy, best/worst/average) are the first model's, label-posterior accuracy the "
@@ -825,9 +831,7 @@ def _parser_plan_evaluate(sub):
     c.add_argument("model", help="model file (.npz)")
     c.add_argument("testdata", help="held-out test dataset directory")
     _observed_option(c, True, ["--initial"])
-    _add_samples(c, 1000)
-    _add_calibrate(c)
-    _add_target(c)
+    _add_recognition(c)
     _add_seed(c)
     _add_json(c)
     c.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
@@ -880,7 +884,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("model", nargs="+", metavar="MODEL",
                    help="model file (.npz); several (fitted on the same data with different --seed): an ensemble, "
                         "actions ranked by the information gain averaged over them")
-    _add_samples(s, 5000)
+    _add_recognition(s)
     _add_indifference(s)
     s.set_defaults(func=cmd_serve)
     return p

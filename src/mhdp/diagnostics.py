@@ -15,11 +15,12 @@ import time as _time
 import numpy as np
 
 from . import selection as _sel
-from ._tasks import make_setup
+from ._tasks import make_setup, object_caches
 from ._validation import check_int, check_random_state, remaining_actions, spawn_seed
-from .active import ActivePerception, kl_divergence
+from .active import RecognitionSettings, as_perceiver, kl_divergence
 from .decision import AdaptiveMC
-from .ensemble import EnsembleObjective, as_models, ensemble_seeds
+from .ensemble import ensemble_seeds
+from .errors import InputError
 from .labels import label_table
 from .objectives import AdaptiveObjective
 
@@ -81,9 +82,9 @@ def stopping_analysis(entry: dict, kl_first_seed, acc_first_seed, costs=None, ga
     return out
 
 
-def compare_adaptive_mc(model, test, initial, methods=("greedy", "lazy"), mc: AdaptiveMC | None = None, *, actions=None,
-                        n_samples: int = 5000, n_chains: int = 4, objects=None, random_state=0, progress: bool = False,
-                        calibrate: bool = True) -> dict:
+def compare_adaptive_mc(perceiver, test, initial, methods=("greedy", "lazy"), mc: AdaptiveMC | None = None, *,
+                        actions=None, settings: RecognitionSettings | None = None, objects=None, random_state=0,
+                        progress: bool = False) -> dict:
     """Adaptive Monte Carlo against fixed K, decision by decision, on the states of the fixed-K runs.
 
     For every object, the fixed-K run of each method is replayed; at every
@@ -95,19 +96,18 @@ def compare_adaptive_mc(model, test, initial, methods=("greedy", "lazy"), mc: Ad
     choice against an independent K-sample scoring of every candidate, the IG
     evaluation time of each, and the samples used.
 
-    ``model`` may be an ensemble (a sequence of models, as for
-    :func:`evaluate`): every decision is then the ensemble's
-    (:class:`mhdp.ensemble.EnsembleObjective`, model ``c`` recognising from its
-    own cache seeded ``ensemble_seeds(C, object_seed)[c]``) and the
-    independent scoring is the mean of the models' gains. An ensemble of one
-    model gives the single model's result.
+    ``perceiver`` is an :class:`~mhdp.active.ActivePerception`, or a model or
+    an ensemble (a sequence of models, as for :func:`mhdp.protocol.evaluate`)
+    from which one is built with ``actions`` and ``settings``: every decision
+    is then the ensemble's (model ``c`` recognising from its own cache seeded
+    ``ensemble_seeds(C, object_seed)[c]``) and the independent scoring is the
+    mean of the models' gains. An ensemble of one model gives the single
+    model's result.
     """
-    models = as_models(model)
+    ap = as_perceiver(perceiver, actions, settings)
     mc = mc or AdaptiveMC()
     rng = check_random_state(random_state)
-    aps = tuple(ActivePerception(m, actions, n_samples=n_samples, n_chains=n_chains, random_state=rng, calibrate=calibrate)
-                for m in models)
-    cand = remaining_actions(aps[0].actions, initial)
+    cand = remaining_actions(ap.actions, initial)
     idx = list(range(test.n_objects)) if objects is None else list(objects)
     seed = spawn_seed(rng)
     bar = None
@@ -120,14 +120,14 @@ def compare_adaptive_mc(model, test, initial, methods=("greedy", "lazy"), mc: Ad
         for meth in methods:
             tally = _McTally()
             for j in idx:
-                _compare_object(aps, test.observation(j), initial, cand, meth, mc, [seed, j], tally)
+                _compare_object(ap, test.observation(j), initial, cand, meth, mc, [seed, j], tally)
                 if bar is not None:
                     bar.update(1)
             out[meth] = tally.summary()
     finally:
         if bar is not None:
             bar.close()
-    return {"n_samples": n_samples, "mc": dataclasses.asdict(mc), "initial": list(initial), "n_models": len(models),
+    return {"n_samples": ap.n_samples, "mc": dataclasses.asdict(mc), "initial": list(initial), "n_models": ap.n_models,
             "objects": [test.object_ids[j] for j in idx], **out}
 
 
@@ -157,14 +157,11 @@ class _McTally:
                 "mean_samples_per_evaluation": float(np.mean(self.samples)) if self.samples else 0.0}
 
 
-def _compare_object(aps, full_obs, initial, cand, meth, mc, seed, tally: _McTally) -> None:
-    C = len(aps)
+def _compare_object(ap, full_obs, initial, cand, meth, mc, seed, tally: _McTally) -> None:
+    C = ap.n_models
     object_seed = int(np.random.SeedSequence(seed).generate_state(1)[0])
-    caches = [ap.cache(s) for ap, s in zip(aps, ensemble_seeds(C, object_seed))]
-    for cache in caches:
-        cache.add(full_obs)
+    caches = object_caches(ap, full_obs, object_seed)
     method = "greedy" if meth == "greedy" else "lazy"
-    ap0 = aps[0]
     remaining = list(cand)
 
     def streams(*tag):
@@ -172,16 +169,15 @@ def _compare_object(aps, full_obs, initial, cand, meth, mc, seed, tally: _McTall
         return [np.random.default_rng([*seed, *tag] + ([c] if c else [])) for c in range(C)]
 
     for step in range(len(cand) - 1):  # the last action is no decision
-        key = frozenset(initial) | frozenset(m for a in cand if a not in remaining for m in ap0.actions[a])
+        key = frozenset(initial) | frozenset(m for a in cand if a not in remaining for m in ap.actions[a])
         t0 = _time.perf_counter()
         for cache in caches:
             cache(key)
         tally.t_recognition += _time.perf_counter() - t0
 
         def decide(tag, mc_=None, with_caches=caches):
-            objs = [AdaptiveObjective(ap, key, None, candidates=remaining, random_state=r, mc=mc_, cache=k)
-                    for ap, k, r in zip(aps, with_caches, streams(step, tag))]
-            obj = objs[0] if C == 1 else EnsembleObjective(objs)
+            obj = AdaptiveObjective(ap, key, None, candidates=remaining, random_state=streams(step, tag), mc=mc_,
+                                    cache=with_caches)
             t1 = _time.perf_counter()
             res = _sel.select(obj, method, 1, evaluate_last=True)
             return res.sequence[0], _time.perf_counter() - t1, obj.samples_used
@@ -202,7 +198,7 @@ def _compare_object(aps, full_obs, initial, cand, meth, mc, seed, tally: _McTall
         rrs = streams(step, 6)
         vals = {}
         for a in remaining:
-            ests = [ap.set_gain(k(key), [a], random_state=r) for ap, k, r in zip(aps, caches, rrs)]
+            ests = [m.set_gain(k(key), [a], random_state=r) for m, k, r in zip(ap.members, caches, rrs)]
             vals[a] = (float(np.mean([e.value for e in ests])), float(np.sqrt(sum(e.stderr ** 2 for e in ests))) / C)
         best = max(v for v, _ in vals.values())
         tally.regret_fixed.append(best - vals[ref][0])
@@ -217,9 +213,8 @@ def _compare_object(aps, full_obs, initial, cand, meth, mc, seed, tally: _McTall
 # ---------------------------------------------------------------------------
 
 
-def information_calibration(model, test, initial, *, actions=None, n_samples: int = 1000, n_chains: int = 4,
-                            burn_in: int = 100, calibrate: bool = True, target: str = "category", objects=None,
-                            random_state=0, progress: bool = False) -> dict:
+def information_calibration(perceiver, test, initial, *, actions=None, settings: RecognitionSettings | None = None,
+                            objects=None, random_state=0, progress: bool = False) -> dict:
     """Each action's predicted information gain beside what it really told, on objects the model has not seen.
 
     For every test object, recognised from the ``initial`` modalities, and
@@ -238,13 +233,14 @@ def information_calibration(model, test, initial, *, actions=None, n_samples: in
 
     Parameters
     ----------
-    model : MHDP
+    perceiver : ActivePerception or MHDP
+        One model's perceiver, or the model (built with ``actions`` and ``settings``).
     test : Dataset
         Held-out objects with the modalities to compare.
     initial : sequence of str
         The modalities observed first.
-    actions, n_samples, n_chains, burn_in, calibrate, target
-        As for :class:`~mhdp.active.ActivePerception`.
+    actions, settings
+        As for :class:`~mhdp.active.ActivePerception` (``settings.target`` says what the gain is about).
     objects : sequence of int, optional
         Test objects to use (default all).
     random_state : None, int or numpy.random.Generator
@@ -261,9 +257,12 @@ def information_calibration(model, test, initial, *, actions=None, n_samples: in
         highest predicted gain also told the most); ``initial``, ``target``,
         ``objects``.
     """
-    setup = make_setup((model,), test, initial, ("random",), actions, n_samples, n_chains, burn_in, 1, {"costs": None},
-                   calibrate=calibrate, target=target)
-    ap, initial, cand = setup.ap, setup.initial, setup.cand
+    perc = as_perceiver(perceiver, actions, settings)
+    if perc.n_models != 1:
+        raise InputError(f"information_calibration takes one model, got an ensemble of {perc.n_models}")
+    setup = make_setup(perc, test, initial, ("random",), {"costs": None})
+    ap, initial, cand = perc.members[0], setup.initial, setup.cand
+    model, target = ap.model, ap.target
     rng = check_random_state(random_state)
     idx = list(range(test.n_objects)) if objects is None else [check_int("object", j, minimum=0, maximum=test.n_objects - 1)
                                                                for j in objects]

@@ -16,7 +16,7 @@ import numpy as np
 
 from . import plots
 from ._validation import check_int
-from .active import ActivePerception, kl_divergence
+from .active import ModelPerception, RecognitionSettings, kl_divergence
 from .errors import InputError
 from .protocol import evaluate
 from .util import atomic_write_text, prepare_output_dir
@@ -36,6 +36,13 @@ PAPER_EXP2 = {
 }
 
 _KEYS = ("v_only", "v_ig_min", "v_ig_mid", "v_ig_max", "full")
+
+
+def paper(n_samples: int) -> dict:
+    """The paper's perception, as :func:`mhdp.protocol.evaluate` keywords: its estimator
+    (:meth:`RecognitionSettings.paper <mhdp.active.RecognitionSettings.paper>`, no calibration) at K =
+    ``n_samples``, and one estimate per decision (``mc=None``: no extra draws for near-ties, no tie rule)."""
+    return {"settings": RecognitionSettings.paper(n_samples=n_samples), "mc": None}
 
 
 def _say(log, msg):
@@ -119,9 +126,9 @@ def _exp1_seed(train, test, seed, n_samples, n_iter, resample, progress, log, t_
     pos = {o: i for i, o in enumerate(model.object_ids_)}
     ref = np.array([model.training_argmax_[pos[o]] for o in test.object_ids])
     _say(log, f"[exp1] seed {seed}: sequential selection (greedy, lazy, random, best, worst, average)")
-    ev = evaluate(model, test, ["v"], ["greedy", "lazy", "random", "best", "worst", "average"], n_samples=n_samples,
-                  random_state=seed, reference="twins", progress=progress, calibrate=False, mc=None, **execution)
-    ap = ActivePerception(model, n_samples=n_samples, random_state=seed, calibrate=False)
+    ev = evaluate(model, test, ["v"], ["greedy", "lazy", "random", "best", "worst", "average"], **paper(n_samples),
+                  random_state=seed, reference="twins", progress=progress, **execution)
+    ap = ModelPerception(model, settings=RecognitionSettings.paper(n_samples=n_samples), random_state=seed)
     # the protocol's recognitions again (same object seeds, same posteriors) for the first-action analysis
     caches = []
     for j in range(J):
@@ -188,7 +195,7 @@ def _exp1_sd_vs_k(model, test, sd_ks, sd_repeats, random_state, progress) -> dic
     rng = np.random.default_rng([random_state, 12])
     bar = _bar(len(sd_ks) * sd_repeats, "exp1: IG SD against K (object 15)", progress)
     for K in sd_ks:
-        apk = ActivePerception(model, n_samples=int(K), random_state=rng, calibrate=False)
+        apk = ModelPerception(model, settings=RecognitionSettings.paper(n_samples=int(K)), random_state=rng)
         vals = {a: [] for a in acts}
         ses = {a: [] for a in acts}
         for r in range(sd_repeats):
@@ -405,8 +412,8 @@ def exp2(out, seeds: int = 1, n_samples: int = 5000, n_iter: int = 200, progress
         ari = adjusted_rand_score(data.labels[pure], model.training_argmax_[pure])
         _say(log, f"[exp2] seed {seed}: {len(set(model.training_argmax_.tolist()))} categories, ARI on pure objects {ari:.3f}; "
              f"selecting actions for {data.n_objects if objects is None else len(objects)} objects")
-        ev = evaluate(model, data, ["m1"], list(methods), n_samples=n_samples, random_state=seed, objects=objects,
-                      progress=progress, calibrate=False, mc=None, reference="twins", workers=workers, backend=backend,
+        ev = evaluate(model, data, ["m1"], list(methods), **paper(n_samples), random_state=seed, objects=objects,
+                      progress=progress, reference="twins", workers=workers, backend=backend,
                       ray_address=ray_address, threads=threads)
         rec = {
             "seed": seed,
@@ -530,8 +537,8 @@ def bundled(out, seeds: int = 3, n_samples: int = 2000, n_iter: int = 200, progr
         model = MHDP(n_iter=n_iter, balance=None, split_merge=0, variables=None, random_state=seed, progress=progress).fit(data)
         rec = {"seed": seed, "n_categories": model.n_categories_}
         for rule in rules:
-            ev = evaluate(model, data, ["start"], ["greedy"], actions=data.actions, n_samples=n_samples, random_state=seed,
-                          combine=rule, progress=progress, calibrate=False, mc=None, reference="twins", workers=workers, backend=backend,
+            ev = evaluate(model, data, ["start"], ["greedy"], actions=data.actions, **paper(n_samples), random_state=seed,
+                          combine=rule, progress=progress, reference="twins", workers=workers, backend=backend,
                           ray_address=ray_address, threads=threads)
             g = ev["greedy"]
             rec[rule] = {"kl": g.kl, "accuracy": g.accuracy,

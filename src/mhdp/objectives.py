@@ -56,9 +56,11 @@ Optional members, used when present:
     An independent copy of a non-adaptive objective, used for the dry run of
     the cost-aware optimizer (``copy.deepcopy`` otherwise).
 
-The perception objectives take an :class:`mhdp.active.ActivePerception` (the
-model joined to the estimator) but do not import it: they only call its
-``set_gain``, ``adaptive_gain``, ``recognize``, ``prepare`` and ``actions``.
+The perception objectives take an :class:`mhdp.active.ActivePerception` over C >= 1 models (the models
+joined to the estimator) but do not import it: they only call its ``members``' ``_gain_terms``,
+``adaptive_gain`` and ``set_gain``, its ``decide``, ``caches``, ``check_caches``, ``streams`` and ``actions``.
+With one model every value is that model's own bit for bit; with several, the mean over the models
+(:func:`mhdp.decision.combine`).
 """
 
 from __future__ import annotations
@@ -68,7 +70,9 @@ from typing import TYPE_CHECKING, Callable, Iterable, Mapping, Protocol, Sequenc
 import numpy as np
 
 from ._validation import check_random_state, remaining_actions, spawn_seed
+from .decision import combine
 from .errors import InputError
+from .infogain import IGEstimate
 
 if TYPE_CHECKING:  # annotations only: objectives do not import the active-perception layer
     from .active import ActivePerception
@@ -218,36 +222,87 @@ def check_action_names(actions) -> tuple[str, ...]:
 
 
 
+class _ModelGains:
+    """One model's part of an :class:`AdaptiveObjective`: its cache, its virtual-observation stream, its estimates."""
+
+    def __init__(self, member, cache, rng):
+        self.ap = member
+        self.cache = cache
+        self.rng = rng
+        self.rec = None  # the recognition given everything observed so far (on demand)
+        self.samples_used = []  # K of every evaluation
+        self.estimates = {}  # action -> its latest IGEstimate (joint rule)
+        self.terms = {}  # action -> (IGEstimate, influence terms) of its latest full-K evaluation
+        self.memo = {}  # the evaluations of extra draws, per set, action and draw
+
+    def recognition(self, modalities):
+        if self.rec is None:
+            self.rec = self.cache(modalities)
+        return self.rec
+
+    def gain(self, action, modalities, mc, combine_rule, threshold=None) -> IGEstimate:
+        rec = self.recognition(modalities)
+        if combine_rule != "joint":
+            value, err = self._separate_gain(rec, action, combine_rule)
+            return IGEstimate(float(value), float(err), 0, 0)
+        if mc is not None and mc.k_min is not None:
+            est = self.ap.adaptive_gain(rec, [action], mc, threshold=threshold, random_state=self.rng)
+        else:
+            est, terms = self.ap._gain_terms(rec, [action], random_state=self.rng)
+            self.terms[action] = (est, terms)
+        self.samples_used.append(est.n_samples)
+        self.estimates[action] = est
+        return est
+
+    def _separate_gain(self, rec, action, combine_rule):
+        """The action's value as if its modalities were separate actions: the sum or the max of their own IGs."""
+        ests = [self.ap.set_gain(rec, [], random_state=self.rng, modalities=[m]) for m in self.ap.actions[action]]
+        self.samples_used.extend(e.n_samples for e in ests)
+        vals = np.array([e.value for e in ests])
+        ses = np.array([e.stderr for e in ests])
+        if combine_rule == "sum":
+            return float(vals.sum()), float(np.sqrt((ses**2).sum()))
+        i = int(np.argmax(vals))
+        return float(vals[i]), float(ses[i])
+
+
 class AdaptiveObjective:
-    """The robot's objective for :mod:`mhdp.selection`: gains given all that has been revealed.
+    """The robot's objective for :mod:`mhdp.selection`: gains given all that has been revealed, over C >= 1 models.
+
+    Every gain is the mean of the models' gains, with standard error
+    ``sqrt(sum_c se_c^2) / C`` (one model: its own estimate). Each model
+    recognises the object from its own :class:`mhdp.active.RecognitionCache`
+    with its own stream of virtual observations.
 
     Parameters
     ----------
     ap : ActivePerception
     observed : mapping or iterable of str
         Modality -> counts already observed (validated and resampled once, now);
-        with ``cache``, the names of the modalities of the cache observed so far.
+        with ``cache``, the names of the modalities of the caches observed so far.
     reveal : mapping, callable or None
         Where the observation of a committed action comes from: a mapping
         modality -> counts (stored data, a simulation), a callable
         ``reveal(action_name, modalities) -> mapping`` (a robot controller),
-        or None when ``cache`` already holds every modality (the simulated
-        protocol). Observations are validated and resampled once, on arrival.
+        or None when the caches already hold every modality (the simulated
+        protocol). Observations are validated and resampled once, on arrival,
+        and revealed once for all the models.
     candidates : sequence of str, optional
         The actions to choose from (default: those yielding an unobserved modality).
-    random_state : None, int or numpy.random.Generator
-        The virtual observations of the IG estimates (and, without ``cache``,
-        the seed of the cache of recognitions).
+    random_state : None, int, numpy.random.Generator or a sequence of them (one per model)
+        The virtual observations of the IG estimates (``ap.streams``) and,
+        without ``cache``, the seed of the caches of recognitions (drawn from the first stream).
     mc : AdaptiveMC, optional
         Adaptive Monte Carlo: evaluations use only as many samples as needed
-        (``samples_used`` counts them). Default: every evaluation uses all K.
+        (``samples_used`` counts them); with ``max_draws > 1`` near-ties are
+        refined (:meth:`settle`). Default: every evaluation uses all K.
     combine : {"joint", "sum", "max"}, default="joint"
         The value of an action that yields several modalities: their joint
         IG (the right one), or, as baselines that treat the modalities as
         separate actions, the sum or the max of their single IGs.
-    cache : RecognitionCache, optional
-        The object's observations and its recognitions per set of modalities
-        (:class:`mhdp.active.RecognitionCache`), shared between methods so
+    cache : RecognitionCache or sequence of RecognitionCache, optional
+        The object's observations and its recognitions per set of modalities,
+        one cache per model (``ap.check_caches``), shared between methods so
         that the same set gives the same posterior whichever method reaches it.
     """
 
@@ -258,29 +313,39 @@ class AdaptiveObjective:
         if combine not in ("joint", "sum", "max"):
             raise InputError(f"combine must be 'joint', 'sum' or 'max', got {combine!r}")
         self.ap = ap
-        self.rng = check_random_state(random_state)
+        rngs = ap.streams(random_state)
         if cache is None:
-            cache = ap.cache(spawn_seed(self.rng))
-            cache.add(observed)
-            observed = cache.observed
-        self.cache = cache
+            caches = ap.caches(spawn_seed(rngs[0]))
+            for c in caches:
+                c.add(observed)
+            observed = caches[0].observed
+        else:
+            caches = ap.check_caches(cache)
+        self._models = [_ModelGains(m, c, r) for m, c, r in zip(ap.members, caches, rngs)]
         self.modalities = frozenset(observed)
-        unknown = self.modalities - set(cache.observed)
+        unknown = self.modalities - set(caches[0].observed)
         if unknown:
             raise InputError(f"modalities {sorted(unknown)} are not in the object's observations")
         self._reveal = reveal
         if candidates is None:
             candidates = remaining_actions(ap.actions, self.modalities)
         self.actions = tuple(candidates)
-        self._rec = None
         self.mc = mc
         self.combine = combine
-        self.samples_used = []  # K of every evaluation
-        self.estimates = {}  # action -> its latest IGEstimate (joint rule)
-        self._terms = {}  # action -> (IGEstimate, influence terms) of its latest full-K evaluation
+        self.estimates = {}  # action -> its latest estimate (the mean over the models)
+        self._evaluated = {}  # action -> the estimate its latest evaluation gave (before any refinement)
         self.decisions = []  # the Decided of every refined step (mc.max_draws > 1)
-        self._memo = {}  # the evaluations of extra draws, per set, action and draw
         self.history = []  # actions committed
+
+    @property
+    def cache(self):
+        """The first model's recognition cache."""
+        return self._models[0].cache
+
+    @property
+    def caches(self) -> list:
+        """Every model's recognition cache."""
+        return [g.cache for g in self._models]
 
     @property
     def observed(self) -> dict:
@@ -289,70 +354,68 @@ class AdaptiveObjective:
 
     @property
     def recognition(self):
-        """The recognition given everything observed so far (computed on demand, shared through the cache)."""
-        if self._rec is None:
-            self._rec = self.cache(self.modalities)
-        return self._rec
+        """The first model's recognition given everything observed so far (categories are not aligned across models)."""
+        return self._models[0].recognition(self.modalities)
 
-    def gain_with_error(self, action: str):
-        if self.combine != "joint":
-            return self._separate_gain(action)
-        if self.mc is not None and self.mc.k_min is not None:
-            est = self.ap.adaptive_gain(self.recognition, [action], self.mc, random_state=self.rng)
-        else:
-            est, terms = self.ap._gain_terms(self.recognition, [action], random_state=self.rng)
-            self._terms[action] = (est, terms)
-        self.samples_used.append(est.n_samples)
-        self.estimates[action] = est
+    @property
+    def recognitions(self) -> list:
+        """Every model's recognition given everything observed so far."""
+        return [g.recognition(self.modalities) for g in self._models]
+
+    @property
+    def samples_used(self) -> list:
+        """K of every evaluation, of every model."""
+        return [k for g in self._models for k in g.samples_used]
+
+    def _gain(self, action: str, threshold=None):
+        # a threshold on the mean settles no single model's estimate: only one model's evaluation may stop at it
+        threshold = threshold if len(self._models) == 1 else None
+        est = combine([g.gain(action, self.modalities, self.mc, self.combine, threshold) for g in self._models])
+        if self.combine == "joint":
+            self.estimates[action] = est
+            self._evaluated[action] = est
         return est.value, est.stderr
 
-    def settle(self, actions: Sequence[str], costs: Mapping | None = None):
-        """The step's choice among ``actions`` (all just evaluated), more draws for near-ties (``mc.max_draws > 1``).
-
-        Returns a :class:`mhdp.decision.Decided` (its estimates replace the
-        step's), or None when the objective does not refine decisions (no
-        ``mc``, ``mc.max_draws == 1``, or ``combine`` other than ``"joint"``).
-        """
-        if self.mc is None or not self.mc.decides or self.combine != "joint" or len(actions) < 2:
-            return None
-        first = {a: self._terms[a] for a in actions if a in self._terms and self.estimates.get(a) is self._terms[a][0]}
-        d = self.ap.decide(self.cache, actions, self.mc, modalities=self.modalities, costs=costs, first=first,
-                           memo=self._memo)
-        return record_decision(d, self.estimates, self.samples_used, self.decisions)
-
-    def _separate_gain(self, action: str):
-        """The action's value as if its modalities were separate actions: the sum or the max of their own IGs."""
-        ests = [self.ap.set_gain(self.recognition, [], random_state=self.rng, modalities=[m]) for m in self.ap.actions[action]]
-        self.samples_used.extend(e.n_samples for e in ests)
-        vals = np.array([e.value for e in ests])
-        ses = np.array([e.stderr for e in ests])
-        if self.combine == "sum":
-            return float(vals.sum()), float(np.sqrt((ses**2).sum()))
-        i = int(np.argmax(vals))
-        return float(vals[i]), float(ses[i])
+    def gain_with_error(self, action: str):
+        return self._gain(action)
 
     def gain_with_error_vs(self, action: str, threshold: float):
         """An evaluation about to be compared with ``threshold``: adaptive MC stops once that is settled."""
         if self.mc is None or self.mc.k_min is None or self.combine != "joint":
-            return self.gain_with_error(action)
-        est = self.ap.adaptive_gain(self.recognition, [action], self.mc, threshold=threshold, random_state=self.rng)
-        self.samples_used.append(est.n_samples)
-        self.estimates[action] = est
-        return est.value, est.stderr
+            return self._gain(action)
+        return self._gain(action, threshold)
 
     def gain(self, action: str) -> float:
         return self.gain_with_error(action)[0]
 
+    def settle(self, actions: Sequence[str], costs: Mapping | None = None):
+        """The step's choice among ``actions`` (all just evaluated), more draws for near-ties (``mc.max_draws > 1``).
+
+        :meth:`mhdp.active.ActivePerception.decide` on the models' caches,
+        reusing draw 0's evaluations of the actions whose estimate has not been
+        refined since. Returns a :class:`mhdp.decision.Decided` (its estimates
+        replace the step's), or None when the objective does not refine
+        decisions (no ``mc``, ``mc.max_draws == 1``, or ``combine`` other than ``"joint"``).
+        """
+        if self.mc is None or not self.mc.decides or self.combine != "joint" or len(actions) < 2:
+            return None
+        fresh = [a for a in actions if self.estimates.get(a) is self._evaluated.get(a)]
+        first = [{a: g.terms[a] for a in fresh if a in g.terms and g.estimates.get(a) is g.terms[a][0]}
+                 for g in self._models]
+        d = self.ap.decide(self.caches, actions, self.mc, modalities=self.modalities, costs=costs, first=first,
+                           memos=[g.memo for g in self._models])
+        return record_decision(d, self.estimates, self._models[0].samples_used, self.decisions)
+
     def confidence(self) -> float:
-        """Probability of the posterior's top category."""
-        return float(np.max(self.recognition.posterior))
+        """The mean over the models of the probability of their posterior's top category."""
+        return float(np.mean([np.max(r.posterior) for r in self.recognitions]))
 
     def commit(self, action: str) -> None:
-        """Take ``action``: its modalities are revealed (unless the cache holds them) and join the observed set."""
+        """Take ``action``: its modalities are revealed once (unless the caches hold them) and join the observed set."""
         if action not in self.ap.actions:
             raise InputError(f"unknown action {action!r}; the actions are {list(self.ap.actions)}")
         mods = self.ap.actions[action]
-        missing = [m for m in mods if m not in self.cache.observed]
+        missing = [m for m in mods if any(m not in g.cache.observed for g in self._models)]
         if missing:
             if self._reveal is None:
                 raise InputError(f"no observation of modality {missing[0]!r} for action {action!r}")
@@ -362,10 +425,12 @@ class AdaptiveObjective:
             for m in missing:
                 if m not in got:
                     raise InputError(f"the observation of action {action!r} lacks modality {m!r}")
-            self.cache.add({m: got[m] for m in missing})
+            for g in self._models:
+                g.cache.add({m: got[m] for m in missing if m not in g.cache.observed})
         self.modalities = self.modalities | frozenset(mods)
-        self._rec = None
-        self._terms = {}
+        for g in self._models:
+            g.rec = None
+            g.terms = {}
         self.history.append(action)
 
 
@@ -380,47 +445,66 @@ def record_decision(d, estimates: dict, samples_used: list, decisions: list):
 
 
 class PlanObjective(SetFunctionObjective):
-    """Non-adaptive planning from the observed modalities only: F(A) = IG(z; X^A | observed).
+    """Non-adaptive planning from the observed modalities only: F(A) = IG(z; X^A | observed), over C >= 1 models.
 
-    Every set's IG is estimated jointly from the same posterior samples. With
-    ``cache`` (the object's :class:`mhdp.active.RecognitionCache`, whose
-    recognition of the observed set is ``recognition``) and ``mc`` with
+    Every set's IG is estimated jointly from the same posterior samples of
+    each model; the value of a set is the mean over the models and its
+    standard error ``sqrt(sum_c se_c^2) / C`` (:attr:`errors`; one model: its
+    own). With ``caches`` (the object's recognition caches, whose
+    recognitions of the observed set are ``recognitions``) and ``mc`` with
     ``max_draws > 1``, the first step's choice draws more recognitions for
     near-ties (:meth:`settle`); later steps' marginal gains are unchanged.
-    :class:`mhdp.ensemble.EnsemblePlanObjective` is the same over several
-    models.
+
+    Parameters
+    ----------
+    ap : ActivePerception
+    recognitions : Recognition or sequence of Recognition
+        One per model: the recognitions of the observed set.
+    candidates : sequence of str
+    random_state : None, int or numpy.random.Generator
+        The seed of each model's virtual observations is drawn from it, in model order.
+    caches : RecognitionCache or sequence of RecognitionCache, optional
+    mc : AdaptiveMC, optional
 
     Attributes
     ----------
-    seed : int
-        The seed of the virtual observations of every set's estimate (drawn
-        from ``random_state``).
+    seeds : list of int
+        The seed of the virtual observations of every set's estimate, per model
+        (the same stream for every set: common random numbers).
     errors : dict
         Set -> the standard error of its estimate, for the sets evaluated.
     """
 
     adaptive = False
 
-    def __init__(self, ap: "ActivePerception", recognition, candidates: Sequence[str], random_state=None, *,
-                 cache=None, mc: "AdaptiveMC | None" = None):
+    def __init__(self, ap: "ActivePerception", recognitions, candidates: Sequence[str], random_state=None, *,
+                 caches=None, mc: "AdaptiveMC | None" = None):
         rng = check_random_state(random_state)
+        recs = list(recognitions) if isinstance(recognitions, (list, tuple)) else [recognitions]
+        if len(recs) != ap.n_models:
+            raise InputError(f"one recognition per model is needed: {ap.n_models} models, {len(recs)} recognitions")
         self.ap = ap
-        self.recognition = recognition
+        self.recognitions = recs
+        self.recognition = recs[0]
         self.errors = {}
-        self.cache = cache
+        self.caches = None if caches is None else ap.check_caches(caches)
         self.mc = mc
         self._decided = [None]  # shared with copies (the dry run of the cost-aware optimizer)
-        self._terms = {}
-        seed = self.seed = spawn_seed(rng)
+        self._terms = [{} for _ in recs]
+        self.seeds = [spawn_seed(rng) for _ in recs]
+        members = ap.members
 
         def fn(subset: frozenset) -> float:
             if not subset:
                 return 0.0
-            # the same virtual-observation stream for every set: common random numbers
-            est, terms = ap._gain_terms(recognition, sorted(subset), random_state=seed)
+            ests = []
+            for c, (member, rec, seed) in enumerate(zip(members, recs, self.seeds)):
+                est, terms = member._gain_terms(rec, sorted(subset), random_state=seed)
+                if len(subset) == 1:
+                    self._terms[c][next(iter(subset))] = (est, terms)
+                ests.append(IGEstimate(est.value, est.stderr, member.n_samples, 0))
+            est = combine(ests)
             self.errors[subset] = est.stderr
-            if len(subset) == 1:
-                self._terms[next(iter(subset))] = (est, terms)
             return est.value
 
         super().__init__(tuple(candidates), fn)
@@ -428,18 +512,15 @@ class PlanObjective(SetFunctionObjective):
     def settle(self, actions: Sequence[str], costs: Mapping | None = None):
         """The first step's choice with more draws for near-ties (see :meth:`mhdp.active.ActivePerception.decide`).
 
-        None (the highest estimate) at later steps, without ``cache``, or
+        None (the highest estimate) at later steps, without ``caches``, or
         when ``mc`` does not refine decisions.
         """
-        if self.cache is None or self.mc is None or not self.mc.decides or self.committed or len(actions) < 2:
+        if self.caches is None or self.mc is None or not self.mc.decides or self.committed or len(actions) < 2:
             return None
-        self._decided[0] = self._decide(actions, frozenset(self.cache.observed), costs)
+        first = [{a: t[a] for a in actions if a in t} for t in self._terms]
+        self._decided[0] = self.ap.decide(self.caches, actions, self.mc, modalities=frozenset(self.caches[0].observed),
+                                          costs=costs, first=first)
         return self._decided[0]
-
-    def _decide(self, actions: Sequence[str], modalities: frozenset, costs: Mapping | None):
-        """The refined first choice (:meth:`mhdp.active.ActivePerception.decide`), reusing draw 0's evaluations."""
-        return self.ap.decide(self.cache, actions, self.mc, modalities=modalities, costs=costs,
-                              first={a: self._terms[a] for a in actions if a in self._terms})
 
     @property
     def decided(self):

@@ -9,7 +9,8 @@ lazy greedy, random) run as :class:`mhdp.session.Session` objects, so a
 robot's session with the same seed makes the same choices; the exhaustive
 baselines (best, worst, average over all orders) score every set. ``model``
 may be an ensemble (a sequence of models): greedy and lazy then decide by the
-gain averaged over the models, as ``Session(models, ...)`` does, and the
+gain averaged over the models, as ``Session(models, ...)`` does (``model`` may also be an
+:class:`~mhdp.active.ActivePerception`), and the
 scores stay the first model's.
 
 :func:`evaluate` returns an :class:`EvaluationResult` (``to_json()``,
@@ -30,11 +31,11 @@ from typing import Sequence
 import numpy as np
 
 from . import _parallel as _par
+from .active import RecognitionSettings, as_perceiver
 from ._tasks import ADAPTIVE_METHODS, Run, make_setup, run_task
 from ._validation import EVAL_METHODS, REFERENCES, check_int, check_random_state, spawn_seed
 from .decision import DECISION_MC, AdaptiveMC
 from .diagnostics import stopping_analysis
-from .ensemble import as_models
 from .errors import InputError
 from .labels import check_label_tables, label_table
 
@@ -304,12 +305,12 @@ def _summarise(meth: str, runs: list, n_seeds: int, costs, cand) -> MethodResult
     return res
 
 
-def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("greedy", "lazy", "random"), *, actions=None,
-             n_samples: int = 5000, n_chains: int = 4, burn_in: int = 100, n_resamples: int = 1, seeds: int = 1,
-             random_state=0, reference="auto", objects=None, costs=None, time_budget=None, stop_gain_below=None,
-             stop_confidence_above=None, mc: AdaptiveMC | None = DECISION_MC, combine: str = "joint",
-             calibrate: bool = True, target: str = "category", progress: bool = False, workers: int | None = 1, backend: str = "processes",
-             ray_address: str | None = None, threads: int | None = None) -> EvaluationResult:
+def evaluate(perceiver, test, initial: Sequence[str], methods: Sequence[str] = ("greedy", "lazy", "random"), *,
+             actions=None, settings: RecognitionSettings | None = None, seeds: int = 1, random_state=0, reference="auto",
+             objects=None, costs=None, time_budget=None, stop_gain_below=None, stop_confidence_above=None,
+             mc: AdaptiveMC | None = DECISION_MC, combine: str = "joint", progress: bool = False,
+             workers: int | None = 1, backend: str = "processes", ray_address: str | None = None,
+             threads: int | None = None) -> EvaluationResult:
     """The simulated active-perception protocol of sections 5 and 6 of the paper.
 
     Methods: ``greedy`` (Algorithm 1), ``lazy`` (Algorithm 2, Minoux),
@@ -321,8 +322,10 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
 
     Parameters
     ----------
-    model : MHDP or sequence of MHDP
-        A fitted model, or an ensemble (a list or tuple of models fitted on
+    perceiver : ActivePerception, MHDP or sequence of MHDP
+        The perceiver (:class:`mhdp.active.ActivePerception`), or a model or
+        models from which one is built with ``actions`` and ``settings``
+        (:func:`mhdp.active.as_perceiver`): a fitted model, or an ensemble (a list or tuple of models fitted on
         the same data with different seeds, :func:`mhdp.ensemble.fit_ensemble`;
         checked by :func:`mhdp.ensemble.check_ensemble`). With an ensemble,
         greedy and lazy decide by the information gain averaged over the
@@ -347,8 +350,9 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
     methods : sequence of str
     actions : dict, optional
         Action -> modalities (default: the model's actions).
-    n_samples, n_chains, burn_in, n_resamples
-        Recognition settings (see :class:`mhdp.active.ActivePerception`).
+    settings : RecognitionSettings, optional
+        How objects are recognised (:class:`mhdp.active.RecognitionSettings`;
+        default: the perceiver's, else ``RecognitionSettings()``).
     seeds : int, default=1
         Repeat the protocol with this many seeds (means over seeds are reported).
     random_state : None, int or numpy.random.Generator, default=0
@@ -361,7 +365,7 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
         their label.
     objects : sequence of int, optional
         Indices of the test objects to evaluate (default: all).
-    costs, time_budget, stop_gain_below, stop_confidence_above, mc, combine, calibrate, target
+    costs, time_budget, stop_gain_below, stop_confidence_above, mc, combine
         As for :class:`mhdp.session.Session` (``stop_gain``, ``stop_confidence``); ``mc``
         defaults to :data:`mhdp.decision.DECISION_MC` (near-ties draw more
         recognitions, then a tie rule; the reproductions of
@@ -393,14 +397,13 @@ def evaluate(model, test, initial: Sequence[str], methods: Sequence[str] = ("gre
     EvaluationResult
         ``n_models`` is the ensemble's size (1 for one model).
     """
-    models = as_models(model)
-    model = models[0]
+    ap = as_perceiver(perceiver, actions, settings)
+    models, model = ap.models, ap.model
     rng = check_random_state(random_state)
     seeds = check_int("seeds", seeds, minimum=1)
     options = {"costs": None if costs is None else dict(costs), "time_budget": time_budget, "stop_gain_below": stop_gain_below,
                "stop_confidence_above": stop_confidence_above, "mc": mc, "combine": combine, "label_tables": None}
-    setup = make_setup(models, test, initial, methods, actions, n_samples, n_chains, burn_in, n_resamples, options, calibrate,
-                   target)
+    setup = make_setup(ap, test, initial, methods, options)
     ref, rule = reference_categories(model, test, reference)
     if rule == "label-posterior":  # accuracy by the most probable label (plain data: it travels to the workers)
         tables = check_label_tables([label_table(m) for m in models])
@@ -482,9 +485,8 @@ def _run_tasks(setup, models, counts, tasks, workers, backend, threads, ray_addr
             if previous is not None:
                 _par._set_threads(previous)
     spec = {"initial": list(setup.initial), "methods": list(setup.methods), "cand": list(setup.cand),
-            "actions": {a: list(v) for a, v in setup.ap.actions.items()}, "n_samples": setup.ap.n_samples,
-            "n_chains": setup.ap.n_chains, "burn_in": setup.ap.burn_in, "n_resamples": setup.ap.n_resamples,
-            "calibrate": setup.ap.calibrate, "target": setup.ap.target, "options": dict(setup.options, mc=None if setup.options["mc"] is None else dataclasses.asdict(setup.options["mc"])),
+            "actions": {a: list(v) for a, v in setup.ap.actions.items()}, "settings": setup.ap.settings.to_dict(),
+            "options": dict(setup.options, mc=None if setup.options["mc"] is None else dataclasses.asdict(setup.options["mc"])),
             "counts": counts}
     out = _par.run_tasks(spec, models, tasks, workers=workers, backend=backend, threads=threads, ray_address=ray_address,
                          on_result=tick)

@@ -30,6 +30,7 @@ value). Blank lines are skipped.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from typing import Mapping
@@ -37,8 +38,10 @@ from typing import Mapping
 import numpy as np
 
 from ._validation import check_int, check_real, is_int, is_real
+from .active import as_perceiver
 from .errors import InputError
 from .labels import TARGETS
+from .session import Session
 
 __all__ = ["serve", "handle", "SessionServer", "OPS", "START_OPTIONS"]
 
@@ -46,6 +49,7 @@ __all__ = ["serve", "handle", "SessionServer", "OPS", "START_OPTIONS"]
 OPS = ("start", "suggest", "observe", "posterior", "save", "end")
 #: Optional keys of a ``start`` request (``seed`` is the session's ``random_state``).
 START_OPTIONS = ("method", "costs", "time_budget", "stop_gain", "stop_confidence", "n_samples", "seed", "target")
+_SETTINGS = ("n_samples", "target")  # the start options that are recognition settings (RecognitionSettings)
 
 _KEYS = {
     "start": {"op", "id", "observe", "state", *START_OPTIONS},
@@ -116,7 +120,7 @@ def _state(s) -> dict:
         "spent": _num(s.spent),
         "remaining": list(s.remaining),
     }
-    if s._ap.target == "labels":
+    if s.perceiver.settings.target == "labels":
         out["label_posterior"] = {str(k): _num(v) for k, v in s.label_posterior.items()}
     return out
 
@@ -126,27 +130,23 @@ class SessionServer:
 
     Parameters
     ----------
-    model : MHDP or sequence of MHDP
-        A fitted model, shared by every session, or an ensemble (several
-        models fitted on the same data with different seeds): every session
-        then ranks actions by the gain averaged over them (see
-        :class:`mhdp.session.Session`).
+    perceiver : ActivePerception, MHDP or sequence of MHDP
+        The perceiver every session shares, or a fitted model or an ensemble
+        (several models fitted on the same data with different seeds: every
+        session then ranks actions by the gain averaged over them, see
+        :class:`mhdp.session.Session`) from which one is built with
+        ``settings`` (:func:`mhdp.active.as_perceiver`). A ``start`` request
+        naming ``n_samples`` or ``target`` gets a perceiver of the same models
+        with those settings changed.
+    settings : RecognitionSettings, optional
     **session_defaults
         Keyword arguments of :class:`mhdp.session.Session` used when a
         ``start`` request does not set them (a request's ``seed`` is its
         ``random_state``).
     """
 
-    def __init__(self, model, **session_defaults):
-        from .session import Session
-
-        from .ensemble import as_models
-
-        models = as_models(model)
-        models[0]._check_fitted()  # an ensemble's are checked by as_models
-        model = models[0] if len(models) == 1 else list(models)
-        self._Session = Session
-        self.model = model
+    def __init__(self, perceiver, settings=None, **session_defaults):
+        self.perceiver = as_perceiver(perceiver, settings=settings)
         self.session_defaults = dict(session_defaults)
         self.sessions = {}
 
@@ -193,18 +193,26 @@ class SessionServer:
             if others:
                 raise InputError(f"start: a resumed session takes its settings from its state; drop {sorted(others)}")
             try:
-                s = self._Session.from_json(self.model, req["state"])
+                s = Session.from_json(self.perceiver, req["state"])
             except (ValueError, KeyError, TypeError, AttributeError, IndexError) as exc:
                 if isinstance(exc, InputError):
                     raise
                 raise InputError(f"start: not a saved session state: {exc}") from None
         else:
             kw = dict(self.session_defaults)
+            changes = {}
             for k in START_OPTIONS:
                 if k in req:
-                    kw["random_state" if k == "seed" else k] = _start_option(k, req[k])
+                    value = _start_option(k, req[k])
+                    if k in _SETTINGS:
+                        changes[k] = value
+                    else:
+                        kw["random_state" if k == "seed" else k] = value
             observed = _counts(req.get("observe", {}), "observe")
-            s = self._Session(self.model, observed, **kw)
+            ap = self.perceiver
+            if changes:  # the same models and actions, other recognition settings
+                ap = as_perceiver(ap.models, ap.actions, dataclasses.replace(ap.settings, **changes))
+            s = Session(ap, observed, **kw)
         self.sessions[rid] = s
         return {**_state(s), "actions": {a: list(m) for a, m in s.actions.items()}}
 
@@ -251,25 +259,27 @@ def handle(server: SessionServer, line: str) -> str:
     return json.dumps(server.handle(line), allow_nan=False)
 
 
-def serve(model, infile, outfile, **session_defaults) -> int:
+def serve(perceiver, infile, outfile, settings=None, **session_defaults) -> int:
     """Answer JSON-lines requests from ``infile`` on ``outfile`` until end of input.
 
     Parameters
     ----------
-    model : MHDP or sequence of MHDP
-        A fitted model, or an ensemble (see :class:`SessionServer`).
+    perceiver : ActivePerception, MHDP or sequence of MHDP
+        See :class:`SessionServer`.
     infile, outfile : text file objects
         E.g. ``sys.stdin`` and ``sys.stdout``, or :class:`io.StringIO`.
+    settings : RecognitionSettings, optional
+        The recognition settings (when ``perceiver`` is a model or models).
     **session_defaults
         Default keyword arguments of :class:`mhdp.session.Session`
-        (``n_samples``, ``method``, ...).
+        (``method``, ``mc``, ...).
 
     Returns
     -------
     int
         The number of requests answered.
     """
-    server = SessionServer(model, **session_defaults)
+    server = SessionServer(perceiver, settings, **session_defaults)
     n = 0
     for line in iter(infile.readline, ""):
         if not line.strip():

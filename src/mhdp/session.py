@@ -43,9 +43,9 @@ import numpy as np
 
 from ._validation import check_random_state, is_int, remaining_actions, spawn_seed
 from . import selection as _sel
-from .active import ActivePerception
+from .active import ActivePerception, RecognitionSettings, as_perceiver, object_seed
 from .decision import DECISION_MC, AdaptiveMC
-from .ensemble import EnsembleObjective, EnsemblePlanObjective, as_caches, as_models, check_ensemble, ensemble_seeds
+from .ensemble import ensemble_seeds
 from .errors import InputError
 from .infogain import IGEstimate
 from .labels import label_table, mean_label_posterior
@@ -59,7 +59,7 @@ STOP_REASONS = ("stop_gain", "stop_confidence", "budget", "no_actions")
 
 _REASON = {"gain": "stop_gain", "confidence": "stop_confidence", "budget": "budget", "time": "budget",
            "exhausted": "no_actions", None: "no_actions"}
-_SESSION_FORMAT = 1
+_SESSION_FORMAT = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,21 +114,22 @@ class Session:
 
     Parameters
     ----------
-    model : MHDP or sequence of MHDP
-        A fitted model, or an ensemble: several models fitted independently
-        on the same data (:func:`mhdp.ensemble.fit_ensemble`; the same
-        modalities, bins and actions, else :class:`~mhdp.errors.InputError`).
+    perceiver : ActivePerception, MHDP or sequence of MHDP
+        The perceiver (:class:`mhdp.active.ActivePerception`), or a fitted
+        model, or an ensemble -- several models fitted independently on the
+        same data (:func:`mhdp.ensemble.fit_ensemble`) -- from which one is
+        built with ``actions`` and ``settings`` (:func:`mhdp.active.as_perceiver`).
         An ensemble ranks actions by the information gain averaged over its
         models, IG_bar(a) = mean_c IG_c(a), with standard error
         sqrt(sum_c se_c^2) / C (adaptive refinement and the tie rule apply to
-        the averaged gains: :func:`mhdp.ensemble.decide_ensemble`). Model
+        the averaged gains: :meth:`mhdp.active.ActivePerception.decide`). Model
         ``c`` recognises the object with its own seed (:attr:`seeds`; the
         first is the session's), so its gains are those of
         ``Session(models[c], ..., random_state=seeds[c])``. Categories are not
         aligned across models: :attr:`posterior`, :attr:`category` and
         :attr:`recognition` are the first model's, :attr:`posteriors` every
         model's, and ``stop_confidence`` compares the mean over the models of
-        their top category's probability. A sequence of one model is that
+        their top category's probability. An ensemble of one model is that
         model (the same session bit for bit).
     observed : mapping
         Modality -> (d_m,) counts observed before the session starts (at
@@ -148,13 +149,9 @@ class Session:
         Stop when the best remaining information gain is below this (nats).
     stop_confidence : float, optional
         Stop when the top category's probability exceeds this.
-    n_samples : int, default=5000
-        K posterior samples per recognition.
-    n_chains : int, default=4
-    burn_in : int, default=100
-    n_resamples : int, default=1
-        Independent resamples of each observation pooled in every
-        recognition (see :class:`mhdp.active.ActivePerception`).
+    settings : RecognitionSettings, optional
+        How the object is recognised (:class:`mhdp.active.RecognitionSettings`;
+        default: the perceiver's, else ``RecognitionSettings()``).
     mc : AdaptiveMC or None, default=DECISION_MC
         Adaptive Monte Carlo (:class:`mhdp.decision.AdaptiveMC`). The default,
         :data:`mhdp.decision.DECISION_MC`, evaluates every gain on all K
@@ -166,8 +163,6 @@ class Session:
         None: one recognition per step, the highest estimate wins.
     combine : {"joint", "sum", "max"}, default="joint"
         The value of an action yielding several modalities.
-    calibrate : bool, default=True
-        Calibrated information gain (:func:`mhdp.active.effective_features`).
     random_state : None, int or numpy.random.Generator, default=0
         An int is the session's seed (:attr:`seed`); a Generator or None
         draws one.
@@ -175,12 +170,8 @@ class Session:
         Share an object's recognitions with other sessions (the simulated
         protocol does); ``observed`` then names modalities the cache holds.
         An ensemble takes one cache per model (``cache[c].ap.model`` is
-        ``model[c]``), each seeded ``seeds[c]`` to recognise as the session
+        ``models[c]``), each seeded ``seeds[c]`` to recognise as the session
         would on its own.
-    target : {"category", "labels"}, default="category"
-        What the information gain is about (see
-        :class:`mhdp.active.ActivePerception`); ``"labels"`` needs the
-        model's (every model's) training labels.
 
     Attributes
     ----------
@@ -194,32 +185,23 @@ class Session:
         of :attr:`seed`; the first is :attr:`seed`).
     """
 
-    def __init__(self, model, observed: Mapping, *, method: str = "greedy", actions=None, costs=None, time_budget=None,
-                 budget=None, stop_gain=None, stop_confidence=None, n_samples: int = 5000, n_chains: int = 4,
-                 burn_in: int = 100, n_resamples: int = 1, mc: AdaptiveMC | None = DECISION_MC, combine: str = "joint",
-                 calibrate: bool = True, random_state=0, cache=None, target: str = "category"):
-        if is_int(random_state) and int(random_state) >= 0:
-            seed = int(random_state)
-        else:
-            seed = spawn_seed(check_random_state(random_state))
-        self.seed = seed
-        models = as_models(model)
-        self.models = models
-        self.model = models[0]
-        self.seeds = tuple(ensemble_seeds(len(models), seed))
-        ap_kw = dict(n_samples=n_samples, burn_in=burn_in, n_chains=n_chains, n_resamples=n_resamples, calibrate=calibrate,
-                     target=target)
-        self._ap = ActivePerception(self.model, actions, **ap_kw)
-        aps = [self._ap] + [ActivePerception(m, actions, **ap_kw) for m in models[1:]]
-        self._params = {"method": method, "actions": {a: list(v) for a, v in self._ap.actions.items()}, "costs": costs,
+    def __init__(self, perceiver, observed: Mapping, *, method: str = "greedy", actions=None, costs=None,
+                 time_budget=None, budget=None, stop_gain=None, stop_confidence=None,
+                 settings: RecognitionSettings | None = None, mc: AdaptiveMC | None = DECISION_MC,
+                 combine: str = "joint", random_state=0, cache=None):
+        seed = self.seed = object_seed(random_state)
+        ap = as_perceiver(perceiver, actions, settings)
+        self._ap = ap
+        self.models = ap.models
+        self.model = ap.model
+        self.seeds = tuple(ensemble_seeds(ap.n_models, seed))
+        self._params = {"method": method, "actions": {a: list(v) for a, v in ap.actions.items()}, "costs": costs,
                         "time_budget": time_budget, "budget": budget, "stop_gain": stop_gain,
-                        "stop_confidence": stop_confidence, "n_samples": n_samples, "n_chains": n_chains,
-                        "burn_in": burn_in, "n_resamples": n_resamples, "combine": combine, "calibrate": bool(calibrate),
-                        "target": target, "mc": None if mc is None else dataclasses.asdict(mc)}
+                        "stop_confidence": stop_confidence, "combine": combine, "settings": ap.settings.to_dict(),
+                        "mc": None if mc is None else dataclasses.asdict(mc)}
         self._log: list = []  # what happened, for to_json: ["observe", action|None, counts] and ["suggest"]
         if cache is None:
-            caches = [ap.cache(s) for ap, s in zip(aps, self.seeds)]
-            cache = caches[0]
+            caches = ap.caches(seed)
             if not isinstance(observed, Mapping):
                 raise InputError("observed must map modality names to count vectors")
             added = {}
@@ -230,26 +212,29 @@ class Session:
             self._log.append(["observe", None, {m: np.asarray(c).tolist() for m, c in observed.items()}])
             initial = list(added)
         else:
-            caches = as_caches(cache, models)
-            cache = caches[0]
+            caches = ap.check_caches(cache)
             initial = list(observed)
-        self._cache = cache
+        self._cache = caches[0]
         self._label_tables = None
         self._pending_obs: Mapping | None = None
-        objectives = [AdaptiveObjective(ap, initial, self._reveal, random_state=np.random.default_rng([s, 17]),
-                                        mc=mc, combine=combine, cache=c) for ap, s, c in zip(aps, self.seeds, caches)]
-        self._objective = objectives[0] if len(objectives) == 1 else EnsembleObjective(objectives)
+        self._objective = AdaptiveObjective(ap, initial, self._reveal, random_state=[np.random.default_rng([s, 17]) for s in self.seeds],
+                                            mc=mc, combine=combine, cache=caches)
         costs_in = None if costs is None else {a: costs[a] for a in self._objective.actions if a in costs}
         if costs is not None:
-            unknown = [a for a in costs if a not in self._ap.actions]
+            unknown = [a for a in costs if a not in ap.actions]
             if unknown:
-                raise InputError(f"costs name unknown action {unknown[0]!r}; the actions are {list(self._ap.actions)}")
+                raise InputError(f"costs name unknown action {unknown[0]!r}; the actions are {list(ap.actions)}")
         self._engine = Engine(self._objective, method, budget, costs=costs_in, time_budget=time_budget,
                               stop_gain_below=stop_gain, stop_confidence_above=stop_confidence,
                               random_state=np.random.default_rng([seed, 29]))
         self.history: list = []
         self.spent = 0.0
         self._costs = costs_in
+
+    @property
+    def perceiver(self):
+        """The session's :class:`mhdp.active.ActivePerception`."""
+        return self._ap
 
     # ------------------------------------------------------------------ state
     @property
@@ -281,8 +266,7 @@ class Session:
     @property
     def posteriors(self) -> list:
         """Every model's P(k | everything observed) (one array per model; categories not aligned across models)."""
-        objs = getattr(self._objective, "objectives", [self._objective])
-        return [o.recognition.posterior.copy() for o in objs]
+        return [r.posterior.copy() for r in self._objective.recognitions]
 
     @property
     def category(self) -> int:
@@ -297,9 +281,8 @@ class Session:
         categories, are shared by the models.
         """
         if self._label_tables is None:
-            self._label_tables = [self._ap.label_table or label_table(self.model)] + [label_table(m) for m in self.models[1:]]
-        objs = getattr(self._objective, "objectives", [self._objective])
-        mean = mean_label_posterior(self._label_tables, [o.recognition for o in objs])
+            self._label_tables = [m.label_table or label_table(m.model) for m in self._ap.members]
+        mean = mean_label_posterior(self._label_tables, self._objective.recognitions)
         return {int(v): float(p) for v, p in zip(self._label_tables[0].labels, mean)}
 
     @property
@@ -390,10 +373,10 @@ class Session:
         return json.dumps(doc, allow_nan=False)
 
     @classmethod
-    def from_json(cls, model, text: str) -> "Session":
+    def from_json(cls, perceiver, text: str) -> "Session":
         """Resume a session written by :meth:`to_json` on the same model (same posterior, same history).
 
-        ``model`` is the session's model, or the sequence of models of an ensemble session.
+        ``perceiver`` is the session's perceiver, model, or the sequence of models of an ensemble session.
         """
         try:
             doc = json.loads(text)
@@ -402,13 +385,19 @@ class Session:
             if doc.get("format_version") != _SESSION_FORMAT:
                 raise ValueError(f"session format {doc.get('format_version')!r} is not supported")
             params, log, seed = dict(doc["params"]), list(doc["log"]), int(doc["seed"])
+            if not isinstance(params.get("settings"), dict):
+                raise ValueError("the parameters lack the recognition settings")
             first = log[0]
             if first[0] != "observe" or first[1] is not None:
                 raise ValueError("the log does not start with the initial observation")
         except (ValueError, KeyError, TypeError, IndexError) as exc:
             raise InputError(f"not an mhdp session: {exc}") from None
         mc = params.pop("mc", None)
-        s = cls(model, first[2], mc=None if mc is None else AdaptiveMC(**mc), random_state=seed, **params)
+        settings = RecognitionSettings(**params.pop("settings"))
+        if isinstance(perceiver, ActivePerception):  # the saved session names its own settings and actions
+            perceiver = perceiver.models
+        s = cls(perceiver, first[2], mc=None if mc is None else AdaptiveMC(**mc), settings=settings, random_state=seed,
+                **params)
         if s._fingerprint() != doc["model"]:
             raise InputError("this session was made with another model")
         for entry in log[1:]:
@@ -425,42 +414,40 @@ class Session:
                 f"history={self.history}, category={self.category})")
 
 
-def plan(ap, observation: Mapping, budget: int = 1, method: str = "lazy", random_state=None, *,
+def plan(perceiver, observation: Mapping, budget: int = 1, method: str = "lazy", random_state=0, *,
          cache=None, mc: AdaptiveMC | None = DECISION_MC, **options):
     """Choose the next ``budget`` actions from the observed modalities only (no observation revealed).
 
     Parameters
     ----------
-    ap : ActivePerception or sequence of ActivePerception
-        One model's, or an ensemble's: one per model (models fitted on the
-        same data with different seeds, the same actions; checked by
-        :func:`mhdp.ensemble.check_ensemble`). An ensemble plans over
-        :class:`mhdp.ensemble.EnsemblePlanObjective`: the value of a set is
-        the mean of the models' values, its standard error
-        ``sqrt(sum_c se_c^2) / C``, and the first action's near-ties are
-        refined by :func:`mhdp.ensemble.decide_ensemble`. A sequence of one
-        is that one bit for bit.
+    perceiver : ActivePerception, MHDP or sequence of MHDP
+        The perceiver, or a model or an ensemble from which one is built with
+        the default settings (:func:`mhdp.active.as_perceiver`). Over C
+        models the value of a set is the mean of the models' values, its
+        standard error ``sqrt(sum_c se_c^2) / C``, and the first action's
+        near-ties are refined by :meth:`mhdp.active.ActivePerception.decide`;
+        one model is that model's plan bit for bit.
     observation : mapping
         Modality -> counts observed (not used with ``cache``).
     budget : int, default=1
         Actions to plan (None: as many as ``time_budget`` or the stopping
         rules allow).
     method : {"greedy", "lazy", "random"}, default="lazy"
-    random_state : None, int or numpy.random.Generator
-        Drawn from, in order: the seed of the object's cache (without
-        ``cache``; an ensemble's caches are seeded
-        :func:`mhdp.ensemble.ensemble_seeds` of it), the virtual-observation
-        seed of each model's :class:`~mhdp.objectives.PlanObjective`, in
-        model order, then the optimizer.
+    random_state : None, int or numpy.random.Generator, default=0
+        An int is the seed of the object's caches (without ``cache``:
+        ``perceiver.caches(seed)``, as a :class:`Session` of that seed
+        recognises the object; a Generator or None draws the seed), then the
+        stream the virtual-observation seed of each model's part of the
+        :class:`~mhdp.objectives.PlanObjective` is drawn from, in model order,
+        then the optimizer's.
     cache : RecognitionCache or sequence of RecognitionCache, optional
-        The object's recognitions (one cache per model for an ensemble,
-        ``cache[c].ap.model`` that of ``ap[c]``): the plan is made from
+        The object's recognitions (one cache per model): the plan is made from
         their recognitions of everything they hold and ``observation`` is
         not used.
     mc : AdaptiveMC or None, default=DECISION_MC
         Only its decision part is used: the first action's near-ties draw
         more recognitions and a remaining tie is broken by rule
-        (:meth:`ActivePerception.decide`; the result's ``ties``); the single
+        (:meth:`mhdp.active.ActivePerception.decide`; the result's ``ties``); the single
         IGs returned are then the means over the draws. None: one
         recognition.
     **options
@@ -470,31 +457,25 @@ def plan(ap, observation: Mapping, budget: int = 1, method: str = "lazy", random
     -------
     (SelectionResult, dict, Recognition)
         The plan; the IG of every candidate action on its own (an
-        :class:`~mhdp.infogain.IGEstimate` each; for an ensemble the mean
-        over the models, ``n_samples`` every model's); and the recognition
-        the plan was made from (the first model's).
+        :class:`~mhdp.infogain.IGEstimate` each; the mean over the models,
+        ``n_samples`` every model's); and the recognition the plan was made
+        from (the first model's).
     """
     rng = check_random_state(random_state)
-    aps = list(ap) if isinstance(ap, (list, tuple)) else [ap]
-    if isinstance(ap, (list, tuple)):
-        check_ensemble([getattr(a, "model", None) for a in aps])
-        wrong = [c for c, a in enumerate(aps) if a.actions != aps[0].actions]
-        if wrong:
-            raise InputError(f"ActivePerception {wrong[0]} of the ensemble has other actions than the first")
+    ap = as_perceiver(perceiver)
     if cache is None:
-        caches = [a.cache(s) for a, s in zip(aps, ensemble_seeds(len(aps), spawn_seed(rng)))]
+        caches = ap.caches(object_seed(random_state) if is_int(random_state) else spawn_seed(rng))
         for c in caches:
             c.add(observation)
     else:
-        caches = as_caches(cache, [a.model for a in aps])
-    candidates = remaining_actions(aps[0].actions, caches[0].observed)
+        caches = ap.check_caches(cache)
+    candidates = remaining_actions(ap.actions, caches[0].observed)
     if not candidates:
         raise InputError("every action's modalities are observed already: nothing to plan")
-    objs = [PlanObjective(a, c(c.observed), candidates, random_state=rng, cache=c, mc=mc) for a, c in zip(aps, caches)]
-    obj = objs[0] if len(objs) == 1 else EnsemblePlanObjective(objs)
-    n_samples = sum(a.n_samples for a in aps)
+    obj = PlanObjective(ap, [c(c.observed) for c in caches], candidates, random_state=rng, caches=caches, mc=mc)
+    n_samples = ap.n_samples * ap.n_models
     single = {a: IGEstimate(obj.value([a]), obj.errors[frozenset([a])], n_samples, 0) for a in candidates}
     res = _sel.select(obj, method, budget, random_state=rng, **options)
     if obj.decided is not None:
         single.update(obj.decided.estimates)
-    return res, single, objs[0].recognition
+    return res, single, obj.recognition

@@ -26,8 +26,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .._validation import check_int, check_positive, check_real, normalize_actions, spawn_seed
-from ..active import kl_divergence
+from .._validation import check_int, check_positive, check_real, spawn_seed
+from ..active import RecognitionSettings, as_perceiver, kl_divergence
 from ..data import Dataset
 from ..errors import InputError
 
@@ -87,8 +87,10 @@ class ActivePerceptionEnv(gym.Env):
 
     Parameters
     ----------
-    model : MHDP
-        A fitted model.
+    perceiver : ActivePerception, MHDP or sequence of MHDP
+        The perceiver whose sessions are the belief, or a fitted model (or
+        an ensemble) from which one is built with ``actions`` and ``settings``
+        (:func:`mhdp.active.as_perceiver`).
     dataset : Dataset
         The test objects, with the model's modalities and bins; every object
         must have counts in every modality.
@@ -111,13 +113,12 @@ class ActivePerceptionEnv(gym.Env):
         ``taken[i]`` is 1 when action i yields nothing new.
     cost_weight : float, default=0.0
         Weight of the costs in the reward.
-    n_samples : int, default=1000
-        Posterior samples per recognition (and per IG estimate).
-    n_chains : int, default=4
-        Recognition chains.
+    settings : RecognitionSettings, optional
+        How objects are recognised (and IGs estimated): default the
+        perceiver's, else ``RecognitionSettings()``.
     actions : mapping, optional
-        Action -> modalities (default: the model's actions, else one per
-        modality).
+        Action -> modalities (default: the perceiver's, else the model's
+        actions, else one per modality).
     max_steps : int, optional
         Truncate the episode after this many steps (default: never; the
         episode ends when every action is taken or on ``"stop"``).
@@ -149,13 +150,16 @@ class ActivePerceptionEnv(gym.Env):
 
     metadata = {"render_modes": []}
 
-    def __init__(self, model, dataset, initial=None, costs=None, reward="kl", observation="posterior", cost_weight=0.0,
-                 n_samples=1000, n_chains=4, actions=None, max_steps=None, prediction=False, reference=None,
+    def __init__(self, perceiver, dataset, initial=None, costs=None, reward="kl", observation="posterior",
+                 cost_weight=0.0, settings=None, actions=None, max_steps=None, prediction=False, reference=None,
                  train_labels=None, session_options=None, render_mode=None):
         from ..session import Session  # the library's belief; imported here so the env always uses the current one
 
         self._Session = Session
-        model._check_fitted()
+        if settings is not None and not isinstance(settings, RecognitionSettings):
+            raise InputError(f"settings must be a RecognitionSettings, got {type(settings).__name__}")
+        self.perceiver = as_perceiver(perceiver, actions, settings)
+        model = self.perceiver.model
         if not isinstance(dataset, Dataset):
             raise InputError(f"dataset must be an mhdp.data.Dataset, got {type(dataset).__name__}")
         for m in model.modalities_:
@@ -178,10 +182,7 @@ class ActivePerceptionEnv(gym.Env):
         self.reward_type = reward
         self.observation_type = observation
         self.cost_weight = check_real("cost_weight", cost_weight, minimum=0.0)
-        self.n_samples = check_int("n_samples", n_samples, minimum=2)
-        self.n_chains = check_int("n_chains", n_chains, minimum=1)
-        self.actions = normalize_actions(actions if actions is not None else getattr(model, "actions_", None),
-                                         model.modalities_)
+        self.actions = self.perceiver.actions
         self.initial = tuple(initial) if initial is not None else ()
         if isinstance(initial, str):
             self.initial = (initial,)
@@ -204,7 +205,7 @@ class ActivePerceptionEnv(gym.Env):
         self.max_steps = None if max_steps is None else check_int("max_steps", max_steps, minimum=1)
         self.prediction = bool(prediction)
         self.session_options = dict(session_options or {})
-        for k in ("actions", "costs", "n_samples", "n_chains", "random_state"):
+        for k in ("actions", "costs", "settings", "random_state"):
             if k in self.session_options:
                 raise InputError(f"session_options: {k!r} is set by the environment itself")
         self.reference = reference_categories(model, dataset, reference, train_labels)
@@ -214,7 +215,7 @@ class ActivePerceptionEnv(gym.Env):
         self.render_mode = None
         if not self.initial:
             try:  # the contract lets a session start from nothing; say so early if this one does not
-                Session(model, {}, actions=self.actions, n_samples=self.n_samples, n_chains=self.n_chains, random_state=0)
+                Session(self.perceiver, {}, random_state=0)
             except InputError as exc:
                 raise InputError(f"initial: name the modalities observed at the start ({exc})") from None
 
@@ -321,13 +322,11 @@ class ActivePerceptionEnv(gym.Env):
         seed_session = spawn_seed(self.np_random)
         self._j = j
         full = self.dataset.observation(j, self.model.modalities_)
-        ref_session = self._Session(self.model, full, actions=self.actions, n_samples=self.n_samples,
-                                    n_chains=self.n_chains, random_state=seed_full)
+        ref_session = self._Session(self.perceiver, full, random_state=seed_full)
         self.full_posterior = np.asarray(ref_session.posterior, dtype=np.float64)
         observed = self.dataset.observation(j, self.initial)
         self._seen = set(self.initial)
-        self.session = self._Session(self.model, observed, actions=self.actions, costs=self.costs,
-                                     n_samples=self.n_samples, n_chains=self.n_chains, random_state=seed_session,
+        self.session = self._Session(self.perceiver, observed, costs=self.costs, random_state=seed_session,
                                      **self.session_options)
         self._spent = 0.0
         self._steps = 0
