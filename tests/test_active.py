@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from mhdp.active import ActivePerception, ModelPerception, RecognitionCache, RecognitionSettings, kl_divergence
+from mhdp.selection import StopRule
 from mhdp.session import plan
 from mhdp.errors import InputError
 from mhdp.infogain import information_gain
@@ -57,14 +58,14 @@ def test_joint_action_yields_several_modalities(small_model, small_data):
 def test_plan_picks_the_best_single_action(small_model, small_data):
     ap = ActivePerception(small_model, settings=RecognitionSettings(n_samples=500), random_state=0)
     obs = small_data.observation(20, ["m1"])
-    res, single, rec = plan(ap, obs, budget=3, method="greedy", random_state=4)
+    res, single, rec = plan(ap, obs, StopRule(budget=3), method="greedy", random_state=4)
     assert len(res.sequence) == 3 and len(set(res.sequence)) == 3
     assert res.sequence[0] == max(single, key=lambda a: single[a].value)
-    res_lazy, _, _ = plan(ap, obs, budget=3, method="lazy", random_state=4)
+    res_lazy, _, _ = plan(ap, obs, StopRule(budget=3), method="lazy", random_state=4)
     assert res_lazy.sequence[0] == res.sequence[0]
     assert res_lazy.n_evaluations <= res.n_evaluations
     with pytest.raises(InputError, match="nothing to plan"):
-        plan(ap, small_data.observation(20), budget=1)
+        plan(ap, small_data.observation(20), StopRule(budget=1))
 
 
 def test_recognition_cache_resamples_each_modality_once_and_order_free(small_model, small_data):
@@ -112,7 +113,7 @@ def test_resamples_are_pooled_and_widen_the_error(small_data):
     from mhdp.active import resample_agreement
     from mhdp.session import plan
 
-    res, single, rec = plan(four, obs, budget=1, cache=c4, random_state=0)
+    res, single, rec = plan(four, obs, StopRule(budget=1), cache=c4, random_state=0)
     share = resample_agreement(four.members[0], c4, res.sequence[0], list(single), random_state=0)
     assert share in (0.0, 0.25, 0.5, 0.75, 1.0)
     assert resample_agreement(one.members[0], c1, res.sequence[0], list(single)) == 1.0

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from conftest import write_generic
+from mhdp.selection import StopRule
 from mhdp.active import RecognitionSettings
 from mhdp.cli import main
 
@@ -388,7 +389,7 @@ def test_plan_with_an_ensemble(model_file, other_model_file, data_dir, object_di
     caches = ap.caches(0)
     for c in caches:
         c.add(obs)
-    res, single, rec = plan(ap, obs, 3, "greedy", random_state=0, cache=caches, mc=DECISION_MC)
+    res, single, rec = plan(ap, obs, StopRule(budget=3), "greedy", random_state=0, cache=caches, mc=DECISION_MC)
     assert doc["ensemble"] == 2 and len(doc["plan"]) == 3 and doc["plan"] == res.sequence
     assert doc["gains"] == [float(g) for g in res.chosen_gains]
     assert {a: v["value"] for a, v in doc["information_gain"].items()} == {a: e.value for a, e in single.items()}

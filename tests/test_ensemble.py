@@ -10,6 +10,7 @@ from mhdp.decision import DECISION_MC
 from mhdp.ensemble import check_ensemble, ensemble_seeds, fit_ensemble
 from mhdp.errors import InputError
 from mhdp.model import MHDP
+from mhdp.selection import StopRule
 from mhdp.session import Session
 
 OBJ = 9
@@ -319,9 +320,9 @@ def test_plan_on_an_ensemble_of_one_is_plan(small_model, small_data, method):
     _, v = first_view(small_data)
     one = ActivePerception([small_model], settings=SETTINGS)
     ap = ActivePerception(small_model, settings=SETTINGS)
-    _same_plan(plan(one, v, 3, method, random_state=4), plan(ap, v, 3, method, random_state=4))
+    _same_plan(plan(one, v, StopRule(budget=3), method, random_state=4), plan(ap, v, StopRule(budget=3), method, random_state=4))
     (ca,), (cb,) = _plan_parts([small_model], v, 2)[1], _plan_parts([small_model], v, 2)[1]
-    _same_plan(plan(one, v, 3, method, random_state=4, cache=[ca]), plan(ap, v, 3, method, random_state=4, cache=cb))
+    _same_plan(plan(one, v, StopRule(budget=3), method, random_state=4, cache=[ca]), plan(ap, v, StopRule(budget=3), method, random_state=4, cache=cb))
 
 
 def test_ensemble_plan_values_are_the_mean_of_the_models_values(models, small_data):
@@ -352,7 +353,7 @@ def test_plan_on_an_ensemble_follows_the_averaged_marginal_gains(models, small_d
 
     _, v = first_view(small_data)
     ap, caches = _plan_parts(models, v, 3)
-    res, single, rec = plan(ap, v, 3, "greedy", random_state=5, cache=caches, mc=None)
+    res, single, rec = plan(ap, v, StopRule(budget=3), "greedy", random_state=5, cache=caches, mc=None)
     rng = np.random.default_rng(5)  # the objective draws its models' seeds from random_state in model order
     twins = [PlanObjective(ActivePerception(m, settings=SETTINGS), c(c.observed), CAND, random_state=rng)
              for m, c in zip(models, caches)]
@@ -379,7 +380,7 @@ def test_plan_on_an_ensemble_refines_the_first_action_by_the_averaged_gains(mode
     for j in range(small_data.n_objects):
         _, v = first_view(small_data, j)
         ap, caches = _plan_parts(models, v, j)
-        res, single, _ = plan(ap, v, 2, "lazy", random_state=j, cache=caches)
+        res, single, _ = plan(ap, v, StopRule(budget=2), "lazy", random_state=j, cache=caches)
         twin_ap, twin_caches = _plan_parts(models, v, j)
         # draw 0 from the plan's own estimates (the objective's seeds), the others from the documented draws
         twin = PlanObjective(twin_ap, [c(c.observed) for c in twin_caches], CAND, random_state=np.random.default_rng(j),
@@ -402,11 +403,11 @@ def test_plan_refuses_mismatched_ensembles(models, small_data):
     _, v = first_view(small_data)
     ap, caches = _plan_parts(models, v)
     with pytest.raises(InputError, match="one recognition cache per model"):
-        plan(ap, v, 2, cache=caches[:1])
+        plan(ap, v, StopRule(budget=2), cache=caches[:1])
     with pytest.raises(InputError, match="one recognition cache per model"):
-        plan(ap, v, 2, cache=caches[::-1])
+        plan(ap, v, StopRule(budget=2), cache=caches[::-1])
     with pytest.raises(InputError, match="not an MHDP"):
-        plan([models[0], "ap"], v, 2)
+        plan([models[0], "ap"], v, StopRule(budget=2))
     recs = [c(c.observed) for c in caches]
     with pytest.raises(InputError, match="one recognition per model"):
         PlanObjective(ap, recs[:1], CAND)

@@ -20,6 +20,7 @@ import pytest
 from mhdp import _parallel
 from mhdp.active import RecognitionSettings
 from mhdp.errors import InputError
+from mhdp.selection import StopRule
 from mhdp.protocol import evaluate
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -57,7 +58,7 @@ def test_processes_identical_with_costs_and_adaptive_mc(small_model, small_data)
     from mhdp.decision import AdaptiveMC
 
     kw = dict(settings=RecognitionSettings(n_samples=300), objects=OBJECTS[:4], random_state=1, costs={"m2": 3.0, "m3": 1.0, "m4": 2.0, "m5": 1.0},
-              time_budget=5.0, mc=AdaptiveMC(target_se=0.05, k_min=50))
+              stop=StopRule(time_budget=5.0), mc=AdaptiveMC(target_se=0.05, k_min=50))
     a = evaluate(small_model, small_data, ["m1"], ["greedy", "lazy"], **kw)
     b = evaluate(small_model, small_data, ["m1"], ["greedy", "lazy"], workers=3, threads=1, **kw)
     assert _doc(a) == _doc(b)

@@ -10,6 +10,7 @@ from mhdp.decision import AdaptiveMC
 from mhdp.data import Dataset
 from mhdp.errors import InputError
 from mhdp.diagnostics import compare_adaptive_mc
+from mhdp.selection import StopRule
 from mhdp.protocol import evaluate, reference_categories
 
 OBJECTS = list(range(0, 63, 7))  # pure and mixed objects
@@ -65,7 +66,7 @@ def test_same_seed_same_result(small_model, small_data):
 
 def test_time_budget_is_never_exceeded(small_model, small_data):
     costs = {"m2": 30.0, "m3": 30.0, "m4": 40.0, "m5": 20.0}
-    r = evaluate(small_model, small_data, ["m1"], ["greedy", "lazy", "random"], settings=RecognitionSettings(n_samples=300), costs=costs, time_budget=60.0,
+    r = evaluate(small_model, small_data, ["m1"], ["greedy", "lazy", "random"], settings=RecognitionSettings(n_samples=300), costs=costs, stop=StopRule(time_budget=60.0),
                  objects=OBJECTS[:5], random_state=0)
     for m in ("greedy", "lazy", "random"):
         for seq in r[m].sequences:
@@ -96,10 +97,10 @@ def test_stopping_rules(small_model, small_data):
     conf = [st["confidence_above"][k]["actions_saved"] for k in sorted(st["confidence_above"], key=float)]
     assert conf == sorted(conf, reverse=True)  # a stricter confidence stops later
     # the rules applied for real
-    r2 = evaluate(small_model, small_data, ["m1"], ["greedy", "lazy"], settings=RecognitionSettings(n_samples=300), objects=[0, 4], stop_gain_below=100.0,
+    r2 = evaluate(small_model, small_data, ["m1"], ["greedy", "lazy"], settings=RecognitionSettings(n_samples=300), objects=[0, 4], stop=StopRule(gain=100.0),
                   random_state=0)
     assert all(len(s) == 0 for m in ("greedy", "lazy") for s in r2[m].sequences)
-    r3 = evaluate(small_model, small_data, ["m1"], ["random"], settings=RecognitionSettings(n_samples=300), objects=[0, 4], stop_confidence_above=1e-9,
+    r3 = evaluate(small_model, small_data, ["m1"], ["random"], settings=RecognitionSettings(n_samples=300), objects=[0, 4], stop=StopRule(confidence=1e-9),
                   random_state=0)
     assert all(len(s) == 0 for s in r3["random"].sequences)
 

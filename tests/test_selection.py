@@ -559,12 +559,12 @@ def test_lazy_equals_greedy_on_exact_information_gain(n_categories, n_samples, d
 @given(instance=coverage_instances(), data=st.data())
 @FAST
 def test_engine_taking_every_decision_is_select(method, instance, data):
-    from mhdp.selection import Engine
+    from mhdp.selection import Engine, StopRule
 
     sets, weights = instance
     budget = data.draw(st.one_of(st.none(), st.integers(0, len(sets))))
     a = select(coverage(sets, weights), method, budget, random_state=3)
-    eng = Engine(coverage(sets, weights), method, budget, random_state=3)
+    eng = Engine(coverage(sets, weights), method, StopRule(budget=budget), random_state=3)
     while (d := eng.next_decision()) is not None:
         assert eng.next_decision() is d  # computed once
         eng.take(d.action)

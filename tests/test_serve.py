@@ -225,3 +225,17 @@ def test_an_ensemble_behind_the_server(synthetic_small, tmp_path, capsys, monkey
     monkeypatch.setattr("sys.stdin", io.StringIO(""))
     assert main(["serve", files[0], str(bad)]) == 2  # not an ensemble: other modalities
     assert "modalities" in capsys.readouterr().err
+
+
+def test_start_takes_a_stop_rule(model, synthetic_small):
+    obs = {"m1": counts(synthetic_small, 3, "m1")}
+    ans = run(model, [{"op": "start", "id": 1, "observe": obs, "n_samples": K, "stop": {"budget": 0}},
+                      {"op": "suggest", "id": 1},
+                      {"op": "start", "id": 2, "observe": obs, "n_samples": K, "stop": {"gain": 1e9, "time_budget": None}},
+                      {"op": "suggest", "id": 2},
+                      {"op": "start", "id": 3, "observe": obs, "stop": {"stop_gain": 0.1}},
+                      {"op": "start", "id": 4, "observe": obs, "stop": {"budget": 1.5}}])
+    assert ans[1]["action"] is None and ans[1]["reason"] == "budget"
+    assert ans[3]["action"] is None and ans[3]["reason"] == "stop_gain"
+    assert not ans[4]["ok"] and "unknown keys" in ans[4]["error"]
+    assert not ans[5]["ok"] and "budget" in ans[5]["error"]

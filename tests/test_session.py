@@ -8,6 +8,7 @@ import pytest
 from mhdp.active import RecognitionSettings
 from mhdp.errors import InputError
 from mhdp.protocol import evaluate
+from mhdp.selection import StopRule
 from mhdp.session import STOP_REASONS, Session
 
 OBJ = 9
@@ -93,10 +94,10 @@ def test_the_robot_may_take_another_action(small_model, small_data):
 
 
 @pytest.mark.parametrize("kwargs, reason, n", [
-    (dict(stop_gain=100.0), "stop_gain", 0),
-    (dict(stop_confidence=1e-9), "stop_confidence", 0),
-    (dict(budget=2), "budget", 2),
-    (dict(costs={"m2": 1.0, "m3": 1.0, "m4": 1.0, "m5": 1.0}, time_budget=1.0), "budget", 1),
+    (dict(stop=StopRule(gain=100.0)), "stop_gain", 0),
+    (dict(stop=StopRule(confidence=1e-9)), "stop_confidence", 0),
+    (dict(stop=StopRule(budget=2)), "budget", 2),
+    (dict(costs={"m2": 1.0, "m3": 1.0, "m4": 1.0, "m5": 1.0}, stop=StopRule(time_budget=1.0)), "budget", 1),
 ])
 def test_stop_reasons(small_model, small_data, kwargs, reason, n):
     full = small_data.observation(OBJ)
@@ -159,7 +160,7 @@ def test_recognize_plan_and_a_session_give_the_same_posterior(small_model, small
     obs = small_data.observation(OBJ, ["m1", "m2"])
     for seed in (0, 7):
         rec = ap.recognize(obs, random_state=seed)
-        _, _, planned = plan(ap, obs, 1, random_state=seed, mc=None)
+        _, _, planned = plan(ap, obs, StopRule(budget=1), random_state=seed, mc=None)
         s = Session(small_model, obs, settings=settings, random_state=seed, mc=None)
         np.testing.assert_array_equal(rec.posterior, planned.posterior)
         np.testing.assert_array_equal(rec.posterior, s.posterior)

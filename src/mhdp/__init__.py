@@ -36,6 +36,7 @@ _EXPORTS = {
     "AdaptiveMC": "decision",
     "plan": "session",
     "Session": "session",
+    "StopRule": "selection",
     "Suggestion": "session",
     "evaluate": "protocol",
     "EvaluationResult": "protocol",

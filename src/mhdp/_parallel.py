@@ -70,6 +70,7 @@ from .active import ActivePerception, RecognitionSettings
 from .decision import AdaptiveMC
 from .errors import InputError
 from .model import MHDP
+from .selection import StopRule
 
 __all__ = ["BACKENDS", "available_cores", "cluster", "default_threads", "run_tasks"]
 
@@ -128,6 +129,7 @@ def _build_setup(spec: dict):
                 models.append(MHDP.load(path))
     opt = dict(spec["options"])
     opt["mc"] = None if opt["mc"] is None else AdaptiveMC(**opt["mc"])
+    opt["stop"] = StopRule(**opt["stop"])
     ap = ActivePerception(models, {a: tuple(v) for a, v in spec["actions"].items()}, RecognitionSettings(**spec["settings"]))
     return Setup(ap, tuple(spec["initial"]), tuple(spec["methods"]), list(spec["cand"]), opt)
 

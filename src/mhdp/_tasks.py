@@ -115,8 +115,7 @@ def object_runs(setup: Setup, full_obs: dict, ref_j: int, object_seed: int, keep
 def adaptive_run(setup, meth, caches, cand, object_seed, curves, keep_details) -> Run:
     opt = setup.options
     s = Session(setup.ap, list(setup.initial), method=meth, actions={a: setup.ap.actions[a] for a in cand},
-                costs=opt["costs"], time_budget=opt["time_budget"], stop_gain=opt["stop_gain_below"],
-                stop_confidence=opt["stop_confidence_above"], mc=opt["mc"], combine=opt["combine"],
+                costs=opt["costs"], stop=opt["stop"], mc=opt["mc"], combine=opt["combine"],
                 random_state=object_seed, cache=caches)
     while True:
         sug = s.suggest()

@@ -417,7 +417,7 @@ def cmd_info(args):
     return 0
 
 
-def _cost_opts(args, actions, candidates) -> dict:
+def _costs(args, actions, candidates):
     costs = _kv_list(args.costs, float, "--costs") or None
     if costs is not None:
         unknown = [a for a in costs if a not in actions]
@@ -432,8 +432,14 @@ def _cost_opts(args, actions, candidates) -> dict:
         costs = {a: costs[a] for a in candidates}
     if args.stop_confidence is not None and not 0 < args.stop_confidence <= 1:
         raise InputError("--stop-confidence must be in (0, 1]")
-    return {"costs": costs, "time_budget": args.time_budget, "stop_gain_below": args.stop_gain,
-            "stop_confidence_above": args.stop_confidence}
+    return costs
+
+
+def _stop_rule(args, budget=None):
+    """The StopRule of ``--stop-gain``, ``--stop-confidence``, ``--time-budget`` (and a budget of actions)."""
+    from .selection import StopRule
+
+    return StopRule(gain=args.stop_gain, confidence=args.stop_confidence, budget=budget, time_budget=args.time_budget)
 
 
 def _models(args, model) -> list:
@@ -470,18 +476,17 @@ def cmd_plan(args):
     cand = remaining_actions(actions, observed)
     if not cand:
         raise InputError("every action's modalities are observed already: nothing to plan")
-    opts = _cost_opts(args, actions, cand)
-    if opts["stop_confidence_above"] is not None:
+    costs = _costs(args, actions, cand)
+    if args.stop_confidence is not None:
         raise InputError("--stop-confidence needs observations revealed as actions are taken: use mhdp evaluate or mhdp serve")
     mc = dataclasses.replace(DECISION_MC, indifference=args.indifference)
     ap = ActivePerception(models, actions, _settings(args), random_state=args.seed)
-    budget = None if opts["time_budget"] is not None else args.budget
+    stop = _stop_rule(args, budget=None if args.time_budget is not None else args.budget)
     caches = ap.caches(args.seed)
     for cache in caches:
         cache.add(obs)
     one = len(models) == 1
-    res, single, rec = plan(ap, obs, budget=budget, method=args.method, random_state=args.seed, cache=caches, mc=mc,
-                            **opts)
+    res, single, rec = plan(ap, obs, stop, method=args.method, random_state=args.seed, costs=costs, cache=caches, mc=mc)
     # how often the first action wins over the object's resamples (one model: the resamples are its cache's)
     agree = (resample_agreement(ap.members[0], caches[0], res.sequence[0], cand, random_state=args.seed)
              if res.sequence and one else None)
@@ -530,12 +535,12 @@ def cmd_evaluate(args):
     methods = _names(args.methods, "--methods")
     initial = _names(args.observed, "--observed")
     actions = normalize_actions(_actions_arg(args.actions) or model.actions_, model.modalities_)
-    opts = _cost_opts(args, actions, remaining_actions(actions, initial))
+    costs = _costs(args, actions, remaining_actions(actions, initial))
     mc = DECISION_MC if args.adaptive_mc is None else AdaptiveMC(target_se=args.adaptive_mc, max_draws=DECISION_MC.max_draws)
     mc = dataclasses.replace(mc, indifference=args.indifference)
     res = evaluate(ActivePerception(models, actions, _settings(args)), test, initial, methods, seeds=args.seeds,
-                   random_state=args.seed, reference=args.reference, progress=not args.quiet, mc=mc, **opts,
-                   **_execution(args))
+                   random_state=args.seed, reference=args.reference, progress=not args.quiet, mc=mc, costs=costs,
+                   stop=_stop_rule(args), **_execution(args))
     if target is not None:
         _emit_json(res.to_json(), target)
     if target != "-":

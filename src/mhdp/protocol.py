@@ -38,6 +38,7 @@ from .decision import DECISION_MC, AdaptiveMC
 from .diagnostics import stopping_analysis
 from .errors import InputError
 from .labels import check_label_tables, label_table
+from .selection import StopRule
 
 __all__ = [
     "EVAL_METHODS",
@@ -307,7 +308,7 @@ def _summarise(meth: str, runs: list, n_seeds: int, costs, cand) -> MethodResult
 
 def evaluate(perceiver, test, initial: Sequence[str], methods: Sequence[str] = ("greedy", "lazy", "random"), *,
              actions=None, settings: RecognitionSettings | None = None, seeds: int = 1, random_state=0, reference="auto",
-             objects=None, costs=None, time_budget=None, stop_gain_below=None, stop_confidence_above=None,
+             objects=None, costs=None, stop: StopRule | None = None,
              mc: AdaptiveMC | None = DECISION_MC, combine: str = "joint", progress: bool = False,
              workers: int | None = 1, backend: str = "processes", ray_address: str | None = None,
              threads: int | None = None) -> EvaluationResult:
@@ -365,8 +366,8 @@ def evaluate(perceiver, test, initial: Sequence[str], methods: Sequence[str] = (
         their label.
     objects : sequence of int, optional
         Indices of the test objects to evaluate (default: all).
-    costs, time_budget, stop_gain_below, stop_confidence_above, mc, combine
-        As for :class:`mhdp.session.Session` (``stop_gain``, ``stop_confidence``); ``mc``
+    costs, stop, mc, combine
+        As for :class:`mhdp.session.Session` (``stop``: :class:`mhdp.selection.StopRule`); ``mc``
         defaults to :data:`mhdp.decision.DECISION_MC` (near-ties draw more
         recognitions, then a tie rule; the reproductions of
         :mod:`mhdp.experiments` pass ``mc=None``, the paper's single estimate).
@@ -401,8 +402,11 @@ def evaluate(perceiver, test, initial: Sequence[str], methods: Sequence[str] = (
     models, model = ap.models, ap.model
     rng = check_random_state(random_state)
     seeds = check_int("seeds", seeds, minimum=1)
-    options = {"costs": None if costs is None else dict(costs), "time_budget": time_budget, "stop_gain_below": stop_gain_below,
-               "stop_confidence_above": stop_confidence_above, "mc": mc, "combine": combine, "label_tables": None}
+    stop = StopRule() if stop is None else stop
+    if not isinstance(stop, StopRule):
+        raise InputError(f"stop must be a StopRule, got {type(stop).__name__}")
+    options = {"costs": None if costs is None else dict(costs), "stop": stop, "mc": mc, "combine": combine,
+               "label_tables": None}
     setup = make_setup(ap, test, initial, methods, options)
     ref, rule = reference_categories(model, test, reference)
     if rule == "label-posterior":  # accuracy by the most probable label (plain data: it travels to the workers)
@@ -486,7 +490,8 @@ def _run_tasks(setup, models, counts, tasks, workers, backend, threads, ray_addr
                 _par._set_threads(previous)
     spec = {"initial": list(setup.initial), "methods": list(setup.methods), "cand": list(setup.cand),
             "actions": {a: list(v) for a, v in setup.ap.actions.items()}, "settings": setup.ap.settings.to_dict(),
-            "options": dict(setup.options, mc=None if setup.options["mc"] is None else dataclasses.asdict(setup.options["mc"])),
+            "options": dict(setup.options, mc=None if setup.options["mc"] is None else dataclasses.asdict(setup.options["mc"]),
+                            stop=setup.options["stop"].to_dict()),
             "counts": counts}
     out = _par.run_tasks(spec, models, tasks, workers=workers, backend=backend, threads=threads, ray_address=ray_address,
                          on_result=tick)

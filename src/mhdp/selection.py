@@ -48,6 +48,7 @@ __all__ = [
     "SelectionResult",
     "Decision",
     "Engine",
+    "StopRule",
     "BruteForceResult",
     "greedy",
     "lazy",
@@ -159,6 +160,48 @@ class BruteForceResult:
     average: list
     best_sets: list
     worst_sets: list
+
+
+@dataclass(frozen=True)
+class StopRule:
+    """When a step-by-step selection stops (:class:`Engine`, :class:`mhdp.session.Session`, :func:`mhdp.session.plan`,
+    :func:`mhdp.protocol.evaluate`, the server and the Gymnasium environment): the first rule that fires.
+
+    Parameters
+    ----------
+    gain : float, optional
+        Stop, before committing, when the gain of the action that would be
+        taken next is below this (nats).
+    confidence : float, optional
+        Stop before a step when the top category's probability exceeds this
+        (the objective's ``confidence()``).
+    budget : int, optional
+        At most this many actions.
+    time_budget : float, optional
+        The total cost of the actions taken never exceeds this (with costs;
+        without, every action costs 1).
+    """
+
+    gain: float | None = None
+    confidence: float | None = None
+    budget: int | None = None
+    time_budget: float | None = None
+
+    def __post_init__(self):
+        if self.budget is not None and (not isinstance(self.budget, numbers.Integral) or isinstance(self.budget, bool)
+                                        or self.budget < 0):
+            raise InputError(f"the stop rule's budget must be a non-negative integer or None, got {self.budget!r}")
+        if self.time_budget is not None and (not is_real(self.time_budget) or math.isnan(self.time_budget)
+                                             or self.time_budget < 0):
+            raise InputError(f"the stop rule's time_budget must be a non-negative number, got {self.time_budget!r}")
+        for name in ("gain", "confidence"):
+            v = getattr(self, name)
+            if v is not None and (not is_real(v) or math.isnan(v)):
+                raise InputError(f"the stop rule's {name} must be a number, got {v!r}")
+
+    def to_dict(self) -> dict:
+        """The rule as plain data (JSON-ready)."""
+        return {"gain": self.gain, "confidence": self.confidence, "budget": self.budget, "time_budget": self.time_budget}
 
 
 # ---------------------------------------------------------------------------
@@ -595,18 +638,23 @@ class Engine:
     ----------
     objective : Objective
     method : {"greedy", "lazy", "random"}
-    budget, costs, time_budget, stop_gain_below, stop_confidence_above, random_state, evaluate_last
-        As for :func:`greedy` and :func:`random_selection`. In cost mode the
-        objective is treated as adaptive (step by step; see :func:`greedy`).
+    stop : StopRule, optional
+        When to stop (default: when the actions run out).
+    costs, random_state, evaluate_last
+        As for :func:`greedy` and :func:`random_selection`. In cost mode (costs
+        or ``stop.time_budget``) the objective is treated as adaptive (step by
+        step; see :func:`greedy`).
     """
 
-    def __init__(self, objective, method: str = "greedy", budget=None, *, costs=None, time_budget=None,
-                 stop_gain_below=None, stop_confidence_above=None, random_state=None, evaluate_last=False):
+    def __init__(self, objective, method: str = "greedy", stop: StopRule | None = None, *, costs=None,
+                 random_state=None, evaluate_last=False):
         if method not in OPTIMIZERS:
             raise InputError(f"unknown selection method {method!r}; choose one of {sorted(OPTIMIZERS)}")
-        if method == "random":
-            stop_gain_below = None  # no gain is evaluated
-        opts = _validate(objective, budget, costs, time_budget, stop_gain_below, stop_confidence_above, evaluate_last)
+        stop = StopRule() if stop is None else stop
+        if not isinstance(stop, StopRule):
+            raise InputError(f"stop must be a StopRule, got {type(stop).__name__}")
+        gain = None if method == "random" else stop.gain  # random evaluates no gain
+        opts = _validate(objective, stop.budget, costs, stop.time_budget, gain, stop.confidence, evaluate_last)
         self.method = method
         self._opts = opts
         self._cost_mode = opts.cost_mode

@@ -4,8 +4,9 @@ One request per line on ``infile``, one answer per request on ``outfile``, in
 order, each flushed at once. Many sessions live side by side, keyed by their
 ``id`` (a string or an integer, chosen by the client). Requests::
 
-    {"op": "start", "id": "a", "observe": {"v": [3, 0, 5]}}    # optional keys: method, costs,
-        # time_budget, stop_gain, stop_confidence, n_samples, seed, target; or "state" (from "save") to resume
+    {"op": "start", "id": "a", "observe": {"v": [3, 0, 5]}}    # optional keys: method, costs, stop
+        # ({"gain", "confidence", "budget", "time_budget"}: mhdp.selection.StopRule), n_samples, seed, target;
+        # or "state" (from "save") to resume
     {"op": "suggest", "id": "a"}
     {"op": "observe", "id": "a", "action": "ah", "counts": {"ah": [1, 2, 0]}}
     {"op": "posterior", "id": "a"}
@@ -41,6 +42,7 @@ from ._validation import check_int, check_real, is_int, is_real
 from .active import as_perceiver
 from .errors import InputError
 from .labels import TARGETS
+from .selection import StopRule
 from .session import Session
 
 __all__ = ["serve", "handle", "SessionServer", "OPS", "START_OPTIONS"]
@@ -48,7 +50,8 @@ __all__ = ["serve", "handle", "SessionServer", "OPS", "START_OPTIONS"]
 #: The operations a request may name.
 OPS = ("start", "suggest", "observe", "posterior", "save", "end")
 #: Optional keys of a ``start`` request (``seed`` is the session's ``random_state``).
-START_OPTIONS = ("method", "costs", "time_budget", "stop_gain", "stop_confidence", "n_samples", "seed", "target")
+START_OPTIONS = ("method", "costs", "stop", "n_samples", "seed", "target")
+_STOP_KEYS = ("gain", "confidence", "budget", "time_budget")  # the fields of mhdp.selection.StopRule
 _SETTINGS = ("n_samples", "target")  # the start options that are recognition settings (RecognitionSettings)
 
 _KEYS = {
@@ -101,6 +104,21 @@ def _start_option(key: str, value):
         if key in ("method", "n_samples", "seed"):
             raise InputError(f"start: {key} cannot be null")
         return None
+    if key == "stop":
+        if not isinstance(value, Mapping):
+            raise InputError(f"start: stop must be an object with the keys {', '.join(_STOP_KEYS)}")
+        extra = sorted(set(value) - set(_STOP_KEYS))
+        if extra:
+            raise InputError(f"start: stop: unknown keys {extra}; allowed: {list(_STOP_KEYS)}")
+        rule = {}
+        for k, v in value.items():
+            if v is None:
+                rule[k] = None
+            elif k == "budget":
+                rule[k] = check_int("start: stop.budget", v, minimum=0)
+            else:
+                rule[k] = check_real(f"start: stop.{k}", v)
+        return StopRule(**rule)
     if key == "costs":
         if not isinstance(value, Mapping) or not all(is_real(c) for c in value.values()):
             raise InputError("start: costs must map action names to numbers")

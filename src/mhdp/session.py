@@ -50,7 +50,7 @@ from .errors import InputError
 from .infogain import IGEstimate
 from .labels import label_table, mean_label_posterior
 from .objectives import AdaptiveObjective, PlanObjective
-from .selection import Engine
+from .selection import Engine, StopRule
 
 __all__ = ["Session", "Suggestion", "STOP_REASONS", "plan"]
 
@@ -81,9 +81,9 @@ class Suggestion:
         re-evaluated at this step carry their earlier estimate, an upper bound).
     reason : str or None
         None, or why the session should stop: ``"stop_gain"`` (the best
-        remaining gain is below ``stop_gain``), ``"stop_confidence"`` (the top
-        category passed ``stop_confidence``), ``"budget"`` (the number of
-        actions or the time budget is used up) or ``"no_actions"``.
+        remaining gain is below ``stop.gain``), ``"stop_confidence"`` (the top
+        category passed ``stop.confidence``), ``"budget"`` (``stop.budget``
+        actions or ``stop.time_budget`` is used up) or ``"no_actions"``.
     tied : tuple of str
         Empty, or the actions whose gains could not be told apart within
         ``mc.z`` standard errors even after ``mc.max_draws`` recognitions:
@@ -128,7 +128,7 @@ class Session:
         ``Session(models[c], ..., random_state=seeds[c])``. Categories are not
         aligned across models: :attr:`posterior`, :attr:`category` and
         :attr:`recognition` are the first model's, :attr:`posteriors` every
-        model's, and ``stop_confidence`` compares the mean over the models of
+        model's, and ``stop.confidence`` compares the mean over the models of
         their top category's probability. An ensemble of one model is that
         model (the same session bit for bit).
     observed : mapping
@@ -141,14 +141,12 @@ class Session:
     costs : dict, optional
         Action -> cost (e.g. seconds); cost-benefit selection (see
         :func:`mhdp.selection.greedy`).
-    time_budget : float, optional
-        The total cost is never exceeded.
-    budget : int, optional
-        At most this many actions.
-    stop_gain : float, optional
-        Stop when the best remaining information gain is below this (nats).
-    stop_confidence : float, optional
-        Stop when the top category's probability exceeds this.
+    stop : StopRule, optional
+        When the session should stop (:class:`mhdp.selection.StopRule`:
+        ``gain`` -- the best remaining information gain is below it (nats),
+        ``confidence`` -- the top category's probability exceeds it,
+        ``budget`` -- actions, ``time_budget`` -- total cost); default: when
+        the actions run out.
     settings : RecognitionSettings, optional
         How the object is recognised (:class:`mhdp.active.RecognitionSettings`;
         default: the perceiver's, else ``RecognitionSettings()``).
@@ -186,18 +184,20 @@ class Session:
     """
 
     def __init__(self, perceiver, observed: Mapping, *, method: str = "greedy", actions=None, costs=None,
-                 time_budget=None, budget=None, stop_gain=None, stop_confidence=None,
-                 settings: RecognitionSettings | None = None, mc: AdaptiveMC | None = DECISION_MC,
-                 combine: str = "joint", random_state=0, cache=None):
+                 stop: StopRule | None = None, settings: RecognitionSettings | None = None,
+                 mc: AdaptiveMC | None = DECISION_MC, combine: str = "joint", random_state=0, cache=None):
         seed = self.seed = object_seed(random_state)
         ap = as_perceiver(perceiver, actions, settings)
         self._ap = ap
         self.models = ap.models
         self.model = ap.model
         self.seeds = tuple(ensemble_seeds(ap.n_models, seed))
+        stop = StopRule() if stop is None else stop
+        if not isinstance(stop, StopRule):
+            raise InputError(f"stop must be a StopRule, got {type(stop).__name__}")
+        self.stop = stop
         self._params = {"method": method, "actions": {a: list(v) for a, v in ap.actions.items()}, "costs": costs,
-                        "time_budget": time_budget, "budget": budget, "stop_gain": stop_gain,
-                        "stop_confidence": stop_confidence, "combine": combine, "settings": ap.settings.to_dict(),
+                        "stop": stop.to_dict(), "combine": combine, "settings": ap.settings.to_dict(),
                         "mc": None if mc is None else dataclasses.asdict(mc)}
         self._log: list = []  # what happened, for to_json: ["observe", action|None, counts] and ["suggest"]
         if cache is None:
@@ -224,9 +224,7 @@ class Session:
             unknown = [a for a in costs if a not in ap.actions]
             if unknown:
                 raise InputError(f"costs name unknown action {unknown[0]!r}; the actions are {list(ap.actions)}")
-        self._engine = Engine(self._objective, method, budget, costs=costs_in, time_budget=time_budget,
-                              stop_gain_below=stop_gain, stop_confidence_above=stop_confidence,
-                              random_state=np.random.default_rng([seed, 29]))
+        self._engine = Engine(self._objective, method, stop, costs=costs_in, random_state=np.random.default_rng([seed, 29]))
         self.history: list = []
         self.spent = 0.0
         self._costs = costs_in
@@ -385,8 +383,8 @@ class Session:
             if doc.get("format_version") != _SESSION_FORMAT:
                 raise ValueError(f"session format {doc.get('format_version')!r} is not supported")
             params, log, seed = dict(doc["params"]), list(doc["log"]), int(doc["seed"])
-            if not isinstance(params.get("settings"), dict):
-                raise ValueError("the parameters lack the recognition settings")
+            if not isinstance(params.get("settings"), dict) or not isinstance(params.get("stop"), dict):
+                raise ValueError("the parameters lack the recognition settings or the stop rule")
             first = log[0]
             if first[0] != "observe" or first[1] is not None:
                 raise ValueError("the log does not start with the initial observation")
@@ -394,10 +392,11 @@ class Session:
             raise InputError(f"not an mhdp session: {exc}") from None
         mc = params.pop("mc", None)
         settings = RecognitionSettings(**params.pop("settings"))
+        stop = StopRule(**params.pop("stop"))
         if isinstance(perceiver, ActivePerception):  # the saved session names its own settings and actions
             perceiver = perceiver.models
-        s = cls(perceiver, first[2], mc=None if mc is None else AdaptiveMC(**mc), settings=settings, random_state=seed,
-                **params)
+        s = cls(perceiver, first[2], mc=None if mc is None else AdaptiveMC(**mc), settings=settings, stop=stop,
+                random_state=seed, **params)
         if s._fingerprint() != doc["model"]:
             raise InputError("this session was made with another model")
         for entry in log[1:]:
@@ -414,9 +413,9 @@ class Session:
                 f"history={self.history}, category={self.category})")
 
 
-def plan(perceiver, observation: Mapping, budget: int = 1, method: str = "lazy", random_state=0, *,
-         cache=None, mc: AdaptiveMC | None = DECISION_MC, **options):
-    """Choose the next ``budget`` actions from the observed modalities only (no observation revealed).
+def plan(perceiver, observation: Mapping, stop: StopRule | None = None, method: str = "lazy", random_state=0, *,
+         costs=None, cache=None, mc: AdaptiveMC | None = DECISION_MC):
+    """Choose the next actions from the observed modalities only (no observation revealed).
 
     Parameters
     ----------
@@ -429,9 +428,10 @@ def plan(perceiver, observation: Mapping, budget: int = 1, method: str = "lazy",
         one model is that model's plan bit for bit.
     observation : mapping
         Modality -> counts observed (not used with ``cache``).
-    budget : int, default=1
-        Actions to plan (None: as many as ``time_budget`` or the stopping
-        rules allow).
+    stop : StopRule, default=StopRule(budget=1)
+        How many actions to plan (``budget``; None: as many as
+        ``time_budget`` or the gain rule allow). ``confidence`` needs
+        observations revealed: a :class:`Session`.
     method : {"greedy", "lazy", "random"}, default="lazy"
     random_state : None, int or numpy.random.Generator, default=0
         An int is the seed of the object's caches (without ``cache``:
@@ -450,8 +450,8 @@ def plan(perceiver, observation: Mapping, budget: int = 1, method: str = "lazy",
         (:meth:`mhdp.active.ActivePerception.decide`; the result's ``ties``); the single
         IGs returned are then the means over the draws. None: one
         recognition.
-    **options
-        ``costs``, ``time_budget``, ``stop_gain_below`` ... of :func:`mhdp.selection.select`.
+    costs : dict, optional
+        Action -> cost: cost-benefit selection (see :func:`mhdp.selection.greedy`).
 
     Returns
     -------
@@ -461,6 +461,11 @@ def plan(perceiver, observation: Mapping, budget: int = 1, method: str = "lazy",
         ``n_samples`` every model's); and the recognition the plan was made
         from (the first model's).
     """
+    stop = StopRule(budget=1) if stop is None else stop
+    if not isinstance(stop, StopRule):
+        raise InputError(f"stop must be a StopRule, got {type(stop).__name__}")
+    if stop.confidence is not None:
+        raise InputError("a plan reveals no observation: the confidence rule needs a Session")
     rng = check_random_state(random_state)
     ap = as_perceiver(perceiver)
     if cache is None:
@@ -475,7 +480,8 @@ def plan(perceiver, observation: Mapping, budget: int = 1, method: str = "lazy",
     obj = PlanObjective(ap, [c(c.observed) for c in caches], candidates, random_state=rng, caches=caches, mc=mc)
     n_samples = ap.n_samples * ap.n_models
     single = {a: IGEstimate(obj.value([a]), obj.errors[frozenset([a])], n_samples, 0) for a in candidates}
-    res = _sel.select(obj, method, budget, random_state=rng, **options)
+    res = _sel.select(obj, method, stop.budget, random_state=rng, costs=costs, time_budget=stop.time_budget,
+                      stop_gain_below=stop.gain)
     if obj.decided is not None:
         single.update(obj.decided.estimates)
     return res, single, obj.recognition

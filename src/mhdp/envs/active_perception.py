@@ -131,7 +131,7 @@ class ActivePerceptionEnv(gym.Env):
         Needed for ``reward="accuracy"`` and ``prediction=True``.
     session_options : mapping, optional
         Extra keyword arguments for :class:`mhdp.session.Session` (``method``,
-        ``stop_gain``, ``stop_confidence``, ``mc``...): they shape the
+        ``stop`` (a :class:`mhdp.selection.StopRule`), ``mc``...): they shape the
         session's suggestions, hence :class:`~mhdp.envs.policies.GreedyIGPolicy`.
     render_mode : None
         No rendering.
