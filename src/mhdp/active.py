@@ -5,8 +5,15 @@ samples) to the estimator (:mod:`mhdp.infogain`: the Monte Carlo information
 gain of a set of modalities). An *action* is a name mapped to the modalities
 it yields (one modality each in the paper).
 
-* :class:`ActivePerception` -- the IG of any set of actions from a
-  recognition's posterior samples, shared by all candidates of a decision;
+* :class:`RecognitionSettings` -- how an object is recognised (K, chains,
+  burn-in, resamples, calibration, target): one set for every caller;
+* :class:`ModelPerception` -- one model's recognition and IG of any set of
+  actions from a recognition's posterior samples, shared by all candidates
+  of a decision;
+* :class:`ActivePerception` -- the perceiver over C >= 1 models (one model,
+  or an ensemble): its members, their caches and the one decision path;
+  :func:`as_perceiver` is how sessions, plans, the protocol, the server and
+  the environment get one;
 * :class:`RecognitionCache` -- one object's observations, validated and
   resampled once on arrival, and its recognitions per set of modalities,
   seeded per set (the same set gives the same posterior whoever asks);

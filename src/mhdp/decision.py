@@ -9,8 +9,8 @@
   (:func:`paired_difference`) and combine independent models' estimates
   (:func:`combine`, :func:`ensemble_difference`).
 
-The single-model and ensemble decisions (:mod:`mhdp.active`,
-:mod:`mhdp.ensemble`) both import this module; it imports neither.
+The decision of :class:`mhdp.active.ActivePerception` (over C >= 1 models) and
+the objectives (:mod:`mhdp.objectives`) import this module; it imports neither.
 """
 
 from __future__ import annotations
@@ -218,7 +218,7 @@ def contenders(actions, draws, w, z, value=lambda d: d[0].value, difference=None
 
 
 def decision_loop(actions, mc: AdaptiveMC, costs, draws, evaluate, contenders, exact, result):
-    """The refinement loop of a decision (:meth:`mhdp.active.ActivePerception.decide`, :func:`mhdp.ensemble.decide_ensemble`).
+    """The refinement loop of a decision (:meth:`mhdp.active.ActivePerception.decide`, over C >= 1 models).
 
     ``draws`` maps each action to its draws so far (one each to start);
     ``evaluate(a, r)`` appends draw ``r`` of action ``a``; ``contenders(z)``
