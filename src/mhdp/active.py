@@ -632,11 +632,12 @@ class RecognitionCache:
 
     Parameters
     ----------
-    ap : ActivePerception
+    ap : ModelPerception
+        The model's member of the perceiver (``ActivePerception.caches`` makes one cache per member).
     seed : int
     """
 
-    def __init__(self, ap: ActivePerception, seed: int):
+    def __init__(self, ap: ModelPerception, seed: int):
         self.ap = ap
         self.seed = int(seed)
         self.observed: dict = {}  # modality -> counts (the first resample)
@@ -753,7 +754,7 @@ class RecognitionCache:
         return self.split[frozenset(mods)]
 
 
-def resample_agreement(ap: ActivePerception, cache: RecognitionCache, action: str, candidates: Sequence[str],
+def resample_agreement(ap: ModelPerception, cache: RecognitionCache, action: str, candidates: Sequence[str],
                        random_state=None) -> float:
     """Share of the cache's R resamples on which ``action`` has the highest IG among ``candidates`` (1.0 when R = 1)."""
     rng = check_random_state(random_state)
