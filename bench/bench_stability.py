@@ -1,7 +1,7 @@
 """Does the first action hang on the seed? Agreement of the first action across seeds, against R resamples pooled.
 
 On the authors' Experiment 1 data (vision first, the paper's N^m), for each number R of resamples pooled
-in every recognition (``Session(..., n_resamples=R)``, K/R samples per resample: the same cost), fit the
+in every recognition (``Session(..., settings=RecognitionSettings(n_resamples=R))``, K/R samples per resample: the same cost), fit the
 model with seeds 0..S-1 and ask each fitted model for the first action on every test object (the session's
 seed = the model's). Prints, per R, the share of objects whose first action is the same for all S seeds,
 and the mean share of (object, seed) pairs that agree with the object's majority choice.
