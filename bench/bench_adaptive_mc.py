@@ -5,7 +5,7 @@ Run ``python bench/bench_adaptive_mc.py [--exp2-objects N] [--target-se SE] [--j
 For Experiment 1 (the authors' data, if present at ``../shared/data/active-perception-mhdp``;
 vision first, all 17 test objects) and Experiment 2 (the synthetic recipe, modality 1 first, a
 subset of the 63 objects), every decision that greedy takes with fixed K = 5,000 is replayed from
-the same posterior samples (:func:`mhdp.protocol.compare_adaptive_mc`; a single decision of lazy
+the same posterior samples (:func:`mhdp.diagnostics.compare_adaptive_mc`; a single decision of lazy
 greedy from fresh values is the same as greedy's, so greedy stands for both):
 
 * with adaptive Monte Carlo (``AdaptiveMC(target_se)``: 500 samples first, doubled until the
@@ -32,8 +32,9 @@ try:
 except ImportError:  # running from a source checkout
     sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
 
-from mhdp.active import AdaptiveMC
-from mhdp.protocol import compare_adaptive_mc
+from mhdp.active import RecognitionSettings
+from mhdp.decision import AdaptiveMC
+from mhdp.diagnostics import compare_adaptive_mc
 from mhdp.datasets import synthetic
 from mhdp.data import PAPER_RESAMPLE, load_dataset
 from mhdp.model import MHDP
@@ -66,7 +67,7 @@ def main(argv=None):
         tr = load_dataset(args.data)
         te = load_dataset(args.data, split="test")
         model = MHDP(random_state=0, representation=Representation(resample=PAPER_RESAMPLE)).fit(tr)
-        out["exp1"] = compare_adaptive_mc(model, te, ["v"], methods=("greedy",), mc=mc, n_samples=5000, random_state=0)
+        out["exp1"] = compare_adaptive_mc(model, te, ["v"], methods=("greedy",), mc=mc, settings=RecognitionSettings(n_samples=5000), random_state=0)
         report("exp1", out["exp1"])
     else:
         print(f"(no Experiment 1 data at {args.data}: skipped)")
@@ -74,7 +75,7 @@ def main(argv=None):
     model = MHDP(random_state=0).fit(ds)
     step = max(1, 63 // args.exp2_objects)
     objs = list(range(0, 63, step))[: args.exp2_objects]
-    out["exp2"] = compare_adaptive_mc(model, ds, ["m1"], methods=("greedy",), mc=mc, n_samples=5000, objects=objs, random_state=0)
+    out["exp2"] = compare_adaptive_mc(model, ds, ["m1"], methods=("greedy",), mc=mc, settings=RecognitionSettings(n_samples=5000), objects=objs, random_state=0)
     report("exp2", out["exp2"])
     if args.json:
         args.json.write_text(json.dumps(out, indent=1) + "\n")

@@ -1,7 +1,7 @@
 """Does the first action hang on the seed? Agreement of the first action across seeds, against R resamples pooled.
 
 On the authors' Experiment 1 data (vision first, the paper's N^m), for each number R of resamples pooled
-in every recognition (``Session(..., n_resamples=R)``, K/R samples per resample: the same cost), fit the
+in every recognition (``Session(..., settings=RecognitionSettings(n_resamples=R))``, K/R samples per resample: the same cost), fit the
 model with seeds 0..S-1 and ask each fitted model for the first action on every test object (the session's
 seed = the model's). Prints, per R, the share of objects whose first action is the same for all S seeds,
 and the mean share of (object, seed) pairs that agree with the object's majority choice.
@@ -24,7 +24,7 @@ maximising the information gain averaged over the C models. The last column is t
 relative to C = 1 in the same run. ``--regret M`` adds the mean (and largest) regret of the choices: the gain
 lost against the best action under a reference, the gain averaged over M further fits (seeds of their own).
 
-Decisions use the library's default adaptive budget (:data:`mhdp.active.DECISION_MC`: up to 16
+Decisions use the library's default adaptive budget (:data:`mhdp.decision.DECISION_MC`: up to 16
 recognitions for near-ties, then the tie rule) unless ``--max-draws 1`` (one recognition, the highest
 estimate wins) or other ``--max-draws`` / ``--z`` / ``--z-stop`` / ``--no-tie-rule`` are given. Besides agreement it
 prints the median and mean seconds per decision (the first ``suggest()``, recognition included), the share of
@@ -39,7 +39,8 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from mhdp.active import DECISION_MC, AdaptiveMC
+from mhdp.active import RecognitionSettings
+from mhdp.decision import DECISION_MC, AdaptiveMC
 from mhdp.data import PAPER_RESAMPLE, load_dataset
 from mhdp.ensemble import fit_ensemble
 from mhdp.representation import Representation
@@ -70,8 +71,8 @@ def first_actions(train, test, seeds, n_samples, n_resamples, n_iter, fixed_mode
             for c in sizes:
                 st = stats[c]
                 t0 = time.perf_counter()
-                sess = Session(ms[0] if c == 1 else ms[:c], v, n_samples=n_samples, n_resamples=n_resamples,
-                               random_state=s, calibrate=calibrate, mc=mc)
+                sess = Session(ms[0] if c == 1 else ms[:c], v, settings=RecognitionSettings(n_samples=n_samples, n_resamples=n_resamples, calibrate=calibrate),
+                               random_state=s, mc=mc)
                 sug = sess.suggest()
                 st["seconds"].append(time.perf_counter() - t0)
                 st["refined"] += any(e.n_samples > c * n_samples for e in sug.gains.values())  # more than one recognition
@@ -94,7 +95,7 @@ def reference_gains(train, test, n_models, n_samples, n_iter, paper=True, calibr
     out = []
     for j in range(test.n_objects):
         v = test.observation(j, [first])
-        per = [Session(m, v, n_samples=n_samples, random_state=m.random_state, calibrate=calibrate, mc=None).suggest()
+        per = [Session(m, v, settings=RecognitionSettings(n_samples=n_samples, calibrate=calibrate), random_state=m.random_state, mc=None).suggest()
                for m in models]
         out.append({a: statistics.fmean(p.gains[a].value for p in per) for a in per[0].gains})
     return out

@@ -22,6 +22,7 @@ from mhdp.selection import (
     lazy,
     mean_over_orders,
     random_selection,
+    StopRule,
     select,
 )
 
@@ -191,7 +192,7 @@ def test_weighted_coverage_sequence(method):
     # x (5), then z covers {2,3,4} (4), then y and w both gain 0: y first.
     assert res.sequence == ["x", "z", "y", "w"]
     assert res.chosen_gains == [5, 4, 0, 0]
-    res2 = select(coverage(sets, weights), method, budget=2)
+    res2 = select(coverage(sets, weights), method, StopRule(budget=2))
     assert res2.sequence == ["x", "z"] and res2.stopped_by == "budget"
 
 
@@ -204,7 +205,7 @@ def test_greedy_counts_190_evaluations_like_the_paper():
     assert [len(g) for g in res.gains] == list(range(19, 0, -1))
     # L = 1..19 greedy steps: the first L steps cost 19 + ... + (19 - L + 1).
     for L in range(1, 20):
-        assert greedy(modular(weights), L).n_evaluations == sum(range(19, 19 - L, -1))
+        assert greedy(modular(weights), StopRule(budget=L)).n_evaluations == sum(range(19, 19 - L, -1))
 
 
 def test_lazy_on_modular_needs_one_evaluation_per_step():
@@ -254,9 +255,9 @@ def test_lazy_never_reevaluates_within_a_step():
 def test_lazy_equals_greedy(instance, data):
     sets, weights = instance
     budget = data.draw(st.one_of(st.none(), st.integers(0, len(sets) + 1)))
-    g = greedy(coverage(sets, weights), budget)
+    g = greedy(coverage(sets, weights), StopRule(budget=budget))
     for evaluate_last in (False, True):
-        lz = lazy(coverage(sets, weights), budget, evaluate_last=evaluate_last)
+        lz = lazy(coverage(sets, weights), StopRule(budget=budget), evaluate_last=evaluate_last)
         assert lz.sequence == g.sequence
         assert lz.n_evaluations <= g.n_evaluations
         assert lz.stopped_by == g.stopped_by
@@ -278,7 +279,7 @@ def test_cost_aware_respects_time_budget(instance, data):
     results = {}
     for method in ("greedy", "lazy", "random"):
         obj = SetFunctionObjective(list(sets), fn)
-        res = select(obj, method, costs=costs, time_budget=time_budget, random_state=0)
+        res = select(obj, method, StopRule(time_budget=time_budget), costs=costs, random_state=0)
         assert sum(costs[a] for a in res.sequence) <= time_budget
         assert res.cost_spent <= time_budget
         assert obj.committed == tuple(res.sequence)
@@ -304,13 +305,13 @@ def test_cost_aware_respects_time_budget(instance, data):
 def test_unit_costs_reduce_to_greedy(instance, data):
     sets, weights = instance
     L = data.draw(st.integers(0, len(sets)))
-    plain = greedy(coverage(sets, weights), L)
+    plain = greedy(coverage(sets, weights), StopRule(budget=L))
     ones = {a: 1.0 for a in sets}
     for method in ("greedy", "lazy"):
-        with_costs = select(coverage(sets, weights), method, costs=ones, time_budget=L)
+        with_costs = select(coverage(sets, weights), method, StopRule(time_budget=L), costs=ones)
         assert with_costs.sequence == plain.sequence
         assert with_costs.cost_spent == L
-        only_time = select(coverage(sets, weights), method, time_budget=float(L))
+        only_time = select(coverage(sets, weights), method, StopRule(time_budget=float(L)))
         assert only_time.sequence == plain.sequence
 
 
@@ -401,7 +402,7 @@ def test_best_single_action_beats_cost_benefit_plan(method, adaptive):
     costs = {"a": 10.0, "b": 1.0, "c": 1.0}
     weights = {"a": 10.0, "b": 2.0, "c": 2.0}
     obj = ModularAdaptive(weights) if adaptive else modular(weights)
-    res = select(obj, method, costs=costs, time_budget=10.0)
+    res = select(obj, method, StopRule(time_budget=10.0), costs=costs)
     # Cost-benefit takes b and c (ratio 2), after which a no longer fits: 4 < 10.
     assert res.sequence == ["a"]
     assert res.chosen_gains == [10.0]
@@ -418,7 +419,7 @@ def test_cost_benefit_plan_beats_single_action(method, adaptive):
     costs = {"a": 10.0, "b": 1.0, "c": 1.0}
     weights = {"a": 3.0, "b": 2.0, "c": 2.0}
     obj = ModularAdaptive(weights) if adaptive else modular(weights)
-    res = select(obj, method, costs=costs, time_budget=10.0)
+    res = select(obj, method, StopRule(time_budget=10.0), costs=costs)
     assert res.sequence == ["b", "c"]
     assert res.stopped_by == "time"
     assert res.cost_spent == 2.0
@@ -438,7 +439,7 @@ def test_cost_aware_without_time_budget_ranks_by_gain_per_cost():
 
 @pytest.mark.parametrize("method", ["greedy", "lazy"])
 def test_stop_gain_below(method):
-    res = select(modular({"a": 5.0, "b": 3.0, "c": 1.0, "d": 0.5}), method, stop_gain_below=1.0)
+    res = select(modular({"a": 5.0, "b": 3.0, "c": 1.0, "d": 0.5}), method, StopRule(gain=1.0))
     assert res.sequence == ["a", "b", "c"]
     assert res.stopped_by == "gain"
     assert len(res.gains) == 4 and res.gains[-1] == {"d": 0.5}  # the evaluated, untaken step
@@ -452,19 +453,19 @@ def test_stop_confidence_above(method):
             return len(self.committed) / len(self.actions)
 
     obj = Confident(["a", "b", "c", "d"], len)
-    res = select(obj, method, stop_confidence_above=0.5, random_state=3)
+    res = select(obj, method, StopRule(confidence=0.5), random_state=3)
     assert len(res.sequence) == 3  # 0.5 is not above 0.5; 0.75 is
     assert res.stopped_by == "confidence"
     with pytest.raises(InputError):
-        select(modular({"a": 1}), method, stop_confidence_above=0.5)
+        select(modular({"a": 1}), method, StopRule(confidence=0.5))
 
 
 def test_stopped_by_budget_and_exhausted():
-    assert greedy(modular({"a": 1, "b": 2}), 2).stopped_by == "budget"
-    assert greedy(modular({"a": 1, "b": 2}), 5).stopped_by == "exhausted"
+    assert greedy(modular({"a": 1, "b": 2}), StopRule(budget=2)).stopped_by == "budget"
+    assert greedy(modular({"a": 1, "b": 2}), StopRule(budget=5)).stopped_by == "exhausted"
     assert greedy(modular({"a": 1, "b": 2})).stopped_by is None
-    assert greedy(modular({"a": 1, "b": 2}), 0).sequence == []
-    assert greedy(modular({"a": 1, "b": 2}), time_budget=0.5).stopped_by == "time"
+    assert greedy(modular({"a": 1, "b": 2}), StopRule(budget=0)).sequence == []
+    assert greedy(modular({"a": 1, "b": 2}), StopRule(time_budget=0.5)).stopped_by == "time"
 
 
 def test_random_is_reproducible_and_evaluation_free():
@@ -476,10 +477,10 @@ def test_random_is_reproducible_and_evaluation_free():
     assert r1.n_evaluations == 0 and all(math.isnan(g) for g in r1.chosen_gains)
     orders = {tuple(select(modular(weights), "random", random_state=s).sequence) for s in range(5)}
     assert len(orders) > 1
-    short = select(modular(weights), "random", 3, random_state=np.random.default_rng(0))
+    short = select(modular(weights), "random", StopRule(budget=3), random_state=np.random.default_rng(0))
     assert len(short.sequence) == 3 and short.stopped_by == "budget"
     costs = {a: 1.0 + i % 3 for i, a in enumerate(weights)}
-    timed = select(modular(weights), "random", costs=costs, time_budget=4.0, random_state=1)
+    timed = select(modular(weights), "random", StopRule(time_budget=4.0), costs=costs, random_state=1)
     assert sum(costs[a] for a in timed.sequence) <= 4.0 and timed.stopped_by == "time"
 
 
@@ -489,17 +490,17 @@ def test_invalid_arguments():
     with pytest.raises(InputError, match="unknown selection method"):
         select(obj, "nope")
     with pytest.raises(InputError):
-        select(obj, "greedy", costs={"a": -1.0, "b": 1.0}, time_budget=3)
+        select(obj, "greedy", StopRule(time_budget=3), costs={"a": -1.0, "b": 1.0})
     with pytest.raises(InputError):
-        select(obj, "greedy", costs={"a": 0.0, "b": 1.0}, time_budget=3)
+        select(obj, "greedy", StopRule(time_budget=3), costs={"a": 0.0, "b": 1.0})
     with pytest.raises(InputError):
-        select(obj, "lazy", costs={"a": 1.0, "b": 1.0, "zzz": 1.0}, time_budget=3)
+        select(obj, "lazy", StopRule(time_budget=3), costs={"a": 1.0, "b": 1.0, "zzz": 1.0})
     with pytest.raises(InputError):
-        select(obj, "lazy", costs={"a": 1.0}, time_budget=3)
+        select(obj, "lazy", StopRule(time_budget=3), costs={"a": 1.0})
     with pytest.raises(InputError):
-        select(obj, "greedy", budget=-1)
+        select(obj, "greedy", StopRule(budget=-1))
     with pytest.raises(InputError):
-        select(obj, "greedy", time_budget=-1.0)
+        select(obj, "greedy", StopRule(time_budget=-1.0))
     with pytest.raises(InputError):
         select(object(), "greedy")
     assert obj.committed == ()
@@ -559,12 +560,12 @@ def test_lazy_equals_greedy_on_exact_information_gain(n_categories, n_samples, d
 @given(instance=coverage_instances(), data=st.data())
 @FAST
 def test_engine_taking_every_decision_is_select(method, instance, data):
-    from mhdp.selection import Engine
+    from mhdp.selection import Engine, StopRule
 
     sets, weights = instance
     budget = data.draw(st.one_of(st.none(), st.integers(0, len(sets))))
-    a = select(coverage(sets, weights), method, budget, random_state=3)
-    eng = Engine(coverage(sets, weights), method, budget, random_state=3)
+    a = select(coverage(sets, weights), method, StopRule(budget=budget), random_state=3)
+    eng = Engine(coverage(sets, weights), method, StopRule(budget=budget), random_state=3)
     while (d := eng.next_decision()) is not None:
         assert eng.next_decision() is d  # computed once
         eng.take(d.action)

@@ -5,16 +5,22 @@ samples) to the estimator (:mod:`mhdp.infogain`: the Monte Carlo information
 gain of a set of modalities). An *action* is a name mapped to the modalities
 it yields (one modality each in the paper).
 
-* :class:`ActivePerception` -- the IG of any set of actions from a
-  recognition's posterior samples, shared by all candidates of a decision;
+* :class:`RecognitionSettings` -- how an object is recognised (K, chains,
+  burn-in, resamples, calibration, target): one set for every caller;
+* :class:`ModelPerception` -- one model's recognition and IG of any set of
+  actions from a recognition's posterior samples, shared by all candidates
+  of a decision;
+* :class:`ActivePerception` -- the perceiver over C >= 1 models (one model,
+  or an ensemble): its members, their caches and the one decision path;
+  :func:`as_perceiver` is how sessions, plans, the protocol, the server and
+  the environment get one;
 * :class:`RecognitionCache` -- one object's observations, validated and
   resampled once on arrival, and its recognitions per set of modalities,
   seeded per set (the same set gives the same posterior whoever asks);
-* :func:`plan` -- the next actions from the observed modalities only;
-* :class:`AdaptiveMC` -- how many posterior samples an IG evaluation, and a
+* :class:`mhdp.decision.AdaptiveMC` -- how many posterior samples an IG evaluation, and a
   decision, uses; :meth:`ActivePerception.decide` draws more recognitions
-  only while the best two actions are not separated (:data:`DECISION_MC`,
-  the default of sessions, the protocol and :func:`plan`), then breaks a
+  only while the best two actions are not separated (:data:`mhdp.decision.DECISION_MC`,
+  the default of sessions, the protocol and :func:`mhdp.session.plan`), then breaks a
   remaining statistical tie by a documented rule.
 
 Why: on the authors' Experiment 1 data the first action after vision changed
@@ -40,25 +46,20 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from . import selection as _sel
-from ._validation import check_int, check_random_state, is_int, is_real, normalize_actions, remaining_actions, spawn_seed
+from ._validation import check_int, check_random_state, is_int, normalize_actions, remaining_actions, spawn_seed
 from ._balance import round_to_total
 from .data import resample_counts
 from .errors import InputError
-from .infogain import IGEstimate, _information_gain_terms, _label_information_gain_terms, _stderr
+from .decision import AdaptiveMC, Decided, combine, contenders, decision_loop, draw_value, ensemble_difference, mean_estimate
+from .ensemble import as_caches, as_models, ensemble_seeds
+from .infogain import IGEstimate, _information_gain_terms, _label_information_gain_terms
 from .labels import TARGETS, label_table
 from .model import Recognition
-from .objectives import PlanObjective
 
 __all__ = [
     "ActivePerception",
-    "AdaptiveMC",
-    "DECISION_MC",
-    "STABLE_MC",
-    "Decided",
     "RecognitionCache",
     "kl_divergence",
-    "plan",
     "resample_agreement",
     "set_code",
 ]
@@ -131,147 +132,16 @@ def kl_divergence(p, q, floor: float = _KL_FLOOR) -> float:
 
 
 @dataclasses.dataclass(frozen=True)
-class AdaptiveMC:
-    """Adaptive Monte Carlo: how many posterior samples an IG evaluation, and a decision, uses.
+class RecognitionSettings:
+    """How an object is recognised and its information gains estimated: one set of settings for every perceiver.
 
-    *Per evaluation.* An evaluation starts on the first ``k_min`` samples
-    (taken evenly from every chain) and doubles them until its standard
-    error is at most ``target_se`` nats, or, when its result is about to be
-    compared with a known value (the best gain so far, or the next bound of
-    lazy greedy), until the comparison is settled: the value lies more than
-    ``z`` standard errors from it. It never uses more than the recognition's
-    K samples. ``k_min=None`` uses all K samples for every evaluation.
-
-    *Per decision* (``max_draws > 1``). Once the actions of a step have been
-    evaluated (every remaining one for greedy; for lazy greedy those it
-    evaluated at the step), the step's choice is *settled* when the best action's gain
-    exceeds every other's by more than ``z`` standard errors of their
-    difference (the two gains come from the same posterior samples, so the
-    difference is paired: the chain's noise they share cancels). While it is
-    not (before the cap: by ``z_stop`` standard errors), further independent
-    recognitions of the object (K samples each, fresh chains and fresh
-    virtual observations, see :meth:`RecognitionCache.redraw`) are drawn for
-    the actions still in contention -- 4 draws, then 8, 16, ... up to
-    ``max_draws`` -- and each gain is the mean over its draws
-    (:meth:`ActivePerception.decide`). Clear choices
-    cost one recognition, as without it; only near-ties draw more. Actions
-    still within ``z`` standard errors of the best at the cap are a
-    statistical tie -- equally good within the estimator's error -- and with
-    ``break_ties`` the tie is broken deterministically: the cheapest action,
-    then the first in the action order (without it, the highest estimate
-    wins, as with ``max_draws=1``). Actions whose gain falls short of the
-    best by less than the share ``indifference`` of the best gain are tied
-    too (a practical tie: whichever is taken, at most that share is lost),
-    whether or not the estimator can tell them apart; they draw no extra
-    recognitions.
+    Held by :class:`ActivePerception` (``perceiver.settings``); :class:`mhdp.session.Session`,
+    :func:`mhdp.session.plan`, :func:`mhdp.protocol.evaluate`, the server and the Gymnasium environment take
+    a perceiver or build one from these (:func:`as_perceiver`), so the same object with the same seed gets the
+    same posterior whichever of them recognises it.
 
     Parameters
     ----------
-    target_se : float, default=0.02
-    k_min : int or None, default=500
-    z : float, default=2.0
-    max_draws : int, default=1
-        Most recognitions of K samples one decision may use (1: only the
-        object's own recognition; the decision is the highest estimate).
-    break_ties : bool, default=True
-        The tie rule above (only with ``max_draws > 1``).
-    z_stop : float, default=3.0
-        Before the cap a decision stops drawing only when the best action
-        leads every other by ``max(z, z_stop)`` standard errors (a stricter
-        bar for the early looks of a sequential test: a lead of 2 SE on one
-        recognition is too often a chance one); at the cap ``z`` separates.
-
-    See Also
-    --------
-    DECISION_MC : the default of :class:`mhdp.session.Session` and
-        :func:`mhdp.protocol.evaluate`.
-    """
-
-    target_se: float = 0.02
-    k_min: int | None = 500
-    z: float = 2.0
-    max_draws: int = 1
-    break_ties: bool = True
-    z_stop: float = 3.0
-    indifference: float = 0.0
-
-    def __post_init__(self):
-        k_ok = self.k_min is None or (is_int(self.k_min) and self.k_min >= 2)
-        d_ok = is_int(self.max_draws) and 1 <= self.max_draws <= 1024
-        i_ok = is_real(self.indifference) and math.isfinite(self.indifference) and 0 <= self.indifference < 1
-        if not (self.target_se > 0 and k_ok and self.z > 0 and d_ok and self.z_stop > 0 and i_ok):
-            raise InputError("adaptive Monte Carlo needs target_se > 0, k_min >= 2 (or None), z > 0, z_stop > 0, "
-                             f"1 <= max_draws <= 1024 and 0 <= indifference < 1, got {self}")
-
-    @property
-    def decides(self) -> bool:
-        """True when decisions draw more recognitions for near-ties (``max_draws > 1``)."""
-        return self.max_draws > 1
-
-
-#: The default of :class:`mhdp.session.Session`, :func:`mhdp.protocol.evaluate` and :func:`plan`: every
-#: evaluation uses all K samples; a step whose best action does not lead the others by 3 standard errors of
-#: the paired difference draws 4, 8, then 16 recognitions (only for the actions in contention); at 16 the
-#: actions within 2 standard errors of the best are a tie, broken by cost, then action order. The paper's
-#: reproductions (:mod:`mhdp.experiments`) pass ``mc=None``.
-DECISION_MC = AdaptiveMC(k_min=None, z=2.0, max_draws=16)
-
-#: :data:`DECISION_MC` that also treats gains within 5% of the best as a tie (broken by cost, then action order):
-#: for decisions that must be reproducible across training seeds, with an ensemble of fitted models
-#: (``Session(fit_ensemble(data, 4), ..., mc=STABLE_MC)``; ``bench/README.md``, ``bench_stability.py``). Each
-#: decision gives up at most 5% of the best expected gain.
-STABLE_MC = AdaptiveMC(k_min=None, z=2.0, max_draws=16, indifference=0.05)
-
-
-@dataclasses.dataclass(frozen=True)
-class Decided:
-    """The outcome of :meth:`ActivePerception.decide`.
-
-    Attributes
-    ----------
-    action : str
-        The chosen action.
-    estimates : dict
-        Action -> :class:`~mhdp.infogain.IGEstimate`, the mean over the
-        action's draws (``n_samples`` counts them all); the standard error is
-        the larger of the one from the within-draw errors and the spread
-        between the draws.
-    draws : dict
-        Action -> number of recognitions its gain was averaged over.
-    tied : tuple of str
-        Empty when the choice is settled; else the actions within ``z``
-        standard errors of the best at the cap, or closer to it than the share
-        ``AdaptiveMC.indifference`` of its gain (in action order), among which
-        the tie rule chose.
-    gaps : dict
-        Action -> ``(gap, stderr)``: how far its (weighted) gain lies below
-        the best estimate's, over their common draws, and the standard error
-        of that paired difference; the best action itself is left out. An
-        action is tied when ``gap <= z * stderr``.
-    best : str
-        The action of highest estimate (``action`` unless the tie rule chose
-        another).
-    """
-
-    action: str
-    estimates: dict
-    draws: dict
-    tied: tuple = ()
-    gaps: dict = dataclasses.field(default_factory=dict)
-    best: str = ""
-
-
-class ActivePerception:
-    """Information gain of actions for new objects, on a fitted :class:`~mhdp.model.MHDP`.
-
-    Parameters
-    ----------
-    model : MHDP
-        A fitted model.
-    actions : dict, optional
-        Action name -> modalities it yields. Default: the model's
-        ``actions_`` (from the data's ``modalities.toml``), else one action
-        per modality.
     n_samples : int, default=5000
         K, the posterior samples used by the Monte Carlo estimator (the paper
         uses 5,000).
@@ -299,7 +169,6 @@ class ActivePerception:
         categoricals allow; on data the model fits (multinomial histograms)
         N_eff^m is close to N^m and little changes. False is the paper's
         estimator (the reproductions use it).
-    random_state : None, int or numpy.random.Generator
     target : {"category", "labels"}, default="category"
         What the information gain is about. ``"category"`` is the paper's
         ``I(z; X^A)``. ``"labels"`` needs the training labels
@@ -308,33 +177,89 @@ class ActivePerception:
         (:func:`mhdp.infogain.label_information_gain`): when the categories
         are finer than the labels, an action that only tells two categories
         of one label apart gains nothing.
+
+    See Also
+    --------
+    RecognitionSettings.paper : the paper's estimator (``calibrate=False``), used by the reproductions.
     """
 
     #: Largest K accepted (the samples are a K x (C+1) float array).
     MAX_SAMPLES = 1_000_000
 
-    def __init__(self, model, actions=None, n_samples: int = 5000, burn_in: int = 100, n_chains: int = 4,
-                 random_state=None, n_resamples: int = 1, calibrate: bool = True, target: str = "category"):
+    n_samples: int = 5000
+    n_chains: int = 4
+    burn_in: int = 100
+    n_resamples: int = 1
+    calibrate: bool = True
+    target: str = "category"
+
+    def __post_init__(self):
+        n_samples = check_int("n_samples", self.n_samples, minimum=2, maximum=self.MAX_SAMPLES)
+        check_int("burn_in", self.burn_in, minimum=0)
+        check_int("n_chains", self.n_chains, minimum=1)
+        n_resamples = check_int("n_resamples", self.n_resamples, minimum=1, maximum=64)
+        if n_samples % n_resamples:
+            raise InputError(f"n_samples ({n_samples}) must be a multiple of n_resamples ({n_resamples})")
+        if self.target not in TARGETS:
+            raise InputError(f"target must be one of {', '.join(TARGETS)}, got {self.target!r}")
+
+    @classmethod
+    def paper(cls, **changes) -> "RecognitionSettings":
+        """The paper's estimator: no calibration (the reproductions of :mod:`mhdp.experiments`); ``changes`` as the fields."""
+        return cls(**{"calibrate": False, **changes})
+
+    def to_dict(self) -> dict:
+        """The settings as plain data (JSON-ready)."""
+        return dataclasses.asdict(self)
+
+
+class ModelPerception:
+    """One fitted model's recognition and information-gain estimator (one member of an :class:`ActivePerception`).
+
+    Parameters
+    ----------
+    model : MHDP
+        A fitted model.
+    actions : dict, optional
+        Action name -> modalities it yields. Default: the model's
+        ``actions_`` (from the data's ``modalities.toml``), else one action
+        per modality.
+    settings : RecognitionSettings, optional
+        Default: ``RecognitionSettings()``.
+    random_state : None, int or numpy.random.Generator
+        The stream used when a method is called without one.
+
+    Attributes
+    ----------
+    n_chains : int
+        The chains the K samples are split over: the largest divisor of
+        ``K / n_resamples`` up to ``settings.n_chains``.
+    features : dict
+        N_eff^m (``settings.calibrate``, :func:`effective_features`), else N^m.
+    label_table : LabelTable or None
+        P(label | category) when ``settings.target == "labels"``.
+    """
+
+    def __init__(self, model, actions=None, settings: RecognitionSettings | None = None, random_state=None):
         model._check_fitted()
-        if target not in TARGETS:
-            raise InputError(f"target must be one of {', '.join(TARGETS)}, got {target!r}")
-        self.target = target
+        settings = RecognitionSettings() if settings is None else settings
+        if not isinstance(settings, RecognitionSettings):
+            raise InputError(f"settings must be a RecognitionSettings, got {type(settings).__name__}")
+        self.settings = settings
+        self.target = settings.target
         #: P(label | category) when ``target="labels"``, else None
-        self.label_table = label_table(model) if target == "labels" else None
+        self.label_table = label_table(model) if settings.target == "labels" else None
         self.model = model
         if actions is None:
             actions = getattr(model, "actions_", None)
         self.actions = normalize_actions(actions, model.modalities_)
-        self.n_samples = check_int("n_samples", n_samples, minimum=2, maximum=self.MAX_SAMPLES)
-        self.burn_in = check_int("burn_in", burn_in, minimum=0)
-        n_chains = check_int("n_chains", n_chains, minimum=1)
-        self.n_resamples = check_int("n_resamples", n_resamples, minimum=1, maximum=64)
-        if self.n_samples % self.n_resamples:
-            raise InputError(f"n_samples ({self.n_samples}) must be a multiple of n_resamples ({self.n_resamples})")
+        self.n_samples = int(settings.n_samples)
+        self.burn_in = int(settings.burn_in)
+        self.n_resamples = int(settings.n_resamples)
         # the samples are split evenly: the largest chain count <= n_chains that divides K (per resample)
-        self.n_chains = math.gcd(self.n_samples // self.n_resamples, n_chains)
+        self.n_chains = math.gcd(self.n_samples // self.n_resamples, int(settings.n_chains))
         self.rng = check_random_state(random_state)
-        self.calibrate = bool(calibrate)
+        self.calibrate = bool(settings.calibrate)
         self.features = effective_features(model) if self.calibrate else {m: model.n_features(m) for m in model.modalities_}
 
     def temper(self, counts: Mapping) -> dict:
@@ -425,79 +350,6 @@ class ActivePerception:
                                                          random_state=rng, n_batches=n_batches, check_rows=False)
         return est, (phi, n_batches)
 
-    def decide(self, cache: "RecognitionCache", actions: Sequence[str], mc: AdaptiveMC, *, modalities=None, costs=None,
-               first: Mapping | None = None, memo: dict | None = None) -> Decided:
-        """The best of ``actions`` given the observed ``modalities``, with more recognitions for near-ties.
-
-        See :class:`AdaptiveMC` (``max_draws``, ``z``, ``break_ties``). Draw
-        ``r`` is the cache's :meth:`RecognitionCache.redraw` ``(modalities,
-        r)`` (draw 0 is the cache's own recognition); the virtual
-        observations of action ``a`` in draw ``r`` are seeded
-        ``[seed, 1 + set_code(modalities), r, 1 + set_code(modalities of a)]``,
-        so the result depends neither on the order of the calls nor on the
-        other candidates. With ``costs`` the gains per unit cost are
-        compared.
-
-        Parameters
-        ----------
-        cache : RecognitionCache
-        actions : sequence of str
-            The candidates, in tie-breaking order.
-        mc : AdaptiveMC
-        modalities : iterable of str, optional
-            The observed set to condition on (default: all the cache holds).
-        costs : dict, optional
-            Action -> cost > 0.
-        first : mapping, optional
-            Action -> ``(IGEstimate, terms)`` already computed on draw 0
-            (``terms`` as kept by :class:`mhdp.objectives.AdaptiveObjective`);
-            the others are computed here.
-        memo : dict, optional
-            Keeps the evaluations of the extra draws between calls (a caller
-            deciding again among a growing set of actions passes the same dict).
-
-        Returns
-        -------
-        Decided
-        """
-        actions = list(actions)
-        if not actions:
-            raise InputError("decide needs at least one candidate action")
-        mods = frozenset(cache.observed if modalities is None else modalities)
-        code = 1 + set_code(self.model.modalities_, mods)
-        mcode = {a: 1 + set_code(self.model.modalities_, self.actions[a]) for a in actions}
-        w = {a: 1.0 / float(costs[a]) if costs is not None else 1.0 for a in actions}
-        draws = {a: [] for a in actions}  # action -> [(IGEstimate, phi, n_batches)] per draw
-
-        memo = {} if memo is None else memo
-
-        def evaluate(a, r):
-            key = (cache.seed, mods, tuple(self.actions[a]), r)
-            if key not in memo:
-                rec = cache(mods) if r == 0 else cache.redraw(mods, r)
-                est, (phi, nb) = self._gain_terms(rec, [a], random_state=np.random.default_rng([cache.seed, code, r, mcode[a]]))
-                memo[key] = (est, phi, nb)
-            draws[a].append(memo[key])
-
-        for a in actions:
-            got = (first or {}).get(a)
-            if got is not None and got[1][0] is not None and got[0].n_samples == cache(mods).samples.shape[0]:
-                draws[a].append((got[0], got[1][0], got[1][1]))
-            elif got is not None and got[1][0] is None and got[0].stderr == 0:
-                draws[a].append((got[0], None, got[1][1]))  # an exact value
-            else:
-                evaluate(a, 0)
-
-        def result(choice, best, tied, gaps):
-            return Decided(choice, {a: _mean_estimate(d) for a, d in draws.items()}, {a: len(d) for a, d in draws.items()},
-                           tied, gaps, best)
-
-        def exact(group):
-            return all(draws[a][-1][0].stderr == 0 for a in group)
-
-        return decision_loop(actions, mc, costs, draws, evaluate, lambda z: _contenders(actions, draws, w, z), exact,
-                             result)
-
     def adaptive_gain(self, recognition, actions: Sequence[str], mc: AdaptiveMC, threshold: float | None = None,
                       random_state=None) -> IGEstimate:
         """IG of a set of actions with as few posterior samples as the target error allows (see :class:`AdaptiveMC`)."""
@@ -530,105 +382,222 @@ class ActivePerception:
         return {a: self.set_gain(rec, [a], random_state=rng) for a in candidates}
 
 
-def _mean_estimate(draws) -> IGEstimate:
-    """The mean of an action's gains over independent draws; the error includes their spread."""
-    ests = [d[0] for d in draws]
-    if len(ests) == 1:
-        return ests[0]
-    vals = np.array([e.value for e in ests])
-    within = math.sqrt(sum(e.stderr**2 for e in ests)) / len(ests)
-    between = float(np.std(vals, ddof=1)) / math.sqrt(len(ests))
-    return IGEstimate(float(vals.mean()), max(within, between), int(sum(e.n_samples for e in ests)),
-                      int(max(e.n_distinct for e in ests)))
 
 
-def _difference(da, db, wa, wb):
-    """Mean and standard error of ``wa * gain_a - wb * gain_b`` over their common draws (paired within each)."""
-    n = min(len(da), len(db))
-    diffs, ses = [], []
-    for (ea, pa, nb), (eb, pb, _) in zip(da[:n], db[:n]):
-        diffs.append(wa * ea.value - wb * eb.value)
-        if pa is not None and pb is not None and pa.shape == pb.shape:
-            ses.append(_stderr(wa * pa - wb * pb, True, nb))
-        elif pa is None and pb is None:
-            ses.append(0.0)
-        elif pa is None:
-            ses.append(wb * eb.stderr)
-        elif pb is None:
-            ses.append(wa * ea.stderr)
-        else:  # unpaired (different samples): conservative
-            ses.append(math.hypot(wa * ea.stderr, wb * eb.stderr))
-    se = math.sqrt(sum(x * x for x in ses)) / n
-    if n >= 2:
-        se = max(se, float(np.std(diffs, ddof=1)) / math.sqrt(n))
-    return float(np.mean(diffs)), se
+class ActivePerception:
+    """Active perception on C >= 1 fitted models: recognitions, information gains and decisions among actions.
 
+    One fitted :class:`~mhdp.model.MHDP`, or an ensemble: several models fitted
+    on the same data with different seeds (:func:`mhdp.ensemble.fit_ensemble`;
+    the same modalities, bins and actions, checked by
+    :func:`mhdp.ensemble.check_ensemble`). Every decision is by the gain
+    averaged over the models, IG_bar(a) = mean_c IG_c(a), with standard error
+    sqrt(sum_c se_c^2) / C (:mod:`mhdp.ensemble`); with one model that is the
+    model's own gain bit for bit. Each model recognises with its own
+    :class:`ModelPerception` (:attr:`members`) and its own recognition cache
+    (:meth:`caches`).
 
-def _contenders(actions, draws, w, z, value=lambda d: d[0].value, difference=None):
-    """The action of highest mean (weighted) gain -- the first on exact ties -- and those not ``z`` SE below it.
-
-    ``value(draw)`` is a draw's gain and ``difference(da, db, wa, wb)`` the
-    mean and SE of a weighted difference over common draws (default
-    :func:`_difference`); an ensemble passes its own.
+    Parameters
+    ----------
+    model : MHDP or sequence of MHDP
+    actions : dict, optional
+        Action name -> modalities it yields (default: the model's actions,
+        else one per modality).
+    settings : RecognitionSettings, optional
+        How every model recognises (default ``RecognitionSettings()``).
+    random_state : None, int or numpy.random.Generator
+        Each member's stream for calls without one (the same value passed to
+        every member).
     """
-    difference = _difference if difference is None else difference
-    means = {a: w[a] * float(np.mean([value(d) for d in draws[a]])) for a in actions}
-    best = actions[0]
-    for a in actions[1:]:
-        if means[a] > means[best]:
-            best = a
-    rest, gaps = [], {}
-    for a in actions:
-        if a == best:
-            continue
-        d, se = difference(draws[best], draws[a], w[best], w[a])
-        gaps[a] = (d, se)
-        if not d > z * se:
-            rest.append(a)
-    return best, rest, gaps, means[best]
+
+    def __init__(self, model, actions=None, settings: RecognitionSettings | None = None, random_state=None):
+        models = as_models(model)
+        self.members = tuple(ModelPerception(m, actions, settings, random_state=random_state) for m in models)
+        self.settings = self.members[0].settings
+
+    @property
+    def models(self) -> tuple:
+        """The fitted models (one unless it is an ensemble)."""
+        return tuple(m.model for m in self.members)
+
+    @property
+    def model(self):
+        """The first model (categories are not aligned across models: posteriors are reported per model)."""
+        return self.members[0].model
+
+    @property
+    def n_models(self) -> int:
+        return len(self.members)
+
+    @property
+    def actions(self) -> dict:
+        """Action name -> the modalities it yields (the same for every model)."""
+        return self.members[0].actions
+
+    @property
+    def n_samples(self) -> int:
+        """K of every recognition of every model."""
+        return self.members[0].n_samples
+
+    def recognize(self, observation: Mapping, random_state=0):
+        """The first model's recognition of an object from everything in ``observation``.
+
+        Seeded as :class:`mhdp.session.Session` and :func:`mhdp.session.plan`
+        of the same ``random_state`` recognise it (``caches(object_seed(random_state))``):
+        the same object with the same seed has the same posterior whichever of them is asked.
+        """
+        cache = self.caches(object_seed(random_state))[0]
+        if not cache.add(observation):
+            raise InputError("nothing observed: a recognition needs at least one observed modality with counts")
+        return cache(cache.observed)
+
+    def caches(self, seed: int) -> list:
+        """One new :class:`RecognitionCache` per model for one object, seeded ``ensemble_seeds(C, seed)`` (the first ``seed``)."""
+        return [m.cache(s) for m, s in zip(self.members, ensemble_seeds(self.n_models, seed))]
+
+    def check_caches(self, cache) -> list:
+        """``cache`` (one :class:`RecognitionCache` or a sequence) as one cache per model, each of its model, checked."""
+        return as_caches(cache, self.models)
+
+    def streams(self, random_state) -> list:
+        """One generator per model from ``random_state``: a sequence gives one each; one value gives the first
+        model that stream and the others streams seeded from it."""
+        if isinstance(random_state, (list, tuple)):
+            if len(random_state) != self.n_models:
+                raise InputError(f"one random_state per model is needed: {self.n_models} models, {len(random_state)} given")
+            return [check_random_state(r) for r in random_state]
+        rng = check_random_state(random_state)
+        return [rng] + [np.random.default_rng(spawn_seed(rng)) for _ in self.members[1:]]
+
+    def gains(self, observation: Mapping, candidates: Sequence[str] | None = None, random_state=None) -> dict:
+        """IG of each candidate action given the observed modalities of ``observation`` (the mean over the models).
+
+        See :meth:`ModelPerception.gains`; model ``c`` draws from
+        ``streams(random_state)[c]`` (a None ``random_state`` uses each member's own stream).
+        """
+        rngs = [None] * self.n_models if random_state is None else self.streams(random_state)
+        per = [m.gains(observation, candidates, random_state=r) for m, r in zip(self.members, rngs)]
+        return {a: combine([p[a] for p in per]) for a in per[0]}
+
+    def decide(self, caches, actions: Sequence[str], mc: AdaptiveMC, *, modalities=None, costs=None,
+               first: Sequence | None = None, memos: Sequence | None = None) -> Decided:
+        """The best of ``actions`` given the observed ``modalities``, with more recognitions for near-ties.
+
+        See :class:`mhdp.decision.AdaptiveMC` (``max_draws``, ``z``,
+        ``break_ties``). Draw ``r`` of model ``c`` is
+        ``caches[c].redraw(modalities, r)`` (draw 0 is the cache's own
+        recognition); the virtual observations of action ``a`` in draw ``r``
+        are seeded ``[seed_c, 1 + set_code(modalities), r, 1 +
+        set_code(modalities of a)]``, so the result depends neither on the
+        order of the calls nor on the other candidates. The gain of an action
+        in a draw is the mean over the models, its standard error, and that of
+        a difference of two actions (paired within each model), ``sqrt(sum_c
+        se_c^2) / C``; a draw adds one recognition per model. With ``costs``
+        the gains per unit cost are compared.
+
+        Parameters
+        ----------
+        caches : RecognitionCache or sequence of RecognitionCache
+            The object's recognitions, one cache per model.
+        actions : sequence of str
+            The candidates, in tie-breaking order.
+        mc : AdaptiveMC
+        modalities : iterable of str, optional
+            The observed set to condition on (default: all the first cache holds).
+        costs : dict, optional
+            Action -> cost > 0.
+        first : sequence of mapping, optional
+            Per model, action -> ``(IGEstimate, terms)`` already computed on
+            draw 0 (as kept by :class:`mhdp.objectives.AdaptiveObjective`); the
+            others are computed here.
+        memos : sequence of dict, optional
+            Per model, the evaluations of the draws kept between calls (a
+            caller deciding again among a growing set of actions passes the same dicts).
+
+        Returns
+        -------
+        Decided
+            ``estimates`` are the averaged gains (mean over the draws of the
+            per-draw means over the models; ``n_samples`` counts every sample
+            of every model), ``draws`` the recognitions per model.
+        """
+        caches = self.check_caches(caches)
+        actions = list(actions)
+        if not actions:
+            raise InputError("decide needs at least one candidate action")
+        C = self.n_models
+        first = [{} for _ in range(C)] if first is None else [dict(f or {}) for f in first]
+        memos = [{} for _ in range(C)] if memos is None else list(memos)
+        if len(first) != C or len(memos) != C:
+            raise InputError(f"decide needs first and memos per model ({C})")
+        mods = frozenset(caches[0].observed if modalities is None else modalities)
+        modalities_ = self.model.modalities_
+        code = 1 + set_code(modalities_, mods)
+        mcode = {a: 1 + set_code(modalities_, self.actions[a]) for a in actions}
+        w = {a: 1.0 / float(costs[a]) if costs is not None else 1.0 for a in actions}
+        draws = {a: [] for a in actions}  # action -> per draw, a tuple over the models of (IGEstimate, phi, n_batches)
+
+        def one(c, a, r):
+            member, cache, memo = self.members[c], caches[c], memos[c]
+            if r == 0:
+                got = first[c].get(a)
+                if got is not None and got[1][0] is not None and got[0].n_samples == cache(mods).samples.shape[0]:
+                    return got[0], got[1][0], got[1][1]
+                if got is not None and got[1][0] is None and got[0].stderr == 0:
+                    return got[0], None, got[1][1]  # an exact value
+            key = (cache.seed, mods, tuple(self.actions[a]), r)
+            if key not in memo:
+                rec = cache(mods) if r == 0 else cache.redraw(mods, r)
+                est, (phi, nb) = member._gain_terms(rec, [a], random_state=np.random.default_rng([cache.seed, code, r, mcode[a]]))
+                memo[key] = (est, phi, nb)
+            return memo[key]
+
+        def evaluate(a, r):
+            draws[a].append(tuple(one(c, a, r) for c in range(C)))
+
+        for a in actions:
+            evaluate(a, 0)
+
+        def result(choice, best, tied, gaps):
+            est = {a: mean_estimate([(combine([e[0] for e in entry]),) for entry in d]) for a, d in draws.items()}
+            return Decided(choice, est, {a: len(d) for a, d in draws.items()}, tied, gaps, best)
+
+        def exact(group):
+            return all(e[0].stderr == 0 for a in group for e in draws[a][-1])
+
+        def top(z):
+            return contenders(actions, draws, w, z, value=draw_value, difference=ensemble_difference)
+
+        return decision_loop(actions, mc, costs, draws, evaluate, top, exact, result)
+
+    def __repr__(self) -> str:
+        return f"ActivePerception(n_models={self.n_models}, actions={list(self.actions)}, settings={self.settings})"
 
 
-def decision_loop(actions, mc: AdaptiveMC, costs, draws, evaluate, contenders, exact, result):
-    """The refinement loop of a decision (:meth:`ActivePerception.decide`, :func:`mhdp.ensemble.decide_ensemble`).
+def object_seed(random_state) -> int:
+    """The seed of an object's recognition caches: an int >= 0 is the seed itself, a Generator or None draws one."""
+    if is_int(random_state) and int(random_state) >= 0:
+        return int(random_state)
+    return spawn_seed(check_random_state(random_state))
 
-    ``draws`` maps each action to its draws so far (one each to start);
-    ``evaluate(a, r)`` appends draw ``r`` of action ``a``; ``contenders(z)``
-    returns ``(best, rest, gaps, best's mean)`` (see :func:`_contenders`); ``exact(group)``
-    says whether the last draws of those actions are exact values;
-    ``result(choice, best, tied, gaps)`` builds the answer.
+
+def as_perceiver(perceiver, actions=None, settings: RecognitionSettings | None = None) -> ActivePerception:
+    """The one way a session, a plan, the protocol, the server and the environment get their :class:`ActivePerception`.
+
+    ``perceiver`` is an :class:`ActivePerception` (used as it is; ``settings``
+    must then be None or its own, and other ``actions`` give a perceiver of
+    the same models and settings on those actions), a fitted model, or a
+    sequence of models (an ensemble), from which one is built with
+    ``actions`` and ``settings``.
     """
-    n = 1
-    while True:
-        last = n >= mc.max_draws
-        # before the cap a decision stops only on a clear lead (z_stop); at the cap z separates
-        best, rest, gaps, top = contenders(mc.z if last else max(mc.z, mc.z_stop))
-        if not rest:
-            break
-        group = [a for a in actions if a == best or a in rest]
-        done = exact(group)
-        if done:
-            best, rest, gaps, top = contenders(mc.z)
-            if not rest:
-                break
-        if last or done:
-            break
-        # the first refinement draws three more (a spread between draws has some degrees of freedom), then doubles
-        new = min(4 if n == 1 else 2 * n, mc.max_draws)
-        for r in range(n, new):
-            for a in group:
-                if len(draws[a]) == r:
-                    evaluate(a, r)
-        n = new
-    if not mc.break_ties:
-        return result(best, best, tuple(a for a in actions if a == best or a in rest) if rest else (), gaps)
-    # statistical ties (within z SE at the end), and practical ones (less than a share ``indifference`` of the
-    # best gain below it)
-    margin = mc.indifference * top
-    tied = tuple(a for a in actions if a == best or a in rest or (a in gaps and gaps[a][0] < margin))
-    if len(tied) < 2:
-        return result(best, best, (), gaps)
-    cost = (lambda a: float(costs[a])) if costs is not None else (lambda a: 1.0)
-    return result(min(tied, key=lambda a: (cost(a), actions.index(a))), best, tied, gaps)
+    if isinstance(perceiver, ActivePerception):
+        if settings is not None and settings != perceiver.settings:
+            raise InputError("give the recognition settings to the ActivePerception, not again beside it "
+                             f"({settings} differs from its {perceiver.settings})")
+        if actions is None or normalize_actions(actions, perceiver.model.modalities_) == perceiver.actions:
+            return perceiver
+        return ActivePerception(perceiver.models, actions, perceiver.settings)
+    return ActivePerception(perceiver, actions, settings)
 
 
 def _chain_prefix(recognition, n_samples):
@@ -663,11 +632,12 @@ class RecognitionCache:
 
     Parameters
     ----------
-    ap : ActivePerception
+    ap : ModelPerception
+        The model's member of the perceiver (``ActivePerception.caches`` makes one cache per member).
     seed : int
     """
 
-    def __init__(self, ap: ActivePerception, seed: int):
+    def __init__(self, ap: ModelPerception, seed: int):
         self.ap = ap
         self.seed = int(seed)
         self.observed: dict = {}  # modality -> counts (the first resample)
@@ -784,84 +754,7 @@ class RecognitionCache:
         return self.split[frozenset(mods)]
 
 
-def plan(ap, observation: Mapping, budget: int = 1, method: str = "lazy", random_state=None, *,
-         cache=None, mc: AdaptiveMC | None = DECISION_MC, **options):
-    """Choose the next ``budget`` actions from the observed modalities only (no observation revealed).
-
-    Parameters
-    ----------
-    ap : ActivePerception or sequence of ActivePerception
-        One model's, or an ensemble's: one per model (models fitted on the
-        same data with different seeds, the same actions; checked by
-        :func:`mhdp.ensemble.check_ensemble`). An ensemble plans over
-        :class:`mhdp.ensemble.EnsemblePlanObjective`: the value of a set is
-        the mean of the models' values, its standard error
-        ``sqrt(sum_c se_c^2) / C``, and the first action's near-ties are
-        refined by :func:`mhdp.ensemble.decide_ensemble`. A sequence of one
-        is that one bit for bit.
-    observation : mapping
-        Modality -> counts observed (not used with ``cache``).
-    budget : int, default=1
-        Actions to plan (None: as many as ``time_budget`` or the stopping
-        rules allow).
-    method : {"greedy", "lazy", "random"}, default="lazy"
-    random_state : None, int or numpy.random.Generator
-        Drawn from, in order: the seed of the object's cache (without
-        ``cache``; an ensemble's caches are seeded
-        :func:`mhdp.ensemble.ensemble_seeds` of it), the virtual-observation
-        seed of each model's :class:`~mhdp.objectives.PlanObjective`, in
-        model order, then the optimizer.
-    cache : RecognitionCache or sequence of RecognitionCache, optional
-        The object's recognitions (one cache per model for an ensemble,
-        ``cache[c].ap.model`` that of ``ap[c]``): the plan is made from
-        their recognitions of everything they hold and ``observation`` is
-        not used.
-    mc : AdaptiveMC or None, default=DECISION_MC
-        Only its decision part is used: the first action's near-ties draw
-        more recognitions and a remaining tie is broken by rule
-        (:meth:`ActivePerception.decide`; the result's ``ties``); the single
-        IGs returned are then the means over the draws. None: one
-        recognition.
-    **options
-        ``costs``, ``time_budget``, ``stop_gain_below`` ... of :func:`mhdp.selection.select`.
-
-    Returns
-    -------
-    (SelectionResult, dict, Recognition)
-        The plan; the IG of every candidate action on its own (an
-        :class:`~mhdp.infogain.IGEstimate` each; for an ensemble the mean
-        over the models, ``n_samples`` every model's); and the recognition
-        the plan was made from (the first model's).
-    """
-    from .ensemble import EnsemblePlanObjective, as_caches, check_ensemble, ensemble_seeds
-
-    rng = check_random_state(random_state)
-    aps = list(ap) if isinstance(ap, (list, tuple)) else [ap]
-    if isinstance(ap, (list, tuple)):
-        check_ensemble([getattr(a, "model", None) for a in aps])
-        wrong = [c for c, a in enumerate(aps) if a.actions != aps[0].actions]
-        if wrong:
-            raise InputError(f"ActivePerception {wrong[0]} of the ensemble has other actions than the first")
-    if cache is None:
-        caches = [a.cache(s) for a, s in zip(aps, ensemble_seeds(len(aps), spawn_seed(rng)))]
-        for c in caches:
-            c.add(observation)
-    else:
-        caches = as_caches(cache, [a.model for a in aps])
-    candidates = remaining_actions(aps[0].actions, caches[0].observed)
-    if not candidates:
-        raise InputError("every action's modalities are observed already: nothing to plan")
-    objs = [PlanObjective(a, c(c.observed), candidates, random_state=rng, cache=c, mc=mc) for a, c in zip(aps, caches)]
-    obj = objs[0] if len(objs) == 1 else EnsemblePlanObjective(objs)
-    n_samples = sum(a.n_samples for a in aps)
-    single = {a: IGEstimate(obj.value([a]), obj.errors[frozenset([a])], n_samples, 0) for a in candidates}
-    res = _sel.select(obj, method, budget, random_state=rng, **options)
-    if obj.decided is not None:
-        single.update(obj.decided.estimates)
-    return res, single, objs[0].recognition
-
-
-def resample_agreement(ap: ActivePerception, cache: RecognitionCache, action: str, candidates: Sequence[str],
+def resample_agreement(ap: ModelPerception, cache: RecognitionCache, action: str, candidates: Sequence[str],
                        random_state=None) -> float:
     """Share of the cache's R resamples on which ``action`` has the highest IG among ``candidates`` (1.0 when R = 1)."""
     rng = check_random_state(random_state)

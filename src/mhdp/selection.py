@@ -48,6 +48,7 @@ __all__ = [
     "SelectionResult",
     "Decision",
     "Engine",
+    "StopRule",
     "BruteForceResult",
     "greedy",
     "lazy",
@@ -118,7 +119,7 @@ class SelectionResult:
     ties : dict
         Index into ``sequence`` -> the actions the objective could not tell
         apart at that step (optional objective member ``settle``, see
-        :class:`mhdp.active.AdaptiveMC`), among which its tie rule chose;
+        :class:`mhdp.decision.AdaptiveMC`), among which its tie rule chose;
         only the steps where the tie rule fired.
     """
 
@@ -161,6 +162,48 @@ class BruteForceResult:
     worst_sets: list
 
 
+@dataclass(frozen=True)
+class StopRule:
+    """When a step-by-step selection stops (:class:`Engine`, :class:`mhdp.session.Session`, :func:`mhdp.session.plan`,
+    :func:`mhdp.protocol.evaluate`, the server and the Gymnasium environment): the first rule that fires.
+
+    Parameters
+    ----------
+    gain : float, optional
+        Stop, before committing, when the gain of the action that would be
+        taken next is below this (nats).
+    confidence : float, optional
+        Stop before a step when the top category's probability exceeds this
+        (the objective's ``confidence()``).
+    budget : int, optional
+        At most this many actions.
+    time_budget : float, optional
+        The total cost of the actions taken never exceeds this (with costs;
+        without, every action costs 1).
+    """
+
+    gain: float | None = None
+    confidence: float | None = None
+    budget: int | None = None
+    time_budget: float | None = None
+
+    def __post_init__(self):
+        if self.budget is not None and (not isinstance(self.budget, numbers.Integral) or isinstance(self.budget, bool)
+                                        or self.budget < 0):
+            raise InputError(f"the stop rule's budget must be a non-negative integer or None, got {self.budget!r}")
+        if self.time_budget is not None and (not is_real(self.time_budget) or math.isnan(self.time_budget)
+                                             or self.time_budget < 0):
+            raise InputError(f"the stop rule's time_budget must be a non-negative number, got {self.time_budget!r}")
+        for name in ("gain", "confidence"):
+            v = getattr(self, name)
+            if v is not None and (not is_real(v) or math.isnan(v)):
+                raise InputError(f"the stop rule's {name} must be a number, got {v!r}")
+
+    def to_dict(self) -> dict:
+        """The rule as plain data (JSON-ready)."""
+        return {"gain": self.gain, "confidence": self.confidence, "budget": self.budget, "time_budget": self.time_budget}
+
+
 # ---------------------------------------------------------------------------
 # Validation of the options
 # ---------------------------------------------------------------------------
@@ -172,8 +215,8 @@ class _Options:
     budget: int | None
     costs: dict | None
     time_budget: float
-    stop_gain_below: float | None
-    stop_confidence_above: float | None
+    stop_gain: float | None
+    stop_confidence: float | None
     evaluate_last: bool
 
     @property
@@ -181,8 +224,15 @@ class _Options:
         return self.costs is not None
 
 
-def _validate(objective, budget, costs, time_budget, stop_gain_below, stop_confidence_above,
-              evaluate_last) -> _Options:
+def _validate(objective, stop, costs, evaluate_last, use_gain: bool = True) -> _Options:
+    """The options of a run: ``stop`` a :class:`StopRule` (None: none), ``costs`` action -> cost; ``use_gain``
+    False for random selection, which evaluates no gain (its ``stop.gain`` is ignored)."""
+    stop = StopRule() if stop is None else stop
+    if not isinstance(stop, StopRule):
+        raise InputError(f"stop must be a StopRule, got {type(stop).__name__}")
+    budget, time_budget = stop.budget, stop.time_budget
+    stop_gain = stop.gain if use_gain else None
+    stop_confidence = stop.confidence
     for member in ("actions", "gain", "commit"):
         if not hasattr(objective, member):
             raise InputError(f"objective has no {member!r}; it must provide actions, gain() and commit()")
@@ -213,18 +263,14 @@ def _validate(objective, budget, costs, time_budget, stop_gain_below, stop_confi
         costs = {a: 1.0 for a in actions}
     if costs is not None and time_budget is None:
         time_budget = math.inf
-    if stop_gain_below is not None:
-        if not is_real(stop_gain_below) or math.isnan(stop_gain_below):
-            raise InputError(f"stop_gain_below must be a number, got {stop_gain_below!r}")
-        stop_gain_below = float(stop_gain_below)
-    if stop_confidence_above is not None:
-        if not is_real(stop_confidence_above) or math.isnan(stop_confidence_above):
-            raise InputError(f"stop_confidence_above must be a number, got {stop_confidence_above!r}")
+    if stop_gain is not None:
+        stop_gain = float(stop_gain)
+    if stop_confidence is not None:
         if not callable(getattr(objective, "confidence", None)):
-            raise InputError("stop_confidence_above needs an objective with a confidence() method")
-        stop_confidence_above = float(stop_confidence_above)
+            raise InputError("a stop rule's confidence needs an objective with a confidence() method")
+        stop_confidence = float(stop_confidence)
     return _Options(actions, budget, costs, time_budget if time_budget is not None else math.inf,
-                    stop_gain_below, stop_confidence_above, bool(evaluate_last))
+                    stop_gain, stop_confidence, bool(evaluate_last))
 
 
 # ---------------------------------------------------------------------------
@@ -317,8 +363,8 @@ def _end_reason(opts: _Options, trace: _Trace, remaining: list) -> tuple[bool, l
         if not remaining:
             trace.stopped_by = "time"
             return True, remaining
-    if opts.stop_confidence_above is not None:
-        if float(trace.objective.confidence()) > opts.stop_confidence_above:
+    if opts.stop_confidence is not None:
+        if float(trace.objective.confidence()) > opts.stop_confidence:
             trace.stopped_by = "confidence"
             return True, remaining
     return False, remaining
@@ -334,7 +380,7 @@ def _predicted_plan(opts: _Options, trace: _Trace, values: dict, remaining: list
             break
         if spent + opts.costs[a] > opts.time_budget:
             continue
-        if opts.stop_gain_below is not None and values[a] < opts.stop_gain_below:
+        if opts.stop_gain is not None and values[a] < opts.stop_gain:
             break
         spent += opts.costs[a]
         steps += 1
@@ -432,7 +478,7 @@ def _steps(trace: "_Trace", opts: _Options, use_lazy: bool, single_check: bool):
             x = yield None
 
     yield from outside()
-    skip_last = use_lazy and not opts.evaluate_last and opts.stop_gain_below is None and not opts.cost_mode
+    skip_last = use_lazy and not opts.evaluate_last and opts.stop_gain is None and not opts.cost_mode
     step = 0
     while True:
         stop, remaining = _end_reason(opts, trace, remaining)
@@ -511,10 +557,10 @@ def _steps(trace: "_Trace", opts: _Options, use_lazy: bool, single_check: bool):
             plan = _predicted_plan(opts, trace, bound, remaining)
             trace.alternatives = {"cost_benefit": plan, "best_single": bound[single]}
             if bound[single] > plan + _SINGLE_MARGIN * max(1.0, abs(plan)):
-                chosen = single  # (if its gain is below stop_gain_below, so is every other)
+                chosen = single  # (if its gain is below stop.gain, so is every other)
                 tied = ()
-                final = opts.stop_gain_below is None or bound[chosen] >= opts.stop_gain_below
-        if not final and opts.stop_gain_below is not None and bound[chosen] < opts.stop_gain_below:
+                final = opts.stop_gain is None or bound[chosen] >= opts.stop_gain
+        if not final and opts.stop_gain is not None and bound[chosen] < opts.stop_gain:
             trace.end_step(known)
             trace.stopped_by = "gain"
             break
@@ -595,18 +641,19 @@ class Engine:
     ----------
     objective : Objective
     method : {"greedy", "lazy", "random"}
-    budget, costs, time_budget, stop_gain_below, stop_confidence_above, random_state, evaluate_last
-        As for :func:`greedy` and :func:`random_selection`. In cost mode the
-        objective is treated as adaptive (step by step; see :func:`greedy`).
+    stop : StopRule, optional
+        When to stop (default: when the actions run out).
+    costs, random_state, evaluate_last
+        As for :func:`greedy` and :func:`random_selection`. In cost mode (costs
+        or ``stop.time_budget``) the objective is treated as adaptive (step by
+        step; see :func:`greedy`).
     """
 
-    def __init__(self, objective, method: str = "greedy", budget=None, *, costs=None, time_budget=None,
-                 stop_gain_below=None, stop_confidence_above=None, random_state=None, evaluate_last=False):
+    def __init__(self, objective, method: str = "greedy", stop: StopRule | None = None, *, costs=None,
+                 random_state=None, evaluate_last=False):
         if method not in OPTIMIZERS:
             raise InputError(f"unknown selection method {method!r}; choose one of {sorted(OPTIMIZERS)}")
-        if method == "random":
-            stop_gain_below = None  # no gain is evaluated
-        opts = _validate(objective, budget, costs, time_budget, stop_gain_below, stop_confidence_above, evaluate_last)
+        opts = _validate(objective, stop, costs, evaluate_last, use_gain=method != "random")
         self.method = method
         self._opts = opts
         self._cost_mode = opts.cost_mode
@@ -673,7 +720,7 @@ def _cost_aware(objective, opts: _Options, use_lazy: bool, method: str) -> Selec
     if plan.gains and plan.evaluated[0]:
         first = plan.gains[0]  # every affordable action, evaluated at step 1
         single = _best_single(opts, first, [a for a in opts.actions if a in first])
-        if opts.stop_gain_below is not None and first[single] < opts.stop_gain_below:
+        if opts.stop_gain is not None and first[single] < opts.stop_gain:
             single = None
     if single is not None:
         plan.alternatives = {"cost_benefit": total, "best_single": plan.gains[0][single]}
@@ -708,22 +755,18 @@ _COMMON_PARAMETERS = """
     objective : Objective
         The objective (see the module docstring); it is committed to in
         place.
-    budget : int, optional
-        Maximum number of actions :math:`L` (default: all of them).
+    stop : StopRule, optional
+        When to stop: ``budget`` (at most :math:`L` actions; default: all of
+        them), ``time_budget`` (the sum of the costs of the chosen actions
+        never exceeds it, compared exactly in floating point; without
+        ``costs`` every action costs 1), ``gain`` (stop, before committing,
+        when the fresh gain of the action that would be taken next is below
+        it, in nats; for plain greedy and lazy the best available gain) and
+        ``confidence`` (before each step, stop if ``objective.confidence()``
+        exceeds it).
     costs : dict, optional
         ``action -> cost > 0`` (e.g. seconds) for every action.  Giving
-        ``costs`` or ``time_budget`` switches on the cost-aware mode.
-    time_budget : float, optional
-        The sum of the costs of the chosen actions never exceeds it
-        (compared exactly in floating point).  Without ``costs``, every
-        action costs 1.
-    stop_gain_below : float, optional
-        Stop, before committing, when the fresh gain of the action that
-        would be taken next is below this value (nats).  For plain greedy and
-        lazy this is the best available gain.
-    stop_confidence_above : float, optional
-        Before each step, stop if ``objective.confidence()`` exceeds this
-        value.
+        ``costs`` or ``stop.time_budget`` switches on the cost-aware mode.
     random_state : None, int or numpy.random.Generator, optional
         Used by ``random`` only.
     evaluate_last : bool, default False
@@ -735,8 +778,8 @@ _COMMON_PARAMETERS = """
 """
 
 
-def greedy(objective, budget=None, *, costs=None, time_budget=None, stop_gain_below=None,
-           stop_confidence_above=None, random_state=None, evaluate_last=False) -> SelectionResult:
+def greedy(objective, stop: StopRule | None = None, *, costs=None, random_state=None,
+           evaluate_last=False) -> SelectionResult:
     """Greedy selection (Algorithm 1 of the paper).
 
     Each step evaluates the gain of every remaining action and commits the
@@ -767,18 +810,17 @@ def greedy(objective, budget=None, *, costs=None, time_budget=None, stop_gain_be
       therefore optimistic: the single action is preferred only when it is
       clearly better.  Otherwise cost-benefit greedy goes on step by step.
 
-    With all costs equal to 1 and ``time_budget=L`` the result is the same
+    With all costs equal to 1 and ``StopRule(time_budget=L)`` the result is the same
     as plain greedy with ``budget=L`` for a monotone objective.
     """
-    opts = _validate(objective, budget, costs, time_budget, stop_gain_below, stop_confidence_above,
-                     evaluate_last)
+    opts = _validate(objective, stop, costs, evaluate_last)
     if opts.cost_mode:
         return _cost_aware(objective, opts, use_lazy=False, method="greedy")
     return _run(objective, opts, use_lazy=False, single_check=False).result("greedy", False)
 
 
-def lazy(objective, budget=None, *, costs=None, time_budget=None, stop_gain_below=None,
-         stop_confidence_above=None, random_state=None, evaluate_last=False) -> SelectionResult:
+def lazy(objective, stop: StopRule | None = None, *, costs=None, random_state=None,
+         evaluate_last=False) -> SelectionResult:
     """Lazy greedy selection (Algorithm 2 of the paper; Minoux 1978).
 
     The first step evaluates every action.  Afterwards the last known gains
@@ -794,7 +836,7 @@ def lazy(objective, budget=None, *, costs=None, time_budget=None, stop_gain_belo
 
     When exactly one action remains and ``evaluate_last`` is False, it is
     taken without being evaluated (its entry in ``chosen_gains`` is NaN);
-    this is not done when ``stop_gain_below`` is set or in the cost-aware
+    this is not done when ``stop.gain`` is set or in the cost-aware
     mode, which need its gain.  So for 19 candidates taken to the end lazy
     spends one evaluation less than with ``evaluate_last=True``, the setting
     that counts like greedy's 190 (which evaluates the last step too).
@@ -803,24 +845,23 @@ def lazy(objective, budget=None, *, costs=None, time_budget=None, stop_gain_belo
     actions that no longer fit in the time budget are dropped; the plan is
     compared with the best single action as described in :func:`greedy`.
     """
-    opts = _validate(objective, budget, costs, time_budget, stop_gain_below, stop_confidence_above,
-                     evaluate_last)
+    opts = _validate(objective, stop, costs, evaluate_last)
     if opts.cost_mode:
         return _cost_aware(objective, opts, use_lazy=True, method="lazy")
     return _run(objective, opts, use_lazy=True, single_check=False).result("lazy", False)
 
 
-def random_selection(objective, budget=None, *, costs=None, time_budget=None, stop_gain_below=None,
-                     stop_confidence_above=None, random_state=None, evaluate_last=False) -> SelectionResult:
+def random_selection(objective, stop: StopRule | None = None, *, costs=None, random_state=None,
+                     evaluate_last=False) -> SelectionResult:
     """Uniformly random order of the actions (baseline), without any evaluation.
 
     Each step commits an action drawn uniformly from the remaining ones that
     fit in the time budget, until ``budget``, the time budget or the actions
-    run out.  ``stop_confidence_above`` is honoured; ``stop_gain_below`` is
+    run out.  ``stop.confidence`` is honoured; ``stop.gain`` is
     ignored (no gain is evaluated).  ``chosen_gains`` are NaN and
     ``n_evaluations`` is 0.
     """
-    opts = _validate(objective, budget, costs, time_budget, None, stop_confidence_above, evaluate_last)
+    opts = _validate(objective, stop, costs, evaluate_last, use_gain=False)
     trace = _drive(_random_steps(_Trace(objective), opts, check_random_state(random_state)))
     return trace.result("random", opts.cost_mode)
 
@@ -833,8 +874,8 @@ for _f in (greedy, lazy, random_selection):
 OPTIMIZERS: dict = {"greedy": greedy, "lazy": lazy, "random": random_selection}
 
 
-def select(objective, method: str, budget=None, *, costs=None, time_budget=None, stop_gain_below=None,
-           stop_confidence_above=None, random_state=None, evaluate_last=False) -> SelectionResult:
+def select(objective, method: str, stop: StopRule | None = None, *, costs=None, random_state=None,
+           evaluate_last=False) -> SelectionResult:
     """Choose actions for ``objective`` with the optimizer named ``method``.
 
     Parameters
@@ -843,7 +884,7 @@ def select(objective, method: str, budget=None, *, costs=None, time_budget=None,
         The objective; it is committed to in place.
     method : str
         A key of :data:`OPTIMIZERS`: ``"greedy"``, ``"lazy"`` or ``"random"``.
-    budget, costs, time_budget, stop_gain_below, stop_confidence_above, random_state, evaluate_last
+    stop, costs, random_state, evaluate_last
         See :func:`greedy` and :func:`lazy`.
 
     Returns
@@ -859,8 +900,7 @@ def select(objective, method: str, budget=None, *, costs=None, time_budget=None,
         optimizer = OPTIMIZERS[method]
     except (KeyError, TypeError):
         raise InputError(f"unknown selection method {method!r}; choose one of {sorted(OPTIMIZERS)}") from None
-    return optimizer(objective, budget, costs=costs, time_budget=time_budget, stop_gain_below=stop_gain_below,
-                     stop_confidence_above=stop_confidence_above, random_state=random_state,
+    return optimizer(objective, stop, costs=costs, random_state=random_state,
                      evaluate_last=evaluate_last)
 
 

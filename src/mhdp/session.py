@@ -41,23 +41,25 @@ from typing import Mapping
 
 import numpy as np
 
-from ._validation import check_random_state, is_int, spawn_seed
-from .active import DECISION_MC, ActivePerception, AdaptiveMC
-from .ensemble import EnsembleObjective, as_caches, as_models, ensemble_seeds
+from ._validation import check_random_state, is_int, remaining_actions, spawn_seed
+from . import selection as _sel
+from .active import ActivePerception, RecognitionSettings, as_perceiver, object_seed
+from .decision import DECISION_MC, AdaptiveMC
+from .ensemble import ensemble_seeds
 from .errors import InputError
 from .infogain import IGEstimate
 from .labels import label_table, mean_label_posterior
-from .objectives import AdaptiveObjective
-from .selection import Engine
+from .objectives import AdaptiveObjective, PlanObjective
+from .selection import Engine, StopRule
 
-__all__ = ["Session", "Suggestion", "STOP_REASONS"]
+__all__ = ["Session", "Suggestion", "STOP_REASONS", "plan"]
 
 #: What :attr:`Suggestion.reason` may say when the session should stop.
 STOP_REASONS = ("stop_gain", "stop_confidence", "budget", "no_actions")
 
 _REASON = {"gain": "stop_gain", "confidence": "stop_confidence", "budget": "budget", "time": "budget",
            "exhausted": "no_actions", None: "no_actions"}
-_SESSION_FORMAT = 1
+_SESSION_FORMAT = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,14 +81,14 @@ class Suggestion:
         re-evaluated at this step carry their earlier estimate, an upper bound).
     reason : str or None
         None, or why the session should stop: ``"stop_gain"`` (the best
-        remaining gain is below ``stop_gain``), ``"stop_confidence"`` (the top
-        category passed ``stop_confidence``), ``"budget"`` (the number of
-        actions or the time budget is used up) or ``"no_actions"``.
+        remaining gain is below ``stop.gain``), ``"stop_confidence"`` (the top
+        category passed ``stop.confidence``), ``"budget"`` (``stop.budget``
+        actions or ``stop.time_budget`` is used up) or ``"no_actions"``.
     tied : tuple of str
         Empty, or the actions whose gains could not be told apart within
         ``mc.z`` standard errors even after ``mc.max_draws`` recognitions:
         ``action`` is the tie rule's choice among them (the cheapest, then the
-        first in the action order; see :class:`mhdp.active.AdaptiveMC`).
+        first in the action order; see :class:`mhdp.decision.AdaptiveMC`).
     """
 
     action: str | None
@@ -112,21 +114,22 @@ class Session:
 
     Parameters
     ----------
-    model : MHDP or sequence of MHDP
-        A fitted model, or an ensemble: several models fitted independently
-        on the same data (:func:`mhdp.ensemble.fit_ensemble`; the same
-        modalities, bins and actions, else :class:`~mhdp.errors.InputError`).
+    perceiver : ActivePerception, MHDP or sequence of MHDP
+        The perceiver (:class:`mhdp.active.ActivePerception`), or a fitted
+        model, or an ensemble -- several models fitted independently on the
+        same data (:func:`mhdp.ensemble.fit_ensemble`) -- from which one is
+        built with ``actions`` and ``settings`` (:func:`mhdp.active.as_perceiver`).
         An ensemble ranks actions by the information gain averaged over its
         models, IG_bar(a) = mean_c IG_c(a), with standard error
         sqrt(sum_c se_c^2) / C (adaptive refinement and the tie rule apply to
-        the averaged gains: :func:`mhdp.ensemble.decide_ensemble`). Model
+        the averaged gains: :meth:`mhdp.active.ActivePerception.decide`). Model
         ``c`` recognises the object with its own seed (:attr:`seeds`; the
         first is the session's), so its gains are those of
         ``Session(models[c], ..., random_state=seeds[c])``. Categories are not
         aligned across models: :attr:`posterior`, :attr:`category` and
         :attr:`recognition` are the first model's, :attr:`posteriors` every
-        model's, and ``stop_confidence`` compares the mean over the models of
-        their top category's probability. A sequence of one model is that
+        model's, and ``stop.confidence`` compares the mean over the models of
+        their top category's probability. An ensemble of one model is that
         model (the same session bit for bit).
     observed : mapping
         Modality -> (d_m,) counts observed before the session starts (at
@@ -138,24 +141,18 @@ class Session:
     costs : dict, optional
         Action -> cost (e.g. seconds); cost-benefit selection (see
         :func:`mhdp.selection.greedy`).
-    time_budget : float, optional
-        The total cost is never exceeded.
-    budget : int, optional
-        At most this many actions.
-    stop_gain : float, optional
-        Stop when the best remaining information gain is below this (nats).
-    stop_confidence : float, optional
-        Stop when the top category's probability exceeds this.
-    n_samples : int, default=5000
-        K posterior samples per recognition.
-    n_chains : int, default=4
-    burn_in : int, default=100
-    n_resamples : int, default=1
-        Independent resamples of each observation pooled in every
-        recognition (see :class:`mhdp.active.ActivePerception`).
+    stop : StopRule, optional
+        When the session should stop (:class:`mhdp.selection.StopRule`:
+        ``gain`` -- the best remaining information gain is below it (nats),
+        ``confidence`` -- the top category's probability exceeds it,
+        ``budget`` -- actions, ``time_budget`` -- total cost); default: when
+        the actions run out.
+    settings : RecognitionSettings, optional
+        How the object is recognised (:class:`mhdp.active.RecognitionSettings`;
+        default: the perceiver's, else ``RecognitionSettings()``).
     mc : AdaptiveMC or None, default=DECISION_MC
-        Adaptive Monte Carlo (:class:`mhdp.active.AdaptiveMC`). The default,
-        :data:`mhdp.active.DECISION_MC`, evaluates every gain on all K
+        Adaptive Monte Carlo (:class:`mhdp.decision.AdaptiveMC`). The default,
+        :data:`mhdp.decision.DECISION_MC`, evaluates every gain on all K
         samples and, when the best two actions of a step (for lazy greedy:
         of those evaluated at the step) are not 2 standard errors apart (3
         before the cap), draws up to 16
@@ -164,8 +161,6 @@ class Session:
         None: one recognition per step, the highest estimate wins.
     combine : {"joint", "sum", "max"}, default="joint"
         The value of an action yielding several modalities.
-    calibrate : bool, default=True
-        Calibrated information gain (:func:`mhdp.active.effective_features`).
     random_state : None, int or numpy.random.Generator, default=0
         An int is the session's seed (:attr:`seed`); a Generator or None
         draws one.
@@ -173,12 +168,8 @@ class Session:
         Share an object's recognitions with other sessions (the simulated
         protocol does); ``observed`` then names modalities the cache holds.
         An ensemble takes one cache per model (``cache[c].ap.model`` is
-        ``model[c]``), each seeded ``seeds[c]`` to recognise as the session
+        ``models[c]``), each seeded ``seeds[c]`` to recognise as the session
         would on its own.
-    target : {"category", "labels"}, default="category"
-        What the information gain is about (see
-        :class:`mhdp.active.ActivePerception`); ``"labels"`` needs the
-        model's (every model's) training labels.
 
     Attributes
     ----------
@@ -192,32 +183,25 @@ class Session:
         of :attr:`seed`; the first is :attr:`seed`).
     """
 
-    def __init__(self, model, observed: Mapping, *, method: str = "greedy", actions=None, costs=None, time_budget=None,
-                 budget=None, stop_gain=None, stop_confidence=None, n_samples: int = 5000, n_chains: int = 4,
-                 burn_in: int = 100, n_resamples: int = 1, mc: AdaptiveMC | None = DECISION_MC, combine: str = "joint",
-                 calibrate: bool = True, random_state=0, cache=None, target: str = "category"):
-        if is_int(random_state) and int(random_state) >= 0:
-            seed = int(random_state)
-        else:
-            seed = spawn_seed(check_random_state(random_state))
-        self.seed = seed
-        models = as_models(model)
-        self.models = models
-        self.model = models[0]
-        self.seeds = tuple(ensemble_seeds(len(models), seed))
-        ap_kw = dict(n_samples=n_samples, burn_in=burn_in, n_chains=n_chains, n_resamples=n_resamples, calibrate=calibrate,
-                     target=target)
-        self._ap = ActivePerception(self.model, actions, **ap_kw)
-        aps = [self._ap] + [ActivePerception(m, actions, **ap_kw) for m in models[1:]]
-        self._params = {"method": method, "actions": {a: list(v) for a, v in self._ap.actions.items()}, "costs": costs,
-                        "time_budget": time_budget, "budget": budget, "stop_gain": stop_gain,
-                        "stop_confidence": stop_confidence, "n_samples": n_samples, "n_chains": n_chains,
-                        "burn_in": burn_in, "n_resamples": n_resamples, "combine": combine, "calibrate": bool(calibrate),
-                        "target": target, "mc": None if mc is None else dataclasses.asdict(mc)}
+    def __init__(self, perceiver, observed: Mapping, *, method: str = "greedy", actions=None, costs=None,
+                 stop: StopRule | None = None, settings: RecognitionSettings | None = None,
+                 mc: AdaptiveMC | None = DECISION_MC, combine: str = "joint", random_state=0, cache=None):
+        seed = self.seed = object_seed(random_state)
+        ap = as_perceiver(perceiver, actions, settings)
+        self._ap = ap
+        self.models = ap.models
+        self.model = ap.model
+        self.seeds = tuple(ensemble_seeds(ap.n_models, seed))
+        stop = StopRule() if stop is None else stop
+        if not isinstance(stop, StopRule):
+            raise InputError(f"stop must be a StopRule, got {type(stop).__name__}")
+        self.stop = stop
+        self._params = {"method": method, "actions": {a: list(v) for a, v in ap.actions.items()}, "costs": costs,
+                        "stop": stop.to_dict(), "combine": combine, "settings": ap.settings.to_dict(),
+                        "mc": None if mc is None else dataclasses.asdict(mc)}
         self._log: list = []  # what happened, for to_json: ["observe", action|None, counts] and ["suggest"]
         if cache is None:
-            caches = [ap.cache(s) for ap, s in zip(aps, self.seeds)]
-            cache = caches[0]
+            caches = ap.caches(seed)
             if not isinstance(observed, Mapping):
                 raise InputError("observed must map modality names to count vectors")
             added = {}
@@ -228,26 +212,27 @@ class Session:
             self._log.append(["observe", None, {m: np.asarray(c).tolist() for m, c in observed.items()}])
             initial = list(added)
         else:
-            caches = as_caches(cache, models)
-            cache = caches[0]
+            caches = ap.check_caches(cache)
             initial = list(observed)
-        self._cache = cache
+        self._cache = caches[0]
         self._label_tables = None
         self._pending_obs: Mapping | None = None
-        objectives = [AdaptiveObjective(ap, initial, self._reveal, random_state=np.random.default_rng([s, 17]),
-                                        mc=mc, combine=combine, cache=c) for ap, s, c in zip(aps, self.seeds, caches)]
-        self._objective = objectives[0] if len(objectives) == 1 else EnsembleObjective(objectives)
+        self._objective = AdaptiveObjective(ap, initial, self._reveal, random_state=[np.random.default_rng([s, 17]) for s in self.seeds],
+                                            mc=mc, combine=combine, cache=caches)
         costs_in = None if costs is None else {a: costs[a] for a in self._objective.actions if a in costs}
         if costs is not None:
-            unknown = [a for a in costs if a not in self._ap.actions]
+            unknown = [a for a in costs if a not in ap.actions]
             if unknown:
-                raise InputError(f"costs name unknown action {unknown[0]!r}; the actions are {list(self._ap.actions)}")
-        self._engine = Engine(self._objective, method, budget, costs=costs_in, time_budget=time_budget,
-                              stop_gain_below=stop_gain, stop_confidence_above=stop_confidence,
-                              random_state=np.random.default_rng([seed, 29]))
+                raise InputError(f"costs name unknown action {unknown[0]!r}; the actions are {list(ap.actions)}")
+        self._engine = Engine(self._objective, method, stop, costs=costs_in, random_state=np.random.default_rng([seed, 29]))
         self.history: list = []
         self.spent = 0.0
         self._costs = costs_in
+
+    @property
+    def perceiver(self):
+        """The session's :class:`mhdp.active.ActivePerception`."""
+        return self._ap
 
     # ------------------------------------------------------------------ state
     @property
@@ -279,8 +264,7 @@ class Session:
     @property
     def posteriors(self) -> list:
         """Every model's P(k | everything observed) (one array per model; categories not aligned across models)."""
-        objs = getattr(self._objective, "objectives", [self._objective])
-        return [o.recognition.posterior.copy() for o in objs]
+        return [r.posterior.copy() for r in self._objective.recognitions]
 
     @property
     def category(self) -> int:
@@ -295,9 +279,8 @@ class Session:
         categories, are shared by the models.
         """
         if self._label_tables is None:
-            self._label_tables = [self._ap.label_table or label_table(self.model)] + [label_table(m) for m in self.models[1:]]
-        objs = getattr(self._objective, "objectives", [self._objective])
-        mean = mean_label_posterior(self._label_tables, [o.recognition for o in objs])
+            self._label_tables = [m.label_table or label_table(m.model) for m in self._ap.members]
+        mean = mean_label_posterior(self._label_tables, self._objective.recognitions)
         return {int(v): float(p) for v, p in zip(self._label_tables[0].labels, mean)}
 
     @property
@@ -388,10 +371,10 @@ class Session:
         return json.dumps(doc, allow_nan=False)
 
     @classmethod
-    def from_json(cls, model, text: str) -> "Session":
+    def from_json(cls, perceiver, text: str) -> "Session":
         """Resume a session written by :meth:`to_json` on the same model (same posterior, same history).
 
-        ``model`` is the session's model, or the sequence of models of an ensemble session.
+        ``perceiver`` is the session's perceiver, model, or the sequence of models of an ensemble session.
         """
         try:
             doc = json.loads(text)
@@ -400,13 +383,20 @@ class Session:
             if doc.get("format_version") != _SESSION_FORMAT:
                 raise ValueError(f"session format {doc.get('format_version')!r} is not supported")
             params, log, seed = dict(doc["params"]), list(doc["log"]), int(doc["seed"])
+            if not isinstance(params.get("settings"), dict) or not isinstance(params.get("stop"), dict):
+                raise ValueError("the parameters lack the recognition settings or the stop rule")
             first = log[0]
             if first[0] != "observe" or first[1] is not None:
                 raise ValueError("the log does not start with the initial observation")
         except (ValueError, KeyError, TypeError, IndexError) as exc:
             raise InputError(f"not an mhdp session: {exc}") from None
         mc = params.pop("mc", None)
-        s = cls(model, first[2], mc=None if mc is None else AdaptiveMC(**mc), random_state=seed, **params)
+        settings = RecognitionSettings(**params.pop("settings"))
+        stop = StopRule(**params.pop("stop"))
+        if isinstance(perceiver, ActivePerception):  # the saved session names its own settings and actions
+            perceiver = perceiver.models
+        s = cls(perceiver, first[2], mc=None if mc is None else AdaptiveMC(**mc), settings=settings, stop=stop,
+                random_state=seed, **params)
         if s._fingerprint() != doc["model"]:
             raise InputError("this session was made with another model")
         for entry in log[1:]:
@@ -421,3 +411,77 @@ class Session:
     def __repr__(self) -> str:
         return (f"Session(method={self._params['method']!r}, observed={list(self.observed_modalities)}, "
                 f"history={self.history}, category={self.category})")
+
+
+def plan(perceiver, observation: Mapping, stop: StopRule | None = None, method: str = "lazy", random_state=0, *,
+         costs=None, cache=None, mc: AdaptiveMC | None = DECISION_MC):
+    """Choose the next actions from the observed modalities only (no observation revealed).
+
+    Parameters
+    ----------
+    perceiver : ActivePerception, MHDP or sequence of MHDP
+        The perceiver, or a model or an ensemble from which one is built with
+        the default settings (:func:`mhdp.active.as_perceiver`). Over C
+        models the value of a set is the mean of the models' values, its
+        standard error ``sqrt(sum_c se_c^2) / C``, and the first action's
+        near-ties are refined by :meth:`mhdp.active.ActivePerception.decide`;
+        one model is that model's plan bit for bit.
+    observation : mapping
+        Modality -> counts observed (not used with ``cache``).
+    stop : StopRule, default=StopRule(budget=1)
+        How many actions to plan (``budget``; None: as many as
+        ``time_budget`` or the gain rule allow). ``confidence`` needs
+        observations revealed: a :class:`Session`.
+    method : {"greedy", "lazy", "random"}, default="lazy"
+    random_state : None, int or numpy.random.Generator, default=0
+        An int is the seed of the object's caches (without ``cache``:
+        ``perceiver.caches(seed)``, as a :class:`Session` of that seed
+        recognises the object; a Generator or None draws the seed), then the
+        stream the virtual-observation seed of each model's part of the
+        :class:`~mhdp.objectives.PlanObjective` is drawn from, in model order,
+        then the optimizer's.
+    cache : RecognitionCache or sequence of RecognitionCache, optional
+        The object's recognitions (one cache per model): the plan is made from
+        their recognitions of everything they hold and ``observation`` is
+        not used.
+    mc : AdaptiveMC or None, default=DECISION_MC
+        Only its decision part is used: the first action's near-ties draw
+        more recognitions and a remaining tie is broken by rule
+        (:meth:`mhdp.active.ActivePerception.decide`; the result's ``ties``); the single
+        IGs returned are then the means over the draws. None: one
+        recognition.
+    costs : dict, optional
+        Action -> cost: cost-benefit selection (see :func:`mhdp.selection.greedy`).
+
+    Returns
+    -------
+    (SelectionResult, dict, Recognition)
+        The plan; the IG of every candidate action on its own (an
+        :class:`~mhdp.infogain.IGEstimate` each; the mean over the models,
+        ``n_samples`` every model's); and the recognition the plan was made
+        from (the first model's).
+    """
+    stop = StopRule(budget=1) if stop is None else stop
+    if not isinstance(stop, StopRule):
+        raise InputError(f"stop must be a StopRule, got {type(stop).__name__}")
+    if stop.confidence is not None:
+        raise InputError("a plan reveals no observation: the confidence rule needs a Session")
+    rng = check_random_state(random_state)
+    ap = as_perceiver(perceiver)
+    if cache is None:
+        caches = ap.caches(object_seed(random_state) if is_int(random_state) else spawn_seed(rng))
+        for c in caches:
+            c.add(observation)
+    else:
+        caches = ap.check_caches(cache)
+    candidates = remaining_actions(ap.actions, caches[0].observed)
+    if not candidates:
+        raise InputError("every action's modalities are observed already: nothing to plan")
+    obj = PlanObjective(ap, [c(c.observed) for c in caches], candidates, random_state=rng, caches=caches, mc=mc)
+    n_samples = ap.n_samples * ap.n_models
+    single = {a: IGEstimate(obj.value([a]), obj.errors[frozenset([a])], n_samples, 0) for a in candidates}
+    # planning reveals nothing, so the posterior's confidence cannot change: that rule does not apply
+    res = _sel.select(obj, method, dataclasses.replace(stop, confidence=None), random_state=rng, costs=costs)
+    if obj.decided is not None:
+        single.update(obj.decided.estimates)
+    return res, single, obj.recognition
