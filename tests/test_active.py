@@ -135,7 +135,7 @@ def test_adaptive_objective_reveals_through_a_callback(small_model, small_data):
         return {m: full[m] for m in modalities}
 
     obj = AdaptiveObjective(ap, {"m1": full["m1"]}, robot, candidates=["m2", "m3", "m4"], random_state=0)
-    res = select(obj, "greedy", 2)
+    res = select(obj, "greedy", StopRule(budget=2))
     assert calls == res.sequence and len(calls) == 2
     assert set(obj.observed) == {"m1", *calls}
     assert 0 < obj.confidence() <= 1

@@ -438,7 +438,7 @@ def test_cost_aware_without_time_budget_ranks_by_gain_per_cost():
 
 
 @pytest.mark.parametrize("method", ["greedy", "lazy"])
-def test_stop_gain_below(method):
+def test_stop_gain(method):
     res = select(modular({"a": 5.0, "b": 3.0, "c": 1.0, "d": 0.5}), method, StopRule(gain=1.0))
     assert res.sequence == ["a", "b", "c"]
     assert res.stopped_by == "gain"
@@ -447,7 +447,7 @@ def test_stop_gain_below(method):
 
 
 @pytest.mark.parametrize("method", ["greedy", "lazy", "random"])
-def test_stop_confidence_above(method):
+def test_stop_confidence(method):
     class Confident(SetFunctionObjective):
         def confidence(self):
             return len(self.committed) / len(self.actions)

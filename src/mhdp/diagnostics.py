@@ -179,7 +179,7 @@ def _compare_object(ap, full_obs, initial, cand, meth, mc, seed, tally: _McTally
             obj = AdaptiveObjective(ap, key, None, candidates=remaining, random_state=streams(step, tag), mc=mc_,
                                     cache=with_caches)
             t1 = _time.perf_counter()
-            res = _sel.select(obj, method, 1, evaluate_last=True)
+            res = _sel.select(obj, method, _sel.StopRule(budget=1), evaluate_last=True)
             return res.sequence[0], _time.perf_counter() - t1, obj.samples_used
 
         ref, dt, _ = decide(1)
