@@ -72,6 +72,8 @@ def test_predict_proba_is_recognition_with_missing_modalities(small_model, small
     np.testing.assert_array_equal(small_model.predict(X, n_samples=200, random_state=5), proba.argmax(axis=1))
     with pytest.raises(InputError, match="unknown modality"):
         small_model.predict_proba({"zz": X["m1"]})
+    with pytest.raises(InputError, match="predict_proba"):  # a dataset is not a list of observations
+        small_model.recognize_batch(small_data)
     with pytest.raises(InputError, match="bins"):
         small_model.predict_proba({"m1": X["m1"][:, :3]})
 

@@ -78,7 +78,8 @@ def effective_features(model) -> dict:
     independent draws from its category's emission; real histograms vary more
     between the objects of one category (overdispersion), so a real histogram
     tells less than its N features, and the information gain expected under the
-    model overstates what a view delivers (``shared/notes/findings.md``). By
+    model overstates what a view delivers (on a labelled multi-view set the
+    realised KL after a view was 1.5-1.8 times the gain predicted for it). By
     the method of moments on the training objects (each against its argmax
     category): phi^m = sum_j ||p_j - theta_k||^2 / sum_j (1 - ||theta_k||^2) / N_j,
     the ratio of the observed spread of the objects' proportions around their
@@ -87,7 +88,7 @@ def effective_features(model) -> dict:
     A modality of several variables (``model.variables_``) keeps its N^m:
     each variable yields one feature, which cannot be scaled down. theta_k are
     the categories' predictive means before any likelihood temperature
-    (``MHDP(temper=...)``): tempering corrects the likelihood, not the spread
+    (:meth:`mhdp.model.MHDP.temper`): tempering corrects the likelihood, not the spread
     of the histograms. Computed once per fitted state (kept on the model; a refit replaces the arrays it is keyed on).
     """
     cached = getattr(model, "_effective_features", None)

@@ -826,6 +826,15 @@ class MHDP(ClusterMixin, BaseEstimator):
     ) -> Recognition:
         """Category posterior of a new object from any subset of its modalities.
 
+        This is the model's own recognition (equation 3, the paper's): the
+        histograms as given, resampled / balanced by the fitted
+        representation. Active perception recognises through
+        :class:`mhdp.active.ActivePerception` with its
+        :class:`~mhdp.active.RecognitionSettings` (calibrated histograms,
+        5,000 samples over 4 chains by default): ``ActivePerception(model).recognize``
+        is the posterior that ``plan``, a :class:`~mhdp.session.Session` and
+        ``mhdp recognize`` report for the same seed.
+
         The training state is kept fixed (the paper fixes the training latent
         variables): the emissions and the table counts M_k of the categories
         stay as learned, and only the new object's tables and their dishes are
@@ -872,6 +881,9 @@ class MHDP(ClusterMixin, BaseEstimator):
         the state reached after the objects before it.
         """
         self._check_fitted()
+        if isinstance(observations, (Dataset, Mapping)) or not isinstance(observations, Sequence):
+            raise InputError("recognize_batch takes a list of observations (modality -> counts), got "
+                             f"{type(observations).__name__}; for a dataset of new objects use predict_proba")
         n_samples = check_int("n_samples", n_samples, minimum=1)
         burn_in = check_int("burn_in", burn_in, minimum=0)
         thin = check_int("thin", thin, minimum=1)
