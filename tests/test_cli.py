@@ -55,8 +55,8 @@ def test_fit_info_recognize(model_file, data_dir, object_dir, capsys):
     assert doc["object"] == "thing" and abs(sum(doc["posterior"]) - 1) < 1e-9
     assert main(["recognize", str(model_file), str(object_dir), "--observed", "m1", "--samples", "200"]) == 0
     assert "from m1" in capsys.readouterr().out
-    assert main(["recognize", str(model_file), str(object_dir), "--modalities", "m1", "--samples", "200"]) == 0  # old name
-    assert "from m1" in capsys.readouterr().out
+    assert main(["recognize", str(model_file), str(object_dir), "--modalities", "m1", "--samples", "200"]) == 2
+    assert "--modalities" in capsys.readouterr().err  # no aliases: one name per option
     # a folder of several objects: each row of the generic layout
     assert main(["recognize", str(model_file), str(data_dir), "--samples", "100", "--json"]) == 0
     got = capsys.readouterr()
@@ -102,7 +102,7 @@ def test_plan_and_evaluate(model_file, eval_dir, object_dir, tmp_path, capsys):
     for m in ("greedy", "lazy", "best"):
         assert {"kl", "kl_per_object", "accuracy", "sequences", "ig_evaluations"} <= set(res[m])
     assert "KL@0" in capsys.readouterr().out
-    assert main(["evaluate", str(model_file), str(eval_dir), "--initial", "m1", "--methods", "greedy", "--samples", "100",
+    assert main(["evaluate", str(model_file), str(eval_dir), "--observed", "m1", "--methods", "greedy", "--samples", "100",
                  "--costs", "m2=30,m3=30,m4=40,m5=10", "--time-budget", "60", "--adaptive-mc", "0.05", "--json", "-q"]) == 0
     res = json.loads(capsys.readouterr().out)  # --json alone: stdout, nothing else
     assert "vs_time" in res["greedy"] and "stopping" in res["greedy"]

@@ -689,8 +689,8 @@ def _add_cost_options(p):
     p.add_argument("--actions", default=None, help="actions yielding several modalities: shake=as+h;hit=ah (default: the model's)")
 
 
-def _observed_option(p, required, aliases):
-    p.add_argument("--observed", *aliases, dest="observed", required=required, metavar="MODS",
+def _observed_option(p, required):
+    p.add_argument("--observed", dest="observed", required=required, metavar="MODS",
                    help="modalities observed (comma list: v or v,h)" + ("" if required else "; default: all the object has"))
 
 
@@ -737,7 +737,7 @@ def _parser_recognize_info(sub):
     r.add_argument("model", help="model file (.npz) written by mhdp fit")
     r.add_argument("objects", nargs="+", metavar="OBJECT",
                    help="files <name>_<modality>.csv, folders of <modality>.csv, or a folder of several objects")
-    _observed_option(r, False, ["--modalities"])
+    _observed_option(r, False)
     _add_recognition(r, target=False)
     _add_seed(r)
     _add_json(r)
@@ -774,7 +774,7 @@ def _parser_plan_evaluate(sub):
                        description="The next action(s) by information gain, from the observed modalities only.")
     p.add_argument("model", help="model file (.npz)")
     p.add_argument("objects", nargs="+", metavar="OBJECT", help="histogram files <name>_<modality>.csv or a folder (one object)")
-    _observed_option(p, True, [])
+    _observed_option(p, True)
     p.add_argument("--budget", type=_pos_int, default=1, help="number of actions to plan (default 1)")
     p.add_argument("--method", default="lazy", choices=sorted(OPTIMIZERS), help="optimizer (default lazy)")
     _add_recognition(p)
@@ -789,7 +789,7 @@ def _parser_plan_evaluate(sub):
                        description="The simulated active-perception protocol of the paper on a test set.")
     e.add_argument("model", help="model file (.npz)")
     e.add_argument("testdata", help="test dataset directory (e.g. the authors' test/ folder)")
-    _observed_option(e, True, ["--initial"])
+    _observed_option(e, True)
     e.add_argument("--methods", default="greedy,lazy,random", help=f"comma list of {','.join(EVAL_METHODS)} (default greedy,lazy,random)")
     _add_recognition(e)
     _add_indifference(e)
@@ -816,7 +816,7 @@ def _parser_plan_evaluate(sub):
                        "with label accuracy when both sides have labels (mhdp.diagnostics.information_calibration).")
     c.add_argument("model", help="model file (.npz)")
     c.add_argument("testdata", help="held-out test dataset directory")
-    _observed_option(c, True, ["--initial"])
+    _observed_option(c, True)
     _add_recognition(c)
     _add_seed(c)
     _add_json(c)
