@@ -34,6 +34,8 @@ __all__ = [
     "unsafe_char",
     "printable",
     "check_name",
+    "check_modality_name",
+    "MAX_NAME_BYTES",
 ]
 
 
@@ -274,4 +276,46 @@ def check_name(what: str, text, *, error=InputError, **kw) -> str:
             "(refused: such characters can hide text or run terminal escape sequences)",
             **kw,
         )
+    return text
+
+
+#: The longest modality name accepted, in UTF-8 bytes (``<name>.csv`` must fit a file name of 255 bytes).
+MAX_NAME_BYTES = 200
+
+import re as _re  # noqa: E402
+
+#: Names a dataset or raw folder ignores (hidden, README*, LICENSE*, COPYING*): no modality can be read back
+#: from such a file, so none is named so (the same pattern as the folder readers').
+_IGNORED_NAME = _re.compile(r"(?:\.|(?:readme|license|licence|copying)(?:\.|$))", _re.IGNORECASE)
+#: Names a folder keeps for itself: its side file ``labels.csv``, and the ``[actions]`` table and ``layout`` line of
+#: its ``modalities.toml``: a modality of that name could not be told from them.
+_RESERVED_MODALITIES = ("labels", "actions", "layout")
+
+
+def check_modality_name(text, *, error=InputError, **kw) -> str:
+    """``text`` as a modality name: what a folder can hold as ``<name>.csv`` and read back.
+
+    The one check of every modality name read from a file (a dataset or raw folder's file names, an encoder
+    file, ``modalities.toml``, a model file): :func:`check_name` (a non-empty string without control or format
+    characters), and no path separator (``/``, ``\\``), no leading ``.`` (``.`` and ``..`` included: hidden
+    files are ignored), not a name the folders ignore (``README*``, ``LICENSE*``, ``COPYING*``) or a side file's
+    (``labels``) or ``modalities.toml``'s own keys (``actions``, ``layout``), no leading or trailing space, at most :data:`MAX_NAME_BYTES` bytes of UTF-8. So a name from a
+    crafted file can never make a writer leave its folder.
+    """
+    text = check_name("modality name", text, error=error, **kw)
+    shown = printable(text if len(text) <= 60 else text[:60] + "...")
+    why = None
+    if "/" in text or "\\" in text:
+        why = "holds a path separator ('/' or '\\')"
+    elif text.startswith("."):
+        why = "starts with '.' (hidden files are ignored, '..' leaves a folder)"
+    elif text != text.strip():
+        why = "starts or ends with a space"
+    elif _IGNORED_NAME.match(text) or text.lower() in _RESERVED_MODALITIES:
+        why = ("is a name a folder keeps for other files and settings (README*, LICENSE*, COPYING*, labels, actions, "
+               "layout)")
+    elif len(text.encode("utf-8")) > MAX_NAME_BYTES:
+        why = f"is longer than {MAX_NAME_BYTES} bytes"
+    if why is not None:
+        raise error(f"modality name '{shown}' {why}: a modality is a file <name>.csv of its folder", **kw)
     return text

@@ -41,11 +41,11 @@ from sklearn.exceptions import ConvergenceWarning
 from sklearn.metrics import pairwise_distances_argmin
 from sklearn.utils.validation import check_is_fitted
 
-from mhdp._validation import check_random_state, spawn_seed
+from mhdp._validation import check_modality_name, check_random_state, is_int, spawn_seed
 from mhdp.errors import DataError, InputError, ModelFileError
 
 __all__ = ["PAPER_WORDS", "Codebook", "BagOfFeatures", "QuantileBins", "FeatureEncoder", "STATE_VERSION",
-           "DEFAULT_WORDS"]
+           "DEFAULT_WORDS", "SingleRowWarning"]
 
 #: Codebook sizes used in the paper (section 5.1): vision, audio (shake), audio (hit), haptics.
 PAPER_WORDS: dict[str, int] = {"v": 25, "as": 25, "ah": 25, "h": 5}
@@ -656,7 +656,7 @@ class BagOfFeatures(BaseEstimator):
             raise ModelFileError("bag-of-features state: 'bof_modalities' must be a 1-D array of names")
         if allow_empty.shape != modalities.shape or allow_empty.dtype != bool:
             raise ModelFileError("bag-of-features state: 'bof_allow_empty' must be one bool per modality")
-        names = [str(m) for m in modalities]
+        names = [check_modality_name(str(m), error=ModelFileError) for m in modalities]
         if len(set(names)) != len(names):
             raise ModelFileError("bag-of-features state: duplicate modality names")
         books = {
@@ -791,6 +791,10 @@ ENCODER_VERSION = 1
 DEFAULT_WORDS = 25
 
 
+class SingleRowWarning(UserWarning):
+    """A codebook is fitted on a modality of one row per object (measurements want quantile bins)."""
+
+
 class FeatureEncoder(BaseEstimator):
     """Raw feature tables to MHDP histograms: a :class:`Codebook` per modality of feature vectors, and
     :class:`QuantileBins` per modality of measurements (one row per object).
@@ -800,11 +804,12 @@ class FeatureEncoder(BaseEstimator):
 
     Parameters
     ----------
-    words : int or dict of str to int, default=25
-        Codebook size of every modality not in ``quantile`` (an int), or per modality (a dict naming every such
-        modality).
-    quantile : dict of str to int, optional
-        Modalities of continuous measurements, one row per object, and their bins per measurement.
+    words : int or dict of str to int, optional
+        Codebook size of every modality not in ``quantile`` (an int; default :data:`DEFAULT_WORDS`), or per
+        modality (a dict naming every such modality, unless ``quantile`` is an int).
+    quantile : int or dict of str to int, optional
+        Modalities of continuous measurements, one row per object, and their bins per measurement: a dict, or an
+        int for every modality not named in a ``words`` dict (then ``words`` may not be an int too).
     random_state : None, int or numpy.random.Generator, default=None
         Seeds the codebooks (:class:`BagOfFeatures`); quantile bins are deterministic.
 
@@ -825,16 +830,31 @@ class FeatureEncoder(BaseEstimator):
     ``tables`` (as :func:`mhdp.rawdata.read_feature_folder` returns them) map modality -> object id -> ``(n, D)``
     rows. An object without rows in a modality is unobserved there: an all-zero histogram. A quantile modality
     takes exactly one row per observed object.
+
+    A codebook modality whose every observed object has a single row (measurements, most likely) is fitted as
+    asked, with a :class:`SingleRowWarning`: its codebook clusters the objects themselves, one word each, where
+    quantile bins would keep each measurement.
     """
 
-    def __init__(self, words=DEFAULT_WORDS, quantile=None, random_state=None):
+    def __init__(self, words=None, quantile=None, random_state=None):
         self.words = words
         self.quantile = quantile
         self.random_state = random_state
 
     def _plan(self, tables) -> dict:
-        mods = list(tables)
-        q = dict(self.quantile or {})
+        if not isinstance(tables, Mapping) or not tables:
+            raise InputError("tables must map modality names to {object id: rows}")
+        mods = [check_modality_name(m) for m in tables]
+        words = DEFAULT_WORDS if self.words is None else self.words
+        if is_int(self.quantile) or isinstance(self.quantile, float):
+            if self.words is not None and not isinstance(self.words, Mapping):
+                raise InputError("words and quantile are both one number for every modality: give one of them per "
+                                 "modality (e.g. words={'v': 25} with quantile=4)")
+            q = {m: self.quantile for m in mods if not (isinstance(words, Mapping) and m in words)}
+        elif self.quantile is not None and not isinstance(self.quantile, Mapping):
+            raise InputError(f"quantile must be an int or a dict of modality name to bins, got {self.quantile!r}")
+        else:
+            q = dict(self.quantile or {})
         unknown = sorted(set(q) - set(mods))
         if unknown:
             raise InputError(f"quantile names modality {unknown[0]!r}, which has no feature table (tables: {mods})")
@@ -842,8 +862,8 @@ class FeatureEncoder(BaseEstimator):
             q[m] = _check_positive_int(b, f"quantile[{m!r}]")
             if q[m] < 2:
                 raise InputError(f"quantile[{m!r}] must be at least 2 bins, got {q[m]}")
-        if isinstance(self.words, Mapping):
-            w = dict(self.words)
+        if isinstance(words, Mapping):
+            w = dict(words)
             unknown = sorted(set(w) - set(mods))
             if unknown:
                 raise InputError(f"words names modality {unknown[0]!r}, which has no feature table (tables: {mods})")
@@ -854,7 +874,7 @@ class FeatureEncoder(BaseEstimator):
             if missing:
                 raise InputError(f"modality {missing[0]!r} has neither a codebook size (words) nor quantile bins")
         else:
-            w = {m: self.words for m in mods if m not in q}
+            w = {m: words for m in mods if m not in q}
         w = {m: _check_positive_int(k, f"words[{m!r}]") for m, k in w.items()}
         return {m: ("quantile", q[m]) if m in q else ("codebook", w[m]) for m in mods}
 
@@ -896,6 +916,13 @@ class FeatureEncoder(BaseEstimator):
         ids = list(object_ids)
         dims = {m: self._dim(tables[m], m) for m in plan}
         books = {m: k for m, (kind, k) in plan.items() if kind == "codebook"}
+        for m, k in books.items():
+            rows = [np.shape(tables[m][o])[0] for o in ids if o in tables[m]]
+            if rows and max(rows) == 1:
+                warnings.warn(
+                    f"modality {m!r} has one row per object: its codebook of {k} words clusters the {len(rows)} "
+                    "objects themselves and gives each one feature; if the rows are measurements, bin them instead "
+                    f"(quantile={{{m!r}: 8}}; mhdp bof fit --quantile {m}=8)", SingleRowWarning, stacklevel=2)
         self.bof_ = None
         if books:
             self.bof_ = BagOfFeatures(books, random_state=self.random_state, allow_empty=True)
@@ -987,6 +1014,8 @@ class FeatureEncoder(BaseEstimator):
             bad(f"{type(exc).__name__}: {exc}")
         try:
             meta = json.loads(str(arrays.pop("meta")))
+        except RecursionError:
+            bad("its metadata nests too deeply")
         except (KeyError, ValueError) as exc:
             bad(f"no readable metadata ({exc})")
         if not isinstance(meta, dict) or meta.get("format") != ENCODER_FORMAT:
@@ -996,10 +1025,13 @@ class FeatureEncoder(BaseEstimator):
         mods = meta.get("modalities")
         if not isinstance(mods, list) or not mods or not all(
                 isinstance(d, dict) and isinstance(d.get("name"), str) and d.get("kind") in ("codebook", "quantile")
-                and isinstance(d.get("dim"), int) and d["dim"] >= 1 for d in mods):
+                and is_int(d.get("dim")) and d["dim"] >= 1 for d in mods):
             bad("'modalities' must list {name, kind, dim} objects")
         enc = cls()
-        enc.modalities_ = [d["name"] for d in mods]
+        try:  # the same check as a folder's names: a name is written as <name>.csv by mhdp bof transform
+            enc.modalities_ = [check_modality_name(d["name"]) for d in mods]
+        except InputError as exc:
+            bad(str(exc))
         if len(set(enc.modalities_)) != len(enc.modalities_):
             bad("a modality is listed twice")
         enc.kinds_ = {d["name"]: d["kind"] for d in mods}

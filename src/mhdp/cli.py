@@ -186,14 +186,15 @@ def _one_object_folder(p: Path) -> bool:
         return True  # let the loader name the file
 
 
-def _load_new_objects(paths, dims):
-    """Objects for recognize / plan: histogram files, one-object folders, or a folder (dataset) of several objects."""
+def _load_new_objects(paths, dims, layout="auto"):
+    """Objects for recognize / plan: histogram files, one-object folders, or a folder (dataset) of several objects
+    (any folder when ``layout`` is given)."""
     from .data import load_dataset, load_objects
 
     out, single = [], []
     for p in map(Path, paths):
-        if p.is_dir() and not _one_object_folder(p):
-            ds = load_dataset(p, split="test", dims=dims)
+        if p.is_dir() and (layout != "auto" or not _one_object_folder(p)):
+            ds = load_dataset(p, split="test", dims=dims, layout=layout)
             for j, oid in enumerate(ds.object_ids):
                 out.append((oid, {m: ds.counts[m][j] for m in ds.observed_modalities(j)}))
         else:
@@ -299,7 +300,7 @@ def cmd_recognize(args):
 
     target = _json_target(args.json)
     model = _load_model(args.model)
-    objs = _load_new_objects(args.objects, model.dims_)
+    objs = _load_new_objects(args.objects, model.dims_, args.layout)
     mods = None if args.observed is None else _names(args.observed, "--observed")
     ap = ActivePerception(model, settings=_settings(args))
     # recognised as mhdp plan, mhdp serve and a Session of the same seed recognise the object
@@ -455,7 +456,7 @@ def cmd_plan(args):
     target = _json_target(args.json)
     model = _load_model(args.model)
     models = _models(args, model)
-    objs = _load_new_objects(args.objects, model.dims_)
+    objs = _load_new_objects(args.objects, model.dims_, args.layout)
     if len(objs) != 1:
         raise InputError(f"plan takes one object; the files hold {len(objs)}: {[_safe(n) for n, _ in objs][:5]}")
     name, obs = objs[0]
@@ -520,7 +521,7 @@ def cmd_evaluate(args):
     target = _json_target(args.json)
     model = _load_model(args.model)
     models = _models(args, model)
-    test = load_dataset(args.testdata, split="test", dims=model.dims_)
+    test = load_dataset(args.testdata, split="test", dims=model.dims_, layout=args.layout)
     methods = _names(args.methods, "--methods")
     initial = _names(args.observed, "--observed")
     actions = normalize_actions(_actions_arg(args.actions) or model.actions_, model.modalities_)
@@ -543,7 +544,7 @@ def cmd_calibration(args):
 
     target = _json_target(args.json)
     model = _load_model(args.model)
-    test = load_dataset(args.testdata, split="test", dims=model.dims_)
+    test = load_dataset(args.testdata, split="test", dims=model.dims_, layout=args.layout)
     initial = _names(args.observed, "--observed")
     res = information_calibration(model, test, initial, settings=_settings(args), random_state=args.seed,
                                   progress=not args.quiet)
@@ -694,6 +695,13 @@ def _observed_option(p, required):
                    help="modalities observed (comma list: v or v,h)" + ("" if required else "; default: all the object has"))
 
 
+def _add_layout(p):
+    """--layout: every command that reads a dataset folder takes it."""
+    p.add_argument("--layout", default="auto", choices=["auto", "generic", "authors", "objects"],
+                   help="layout of a dataset folder (default: detected, or said by its modalities.toml; ambiguous "
+                        "folders are refused)")
+
+
 def _parser_fit(sub):
     f = sub.add_parser("fit", help="fit an MHDP to a dataset and save the model", description="Fit an MHDP to a dataset and save the model (.npz).")
     f.add_argument("data", help="dataset directory (generic layout, or the authors' root / training folder)")
@@ -738,6 +746,7 @@ def _parser_recognize_info(sub):
     r.add_argument("objects", nargs="+", metavar="OBJECT",
                    help="files <name>_<modality>.csv, folders of <modality>.csv, or a folder of several objects")
     _observed_option(r, False)
+    _add_layout(r)
     _add_recognition(r, target=False)
     _add_seed(r)
     _add_json(r)
@@ -775,6 +784,7 @@ def _parser_plan_evaluate(sub):
     p.add_argument("model", help="model file (.npz)")
     p.add_argument("objects", nargs="+", metavar="OBJECT", help="histogram files <name>_<modality>.csv or a folder (one object)")
     _observed_option(p, True)
+    _add_layout(p)
     p.add_argument("--budget", type=_pos_int, default=1, help="number of actions to plan (default 1)")
     p.add_argument("--method", default="lazy", choices=sorted(OPTIMIZERS), help="optimizer (default lazy)")
     _add_recognition(p)
@@ -790,6 +800,7 @@ def _parser_plan_evaluate(sub):
     e.add_argument("model", help="model file (.npz)")
     e.add_argument("testdata", help="test dataset directory (e.g. the authors' test/ folder)")
     _observed_option(e, True)
+    _add_layout(e)
     e.add_argument("--methods", default="greedy,lazy,random", help=f"comma list of {','.join(EVAL_METHODS)} (default greedy,lazy,random)")
     _add_recognition(e)
     _add_indifference(e)
@@ -817,6 +828,7 @@ def _parser_plan_evaluate(sub):
     c.add_argument("model", help="model file (.npz)")
     c.add_argument("testdata", help="held-out test dataset directory")
     _observed_option(c, True)
+    _add_layout(c)
     _add_recognition(c)
     _add_seed(c)
     _add_json(c)
@@ -876,12 +888,19 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _words_arg(text):
-    """--words: one codebook size for every modality, or per modality (v=25,h=5)."""
+def _words_arg(text, flag="--words", example="v=25,h=5"):
+    """--words / --quantile: one number for every modality, or per modality (v=25,h=5)."""
+    if text is None:
+        return None
     t = text.strip()
     if t.isdigit():
         return int(t)
-    return _kv_list(text, int, "--words", example="v=25,h=5")
+    return _kv_list(text, int, flag, example=example) or None
+
+
+def _toml_key(name: str) -> str:
+    """A modality name as a TOML key (a basic string; names hold no control characters)."""
+    return json.dumps(name, ensure_ascii=False)
 
 
 def cmd_bof_fit(args):
@@ -891,8 +910,15 @@ def cmd_bof_fit(args):
 
     check_output_file(args.output)
     words = _words_arg(args.words)
-    quantile = _kv_list(args.quantile, int, "--quantile", example="q=8") or None
-    tables, ids, _ = read_feature_folder(args.raw, single_row=tuple(quantile or ()))
+    quantile = _words_arg(args.quantile, "--quantile", "q=8")
+    if isinstance(words, int) and isinstance(quantile, int):
+        raise InputError("--words and --quantile are both one number for every modality: give one of them per "
+                         "modality (e.g. --words v=25 --quantile 4)")
+    both = sorted(set(words) & set(quantile)) if isinstance(words, dict) and isinstance(quantile, dict) else []
+    if both:
+        raise InputError(f"modality {_safe(both[0])!r} is given both words and quantile bins (--words, --quantile)")
+    tables, ids, _ = read_feature_folder(args.raw, single_row=tuple(quantile or ()) if isinstance(quantile, dict)
+                                         else ())
     enc = FeatureEncoder(words=words, quantile=quantile, random_state=args.seed).fit(tables, ids)
     enc.save(args.output)
     if not args.quiet:
@@ -918,6 +944,14 @@ def cmd_bof_transform(args):
     counts = enc.transform(tables, ids)
     files = {f"{m}.csv": "".join(",".join(map(str, row)) + "\n" for row in counts[m].tolist()) for m in counts}
     files["objects.txt"] = "".join(f"{o}\n" for o in ids)
+    # the layout, said by the folder itself (a modality such as slow_audio.csv also fits <object>_<modality>.csv),
+    # and each quantile modality's measurements (one categorical each in the model)
+    toml = ['layout = "generic"  # written by mhdp bof transform\n']
+    for m in enc.modalities_:
+        if enc.kinds_[m] == "quantile":
+            toml.append(f"\n[{_toml_key(m)}]\nvariables = {enc.dims_[m]}  # measurements, in "
+                        f"{enc.quantile_[m].n_bins} quantile bins each\n")
+    files["modalities.toml"] = "".join(toml)
     if labels is not None:
         files["labels.csv"] = "".join(f"{v}\n" for v in labels.tolist())
     write_folder_atomically(args.output, files)
@@ -939,17 +973,19 @@ def _parser_bof(sub):
                       "modality (or quantile bins for --quantile ones) on the training objects' raw features.")
     f.add_argument("raw", help="raw feature folder of the training objects")
     f.add_argument("-o", "--output", required=True, help="encoder file to write (.npz)")
-    f.add_argument("--words", default="25", help="codebook size: one number for every modality, or v=25,h=5 "
-                   "(default 25, the paper's for vision and sound)")
+    f.add_argument("--words", default=None, help="codebook size: one number for every modality not in --quantile, "
+                   "or v=25,h=5 (default 25, the paper's for vision and sound)")
     f.add_argument("--quantile", default=None, help="modalities of measurements (one row per object) and their bins "
-                   "per measurement: q=8")
+                   "per measurement: q=8, or one number for every modality not in --words (a codebook fitted on "
+                   "one row per object is warned about)")
     _add_seed(f)
     f.add_argument("-q", "--quiet", action="store_true", help="no summary")
     f.set_defaults(func=cmd_bof_fit)
     t = bs.add_parser("transform", help="encode objects into a dataset folder",
                       description="Encode the raw features of objects (training or new ones) into a dataset folder "
-                                  "(generic layout: <modality>.csv counts, objects.txt, labels.csv), written whole "
-                                  "or not at all.")
+                                  "(generic layout: <modality>.csv counts, objects.txt, labels.csv, and "
+                                  "modalities.toml saying the layout and each quantile modality's measurements), "
+                                  "written whole or not at all.")
     t.add_argument("encoder", help="encoder file from mhdp bof fit")
     t.add_argument("raw", help="raw feature folder")
     t.add_argument("-o", "--output", required=True, help="dataset folder to create (must not exist, or be empty)")

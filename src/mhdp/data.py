@@ -19,6 +19,10 @@ Three layouts are read by :func:`load_dataset` and give one :class:`Dataset`
       [actions]         # optional: actions yielding several modalities
       shake = ["as", "h"]
 
+  A first line ``layout = "generic"`` (``mhdp bof transform`` writes it) says
+  the folder is in this layout: it is read so without ``layout=``, whatever
+  its file names (``slow_audio.csv`` also fits the object-file pattern).
+
 * **authors** (Taniguchi et al., `tanichu/data-active-perception-hmdp`,
   folder ``modality-data/``): a root holding ``training/`` and/or ``test/``
   (``split=`` chooses), or one of these folders. ``training/<m>data.csv``
@@ -65,6 +69,7 @@ import numpy as np
 
 from ._validation import (
     check_int,
+    check_modality_name,
     check_name,
     check_positive,
     check_random_state,
@@ -187,7 +192,7 @@ class Dataset:
         src = self.source
         if isinstance(self.modalities, str) or not isinstance(self.modalities, (tuple, list)):
             raise _error("modalities must be a tuple of names", path=src)
-        mods = tuple(check_name("modality name", m, error=_error, path=src) for m in self.modalities)
+        mods = tuple(check_modality_name(m, error=_error, path=src) for m in self.modalities)
         if not mods:
             raise _error("a dataset needs at least one modality", path=src)
         if len(set(mods)) != len(mods):
@@ -565,15 +570,92 @@ def _read_labels(path: Path) -> np.ndarray:
     return np.asarray(vals, dtype=np.int64)
 
 
-def _read_settings(path: Path, modalities) -> tuple:
+#: The largest ``modalities.toml`` read (bytes), and the deepest nesting of its arrays and tables: settings are
+#: numbers in a table per modality, so anything deeper is refused before the TOML parser recurses into it.
+MAX_SETTINGS_BYTES = 1 << 20
+MAX_SETTINGS_DEPTH = 8
+_TOML_OPEN = frozenset("[{")
+
+
+def _toml_depth(text: str) -> int:
+    """An upper bound of the nesting of arrays / inline tables in TOML ``text`` (brackets outside strings and
+    comments; a table header ``[a]`` / ``[[a]]`` counts as 1 or 2): cheap and never recursive."""
+    depth = deepest = 0
+    i, n = 0, len(text)
+    while i < n:
+        ch = text[i]
+        if ch in "\"'":
+            q = text[i:i + 3] if text[i:i + 3] in ('"""', "'''") else ch
+            j = i + len(q)
+            while j < n:
+                if q[0] == '"' and text[j] == "\\":
+                    j += 2
+                    continue
+                if text.startswith(q, j):
+                    break
+                if len(q) == 1 and text[j] == "\n":
+                    break
+                j += 1
+            i = j + len(q)
+            continue
+        if ch == "#":
+            j = text.find("\n", i)
+            i = n if j < 0 else j
+            continue
+        if ch in _TOML_OPEN:
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]}":
+            depth = max(depth - 1, 0)
+        i += 1
+    return deepest
+
+
+def _parse_toml(path: Path) -> dict:
+    """The TOML document of ``path`` (``modalities.toml``), its size and nesting bounded first: one DataError."""
+    if _kind(path) == "file":
+        try:
+            size = path.stat().st_size
+        except OSError:
+            size = 0
+        if size > MAX_SETTINGS_BYTES:
+            raise _error(f"is {size} bytes, more than the {MAX_SETTINGS_BYTES} a settings file may hold", path=path)
     text = _read_text(path)
+    if len(text) > MAX_SETTINGS_BYTES:
+        raise _error(f"is longer than the {MAX_SETTINGS_BYTES} characters a settings file may hold", path=path)
+    depth = _toml_depth(text)
+    if depth > MAX_SETTINGS_DEPTH:
+        raise _error(f"nests arrays or tables {depth} deep, more than the {MAX_SETTINGS_DEPTH} allowed (settings are "
+                     "numbers in one table per modality)", path=path)
     try:
         conf = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise _error(f"not valid TOML: {exc}", path=path) from None
+    except RecursionError:
+        raise _error(f"nests arrays or tables too deeply (more than {MAX_SETTINGS_DEPTH} levels allowed)",
+                     path=path) from None
+    return conf
+
+
+def _declared_layout(conf: dict, path) -> str | None:
+    """The ``layout = "generic"`` line of a ``modalities.toml`` (written by ``mhdp bof transform``), or None."""
+    val = conf.get("layout")
+    if val is None:
+        return None
+    if val != "generic":
+        raise _error(f"layout = {_show(str(val))}: a folder holding modalities.toml is in the generic layout; write "
+                     "layout = \"generic\" or leave it out", path=path)
+    return val
+
+
+def _read_settings(path: Path, modalities) -> tuple:
+    conf = _parse_toml(path)
+    _declared_layout(conf, path)
     settings = {}
     actions = None
     for key, val in conf.items():
+        if key == "layout":  # checked above (no modality is named so)
+            continue
         if key == "actions":
             if "actions" in modalities:
                 raise _error("a modality named 'actions' clashes with the [actions] table", path=path)
@@ -645,6 +727,13 @@ def _refuse_mixture(root, c) -> DataError:
     )
 
 
+def _marked_generic(root: Path, entries) -> bool:
+    """True when the folder's ``modalities.toml`` says ``layout = "generic"`` (the folders mhdp writes)."""
+    if not any(n == "modalities.toml" and k == "file" for n, _, k in entries):
+        return False
+    return _declared_layout(_parse_toml(root / "modalities.toml"), root / "modalities.toml") == "generic"
+
+
 def _detect(root: Path, entries) -> str:
     """The layout of a folder: ``"root"``, ``"training"``, ``"objects"`` or ``"generic"``; refuses any mixture."""
     names = [n for n, _, _ in entries]
@@ -708,7 +797,7 @@ def _check_dims(dims, root):
     out = {}
     for m, d in dims.items():
         try:
-            out[check_name("modality name", m)] = check_int(f"dims[{m!r}]", d, minimum=1)
+            out[check_modality_name(m)] = check_int(f"dims[{m!r}]", d, minimum=1)
         except InputError as exc:
             raise _error(str(exc), path=root) from None
     return out
@@ -743,7 +832,7 @@ def _load_generic(root: Path, entries, dims) -> tuple:
     n = first = None
     for name in csvs:
         p = root / name
-        m = check_name("modality name", name[: -len(".csv")], error=_error, path=p)
+        m = check_modality_name(name[: -len(".csv")], error=_error, path=p)
         _known(m, p, dims)
         counts[m] = read_count_matrix(p, modality=m, n_bins=None if dims is None else dims[m])
         if n is None:
@@ -928,7 +1017,9 @@ def load_dataset(path, split: str | None = None, layout: str = "auto", *, dims: 
         raise _error("a dataset is a directory (see the README for its layout)", path=root)
     dims = _check_dims(dims, root)
     entries = _scan(root)
-    if layout == "auto":
+    if layout == "auto" and _marked_generic(root, entries):
+        kind = "generic"  # the folder says so: mhdp bof transform's folders, whatever their file names
+    elif layout == "auto":
         kind = _detect(root, entries)
     elif layout == "authors":
         kind = _authors_kind(root, entries)
@@ -999,7 +1090,7 @@ def load_objects(paths: Sequence, dims: Mapping[str, int] | None = None) -> list
                 raise _error(f"unexpected in an object directory, which holds <modality>.csv files: {_names(bad)}", path=p)
             if not entries:
                 raise _error("holds no <modality>.csv file", path=p)
-            fs = {check_name("modality name", n[:-4], error=_error, path=q): q for n, q, _ in entries}
+            fs = {check_modality_name(n[:-4], error=_error, path=q): q for n, q, _ in entries}
             name = check_name("object id", p.resolve().name if p.name in ("", ".", "..") else p.name, error=_error, path=p)
             obs = _read_object_files(fs, dims)
             out.append((name, validate_observation(obs, dims or {m: v.shape[0] for m, v in obs.items()}, source=p)))

@@ -30,7 +30,7 @@ from ._textio import (
     _read_text,
     _show,
 )
-from ._validation import check_name
+from ._validation import check_modality_name, check_name
 from .data import MAX_COUNT
 from .errors import DataError
 
@@ -159,7 +159,7 @@ def read_feature_folder(root, modalities=None, single_row=()) -> tuple[dict, lis
             continue
         if not p.name.endswith(".csv"):
             raise _error("is not a <modality>.csv feature table, objects.txt or labels.csv", path=p)
-        files[check_name("modality name", p.name[:-4], error=_error, path=p)] = p
+        files[check_modality_name(p.name[:-4], error=_error, path=p)] = p
     if not files:
         raise _error("holds no <modality>.csv feature table", path=root)
     if modalities is not None:
