@@ -155,7 +155,9 @@ class Dataset:
     Attributes
     ----------
     modalities : tuple of str
-        Modality names, in a fixed order (distinct, non-empty, no control characters).
+        Modality names, in a fixed order: distinct, each what a folder can hold as ``<name>.csv`` (the one check
+        of every modality name, :func:`mhdp._validation.check_modality_name`: no control characters, path
+        separators, leading dot or reserved name).
     counts : dict
         Modality name -> (J, d_m) int64 array of counts (rows = objects), each
         count and each row total at most :data:`MAX_COUNT`. A row of zeros
