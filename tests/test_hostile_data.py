@@ -311,7 +311,8 @@ def test_without_the_marker_the_folder_stays_ambiguous(written, tmp_path):
 
 
 @pytest.mark.parametrize("argv, rc, needle", [
-    (["--quantile", "3"], 2, "object 'o0' has 6 rows"),                      # every modality, v has 6 rows
+    (["--quantile", "3"], 2, "object 'o0' has 6 rows; a modality of measurements takes one row per object; "
+                             "quantile=N (--quantile N) makes every modality not named in words one of measurements"),
     (["--quantile", "3", "--words", "v=4"], 0, "q: 2 measurements in 3 quantile bins"),
     (["--quantile", "3", "--words", "4"], 2, "both one number for every modality"),
     (["--quantile", "q=3", "--words", "4"], 0, "v: 4 words"),

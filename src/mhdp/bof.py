@@ -896,8 +896,10 @@ class FeatureEncoder(BaseEstimator):
             if o in rows_by_object:
                 r = np.asarray(rows_by_object[o], dtype=np.float64)
                 if r.shape[0] != 1:
+                    hint = ("; quantile=N (--quantile N) makes every modality not named in words one of measurements"
+                            if is_int(self.quantile) else "")
                     raise DataError(f"object {o!r} has {r.shape[0]} rows; a modality of measurements takes one row "
-                                    "per object", modality=m)
+                                    f"per object{hint}", modality=m)
                 X[j] = r[0]
         return X
 
