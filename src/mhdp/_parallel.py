@@ -35,7 +35,18 @@ Backends
     cluster's); a task whose worker
     dies is retried by Ray (``max_retries``); on Ctrl-C the tasks in flight
     are cancelled (``ray.cancel(force=True)``; a local cluster started here is shut down instead). The nodes must have mhdp
-    installed (the same version).
+    installed (the same version). A ``HOST:PORT`` or ``ray://HOST[:PORT]``
+    address is first probed with a TCP connection of at most
+    ``RAY_CONNECT_TIMEOUT`` seconds, so that an address where nothing listens
+    fails at once instead of leaving Ray to wait.
+
+Failures
+--------
+Workers that keep dying (:class:`WorkerDied`) and a Ray cluster that cannot be
+started or reached, or whose nodes die (:class:`ClusterError`), raise an
+:class:`ExecutionError` of one line naming what happened (the CLI prints it
+as ``mhdp: error: ...`` and exits 2). Bad input found by a worker is an
+:class:`~mhdp.errors.InputError` naming the object, as in a serial run.
 
 Threads
 -------
@@ -61,7 +72,6 @@ import contextlib
 import hashlib
 import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -71,11 +81,14 @@ from .decision import AdaptiveMC
 from .errors import InputError
 from .model import MHDP
 from .selection import StopRule
+from .util import temporary_folder
 
-__all__ = ["BACKENDS", "available_cores", "cluster", "default_threads", "run_tasks"]
+__all__ = ["BACKENDS", "ClusterError", "ExecutionError", "WorkerDied", "available_cores", "cluster", "default_threads",
+           "run_tasks"]
 
 BACKENDS = ("processes", "ray")
 CRASH_HOOK = "MHDP_TEST_CRASH_ONCE"
+RAY_CONNECT_TIMEOUT = 5.0  # seconds: the probe of a --ray address before Ray is asked to connect
 
 # per worker process: the setup built from the spec, keyed by the spec's digest
 _STATE: dict = {}
@@ -122,7 +135,7 @@ def _build_setup(spec: dict):
         models = [MHDP.load(p) for p in spec["model_paths"]]
     else:
         models = []
-        with tempfile.TemporaryDirectory(prefix="mhdp-worker-") as tmp:
+        with temporary_folder("mhdp-worker-") as tmp:
             for c, blob in enumerate(spec["model_bytes"]):
                 path = Path(tmp) / f"model{c}.npz"
                 path.write_bytes(blob)
@@ -178,8 +191,24 @@ def _ray_task(spec: dict, threads, task: tuple) -> dict:
 # ---------------------------------------------------------------------------
 
 
-class WorkerDied(RuntimeError):
+class ExecutionError(RuntimeError):
+    """The work could not be run (not bad input): workers that keep dying, a cluster that fails. One line."""
+
+
+class WorkerDied(ExecutionError):
     """Worker processes kept dying: the evaluation gave up after ``max_restarts`` fresh pools."""
+
+
+class ClusterError(ExecutionError):
+    """The Ray cluster could not be started or reached, or failed during the run."""
+
+
+def _first_line(exc) -> str:
+    from ._validation import printable
+
+    lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+    text = lines[0] if lines else type(exc).__name__
+    return printable(text if len(text) <= 300 else text[:297] + "...")
 
 
 def run_tasks(spec: dict, models, tasks: list, *, workers: int | None, backend: str, threads=None, ray_address=None,
@@ -207,7 +236,7 @@ def run_tasks(spec: dict, models, tasks: list, *, workers: int | None, backend: 
     max_restarts : int
         Fresh process pools after a worker died, at most (Ray: task retries).
     """
-    with tempfile.TemporaryDirectory(prefix="mhdp-eval-") as tmp:
+    with temporary_folder("mhdp-eval-") as tmp:
         paths = [Path(tmp) / f"model{c}.npz" for c in range(len(models))]
         digest = hashlib.sha256()
         for m, path in zip(models, paths):
@@ -286,6 +315,9 @@ def _run_processes(spec, tasks, workers, threads, on_result, max_restarts) -> di
             if clean:
                 pool.shutdown(wait=True)
             else:  # Ctrl-C, an error, or a dead worker: stop everything now
+                # the pool's processes now (Ctrl-C may come while submit is still starting them, before ``procs``
+                # was read: those workers were left to finish their task); shutdown forgets them
+                procs = list({id(p): p for p in [*procs, *(getattr(pool, "_processes", None) or {}).values()]}.values())
                 pool.shutdown(wait=False, cancel_futures=True)
                 for p in procs:
                     if p.is_alive():
@@ -295,7 +327,9 @@ def _run_processes(spec, tasks, workers, threads, on_result, max_restarts) -> di
         if broken is not None:
             deaths += 1
             if deaths > max_restarts:
-                raise WorkerDied(f"worker processes died {deaths} times ({len(pending)} tasks unfinished); last: {broken}") from broken
+                raise WorkerDied(f"worker processes died {deaths} times (killed, or out of memory?); the evaluation gave up "
+                                 f"after {max_restarts} fresh pools with {len(pending)} of {len(tasks)} tasks unfinished "
+                                 f"(last: {_first_line(broken)}); try fewer workers") from None
     return done
 
 
@@ -326,13 +360,74 @@ def _import_ray():
     return ray
 
 
+def _ray_endpoint(address: str):
+    """``(host, port)`` to probe for a Ray address, or None (``auto``, ``local``: nothing to probe)."""
+    a = address.strip()
+    if a in ("auto", "local"):
+        return None
+    form = "expected HOST:PORT, ray://HOST[:PORT], auto or local"
+    scheme, sep, rest = a.partition("://")
+    if not sep:
+        scheme, rest = "", a
+    elif scheme != "ray":
+        raise InputError(f"Ray address {address!r}: {form}")
+    if rest.startswith("["):  # [IPv6]:port
+        host, _, port = rest[1:].partition("]")
+        port = port[1:] if port.startswith(":") else (None if port else "")
+    else:
+        host, sep, port = rest.rpartition(":")
+        if not sep:
+            host, port = rest, ""
+    if port == "":
+        port = "10001" if scheme == "ray" else None  # Ray client's default port
+    if not host or port is None or not port.isdigit() or not 0 < int(port) < 65536 or "/" in host:
+        raise InputError(f"Ray address {address!r}: {form}")
+    return host, int(port)
+
+
+def _probe_ray_address(address: str, timeout: float | None = None) -> None:
+    """Fail at once (:class:`ClusterError`) when nothing accepts a TCP connection at ``address``."""
+    import socket
+
+    end = _ray_endpoint(address)
+    if end is None:
+        return
+    timeout = RAY_CONNECT_TIMEOUT if timeout is None else timeout
+    try:
+        with socket.create_connection(end, timeout=timeout):
+            pass
+    except socket.timeout:
+        raise ClusterError(f"the Ray cluster at {address}: nothing answered within {timeout:g} s") from None
+    except OSError as exc:
+        raise ClusterError(f"the Ray cluster at {address}: cannot connect ({exc.strerror or _first_line(exc)})") from None
+
+
 def _ray_start(ray, workers, threads, address) -> bool:
     """Initialise Ray unless it is: the cluster at ``address``, else a local one of workers x threads CPUs."""
     if ray.is_initialized():
         return False
+    if address:
+        _probe_ray_address(address)
     kw = {"address": address} if address else {"num_cpus": max(1, int(workers or available_cores())) * threads}
-    ray.init(include_dashboard=False, logging_level="warning", log_to_driver=False, **kw)
+    try:
+        ray.init(include_dashboard=False, logging_level="warning", log_to_driver=False, **kw)
+    except Exception as exc:  # noqa: BLE001 - Ray's own errors (RuntimeError, ConnectionError, RaySystemError...)
+        where = f"connect to the Ray cluster at {address}" if address else "start a local Ray cluster"
+        raise ClusterError(f"could not {where}: {type(exc).__name__}: {_first_line(exc)}") from None
     return True
+
+
+def _ray_failure(ray, exc):
+    """A :class:`ClusterError` for Ray's failures of the cluster (a node or worker that died, a lost object), else None.
+
+    An exception raised by the task's own code (``RayTaskError``) is a bug and keeps its traceback.
+    """
+    errors = getattr(ray, "exceptions", None)
+    base = getattr(errors, "RayError", None)
+    task = getattr(errors, "RayTaskError", None)
+    if not isinstance(base, type) or not isinstance(exc, base) or (isinstance(task, type) and isinstance(exc, task)):
+        return None
+    return ClusterError(f"the Ray cluster failed during the evaluation: {type(exc).__name__}: {_first_line(exc)}")
 
 
 @contextlib.contextmanager
@@ -378,7 +473,7 @@ def _run_ray(spec, tasks, workers, threads, address, on_result, max_retries) -> 
             for r in ready:
                 refs.pop(r)
                 _accept(ray.get(r), pending, done, on_result)
-    except BaseException:
+    except BaseException as exc:
         # on a cluster of our own, shutting it down (finally) stops every worker; cancelling tasks first
         # trips a check in Ray's task manager now and then ("tried to complete task that was not pending")
         if not started:
@@ -387,6 +482,9 @@ def _run_ray(spec, tasks, workers, threads, address, on_result, max_retries) -> 
                     ray.cancel(r, force=True)
                 except Exception:  # noqa: BLE001 - already finished or gone
                     pass
+        failure = _ray_failure(ray, exc)
+        if failure is not None:
+            raise failure from None
         raise
     finally:
         if started:

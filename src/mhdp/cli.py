@@ -242,8 +242,12 @@ def cmd_fit(args):
     if temper is not None:
         for model in models:
             model.temper(temper)
-    for model, path in zip(models, outputs):
-        model.save(path)
+    from .util import collect_writes, write_files_atomically
+
+    with collect_writes() as files:  # the ensemble is written as a set: every new model file, or none
+        for model, path in zip(models, outputs):
+            model.save(path)
+    write_files_atomically(files)
     if not args.quiet:
         for model, path in zip(models, outputs):
             _log(f"fitted {ds.n_objects} objects, {len(ds.modalities)} modalities ({', '.join(ds.modalities)}): "
@@ -990,6 +994,12 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("mhdp: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        par = sys.modules.get("mhdp._parallel")  # workers that keep dying, a Ray cluster that fails
+        if par is None or not isinstance(exc, par.ExecutionError):
+            raise
+        print(f"mhdp: error: {_safe(exc)}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":  # pragma: no cover
