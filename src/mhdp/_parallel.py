@@ -63,7 +63,9 @@ The environment variable ``MHDP_TEST_CRASH_ONCE="<task index>:<marker file>"``
 makes the worker that runs that task exit abruptly (``os._exit``) when the
 marker file does not exist yet, after creating it: the task dies once, as if
 the worker were killed, and must be rerun. It is read in the worker and meant
-for the tests only.
+for the tests only. ``MHDP_TEST_CRASH_ALWAYS="<task index>"`` makes every worker
+that starts that task exit so (a worker killed again and again), for the
+tests of giving up.
 """
 
 from __future__ import annotations
@@ -88,6 +90,7 @@ __all__ = ["BACKENDS", "ClusterError", "ExecutionError", "WorkerDied", "availabl
 
 BACKENDS = ("processes", "ray")
 CRASH_HOOK = "MHDP_TEST_CRASH_ONCE"
+CRASH_ALWAYS_HOOK = "MHDP_TEST_CRASH_ALWAYS"
 RAY_CONNECT_TIMEOUT = 5.0  # seconds: the probe of a --ray address before Ray is asked to connect
 
 # per worker process: the setup built from the spec, keyed by the spec's digest
@@ -158,6 +161,8 @@ def _setup_for(spec: dict):
 
 def _crash_hook(index: int) -> None:
     """The test hook (see the module docstring): die once on the named task."""
+    if os.environ.get(CRASH_ALWAYS_HOOK, "").strip() == str(index):
+        os._exit(70)
     hook = os.environ.get(CRASH_HOOK)
     if not hook:
         return
