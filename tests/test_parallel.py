@@ -171,6 +171,26 @@ def test_ctrl_c_stops_the_workers(tmp_path, backend):
     assert not _tagged_pids(tag), "worker processes survived Ctrl-C"
 
 
+def test_ctrl_c_while_the_pool_starts_stops_every_worker(small_model, small_data, monkeypatch):
+    # the Ctrl-C test above was flaky under load: a Ctrl-C that came while ``submit`` was still starting the workers
+    # left them out of the list of processes to terminate (the parent then waited for their tasks at exit)
+    import contextlib
+    import multiprocessing
+
+    @contextlib.contextmanager
+    def interrupted_after_submit():
+        yield
+        raise KeyboardInterrupt  # as if Ctrl-C came right after the last worker was started
+
+    monkeypatch.setattr(_parallel, "_main_not_rerun", interrupted_after_submit)
+    before = set(multiprocessing.active_children())
+    with pytest.raises(KeyboardInterrupt):
+        evaluate(small_model, small_data, ["m1"], ["greedy"], settings=RecognitionSettings(n_samples=2000), seeds=20,
+                 workers=2)
+    left = [p for p in multiprocessing.active_children() if p not in before and p.is_alive()]
+    assert not left, f"workers left running after Ctrl-C: {left}"
+
+
 # --------------------------------------------------------------------------- Ray
 
 
