@@ -27,6 +27,19 @@ A malformed line, an unknown op or id, or bad counts or options get
 ``{"ok": false, "id": <id or null>, "op": <op or null>, "error": "..."}``
 and the server goes on. Output is strict JSON (no NaN: null where there is no
 value). Blank lines are skipped.
+
+Limits (each answered with ``"ok": false`` and the server goes on): a line is
+read in chunks and may hold at most ``max_line`` characters (:data:`MAX_LINE`,
+16 MiB; a longer one is skipped to its newline); an ``id`` is a string of at
+most :data:`MAX_ID` characters or an integer within int64; counts are
+non-negative integers whose sum fits int64; a seed is below 2^63; the stop
+rule's ``confidence`` lies in [0, 1] and its ``budget`` is at most 10^6
+(:func:`mhdp.session.check_stop`); a session's decisions may cost at most
+``max_work`` Gibbs sweeps (:data:`mhdp.session.MAX_WORK`, 2 x 10^7, checked
+before it starts: :func:`mhdp.session.check_work`), so that no request stalls
+the other sessions; at most ``max_sessions`` (:data:`MAX_SESSIONS`) live at
+once. A ``state`` is checked as strictly as a model file
+(:meth:`mhdp.session.Session.from_json`).
 """
 
 from __future__ import annotations
@@ -38,20 +51,26 @@ from typing import Mapping
 
 import numpy as np
 
-from ._validation import check_int, check_real, is_int, is_real
+from ._validation import check_int, is_int, is_real
 from .active import as_perceiver
+from .decision import DECISION_MC
 from .errors import InputError
 from .labels import TARGETS
-from .selection import StopRule
-from .session import Session
+from .session import MAX_SEED, MAX_WORK, Session, check_counts, check_stop, check_work
 
-__all__ = ["serve", "handle", "SessionServer", "OPS", "START_OPTIONS"]
+__all__ = ["serve", "handle", "SessionServer", "OPS", "START_OPTIONS", "MAX_LINE", "MAX_ID", "MAX_SESSIONS"]
 
 #: The operations a request may name.
 OPS = ("start", "suggest", "observe", "posterior", "save", "end")
 #: Optional keys of a ``start`` request (``seed`` is the session's ``random_state``).
 START_OPTIONS = ("method", "costs", "stop", "n_samples", "seed", "target")
-_STOP_KEYS = ("gain", "confidence", "budget", "time_budget")  # the fields of mhdp.selection.StopRule
+#: Longest request line (characters, without its newline).
+MAX_LINE = 16 * 2**20
+#: Longest string id (characters).
+MAX_ID = 256
+#: Most sessions alive at once.
+MAX_SESSIONS = 1024
+_INT64 = 2**63
 _SETTINGS = ("n_samples", "target")  # the start options that are recognition settings (RecognitionSettings)
 
 _KEYS = {
@@ -64,6 +83,25 @@ _KEYS = {
 }
 
 
+def _short(x, n: int = 60) -> str:
+    """repr of a client's value, cut to ``n`` characters (an answer never echoes a huge input)."""
+    r = repr(x) if not is_int(x) or abs(x) < 10**40 else f"an integer of {len(str(abs(x)))} digits"
+    return r if len(r) <= n else r[:n] + "..."
+
+
+def _check_id(rid):
+    """The request's id: a string of at most MAX_ID characters, or an integer within int64."""
+    if isinstance(rid, str):
+        if len(rid) > MAX_ID:
+            raise InputError(f"an \"id\" string has at most {MAX_ID} characters, got {len(rid)}")
+        return rid
+    if is_int(rid):
+        if not -_INT64 <= rid < _INT64:
+            raise InputError(f"an integer \"id\" must fit int64, got {_short(rid)}")
+        return rid
+    raise InputError("every request needs an \"id\": a string or an integer")
+
+
 def _no_constant(name):
     raise InputError(f"not valid JSON: {name} is not a number in strict JSON")
 
@@ -74,20 +112,6 @@ def _num(x):
         return None
     x = float(x)
     return x if math.isfinite(x) else None
-
-
-def _counts(obj, what: str) -> dict:
-    """JSON counts ``{modality: [int, ...]}`` as numpy arrays (the session checks bins and modalities)."""
-    if not isinstance(obj, Mapping):
-        raise InputError(f"{what} must be an object mapping modality names to lists of counts")
-    out = {}
-    for m, v in obj.items():
-        if not isinstance(v, list) or not all(is_int(c) for c in v):
-            raise InputError(f"{what}: modality {m!r} must be a list of integer counts")
-        if any(c < 0 for c in v):
-            raise InputError(f"{what}: modality {m!r} has a negative count")
-        out[m] = np.asarray(v, dtype=np.int64)
-    return out
 
 
 def _start_option(key: str, value):
@@ -105,29 +129,14 @@ def _start_option(key: str, value):
             raise InputError(f"start: {key} cannot be null")
         return None
     if key == "stop":
-        if not isinstance(value, Mapping):
-            raise InputError(f"start: stop must be an object with the keys {', '.join(_STOP_KEYS)}")
-        extra = sorted(set(value) - set(_STOP_KEYS))
-        if extra:
-            raise InputError(f"start: stop: unknown keys {extra}; allowed: {list(_STOP_KEYS)}")
-        rule = {}
-        for k, v in value.items():
-            if v is None:
-                rule[k] = None
-            elif k == "budget":
-                rule[k] = check_int("start: stop.budget", v, minimum=0)
-            else:
-                rule[k] = check_real(f"start: stop.{k}", v)
-        return StopRule(**rule)
+        return check_stop(value, "start: stop")
     if key == "costs":
         if not isinstance(value, Mapping) or not all(is_real(c) for c in value.values()):
             raise InputError("start: costs must map action names to numbers")
         return {str(a): float(c) for a, c in value.items()}
     if key == "n_samples":
         return check_int("start: n_samples", value, minimum=2)
-    if key == "seed":
-        return check_int("start: seed", value, minimum=0)
-    return check_real(f"start: {key}", value)
+    return check_int("start: seed", value, minimum=0, maximum=MAX_SEED)
 
 
 def _state(s) -> dict:
@@ -157,15 +166,23 @@ class SessionServer:
         naming ``n_samples`` or ``target`` gets a perceiver of the same models
         with those settings changed.
     settings : RecognitionSettings, optional
+    max_work : int or None, default=MAX_WORK
+        Most Gibbs sweeps one decision of a session may cost
+        (:func:`mhdp.session.check_work`, checked at ``start``); None: no limit.
+    max_sessions : int, default=MAX_SESSIONS
+        Most sessions alive at once.
     **session_defaults
         Keyword arguments of :class:`mhdp.session.Session` used when a
         ``start`` request does not set them (a request's ``seed`` is its
         ``random_state``).
     """
 
-    def __init__(self, perceiver, settings=None, **session_defaults):
+    def __init__(self, perceiver, settings=None, *, max_work: int | None = MAX_WORK, max_sessions: int = MAX_SESSIONS,
+                 **session_defaults):
         self.perceiver = as_perceiver(perceiver, settings=settings)
         self.session_defaults = dict(session_defaults)
+        self.max_work = None if max_work is None else check_int("max_work", max_work, minimum=1)
+        self.max_sessions = check_int("max_sessions", max_sessions, minimum=1)
         self.sessions = {}
 
     # ------------------------------------------------------------ requests
@@ -175,17 +192,17 @@ class SessionServer:
         try:
             try:
                 req = json.loads(line, parse_constant=_no_constant)
-            except (json.JSONDecodeError, RecursionError) as exc:
+            except (ValueError, RecursionError) as exc:  # JSONDecodeError, an integer of too many digits, too deep
                 raise InputError(f"not valid JSON: {exc}") from None
             if not isinstance(req, dict):
                 raise InputError("a request must be a JSON object")
-            rid, bad_op = req.get("id"), req.get("op")
-            op = bad_op if isinstance(bad_op, str) else None
-            if not isinstance(rid, str) and not is_int(rid):
-                rid = None
-                raise InputError("every request needs an \"id\": a string or an integer")
+            raw_id, bad_op = req.get("id"), req.get("op")
+            op = bad_op if isinstance(bad_op, str) and len(bad_op) <= MAX_ID else None
+            rid = _check_id(raw_id)
+            if "op" not in req:
+                raise InputError(f"the request has no \"op\": one of {', '.join(OPS)}")
             if op not in OPS:
-                raise InputError(f"unknown op {bad_op!r}; the ops are {', '.join(OPS)}")
+                raise InputError(f"unknown op {_short(bad_op)}; the ops are {', '.join(OPS)}")
             extra = set(req) - _KEYS[op]
             if extra:
                 raise InputError(f"{op}: unknown keys {sorted(extra)}; allowed: {sorted(_KEYS[op])}")
@@ -204,6 +221,8 @@ class SessionServer:
     def _op_start(self, rid, req):
         if rid in self.sessions:
             raise InputError(f"session id {rid!r} is already in use: end it first or choose another id")
+        if len(self.sessions) >= self.max_sessions:
+            raise InputError(f"{len(self.sessions)} sessions are open, the most this server keeps: end one first")
         if "state" in req:
             if not isinstance(req["state"], str):
                 raise InputError("start: \"state\" must be the string a \"save\" answer gave")
@@ -211,11 +230,9 @@ class SessionServer:
             if others:
                 raise InputError(f"start: a resumed session takes its settings from its state; drop {sorted(others)}")
             try:
-                s = Session.from_json(self.perceiver, req["state"])
-            except (ValueError, KeyError, TypeError, AttributeError, IndexError) as exc:
-                if isinstance(exc, InputError):
-                    raise
-                raise InputError(f"start: not a saved session state: {exc}") from None
+                s = Session.from_json(self.perceiver, req["state"], max_work=self.max_work)
+            except InputError as exc:
+                raise InputError(f"start: {exc}") from None
         else:
             kw = dict(self.session_defaults)
             changes = {}
@@ -226,10 +243,11 @@ class SessionServer:
                         changes[k] = value
                     else:
                         kw["random_state" if k == "seed" else k] = value
-            observed = _counts(req.get("observe", {}), "observe")
+            observed = check_counts(req.get("observe", {}), "observe")
             ap = self.perceiver
             if changes:  # the same models and actions, other recognition settings
                 ap = as_perceiver(ap.models, ap.actions, dataclasses.replace(ap.settings, **changes))
+            check_work(ap, kw.get("mc", DECISION_MC), self.max_work, "start")  # before any recognition runs
             s = Session(ap, observed, **kw)
         self.sessions[rid] = s
         return {**_state(s), "actions": {a: list(m) for a, m in s.actions.items()}}
@@ -253,7 +271,7 @@ class SessionServer:
             raise InputError(f"unknown action {action!r}; the actions are {list(s.actions)}")
         if "counts" not in req:
             raise InputError("observe needs \"counts\": {modality: [counts]} for the modalities the action yields")
-        obs = _counts(req["counts"], "counts")
+        obs = check_counts(req["counts"], "counts")
         for m in obs:
             if m not in s.actions[action]:
                 raise InputError(f"counts: action {action!r} yields {list(s.actions[action])}, not modality {m!r}")
@@ -277,7 +295,23 @@ def handle(server: SessionServer, line: str) -> str:
     return json.dumps(server.handle(line), allow_nan=False)
 
 
-def serve(perceiver, infile, outfile, settings=None, **session_defaults) -> int:
+def _lines(infile, max_line: int):
+    """The lines of ``infile``, read in chunks of at most ``max_line + 1`` characters: a longer line is consumed to
+    its newline without being kept and comes out as None."""
+    while True:
+        line = infile.readline(max_line + 1)
+        if not line:
+            return
+        if len(line) > max_line and not (len(line) == max_line + 1 and line.endswith("\n")):
+            while line and not line.endswith("\n"):  # skip to the next newline, one bounded chunk at a time
+                line = infile.readline(max_line + 1)
+            yield None
+        else:
+            yield line
+
+
+def serve(perceiver, infile, outfile, settings=None, *, max_line: int = MAX_LINE, max_work: int | None = MAX_WORK,
+          max_sessions: int = MAX_SESSIONS, **session_defaults) -> int:
     """Answer JSON-lines requests from ``infile`` on ``outfile`` until end of input.
 
     Parameters
@@ -288,6 +322,11 @@ def serve(perceiver, infile, outfile, settings=None, **session_defaults) -> int:
         E.g. ``sys.stdin`` and ``sys.stdout``, or :class:`io.StringIO`.
     settings : RecognitionSettings, optional
         The recognition settings (when ``perceiver`` is a model or models).
+    max_line : int, default=MAX_LINE
+        Longest request line (characters); a longer one is answered
+        ``"ok": false`` and skipped to its newline, never held in memory.
+    max_work, max_sessions
+        See :class:`SessionServer`.
     **session_defaults
         Default keyword arguments of :class:`mhdp.session.Session`
         (``method``, ``mc``, ...).
@@ -297,12 +336,18 @@ def serve(perceiver, infile, outfile, settings=None, **session_defaults) -> int:
     int
         The number of requests answered.
     """
-    server = SessionServer(perceiver, settings, **session_defaults)
+    max_line = check_int("max_line", max_line, minimum=1)
+    server = SessionServer(perceiver, settings, max_work=max_work, max_sessions=max_sessions, **session_defaults)
     n = 0
-    for line in iter(infile.readline, ""):
-        if not line.strip():
+    for line in _lines(infile, max_line):
+        if line is None:
+            answer = json.dumps({"ok": False, "id": None, "op": None,
+                                 "error": f"the request line is longer than {max_line:,} characters: skipped"})
+        elif not line.strip():
             continue
-        outfile.write(handle(server, line) + "\n")
+        else:
+            answer = handle(server, line)
+        outfile.write(answer + "\n")
         outfile.flush()
         n += 1
     return n

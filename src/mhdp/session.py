@@ -37,11 +37,12 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 from typing import Mapping
 
 import numpy as np
 
-from ._validation import check_random_state, is_int, remaining_actions, spawn_seed
+from ._validation import check_int, check_random_state, check_real, is_int, is_real, remaining_actions, spawn_seed
 from . import selection as _sel
 from .active import ActivePerception, RecognitionSettings, as_perceiver, object_seed
 from .decision import DECISION_MC, AdaptiveMC
@@ -52,7 +53,8 @@ from .labels import label_table, mean_label_posterior
 from .objectives import AdaptiveObjective, PlanObjective
 from .selection import Engine, StopRule
 
-__all__ = ["Session", "Suggestion", "STOP_REASONS", "plan"]
+__all__ = ["Session", "Suggestion", "STOP_REASONS", "plan", "MAX_WORK", "session_work", "check_work", "check_counts",
+           "check_stop"]
 
 #: What :attr:`Suggestion.reason` may say when the session should stop.
 STOP_REASONS = ("stop_gain", "stop_confidence", "budget", "no_actions")
@@ -60,6 +62,214 @@ STOP_REASONS = ("stop_gain", "stop_confidence", "budget", "no_actions")
 _REASON = {"gain": "stop_gain", "confidence": "stop_confidence", "budget": "budget", "time": "budget",
            "exhausted": "no_actions", None: "no_actions"}
 _SESSION_FORMAT = 2
+
+#: The most Gibbs sweeps one decision of a session may ask for, when its settings come from outside (a saved
+#: state, :meth:`Session.from_json`; a request of :mod:`mhdp.serve`): :func:`session_work`. The defaults cost
+#: 86,400 (5,000 samples + 4 chains x 100 burn-in sweeps, up to 16 recognitions of a near-tie).
+MAX_WORK = 20_000_000
+#: Largest seed of a saved state or a request (seeds are 63-bit, :func:`mhdp._validation.spawn_seed`).
+MAX_SEED = 2**63 - 1
+#: Largest stop budget (actions) of a saved state or a request.
+MAX_BUDGET = 1_000_000
+_INT64_MAX = 2**63 - 1
+_METHODS = ("greedy", "lazy", "random")
+_COMBINES = ("joint", "sum", "max")
+_STOP_KEYS = ("gain", "confidence", "budget", "time_budget")  # the fields of mhdp.selection.StopRule
+_STATE_KEYS = ("format", "format_version", "model", "seed", "params", "log")
+_PARAM_KEYS = ("method", "actions", "costs", "stop", "combine", "settings", "mc")
+_SETTING_KEYS = tuple(f.name for f in dataclasses.fields(RecognitionSettings))
+_MC_KEYS = tuple(f.name for f in dataclasses.fields(AdaptiveMC))
+
+
+def session_work(perceiver, mc) -> int:
+    """The Gibbs sweeps one decision of a session may cost: models x recognition draws x sweeps per recognition.
+
+    A recognition runs ``n_resamples x chains`` chains of ``burn_in`` sweeps, then ``n_samples`` sweeps in all
+    (chains: the largest divisor of ``n_samples / n_resamples`` up to ``n_chains``); a decision of adaptive Monte
+    Carlo draws up to ``mc.max_draws`` recognitions (1 with ``mc=None``), each for every model of an ensemble.
+    """
+    st = perceiver.settings
+    chains = math.gcd(st.n_samples // st.n_resamples, st.n_chains)
+    sweeps = st.n_resamples * chains * st.burn_in + st.n_samples
+    draws = 1 if mc is None else int(mc.max_draws)
+    return perceiver.n_models * draws * sweeps
+
+
+def check_work(perceiver, mc, max_work: int | None = MAX_WORK, where: str = "session") -> None:
+    """Refuse, before any recognition runs, a session whose decisions could cost more than ``max_work`` sweeps.
+
+    One request to :mod:`mhdp.serve` (or one saved state) must not stall every other session: a burn-in of
+    10^12 would never end. ``max_work=None`` lifts the limit.
+    """
+    if max_work is None:
+        return
+    work = session_work(perceiver, mc)
+    if work > max_work:
+        st = perceiver.settings
+        raise InputError(f"{where}: one decision could take {work:,} Gibbs sweeps ({perceiver.n_models} model(s) x "
+                         f"{1 if mc is None else mc.max_draws} draw(s) x (n_samples {st.n_samples} + burn_in "
+                         f"{st.burn_in} per chain, n_chains {st.n_chains}, n_resamples {st.n_resamples})); the limit "
+                         f"is {max_work:,}: lower n_samples, burn_in or n_chains")
+
+
+def check_counts(obj, what: str) -> dict:
+    """JSON counts ``{modality: [int, ...]}`` as int64 arrays: non-negative integers whose sum fits int64.
+
+    The shared check of a request's counts (:mod:`mhdp.serve`) and a saved state's (the session checks the
+    modalities and their bins).
+    """
+    if not isinstance(obj, Mapping):
+        raise InputError(f"{what} must be an object mapping modality names to lists of counts")
+    out = {}
+    for m, v in obj.items():
+        if not isinstance(m, str):
+            raise InputError(f"{what}: modality names must be strings, got {m!r}")
+        if not isinstance(v, list) or not all(is_int(c) for c in v):
+            raise InputError(f"{what}: modality {m!r} must be a list of integer counts")
+        if any(c < 0 for c in v):
+            raise InputError(f"{what}: modality {m!r} has a negative count")
+        if sum(v) > _INT64_MAX:
+            raise InputError(f"{what}: modality {m!r}: the counts add up to more than {_INT64_MAX} (int64)")
+        out[m] = np.asarray(v, dtype=np.int64)
+    return out
+
+
+def check_stop(value, where: str, complete: bool = False) -> StopRule:
+    """A stop rule from JSON (``{"gain", "confidence", "budget", "time_budget"}``, each null or a number) with every
+    bound: gain finite, confidence in [0, 1], budget an integer in [0, MAX_BUDGET], time_budget finite and >= 0.
+    ``complete``: every key must be there (a saved state)."""
+    if not isinstance(value, Mapping):
+        raise InputError(f"{where} must be an object with the keys {', '.join(_STOP_KEYS)}")
+    extra = sorted(map(str, set(value) - set(_STOP_KEYS)))
+    if extra:
+        raise InputError(f"{where}: unknown keys {extra}; allowed: {list(_STOP_KEYS)}")
+    missing = [k for k in _STOP_KEYS if k not in value] if complete else []
+    if missing:
+        raise InputError(f"{where}: missing key {missing[0]!r}")
+    rule = {}
+    for k, v in value.items():
+        if v is None:
+            rule[k] = None
+        elif k == "budget":
+            rule[k] = check_int(f"{where}.budget", v, minimum=0, maximum=MAX_BUDGET)
+        elif k == "confidence":
+            rule[k] = check_real(f"{where}.confidence", v, minimum=0.0, maximum=1.0)
+        elif k == "time_budget":
+            rule[k] = check_real(f"{where}.time_budget", v, minimum=0.0)
+        else:
+            rule[k] = check_real(f"{where}.{k}", v)
+    return StopRule(**rule)
+
+
+def _exact_keys(d, keys, where):
+    if not isinstance(d, dict):
+        raise InputError(f"{where} must be an object with the keys {', '.join(keys)}")
+    extra = sorted(map(str, set(d) - set(keys)))
+    if extra:
+        raise InputError(f"{where}: unknown keys {extra}; allowed: {list(keys)}")
+    missing = [k for k in keys if k not in d]
+    if missing:
+        raise InputError(f"{where}: missing key {missing[0]!r}")
+
+
+def _state_settings(d) -> RecognitionSettings:
+    _exact_keys(d, _SETTING_KEYS, "settings")
+    for k in ("n_samples", "n_chains", "burn_in", "n_resamples"):
+        check_int(f"settings.{k}", d[k], minimum=0)
+    if not isinstance(d["calibrate"], bool):
+        raise InputError(f"settings.calibrate must be true or false, got {d['calibrate']!r}")
+    if not isinstance(d["target"], str):
+        raise InputError(f"settings.target must be a string, got {d['target']!r}")
+    return RecognitionSettings(**d)  # its own bounds
+
+
+def _state_mc(d) -> AdaptiveMC | None:
+    if d is None:
+        return None
+    _exact_keys(d, _MC_KEYS, "mc")
+    for k in ("target_se", "z", "z_stop", "indifference"):
+        check_real(f"mc.{k}", d[k])
+    if d["k_min"] is not None:
+        check_int("mc.k_min", d["k_min"], minimum=2)
+    check_int("mc.max_draws", d["max_draws"], minimum=1)
+    if not isinstance(d["break_ties"], bool):
+        raise InputError(f"mc.break_ties must be true or false, got {d['break_ties']!r}")
+    return AdaptiveMC(**d)  # its own bounds
+
+
+def _state_params(params) -> dict:
+    _exact_keys(params, _PARAM_KEYS, "params")
+    if params["method"] not in _METHODS:
+        raise InputError(f"params.method must be one of {', '.join(_METHODS)}, got {params['method']!r}")
+    if params["combine"] not in _COMBINES:
+        raise InputError(f"params.combine must be one of {', '.join(_COMBINES)}, got {params['combine']!r}")
+    actions = params["actions"]
+    if not isinstance(actions, dict) or not actions or not all(
+            isinstance(v, list) and v and all(isinstance(m, str) for m in v) for v in actions.values()):
+        raise InputError("params.actions must map action names to non-empty lists of modality names")
+    costs = params["costs"]
+    if costs is not None:
+        if not isinstance(costs, dict):
+            raise InputError("params.costs must be null or map action names to numbers")
+        costs = {a: check_real(f"params.costs[{a!r}]", c) for a, c in costs.items()}
+    return {"method": params["method"], "combine": params["combine"], "actions": actions, "costs": costs,
+            "stop": check_stop(params["stop"], "params.stop", complete=True),
+            "settings": _state_settings(params["settings"]), "mc": _state_mc(params["mc"])}
+
+
+def _state_log(log, n_actions) -> list:
+    # at most: the initial observation, then a suggestion and an observation per action, and a last suggestion
+    if not isinstance(log, list) or not log:
+        raise InputError("log must be a non-empty list")
+    if len(log) > 2 * n_actions + 2:
+        raise InputError(f"log has {len(log)} entries; a session on {n_actions} actions writes at most {2 * n_actions + 2}")
+    out = []
+    for i, e in enumerate(log):
+        where = f"log[{i}]"
+        if not isinstance(e, list) or not e or e[0] not in ("observe", "suggest"):
+            raise InputError(f"{where} must be [\"suggest\"] or [\"observe\", action, counts]")
+        if e[0] == "suggest":
+            if len(e) != 1:
+                raise InputError(f"{where}: a suggest entry is [\"suggest\"]")
+            if i == 0:
+                raise InputError("log[0] must be the initial observation")
+            out.append(("suggest",))
+            continue
+        if len(e) != 3:
+            raise InputError(f"{where}: an observe entry is [\"observe\", action, counts]")
+        action, counts = e[1], e[2]
+        if i == 0:
+            if action is not None or counts is None:
+                raise InputError("log[0] must be the initial observation [\"observe\", null, counts]")
+        elif not isinstance(action, str):
+            raise InputError(f"{where}: the action must be a string, got {action!r}")
+        out.append(("observe", action, None if counts is None else check_counts(counts, f"{where} counts")))
+    return out
+
+
+def _parse_state(text):
+    """A saved session's JSON text, every key, type and bound checked (InputError naming the part at fault)."""
+    if not isinstance(text, str):
+        raise InputError(f"a session state is JSON text, got {type(text).__name__}")
+    try:
+        doc = json.loads(text, parse_constant=_no_constant)
+    except (ValueError, RecursionError) as exc:  # JSONDecodeError, too many digits, too deep
+        raise InputError(f"not valid JSON: {exc}") from None
+    if not isinstance(doc, dict) or doc.get("format") != "mhdp-session":
+        raise InputError("not a session (no \"format\": \"mhdp-session\")")
+    if doc.get("format_version") != _SESSION_FORMAT:
+        raise InputError(f"session format {doc.get('format_version')!r} is not supported (this version reads {_SESSION_FORMAT})")
+    _exact_keys(doc, _STATE_KEYS, "the state")
+    if not isinstance(doc["model"], str):
+        raise InputError(f"model must be the model's fingerprint (a string), got {doc['model']!r}")
+    seed = check_int("seed", doc["seed"], minimum=0, maximum=MAX_SEED)
+    params = _state_params(doc["params"])
+    log = _state_log(doc["log"], len(params["actions"]))
+    return doc["model"], seed, params, log
+
+
+def _no_constant(name):
+    raise ValueError(f"{name} is not a number in strict JSON")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -323,13 +533,34 @@ class Session:
         ``counts`` may be omitted when the session's cache already holds those
         modalities (the simulated protocol). The action may differ from the
         suggestion; the optimizer goes on from what was really done.
+
+        Each modality is observed once: an action whose modalities are all
+        observed already (at the start or by an earlier action) is refused,
+        and so are counts of an observed modality (give an action yielding an
+        observed and a new modality the new one's counts only). They are
+        refused rather than merged because the session's belief and every
+        gain it ranked were computed on the observation as it was given: the
+        recognitions of the observed sets are kept and reused, and the model's
+        actions are looks at unobserved modalities, so counts added to a seen
+        modality would be a look whose gain was never estimated and would
+        silently change what the earlier steps were conditioned on. A
+        re-sensed view is a new session (or the caller's sum of the two
+        histograms as its start).
         """
-        if action not in self._ap.actions:
+        if not isinstance(action, str) or action not in self._ap.actions:
             raise InputError(f"unknown action {action!r}; the actions are {list(self._ap.actions)}")
         if action in self.history:
             raise InputError(f"action {action!r} has been taken already")
         if counts is not None and not isinstance(counts, Mapping):
             raise InputError("counts must map modality names to count vectors")
+        seen = set(self._objective.modalities)
+        if set(self._ap.actions[action]) <= seen:
+            raise InputError(f"action {action!r} yields only modalities observed already "
+                             f"({', '.join(self._ap.actions[action])}): each modality is observed once")
+        again = [m for m in counts or {} if m in seen]
+        if again:
+            raise InputError(f"modality {again[0]!r} is observed already: each modality is observed once "
+                             "(its counts are not merged); give the counts of the new modalities only")
         # every check before the optimizer commits: an error inside it would end it
         if counts is not None:
             extra = [m for m in counts if m not in self._ap.actions[action]]
@@ -371,41 +602,39 @@ class Session:
         return json.dumps(doc, allow_nan=False)
 
     @classmethod
-    def from_json(cls, perceiver, text: str) -> "Session":
+    def from_json(cls, perceiver, text: str, *, max_work: int | None = MAX_WORK) -> "Session":
         """Resume a session written by :meth:`to_json` on the same model (same posterior, same history).
 
         ``perceiver`` is the session's perceiver, model, or the sequence of models of an ensemble session.
+        The state is checked as strictly as a model file before anything runs: every key (none unknown, none
+        missing), type and bound, the settings by their own constructors, the stop rule by :func:`check_stop`,
+        the counts by :func:`check_counts`, and its work by :func:`check_work` (``max_work`` Gibbs sweeps per
+        decision; None lifts it). Every fault is one :class:`~mhdp.errors.InputError` starting "not an mhdp
+        session state:".
         """
         try:
-            doc = json.loads(text)
-            if not isinstance(doc, dict) or doc.get("format") != "mhdp-session":
-                raise ValueError("not a session")
-            if doc.get("format_version") != _SESSION_FORMAT:
-                raise ValueError(f"session format {doc.get('format_version')!r} is not supported")
-            params, log, seed = dict(doc["params"]), list(doc["log"]), int(doc["seed"])
-            if not isinstance(params.get("settings"), dict) or not isinstance(params.get("stop"), dict):
-                raise ValueError("the parameters lack the recognition settings or the stop rule")
-            first = log[0]
-            if first[0] != "observe" or first[1] is not None:
-                raise ValueError("the log does not start with the initial observation")
-        except (ValueError, KeyError, TypeError, IndexError) as exc:
-            raise InputError(f"not an mhdp session: {exc}") from None
-        mc = params.pop("mc", None)
-        settings = RecognitionSettings(**params.pop("settings"))
-        stop = StopRule(**params.pop("stop"))
-        if isinstance(perceiver, ActivePerception):  # the saved session names its own settings and actions
-            perceiver = perceiver.models
-        s = cls(perceiver, first[2], mc=None if mc is None else AdaptiveMC(**mc), settings=settings, stop=stop,
-                random_state=seed, **params)
-        if s._fingerprint() != doc["model"]:
+            fingerprint, seed, params, log = _parse_state(text)
+            if isinstance(perceiver, ActivePerception):  # the saved session names its own settings and actions
+                perceiver = perceiver.models
+            ap = as_perceiver(perceiver, params.pop("actions"), params.pop("settings"))
+            mc = params.pop("mc")
+            check_work(ap, mc, max_work, "the settings")
+        except InputError as exc:
+            raise InputError(f"not an mhdp session state: {exc}") from None
+        try:
+            s = cls(ap, log[0][2], mc=mc, random_state=seed, **params)
+        except InputError as exc:
+            raise InputError(f"not an mhdp session state: {exc}") from None
+        if s._fingerprint() != fingerprint:
             raise InputError("this session was made with another model")
-        for entry in log[1:]:
-            if entry[0] == "suggest":
-                s.suggest()
-            elif entry[0] == "observe":
-                s.observe(entry[1], entry[2])
-            else:
-                raise InputError(f"not an mhdp session: unknown entry {entry[0]!r}")
+        for i, entry in enumerate(log[1:], 1):
+            try:
+                if entry[0] == "suggest":
+                    s.suggest()
+                else:
+                    s.observe(entry[1], entry[2])
+            except InputError as exc:
+                raise InputError(f"not an mhdp session state: log[{i}]: {exc}") from None
         return s
 
     def __repr__(self) -> str:

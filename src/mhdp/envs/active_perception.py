@@ -15,6 +15,10 @@ the reward is the base reward minus the prediction loss, ap-gym's normalised
 cross entropy ``-log softmax(logits)[target] / log(C + 1)`` (1 for a blind
 uniform guess, 0 for a sure right one), and ``info`` carries
 ``info["base_reward"]`` and ``info["prediction"] = {"target", "loss"}``.
+The logits must be finite (NaN or infinity is refused with an InputError); a
+predicted probability below the smallest normal double counts as that one
+(:data:`MIN_LOG_PROB`), so the loss is at most about ``708 / log(C + 1)`` and
+every reward is finite.
 """
 
 from __future__ import annotations
@@ -42,13 +46,17 @@ _REWARDS = ("kl", "accuracy")
 _OBSERVATIONS = ("posterior", "raw")
 
 
+#: The smallest log-probability a prediction's loss uses: a probability below the smallest normal double counts
+#: as that one, so that the loss (at most ``-MIN_LOG_PROB / log(C + 1)``) and the reward stay finite.
+MIN_LOG_PROB = math.log(np.finfo(np.float64).tiny)
+
+
 def _log_softmax(x: np.ndarray) -> np.ndarray:
+    """log softmax of finite logits, floored at :data:`MIN_LOG_PROB` (finite for any finite input)."""
     x = np.asarray(x, dtype=np.float64)
-    m = np.max(x)
-    if not np.isfinite(m):
-        m = 0.0
-    z = x - m
-    return z - math.log(np.sum(np.exp(z)))
+    with np.errstate(over="ignore"):
+        z = x - np.max(x)  # <= 0; a gap beyond the float range overflows to -inf, floored below
+    return np.maximum(z - math.log(np.sum(np.exp(z))), MIN_LOG_PROB)
 
 
 def reference_categories(model, dataset: Dataset, reference=None, train_labels=None) -> np.ndarray | None:
@@ -296,9 +304,16 @@ class ActivePerceptionEnv(gym.Env):
         if self.prediction:
             if not isinstance(action, Mapping) or "action" not in action or "prediction" not in action:
                 raise InputError("with prediction=True an action is {'action': int, 'prediction': logits}")
-            pred = np.asarray(action["prediction"], dtype=np.float64)
-            if pred.shape != self.prediction_space.shape or np.isnan(pred).any():
-                raise InputError(f"prediction must be {self.prediction_space.shape[0]} logits without NaN")
+            n = self.prediction_space.shape[0]
+            try:
+                pred = np.asarray(action["prediction"], dtype=np.float64)
+            except (TypeError, ValueError, OverflowError):
+                raise InputError(f"prediction must be {n} finite logits (numbers)") from None
+            if pred.shape != self.prediction_space.shape:
+                raise InputError(f"prediction must be {n} finite logits, got shape {pred.shape}")
+            if not np.isfinite(pred).all():
+                raise InputError(f"prediction must be {n} finite logits: no NaN or infinity (the loss of an infinite "
+                                 "logit is undefined)")
             action = action["action"]
         a = np.asarray(action)
         if a.shape != () or not np.issubdtype(a.dtype, np.integer):
@@ -350,7 +365,8 @@ class ActivePerceptionEnv(gym.Env):
             cost = self._cost(name)
         else:
             mods = self.actions[name]
-            self.session.observe(name, self.dataset.observation(self._j, mods))
+            new = [m for m in mods if m not in self._seen]  # a session observes each modality once
+            self.session.observe(name, self.dataset.observation(self._j, new))
             self._seen.update(mods)
             cost = self._cost(name)
         self._spent += cost
