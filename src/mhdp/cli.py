@@ -619,7 +619,12 @@ def cmd_serve(args):
 
     models = [_load_model(m) for m in args.model]
     mc = dataclasses.replace(DECISION_MC, indifference=args.indifference)
-    serve(ActivePerception(models, settings=_settings(args)), sys.stdin, sys.stdout, mc=mc)
+    infile = sys.stdin
+    if hasattr(infile, "buffer"):  # bytes that are not UTF-8 become U+FFFD: a bad request, not a dead server
+        import io
+
+        infile = io.TextIOWrapper(infile.buffer, encoding="utf-8", errors="replace")
+    serve(ActivePerception(models, settings=_settings(args)), infile, sys.stdout, mc=mc)
     return 0
 
 

@@ -56,7 +56,7 @@ from .active import as_perceiver
 from .decision import DECISION_MC
 from .errors import InputError
 from .labels import TARGETS
-from .session import MAX_SEED, MAX_WORK, Session, check_counts, check_stop, check_work
+from .session import MAX_SEED, MAX_WORK, Session, check_counts, check_stop, check_work, session_work
 
 __all__ = ["serve", "handle", "SessionServer", "OPS", "START_OPTIONS", "MAX_LINE", "MAX_ID", "MAX_SESSIONS"]
 
@@ -168,7 +168,9 @@ class SessionServer:
     settings : RecognitionSettings, optional
     max_work : int or None, default=MAX_WORK
         Most Gibbs sweeps one decision of a session may cost
-        (:func:`mhdp.session.check_work`, checked at ``start``); None: no limit.
+        (:func:`mhdp.session.check_work`, checked at ``start`` and for a
+        resumed ``state`` before anything runs), or the cost of a session on
+        the server's own settings if that is more; None: no limit.
     max_sessions : int, default=MAX_SESSIONS
         Most sessions alive at once.
     **session_defaults
@@ -181,7 +183,10 @@ class SessionServer:
                  **session_defaults):
         self.perceiver = as_perceiver(perceiver, settings=settings)
         self.session_defaults = dict(session_defaults)
-        self.max_work = None if max_work is None else check_int("max_work", max_work, minimum=1)
+        # the server's own sessions are the operator's choice: a request may ask for up to the larger of the two
+        self.max_work = None if max_work is None else max(
+            check_int("max_work", max_work, minimum=1),
+            session_work(self.perceiver, self.session_defaults.get("mc", DECISION_MC)))
         self.max_sessions = check_int("max_sessions", max_sessions, minimum=1)
         self.sessions = {}
 
