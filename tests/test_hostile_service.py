@@ -69,6 +69,8 @@ CASES = [
     ("deeply nested", [], "[" * 100_000, None, "not valid JSON"),
     ("NaN", [], '{"op": "posterior", "id": NaN}', None, "not valid JSON"),
     ("an id of 5,000 digits", [], '{"op": "posterior", "id": 1' + "0" * 5000 + "}", None, "not valid JSON"),
+    ("an id of 4,000 digits", [], '{"op": "posterior", "id": 1' + "0" * 3999 + "}", None,
+     "an integer \"id\" must fit int64, got an integer of 4000 digits"),
     ("an id beyond int64", [], json.dumps({"op": "posterior", "id": 2**63}), None, "an integer \"id\" must fit int64"),
     ("an id below int64", [], json.dumps({"op": "posterior", "id": -2**63 - 1}), None, "must fit int64"),
     ("a long string id", [], json.dumps({"op": "posterior", "id": "x" * (MAX_ID + 1)}), None,
@@ -112,6 +114,11 @@ CASES = [
         {"op": "observe", "id": 1, "action": "m2", "counts": {"m2": c["m2"]}}), 1, "has been taken already"),
     ("observe counts beyond int64", ["start"], lambda m, c: json.dumps(
         {"op": "observe", "id": 1, "action": "m2", "counts": {"m2": [2**64] * 3}}), 1, "add up to more than"),
+    ("a huge unknown key", [], json.dumps({"op": "posterior", "id": 1, "k" * 1_000_000: 1}), 1, "posterior: unknown keys"),
+    ("a huge modality name", [], json.dumps({"op": "start", "id": 1, "observe": {"m" * 1_000_000: [-1]}}), 1,
+     "negative count"),
+    ("a huge action name", ["start"], json.dumps({"op": "observe", "id": 1, "action": "a" * 1_000_000, "counts": {}}), 1,
+     "unknown action 'aaa"),
     ("observe an unknown session", [], '{"op": "observe", "id": 3, "action": "m2", "counts": {}}', 3, "unknown session id 3"),
     ("start an id in use", ["start"], lambda m, c: _start(c), 1, "already in use"),
 ]

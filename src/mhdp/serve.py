@@ -56,7 +56,7 @@ from .active import as_perceiver
 from .decision import DECISION_MC
 from .errors import InputError
 from .labels import TARGETS
-from .session import MAX_SEED, MAX_WORK, Session, check_counts, check_stop, check_work, session_work
+from .session import MAX_SEED, MAX_WORK, Session, _short, check_counts, check_stop, check_work, session_work
 
 __all__ = ["serve", "handle", "SessionServer", "OPS", "START_OPTIONS", "MAX_LINE", "MAX_ID", "MAX_SESSIONS"]
 
@@ -83,10 +83,12 @@ _KEYS = {
 }
 
 
-def _short(x, n: int = 60) -> str:
-    """repr of a client's value, cut to ``n`` characters (an answer never echoes a huge input)."""
-    r = repr(x) if not is_int(x) or abs(x) < 10**40 else f"an integer of {len(str(abs(x)))} digits"
-    return r if len(r) <= n else r[:n] + "..."
+#: Longest error message of an answer (characters): a message quoting a client's huge key or name is cut.
+MAX_ERROR = 1000
+
+
+def _cut(message: str) -> str:
+    return message if len(message) <= MAX_ERROR else message[:MAX_ERROR] + f"... ({len(message):,} characters)"
 
 
 def _check_id(rid):
@@ -118,11 +120,11 @@ def _start_option(key: str, value):
     """A ``start`` option checked for its JSON type (the session checks the rest)."""
     if key == "method":
         if value not in ("greedy", "lazy", "random"):
-            raise InputError(f"start: method must be 'greedy', 'lazy' or 'random', got {value!r}")
+            raise InputError(f"start: method must be 'greedy', 'lazy' or 'random', got {_short(value)}")
         return value
     if key == "target":
         if value not in TARGETS:
-            raise InputError(f"start: target must be one of {', '.join(map(repr, TARGETS))}, got {value!r}")
+            raise InputError(f"start: target must be one of {', '.join(map(repr, TARGETS))}, got {_short(value)}")
         return value
     if value is None:
         if key in ("method", "n_samples", "seed"):
@@ -210,13 +212,13 @@ class SessionServer:
                 raise InputError(f"unknown op {_short(bad_op)}; the ops are {', '.join(OPS)}")
             extra = set(req) - _KEYS[op]
             if extra:
-                raise InputError(f"{op}: unknown keys {sorted(extra)}; allowed: {sorted(_KEYS[op])}")
+                raise InputError(f"{op}: unknown keys {_short(sorted(extra))}; allowed: {sorted(_KEYS[op])}")
             data = getattr(self, "_op_" + op)(rid, req)
             return {"ok": True, "id": rid, "op": op, **data}
         except InputError as exc:
-            return {"ok": False, "id": rid, "op": op, "error": str(exc)}
+            return {"ok": False, "id": rid, "op": op, "error": _cut(str(exc))}
         except Exception as exc:  # a bug must not take every other session down with it
-            return {"ok": False, "id": rid, "op": op, "error": f"internal error: {type(exc).__name__}: {exc}"}
+            return {"ok": False, "id": rid, "op": op, "error": _cut(f"internal error: {type(exc).__name__}: {exc}")}
 
     def _get(self, rid):
         if rid not in self.sessions:
@@ -273,13 +275,13 @@ class SessionServer:
         if not isinstance(action, str):
             raise InputError("observe needs \"action\": the name of the action taken")
         if action not in s.actions:
-            raise InputError(f"unknown action {action!r}; the actions are {list(s.actions)}")
+            raise InputError(f"unknown action {_short(action)}; the actions are {list(s.actions)}")
         if "counts" not in req:
             raise InputError("observe needs \"counts\": {modality: [counts]} for the modalities the action yields")
         obs = check_counts(req["counts"], "counts")
         for m in obs:
             if m not in s.actions[action]:
-                raise InputError(f"counts: action {action!r} yields {list(s.actions[action])}, not modality {m!r}")
+                raise InputError(f"counts: action {action!r} yields {list(s.actions[action])}, not modality {_short(m)}")
         s.observe(action, obs)
         return _state(s)
 

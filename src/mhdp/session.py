@@ -81,6 +81,14 @@ _SETTING_KEYS = tuple(f.name for f in dataclasses.fields(RecognitionSettings))
 _MC_KEYS = tuple(f.name for f in dataclasses.fields(AdaptiveMC))
 
 
+def _short(x, n: int = 60) -> str:
+    """repr of an outside value cut to about ``n`` characters, for messages (never an echo of a huge input)."""
+    if is_int(x) and abs(x) >= 10**40:
+        return f"an integer of {len(str(abs(x)))} digits"
+    r = repr(x)
+    return r if len(r) <= n else r[:n] + f"... ({len(r):,} characters)"
+
+
 def session_work(perceiver, mc) -> int:
     """The Gibbs sweeps one decision of a session may cost: models x recognition draws x sweeps per recognition.
 
@@ -123,13 +131,13 @@ def check_counts(obj, what: str) -> dict:
     out = {}
     for m, v in obj.items():
         if not isinstance(m, str):
-            raise InputError(f"{what}: modality names must be strings, got {m!r}")
+            raise InputError(f"{what}: modality names must be strings, got {_short(m)}")
         if not isinstance(v, list) or not all(is_int(c) for c in v):
-            raise InputError(f"{what}: modality {m!r} must be a list of integer counts")
+            raise InputError(f"{what}: modality {_short(m)} must be a list of integer counts")
         if any(c < 0 for c in v):
-            raise InputError(f"{what}: modality {m!r} has a negative count")
+            raise InputError(f"{what}: modality {_short(m)} has a negative count")
         if sum(v) > _INT64_MAX:
-            raise InputError(f"{what}: modality {m!r}: the counts add up to more than {_INT64_MAX} (int64)")
+            raise InputError(f"{what}: modality {_short(m)}: the counts add up to more than {_INT64_MAX} (int64)")
         out[m] = np.asarray(v, dtype=np.int64)
     return out
 
@@ -142,7 +150,7 @@ def check_stop(value, where: str, complete: bool = False) -> StopRule:
         raise InputError(f"{where} must be an object with the keys {', '.join(_STOP_KEYS)}")
     extra = sorted(map(str, set(value) - set(_STOP_KEYS)))
     if extra:
-        raise InputError(f"{where}: unknown keys {extra}; allowed: {list(_STOP_KEYS)}")
+        raise InputError(f"{where}: unknown keys {_short(extra)}; allowed: {list(_STOP_KEYS)}")
     missing = [k for k in _STOP_KEYS if k not in value] if complete else []
     if missing:
         raise InputError(f"{where}: missing key {missing[0]!r}")
@@ -166,7 +174,7 @@ def _exact_keys(d, keys, where):
         raise InputError(f"{where} must be an object with the keys {', '.join(keys)}")
     extra = sorted(map(str, set(d) - set(keys)))
     if extra:
-        raise InputError(f"{where}: unknown keys {extra}; allowed: {list(keys)}")
+        raise InputError(f"{where}: unknown keys {_short(extra)}; allowed: {list(keys)}")
     missing = [k for k in keys if k not in d]
     if missing:
         raise InputError(f"{where}: missing key {missing[0]!r}")
@@ -242,7 +250,7 @@ def _state_log(log, n_actions) -> list:
             if action is not None or counts is None:
                 raise InputError("log[0] must be the initial observation [\"observe\", null, counts]")
         elif not isinstance(action, str):
-            raise InputError(f"{where}: the action must be a string, got {action!r}")
+            raise InputError(f"{where}: the action must be a string, got {_short(action)}")
         out.append(("observe", action, None if counts is None else check_counts(counts, f"{where} counts")))
     return out
 
@@ -548,7 +556,7 @@ class Session:
         histograms as its start).
         """
         if not isinstance(action, str) or action not in self._ap.actions:
-            raise InputError(f"unknown action {action!r}; the actions are {list(self._ap.actions)}")
+            raise InputError(f"unknown action {_short(action)}; the actions are {list(self._ap.actions)}")
         if action in self.history:
             raise InputError(f"action {action!r} has been taken already")
         if counts is not None and not isinstance(counts, Mapping):
