@@ -4,7 +4,6 @@ Every case is a line (or lines) of requests, the answer expected for the hostile
 must still be answered "ok": true (nothing a client sends stops the other sessions).
 """
 
-import copy
 import io
 import json
 

@@ -212,8 +212,10 @@ OBSERVE_CASES = [
     # (name, [(action, counts modalities or None)] before, the refused (action, modalities), message)
     ("the initial modality's action with its counts", [], ("m1", ["m1"]), "action 'm1' yields only modalities observed already"),
     ("the initial modality's action without counts", [], ("m1", None), "action 'm1' yields only modalities observed already"),
-    ("an action of an observed and a new modality, both counts", [], ("m12", ["m1", "m2"]),
-     "modality 'm1' is observed already"),
+    ("an action of an observed and a new modality, other counts of the observed one", [], ("m12", ["m1*", "m2"]),
+     "modality 'm1' is observed already with other counts"),
+    ("an action of an observed and a new modality, counts of the observed one of another length", [],
+     ("m12", ["m1+", "m2"]), "modality 'm1' is observed already with other counts"),
     ("an action whose modalities an earlier one observed", [("m2", ["m2"])], ("m12", ["m2"]),
      "action 'm12' yields only modalities observed already"),
     ("an action taken twice", [("m2", ["m2"])], ("m2", ["m2"]), "action 'm2' has been taken already"),
@@ -225,6 +227,16 @@ OBSERVE_CASES = [
 ]
 
 
+def _counts(obj, m):
+    """obj's counts of m; "m1*": other counts of m1 (one more in the first bin), "m1+": one bin more."""
+    c = np.asarray(obj[m[:2]])
+    if m.endswith("*"):
+        return c + np.eye(len(c), dtype=c.dtype)[0]
+    if m.endswith("+"):
+        return np.append(c, 0)
+    return c
+
+
 @pytest.mark.parametrize("name, before, refused, message", OBSERVE_CASES, ids=[c[0] for c in OBSERVE_CASES])
 def test_an_observation_is_refused_and_changes_nothing(model, obj, name, before, refused, message):
     s = _session(model, obj)
@@ -232,7 +244,7 @@ def test_an_observation_is_refused_and_changes_nothing(model, obj, name, before,
         s.observe(a, {m: obj[m] for m in mods})
     history, spent, post = list(s.history), s.spent, s.posterior
     action, mods = refused
-    counts = mods if mods is None or isinstance(mods, str) else {m: obj[m] for m in mods}
+    counts = mods if mods is None or isinstance(mods, str) else {m[:2]: _counts(obj, m) for m in mods}
     with pytest.raises(InputError, match=message.replace("[", r"\[").replace("]", r"\]").replace("(", r"\(")):
         s.observe(action, counts)
     assert s.history == history and s.spent == spent
@@ -242,9 +254,13 @@ def test_an_observation_is_refused_and_changes_nothing(model, obj, name, before,
     assert s.history == history + ["m3"]
 
 
-def test_an_action_of_an_observed_and_a_new_modality_takes_the_new_ones_counts(model, obj):
+@pytest.mark.parametrize("given", [["m2"], ["m1", "m2"]], ids=["the new one's counts", "both, the observed one's as before"])
+def test_an_action_of_an_observed_and_a_new_modality_takes_the_new_ones_counts(model, obj, given):
     s = _session(model, obj)
-    s.observe("m12", {"m2": obj["m2"]})
+    s.observe("m12", {m: np.array(obj[m]).tolist() for m in given})
     assert s.history == ["m12"] and set(s.observed_modalities) == {"m1", "m2"} and s.spent == 1.0
     same = Session(model, {"m1": obj["m1"], "m2": obj["m2"]}, settings=RecognitionSettings(n_samples=K), random_state=2)
     np.testing.assert_array_equal(s.posterior, same.posterior)  # the same recognition of {m1, m2}
+    r = Session.from_json(model, s.to_json())
+    assert r.history == ["m12"]
+    np.testing.assert_array_equal(r.posterior, s.posterior)

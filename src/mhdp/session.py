@@ -42,7 +42,7 @@ from typing import Mapping
 
 import numpy as np
 
-from ._validation import check_int, check_random_state, check_real, is_int, is_real, remaining_actions, spawn_seed
+from ._validation import check_int, check_random_state, check_real, is_int, remaining_actions, spawn_seed
 from . import selection as _sel
 from .active import ActivePerception, RecognitionSettings, as_perceiver, object_seed
 from .decision import DECISION_MC, AdaptiveMC
@@ -327,6 +327,14 @@ def _finite_or_none(x):
     return None if x is None or not np.isfinite(x) else float(x)
 
 
+def _same_counts(a, b) -> bool:
+    try:
+        a = np.asarray(a)
+    except (TypeError, ValueError, OverflowError):
+        return False
+    return a.shape == b.shape and bool(np.array_equal(a, b))
+
+
 class Session:
     """Active perception of one object, step by step, driven by the caller (ask / tell).
 
@@ -428,10 +436,12 @@ class Session:
             if not added:
                 raise InputError("a session starts from at least one observed modality with counts")
             self._log.append(["observe", None, {m: np.asarray(c).tolist() for m, c in observed.items()}])
+            self._given = {m: np.asarray(observed[m]) for m in added}  # the counts as given, modality by modality
             initial = list(added)
         else:
             caches = ap.check_caches(cache)
             initial = list(observed)
+            self._given = {}
         self._cache = caches[0]
         self._label_tables = None
         self._pending_obs: Mapping | None = None
@@ -544,16 +554,18 @@ class Session:
 
         Each modality is observed once: an action whose modalities are all
         observed already (at the start or by an earlier action) is refused,
-        and so are counts of an observed modality (give an action yielding an
-        observed and a new modality the new one's counts only). They are
-        refused rather than merged because the session's belief and every
-        gain it ranked were computed on the observation as it was given: the
-        recognitions of the observed sets are kept and reused, and the model's
-        actions are looks at unobserved modalities, so counts added to a seen
-        modality would be a look whose gain was never estimated and would
-        silently change what the earlier steps were conditioned on. A
-        re-sensed view is a new session (or the caller's sum of the two
-        histograms as its start).
+        and so are counts of an observed modality that differ from the counts
+        it was observed with. (An action yielding an observed and a new
+        modality may be given both, as the robot sensed them, when the
+        observed one's counts are those given before: nothing is lost.)
+        Other counts are refused rather than merged because the session's
+        belief and every gain it ranked were computed on the observation as it
+        was given: the recognitions of the observed sets are kept and reused,
+        and the model's actions are looks at unobserved modalities, so counts
+        added to a seen modality would be a look whose gain was never
+        estimated and would silently change what the earlier steps were
+        conditioned on. A re-sensed view is a new session (or the caller's
+        sum of the two histograms as its start).
         """
         if not isinstance(action, str) or action not in self._ap.actions:
             raise InputError(f"unknown action {_short(action)}; the actions are {list(self._ap.actions)}")
@@ -565,10 +577,10 @@ class Session:
         if set(self._ap.actions[action]) <= seen:
             raise InputError(f"action {action!r} yields only modalities observed already "
                              f"({', '.join(self._ap.actions[action])}): each modality is observed once")
-        again = [m for m in counts or {} if m in seen]
-        if again:
-            raise InputError(f"modality {again[0]!r} is observed already: each modality is observed once "
-                             "(its counts are not merged); give the counts of the new modalities only")
+        for m in counts or {}:
+            if m in seen and (m not in self._given or not _same_counts(counts[m], self._given[m])):
+                raise InputError(f"modality {m!r} is observed already with other counts: each modality is observed "
+                                 "once (counts are not merged); give the counts of the new modalities only")
         # every check before the optimizer commits: an error inside it would end it
         if counts is not None:
             extra = [m for m in counts if m not in self._ap.actions[action]]
@@ -581,6 +593,7 @@ class Session:
         new = {m: counts[m] for m in counts or {} if m not in self._cache.observed}
         if new:
             self.model.prepare_observation(new, resample=False)
+        given = {m: np.asarray(c) for m, c in new.items() if m not in seen}
         self._pending_obs = counts
         try:
             if self._engine.done or action not in self._objective.actions:
@@ -592,6 +605,7 @@ class Session:
         self._log.append(["observe", action, None if counts is None else {m: np.asarray(c).tolist() for m, c in counts.items()}])
         self.history.append(action)
         self.spent += self._costs.get(action, 0.0) if self._costs is not None else 1.0
+        self._given.update(given)
 
     # ------------------------------------------------------------ persistence
     def _fingerprint(self) -> str:
