@@ -606,3 +606,12 @@ def test_engine_refuses_impossible_actions():
     assert eng.next_decision() is None and eng.done
     with pytest.raises(InputError, match="has ended"):
         eng.take("b")
+
+
+@pytest.mark.parametrize("bad, match", [
+    (dict(confidence=7.0), "probability"), (dict(confidence=-0.1), "probability"), (dict(confidence="x"), "number"),
+    (dict(gain=float("nan")), "number"), (dict(budget=-1), "budget"), (dict(budget=1.5), "budget"),
+    (dict(time_budget=-2.0), "time_budget"), (dict(time_budget=float("nan")), "time_budget")])
+def test_stop_rule_refuses_bad_values(bad, match):
+    with pytest.raises(InputError, match=match):
+        StopRule(**bad)

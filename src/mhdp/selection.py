@@ -198,6 +198,8 @@ class StopRule:
             v = getattr(self, name)
             if v is not None and (not is_real(v) or math.isnan(v)):
                 raise InputError(f"the stop rule's {name} must be a number, got {v!r}")
+        if self.confidence is not None and not 0.0 <= self.confidence <= 1.0:
+            raise InputError(f"the stop rule's confidence is a probability in [0, 1], got {self.confidence!r}")
 
     def to_dict(self) -> dict:
         """The rule as plain data (JSON-ready)."""
