@@ -51,7 +51,9 @@ def test_fit_info_recognize(model_file, data_dir, object_dir, capsys):
     text = capsys.readouterr().out
     assert "alpha0" in text and "N^m" in text and "m1" in text
     assert main(["recognize", str(model_file), str(object_dir), "--json", "--samples", "200"]) == 0
-    doc = json.loads(capsys.readouterr().out)
+    docs = json.loads(capsys.readouterr().out)  # always a list, one entry per object
+    assert isinstance(docs, list) and len(docs) == 1
+    doc = docs[0]
     assert doc["object"] == "thing" and abs(sum(doc["posterior"]) - 1) < 1e-9
     assert main(["recognize", str(model_file), str(object_dir), "--observed", "m1", "--samples", "200"]) == 0
     assert "from m1" in capsys.readouterr().out
@@ -70,7 +72,7 @@ def test_recognize_and_plan_report_the_same_posterior(model_file, object_dir, ca
     for extra in ([], ["--no-calibrate", "--resamples", "2", "--seed", "3"]):
         opts = ["--observed", "m1", "--samples", "300", "--json", *extra]
         assert main(["recognize", str(model_file), str(object_dir), *opts]) == 0
-        rec = json.loads(capsys.readouterr().out)
+        rec, = json.loads(capsys.readouterr().out)
         assert main(["plan", str(model_file), str(object_dir), *opts]) == 0
         planned = json.loads(capsys.readouterr().out)
         assert rec["posterior"] == planned["posterior"]

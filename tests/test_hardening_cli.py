@@ -136,7 +136,7 @@ def test_concurrent_figures_into_one_folder(tmp_path):
 def test_out_naming_a_file_is_refused(command, tmp_path, capsys):
     f = tmp_path / "file"
     f.write_text("x")
-    refused(capsys, [*command, "--out", str(f), "-q"], "not a directory")
+    refused(capsys, [*command, "-o", str(f), "-q"], "not a directory")
 
 
 # ------------------------------------------------------------ option values

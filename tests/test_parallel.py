@@ -245,12 +245,12 @@ def test_cli_workers_and_ray_reach_the_experiments(monkeypatch, tmp_path):
         monkeypatch.setattr(experiments, name, fake(name))
     monkeypatch.setattr(experiments, "_exp1_report", lambda res: "")
     monkeypatch.setattr(experiments, "_exp2_report", lambda res: "")
-    assert cli.main(["reproduce", "exp2", "--out", str(tmp_path), "--workers", "3", "-q"]) == 0
+    assert cli.main(["reproduce", "exp2", "-o", str(tmp_path), "--workers", "3", "-q"]) == 0
     assert seen["exp2"]["workers"] == 3 and seen["exp2"]["backend"] == "processes"
-    assert cli.main(["reproduce", "exp1", "--data", str(tmp_path), "--out", str(tmp_path), "-q"]) == 0
+    assert cli.main(["reproduce", "exp1", "--data", str(tmp_path), "-o", str(tmp_path), "-q"]) == 0
     assert seen["exp1"]["workers"] == 1 and seen["exp1"]["backend"] == "processes"
     monkeypatch.setattr(_parallel, "cluster", lambda **kw: __import__("contextlib").nullcontext())
-    assert cli.main(["reproduce", "bundled", "--out", str(tmp_path), "--ray=ray://head:10001", "--threads", "2", "-q"]) == 0
+    assert cli.main(["reproduce", "bundled", "-o", str(tmp_path), "--ray=ray://head:10001", "--threads", "2", "-q"]) == 0
     assert seen["bundled"] == {**seen["bundled"], "backend": "ray", "ray_address": "ray://head:10001", "workers": None,
                                "threads": 2}
     args = cli.build_parser().parse_args(["evaluate", "m.npz", "t", "--observed", "m1", "--ray"])

@@ -47,10 +47,19 @@ def is_real(x) -> bool:
     return isinstance(x, (numbers.Real, np.floating, np.integer)) and not isinstance(x, (bool, np.bool_))
 
 
+def shown(value) -> str:
+    """``value`` for a message: numbers plainly (``1.5``, never ``np.float64(1.5)``), other values as ``repr``."""
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and math.isfinite(value):
+        return f"{value:.12g}" if value != int(value) or abs(value) >= 1e15 else repr(value)
+    return repr(value)
+
+
 def check_int(name: str, value, minimum: int | None = 0, maximum: int | None = None) -> int:
     """``value`` as an int in ``[minimum, maximum]``, else :class:`InputError` naming ``name``."""
     if not is_int(value):
-        raise InputError(f"{name} must be an integer, got {value!r}")
+        raise InputError(f"{name} must be an integer, got {shown(value)}")
     v = int(value)
     if minimum is not None and v < minimum:
         raise InputError(f"{name} must be an integer >= {minimum}, got {v}")
@@ -62,26 +71,26 @@ def check_int(name: str, value, minimum: int | None = 0, maximum: int | None = N
 def check_real(name: str, value, minimum: float | None = None, maximum: float | None = None) -> float:
     """``value`` as a finite float in ``[minimum, maximum]``."""
     if not is_real(value):
-        raise InputError(f"{name} must be a number, got {value!r}")
+        raise InputError(f"{name} must be a number, got {shown(value)}")
     v = float(value)
     if not math.isfinite(v):
-        raise InputError(f"{name} must be a finite number, got {value!r}")
+        raise InputError(f"{name} must be a finite number, got {shown(value)}")
     if minimum is not None and v < minimum:
-        raise InputError(f"{name} must be >= {minimum}, got {v!r}")
+        raise InputError(f"{name} must be >= {minimum}, got {shown(v)}")
     if maximum is not None and v > maximum:
-        raise InputError(f"{name} must be <= {maximum:g}, got {v!r}")
+        raise InputError(f"{name} must be <= {maximum:g}, got {shown(v)}")
     return v
 
 
 def check_positive(name: str, value, maximum: float | None = None) -> float:
     """``value`` as a finite float > 0 (and <= ``maximum``)."""
     if not is_real(value):
-        raise InputError(f"{name} must be a positive number, got {value!r}")
+        raise InputError(f"{name} must be a positive number, got {shown(value)}")
     v = float(value)
     if not math.isfinite(v) or v <= 0:
-        raise InputError(f"{name} must be a positive number, got {value!r}")
+        raise InputError(f"{name} must be a positive number, got {shown(value)}")
     if maximum is not None and v > maximum:
-        raise InputError(f"{name} must be at most {maximum:g}, got {value!r}")
+        raise InputError(f"{name} must be at most {maximum:g}, got {shown(value)}")
     return v
 
 

@@ -69,21 +69,23 @@ def _number(what, positive=False, integer=False, maximum=None):
     return parse
 
 
-def _nonneg_int(text):
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
-    return v
+def _int_at_least(minimum: int):
+    """An argparse type: an integer >= ``minimum``, refused with the same message whatever the value."""
+
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if v < minimum:
+            raise argparse.ArgumentTypeError(f"{text!r}: must be an integer >= {minimum}")
+        return v
+
+    return parse
 
 
-def _pos_int(text):
-    v = _nonneg_int(text)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
-    return v
+_nonneg_int = _int_at_least(0)
+_pos_int = _int_at_least(1)
 
 
 def _names(text, what: str) -> list:
@@ -187,20 +189,40 @@ def _one_object_folder(p: Path) -> bool:
 
 
 def _load_new_objects(paths, dims):
-    """Objects for recognize / plan: histogram files, one-object folders, or a folder (dataset) of several objects."""
+    """Objects for recognize / plan: histogram files, one-object folders, or a folder (dataset) of several objects.
+
+    In the order given: the arguments' order, and a dataset folder's own (objects.txt) order inside it; files
+    ``<name>_<modality>.csv`` of one object are one object, where its first file is.
+    """
     from .data import load_dataset, load_objects
 
-    out, single = [], []
+    parts, single = [], []  # parts[i]: the objects of argument i (a dataset folder) or None (files, loaded below)
     for p in map(Path, paths):
         if p.is_dir() and not _one_object_folder(p):
             ds = load_dataset(p, split="test", dims=dims)
-            for j, oid in enumerate(ds.object_ids):
-                out.append((oid, {m: ds.counts[m][j] for m in ds.observed_modalities(j)}))
+            parts.append([(oid, {m: ds.counts[m][j] for m in ds.observed_modalities(j)}) for j, oid in enumerate(ds.object_ids)])
         else:
+            parts.append(None)
             single.append(p)
-    if single:
-        out.extend(load_objects(single, dims=dims))
+    loaded = load_objects(single, dims=dims) if single else []
+    # where each loaded object's first file or folder stands among the arguments
+    first = {}
+    for i, p in enumerate(map(Path, paths)):
+        if parts[i] is None:
+            first.setdefault(p.name if p.is_dir() else p.stem.rsplit("_", 1)[0], i)
+    order = sorted(range(len(loaded)), key=lambda k: (first.get(loaded[k][0], len(paths)), k))
+    by_arg = {}
+    for k in order:
+        by_arg.setdefault(first.get(loaded[k][0], len(paths)), []).append(loaded[k])
+    out = []
+    for i in range(len(paths) + 1):
+        out.extend(parts[i] if i < len(paths) and parts[i] is not None else by_arg.get(i, []))
     return out
+
+
+def _has_labels(labels) -> bool:
+    """Labels that say something: -1 is "no label", so an array of -1 only is no labels at all."""
+    return labels is not None and bool(np.any(np.asarray(labels) >= 0))
 
 
 # ---------------------------------------------------------------- commands
@@ -221,6 +243,7 @@ def cmd_fit(args):
     from .representation import PRESETS, Representation
     from .util import check_output_file
 
+    target = _json_target(args.json)
     outputs = _ensemble_outputs(args.output, args.ensemble)
     for path in outputs:
         check_output_file(path)
@@ -263,6 +286,8 @@ def cmd_fit(args):
                  f"agreement between the models: ARI {np.mean(aris):.3f}. Use them together: mhdp serve "
                  f"{' '.join(str(p) for p in outputs)}, or mhdp plan {outputs[0]} OBJECT --ensemble "
                  f"{','.join(str(p) for p in outputs[1:])}")
+    if target is not None:  # what mhdp info --json says of each file written
+        _emit_json({"models": [{"file": str(path), **_info_doc(model)} for model, path in zip(models, outputs)]}, target)
     return 0
 
 
@@ -304,13 +329,28 @@ def cmd_recognize(args):
     ap = ActivePerception(model, settings=_settings(args))
     # recognised as mhdp plan, mhdp serve and a Session of the same seed recognise the object
     out = [(name, ap.recognize(_pick(model, name, obs, mods), random_state=args.seed)) for name, obs in objs]
-    if target is not None:
-        docs = [{"object": n, "posterior": r.posterior.tolist(), "argmax": r.argmax, "modalities": list(r.modalities)}
-                for n, r in out]
-        _emit_json(docs[0] if len(docs) == 1 else docs, target)
+    table = None
+    if _has_labels(model.training_labels_):  # P(label | observed) = sum_k P(k | observed) P(label | k)
+        from .labels import label_table
+
+        table = label_table(model)
+    if target is not None:  # always a list, one entry per object, in the order given
+        docs = []
+        for n, r in out:
+            doc = {"object": n, "posterior": r.posterior.tolist(), "argmax": r.argmax, "modalities": list(r.modalities)}
+            if table is not None:
+                lp = table.posterior(r)
+                doc.update(labels=table.labels.tolist(), label_posterior=lp.tolist(), label=int(table.labels[np.argmax(lp)]))
+            docs.append(doc)
+        _emit_json(docs, target)
     else:
         for n, r in out:
-            print(_posterior_line(n, r))
+            line = _posterior_line(n, r)
+            if table is not None:
+                lp = table.posterior(r)
+                top = np.argsort(-lp)[:3]
+                line += "; labels " + ", ".join(f"{table.labels[i]}: {lp[i]:.3f}" for i in top)
+            print(line)
     return 0
 
 
@@ -338,7 +378,7 @@ def _info_doc(model) -> dict:
     doc["final_log_joint"] = float(trace[-1]) if len(trace) else None
     doc["n_iter"] = len(trace)
     labels = model.training_labels_
-    if labels is not None:
+    if _has_labels(labels):  # all -1: no labels, as no labels.csv
         from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
 
         from .labels import label_evidence
@@ -401,7 +441,7 @@ def cmd_info(args):
         labs = ""
         if "category_labels" in doc and doc["category_labels"][k]:
             labs = "  labels " + ", ".join(f"{_safe(v)}: {c}" for v, c in list(doc["category_labels"][k].items())[:5])
-        print(f"  category {k}: {len(members)} objects  {' '.join(members[:12])}{' ...' if len(members) > 12 else ''}"
+        print(f"  category {k}: {len(members)} object{'' if len(members) == 1 else 's'}  {' '.join(members[:12])}{' ...' if len(members) > 12 else ''}"
               f"{labs}")
     return 0
 
@@ -547,6 +587,7 @@ def cmd_calibration(args):
     initial = _names(args.observed, "--observed")
     res = information_calibration(model, test, initial, settings=_settings(args), random_state=args.seed,
                                   progress=not args.quiet)
+    res["accuracy_rule"] = "label-posterior" if res["accuracy_before"] is not None else None
     if target is not None:
         _emit_json(res, target)
     if target == "-":
@@ -570,6 +611,9 @@ def cmd_calibration(args):
                     "of the objects")
     if tail:
         print("; ".join(tail))
+    if res["accuracy_before"] is not None:
+        print("label accuracy: the most probable label, sum_k P(k | X) P(label | k), is the object's label (the rule "
+              "of mhdp evaluate --reference label-posterior)")
     print("ratio = realised / predicted: near 1 where the objects follow the model; > 1 the model under-predicts "
           "what an action tells, < 1 it over-predicts")
     return 0
@@ -578,14 +622,19 @@ def cmd_calibration(args):
 def cmd_demo(args):
     from .experiments import demo
 
-    _, text = demo(out=args.out, seed=args.seed, quick=args.quick, progress=not args.quiet, log=None if args.quiet else _log)
-    print(text)
+    target = _json_target(args.json)
+    res, text = demo(out=args.output, seed=args.seed, quick=args.quick, progress=not args.quiet,
+                     log=None if args.quiet else _log)
+    if target is not None:
+        _emit_json(res, target)
+    if target != "-":
+        print(text)
     return 0
 
 
 def cmd_reproduce(args):
     if getattr(args, "experiment", None) is None:
-        raise InputError("say which experiment: mhdp reproduce exp1 --data DIR --out OUT, exp2 --out OUT or bundled --out OUT")
+        raise InputError("say which experiment: mhdp reproduce exp1 --data DIR -o OUT, exp2 -o OUT or bundled -o OUT")
     from ._parallel import cluster
 
     log = None if args.quiet else _log
@@ -597,18 +646,23 @@ def cmd_reproduce(args):
 def _reproduce(args, ex, log):
     from . import experiments
 
+    target = _json_target(args.json)
+    common = dict(seeds=args.seeds, n_samples=args.samples, n_iter=args.iterations, progress=not args.quiet,
+                  random_state=args.seed, log=log, **ex)
     if args.experiment == "exp1":
-        res = experiments.exp1(args.data, args.out, seeds=args.seeds, n_samples=args.samples, n_iter=args.iterations,
-                               sd_repeats=args.sd_repeats, progress=not args.quiet, random_state=args.seed, log=log, **ex)
-        print(experiments._exp1_report(res))
+        res = experiments.exp1(args.data, args.output, sd_repeats=args.sd_repeats, **common)
     elif args.experiment == "exp2":
-        res = experiments.exp2(args.out, seeds=args.seeds, n_samples=args.samples, n_iter=args.iterations,
-                               progress=not args.quiet, random_state=args.seed, log=log, **ex)
-        print(experiments._exp2_report(res))
+        res = experiments.exp2(args.output, **common)
     else:
-        res = experiments.bundled(args.out, seeds=args.seeds, n_samples=args.samples, n_iter=args.iterations,
-                                  progress=not args.quiet, random_state=args.seed, log=log, **ex)
-        print(res["report"])
+        res = experiments.bundled(args.output, **common)
+    if target is not None:
+        _emit_json(res, target)
+    if target != "-":  # a short summary and where the rest is (report.md holds the tables)
+        out = Path(args.output).resolve()
+        figures = list(res.get("figures", {}).values())
+        print(experiments.summary(res))
+        print(f"wrote {out / 'results.json'}, {out / 'report.md'}"
+              + (f" and {len(figures)} figure{'s' if len(figures) != 1 else ''} ({', '.join(figures)})" if figures else ""))
     return 0
 
 
@@ -636,13 +690,17 @@ class _Parser(argparse.ArgumentParser):
         raise _UsageError(f"{cmd + ': ' if cmd else ''}{message} (see mhdp {cmd + ' ' if cmd else ''}--help)")
 
 
-def _add_json(p):
+def _add_json(p, what="the result"):
     p.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE",
-                   help="write JSON to FILE (to standard output when FILE is omitted or '-')")
+                   help=f"write {what} as JSON to FILE (to standard output when FILE is omitted or '-')")
 
 
-def _add_seed(p):
-    p.add_argument("--seed", type=_nonneg_int, default=0, help="random seed (default 0)")
+def _add_quiet(p, what="no progress output or summary on standard error"):
+    p.add_argument("-q", "--quiet", action="store_true", help=what + " (errors and warnings are still shown)")
+
+
+def _add_seed(p, what="random seed (default 0)"):
+    p.add_argument("--seed", type=_nonneg_int, default=0, help=what)
 
 
 def _add_workers(p):
@@ -728,7 +786,8 @@ def _parser_fit(sub):
     f.add_argument("--split", default=None, choices=["training", "test"], help="part of the authors' layout to read (default training)")
     f.add_argument("--layout", default="auto", choices=["auto", "generic", "authors", "objects"],
                    help="data layout (default: detected; ambiguous folders are refused)")
-    f.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
+    _add_json(f, "what was fitted (the files, and mhdp info's description of each model)")
+    _add_quiet(f)
     f.set_defaults(func=cmd_fit)
 
 
@@ -741,6 +800,7 @@ def _parser_recognize_info(sub):
     _add_recognition(r, target=False)
     _add_seed(r)
     _add_json(r)
+    _add_quiet(r, "no notes on standard error")
     r.set_defaults(func=cmd_recognize)
     i = sub.add_parser("info", help="describe a model file", description="Describe a model file.")
     i.add_argument("model", help="model file (.npz)")
@@ -783,6 +843,7 @@ def _parser_plan_evaluate(sub):
     _add_seed(p)
     _add_cost_options(p)
     _add_json(p)
+    _add_quiet(p, "no notes on standard error")
     p.set_defaults(func=cmd_plan)
 
     e = sub.add_parser("evaluate", help="the simulated active-perception protocol on a test set",
@@ -807,7 +868,7 @@ def _parser_plan_evaluate(sub):
                    help="adaptive Monte Carlo: refine each IG only to this standard error (nats) or until its comparison is settled")
     _add_workers(e)
     _add_json(e)
-    e.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _add_quiet(e, "no progress output")
     e.set_defaults(func=cmd_evaluate)
 
     c = sub.add_parser("calibration", help="predicted information gain against what each action really told, on a "
@@ -820,13 +881,13 @@ def _parser_plan_evaluate(sub):
     _add_recognition(c)
     _add_seed(c)
     _add_json(c)
-    c.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _add_quiet(c, "no progress output")
     c.set_defaults(func=cmd_calibration)
 
 
 def _parser_reproduce(sub):
     r = sub.add_parser("reproduce", help="reproduce the paper's experiments (tables, figures, report)",
-                       description="Reproduce the paper's experiments: results.json, report.md and figures in --out.")
+                       description="Reproduce the paper's experiments: results.json, report.md and figures in --output.")
     rs = r.add_subparsers(dest="experiment", metavar="EXPERIMENT")
     specs = [("exp1", "Experiment 1: the real robot data of 17 objects (vision first)", 5, 5000),
              ("exp2", "Experiment 2: synthetic data, 63 objects, 20 modalities (modality 1 first)", 1, 5000),
@@ -837,13 +898,14 @@ def _parser_reproduce(sub):
             e.add_argument("--data", required=True, help="the authors' data folder (holding training/ and test/)")
             e.add_argument("--sd-repeats", type=_number("--sd-repeats", integer=True, positive=True), default=100,
                            help="repeats per K for figure 12 (default 100, at least 2)")
-        e.add_argument("--out", required=True, help="output folder (created if needed)")
+        e.add_argument("-o", "--output", required=True, help="output folder (created if needed)")
         e.add_argument("--seeds", type=_pos_int, default=seeds, help=f"model (and data) seeds (default {seeds})")
         _add_samples(e, samples)
         e.add_argument("--iterations", type=_pos_int, default=200, help="Gibbs sweeps (default 200)")
-        e.add_argument("--seed", type=_nonneg_int, default=0, help="first seed (default 0)")
+        _add_seed(e, "first seed (default 0)")
         _add_workers(e)
-        e.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+        _add_json(e, "results.json's content")
+        _add_quiet(e, "no progress output")
     r.set_defaults(func=cmd_reproduce)
 
 
@@ -859,10 +921,11 @@ def build_parser() -> argparse.ArgumentParser:
     _parser_bof(sub)
     d = sub.add_parser("demo", help="a short Experiment 2 on built-in synthetic data (no data needed)",
                        description="A short Experiment 2 on built-in synthetic data, with figures.")
-    d.add_argument("--out", default="mhdp-demo", help="folder for figures and results (default ./mhdp-demo)")
+    d.add_argument("-o", "--output", default="mhdp-demo", help="folder for figures and results (default ./mhdp-demo)")
     _add_seed(d)
     d.add_argument("--quick", action="store_true", help="an even shorter run (7 objects)")
-    d.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    _add_json(d, "results.json's content")
+    _add_quiet(d, "no progress output")
     d.set_defaults(func=cmd_demo)
     s = sub.add_parser("serve", help="active-perception sessions over JSON lines on stdin/stdout",
                        description="Active-perception sessions for a controller in any language: JSON lines on standard "

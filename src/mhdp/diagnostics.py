@@ -112,7 +112,7 @@ def compare_adaptive_mc(perceiver, test, initial, methods=("greedy", "lazy"), mc
     seed = spawn_seed(rng)
     bar = None
     if progress:
-        from tqdm.auto import tqdm
+        from ._progress import tqdm
 
         bar = tqdm(total=len(idx) * len(methods), desc="adaptive MC vs fixed K", leave=False, disable=None)
     out = {}
@@ -266,7 +266,8 @@ def information_calibration(perceiver, test, initial, *, actions=None, settings:
     rng = check_random_state(random_state)
     idx = list(range(test.n_objects)) if objects is None else [check_int("object", j, minimum=0, maximum=test.n_objects - 1)
                                                                for j in objects]
-    labelled = getattr(model, "training_labels_", None) is not None and test.labels is not None
+    labelled = all(lab is not None and np.any(np.asarray(lab) >= 0)  # all -1: no labels
+                   for lab in (getattr(model, "training_labels_", None), test.labels))
     table = (ap.label_table if ap.label_table is not None else label_table(model)) if (labelled or target == "labels") else None
     pred = {a: [] for a in cand}
     real = {a: [] for a in cand}
@@ -274,7 +275,7 @@ def information_calibration(perceiver, test, initial, *, actions=None, settings:
     before, top = [], []
     bar = None
     if progress:
-        from tqdm.auto import tqdm
+        from ._progress import tqdm
 
         bar = tqdm(total=len(idx), desc="information gain vs realised", leave=False, disable=None)
     try:

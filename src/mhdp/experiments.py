@@ -57,7 +57,7 @@ def _mean_sd(xs):
 
 
 def _bar(total, desc, progress):
-    from tqdm.auto import tqdm
+    from ._progress import tqdm
 
     return tqdm(total=total, desc=desc, leave=False, disable=None if progress else True)
 
@@ -320,6 +320,15 @@ def _stopping_lines(st, n_steps):
     return lines
 
 
+def _items(d) -> str:
+    """``{"v": 100, "as": 80}`` as ``v = 100, as = 80`` (a dict or list is never shown as Python writes it)."""
+    if isinstance(d, dict):
+        return ", ".join(f"{k} = {_items(v)}" for k, v in d.items())
+    if isinstance(d, (list, tuple)):
+        return ", ".join(map(_items, d))
+    return f"{d:.4g}" if isinstance(d, float) else str(d)
+
+
 def _fmt(ms):
     return f"{ms['mean']:.1f} ± {ms['sd']:.1f}"
 
@@ -332,7 +341,7 @@ def _exp1_report(res) -> str:
         "# Experiment 1 (real robot data, 17 objects) — reproduction",
         "",
         f"Settings: {st['seeds']} model seeds, K = {st['n_samples']} samples ({st['n_chains']} chains), {st['n_iter']} Gibbs sweeps, "
-        f"N^m = {st['resample']}, w^m = 1, lambda = {st['lam']}, gamma = {st['gamma']}, alpha0 = {st['alpha0']}.",
+        f"N^m: {_items(st['resample'])}; w^m = 1, lambda = {_items(st['lam'])}, gamma = {_items(st['gamma'])}, alpha0: {_items(st['alpha0'])}.",
         "",
         "## Table 1: objects recognised (argmax category = training twin's), of 17",
         "",
@@ -347,7 +356,7 @@ def _exp1_report(res) -> str:
         "",
         "Mean KL to the final state: " + ", ".join(f"{k}: {v['mean']:.3f}" for k, v in res["mean_kl_after"].items()) + " (figure 6).",
         "",
-        f"Categories found: {res['n_categories_per_seed']} (objects' argmax categories per seed).",
+        f"Categories found: {_items(res['n_categories_per_seed'])} (objects' argmax categories per seed).",
         "",
         "## Figure 9: mean KL to the final state per step",
         "",
@@ -474,11 +483,11 @@ def _exp2_report(res) -> str:
         "# Experiment 2 (synthetic data) — reproduction",
         "",
         f"Settings: {st['seeds']} data/model seeds, {len(st['objects'])} objects, K = {st['n_samples']}, {st['n_iter']} sweeps, "
-        f"{st['n_bins']} bins per modality (the paper does not say), lambda = {st['lam']}, gamma = {st['gamma']}, alpha0 = {st['alpha0']}.",
+        f"{st['n_bins']} bins per modality (the paper does not say), lambda = {_items(st['lam'])}, gamma = {_items(st['gamma'])}, alpha0: {_items(st['alpha0'])}.",
         "",
         "| | paper | ours |",
         "|---|---|---|",
-        f"| categories formed | 14 | {res['n_categories_per_seed']} |",
+        f"| categories formed | 14 | {_items(res['n_categories_per_seed'])} |",
     ]
     if "lazy" in ige:
         lines.append(f"| IG evaluations, lazy greedy (per object, L = 1..19) | 71.7 (SD 5.2) | {ige['lazy']['mean']:.1f} (SD {ige['lazy']['sd']:.1f}) |")
@@ -533,7 +542,8 @@ def bundled(out, seeds: int = 3, n_samples: int = 2000, n_iter: int = 200, progr
     for s in range(seeds):
         seed = random_state + s
         data = bundled_actions(random_state=seed)
-        _say(log, f"[bundled] seed {seed}: fitting {data.n_objects} objects, actions {data.actions}")
+        _say(log, f"[bundled] seed {seed}: fitting {data.n_objects} objects, actions "
+                  + "; ".join(f"{a} = {'+'.join(v)}" for a, v in data.actions.items()))
         model = MHDP.paper(n_iter=n_iter, random_state=seed).fit(data, progress=progress)
         rec = {"seed": seed, "n_categories": model.n_categories_}
         for rule in rules:
@@ -570,6 +580,28 @@ def bundled(out, seeds: int = 3, n_samples: int = 2000, n_iter: int = 200, progr
 # ---------------------------------------------------------------------------
 # Demo and CLI
 # ---------------------------------------------------------------------------
+
+
+def summary(res) -> str:
+    """A few lines for a terminal: the headline numbers of a reproduction (its report.md has the rest)."""
+    exp = res.get("experiment")
+    lines = []
+    if exp == "exp1":
+        r, p = res["recognized"], PAPER_EXP1["recognized"]
+        lines.append("objects recognised of 17, v only / +IG.min / +IG.mid / +IG.max / full: "
+                     + " / ".join(f"{r[k]['mean']:.1f}" for k in _KEYS) + "  (paper: " + " / ".join(str(p[k]) for k in _KEYS) + ")")
+        lines.append(f"categories per seed: {_items(res['n_categories_per_seed'])}")
+    elif exp == "exp2":
+        ige = res["ig_evaluations"]
+        lines.append(f"categories formed: {_items(res['n_categories_per_seed'])} (paper 14); ARI on pure objects "
+                     f"{res['ari_pure']['mean']:.3f}")
+        if "lazy" in ige and "greedy" in ige:
+            lines.append(f"IG evaluations per object: lazy greedy {ige['lazy']['mean']:.1f}, greedy {ige['greedy']['mean']:.0f} "
+                         "(paper 71.7 and 190)")
+    elif exp == "bundled":
+        lines.append("KL after one action, joint / sum / max: "
+                     + " / ".join(f"{res['kl_curves'][r][1]:.3f}" for r in ("joint", "sum", "max")))
+    return "\n".join(lines)
 
 
 def demo(out="mhdp-demo", seed: int = 0, quick: bool = False, progress: bool = True, log=None) -> tuple:

@@ -674,7 +674,7 @@ class MHDP(ClusterMixin, BaseEstimator):
 
         bar = None
         if cfg.progress:
-            from tqdm.auto import tqdm
+            from ._progress import tqdm
 
             bar = tqdm(total=cfg.n_chains * cfg.n_iter, desc=f"Gibbs sweeps ({cfg.n_chains} chains)", unit="sweep",
                        leave=False, disable=None)
@@ -717,7 +717,7 @@ class MHDP(ClusterMixin, BaseEstimator):
                 out[:done] = part
         bar = None
         if cfg.progress and tick is None:
-            from tqdm.auto import tqdm
+            from ._progress import tqdm
 
             bar = tqdm(total=cfg.n_iter, initial=done, desc="Gibbs sweeps", unit="sweep", leave=False, disable=None)
         try:

@@ -99,12 +99,17 @@ def reference_categories(model, test, reference="auto", *, train_labels=None) ->
         train_labels = getattr(model, "training_labels_", None)
     elif np.shape(train_labels) != (len(model.object_ids_),) or not np.issubdtype(np.asarray(train_labels).dtype, np.integer):
         raise InputError(f"train_labels must hold one integer label per training object ({len(model.object_ids_)})")
-    has_labels = train_labels is not None and test.labels is not None
+    # -1 is "no label": labels that are all -1 are no labels at all (as no labels.csv)
+    if train_labels is not None and not np.any(np.asarray(train_labels) >= 0):
+        train_labels = None
+    test_labels = test.labels if test.labels is not None and np.any(np.asarray(test.labels) >= 0) else None
+    has_labels = train_labels is not None and test_labels is not None
     ids = list(model.object_ids_)
     if reference in ("labels", "label-posterior") or (reference == "auto" and has_labels):
         if not has_labels:
             side = "the model's training data" if train_labels is None else "the test data"
-            raise InputError(f"reference {reference!r} needs labels on both sides, and {side} has none (labels.csv)")
+            raise InputError(f"reference {reference!r} needs labels on both sides, and {side} has none "
+                             "(no labels.csv, or every label -1)")
         if reference == "label-posterior":
             values = label_table(model, np.asarray(train_labels)).labels
             pos = {int(v): i for i, v in enumerate(values)}
@@ -221,6 +226,7 @@ class EvaluationResult:
         ens = f"; an ensemble of {self.n_models} models (scored on the first)" if self.n_models > 1 else ""
         lines = [f"initial {','.join(self.initial)}; {len(self.objects)} objects; K = {self.n_samples}; seeds {self.seeds}; "
                  f"reference: {self.reference_rule}{ens}"]
+        lines.append(f"acc@: {ACCURACY_RULES.get(self.reference_rule, self.reference_rule)}")
         n_steps = len(self.candidates) + 1
         lines.append("method    " + "".join(f"  KL@{s:<3d}" for s in range(n_steps)) + "   acc@0  acc@1  acc@end  IG evals (sd)")
         for m in self.methods:
@@ -242,6 +248,17 @@ class EvaluationResult:
                     lines.append(f"  {rule} {thr:>5s}: {r['actions_saved']:.2f} actions saved{extra}, KL {r['kl']:.3f}, "
                                  f"accuracy {r['accuracy']:.2f}")
         return "\n".join(lines)
+
+
+#: What counts as correct under each reference rule (the line that names it in :meth:`EvaluationResult.to_text`).
+ACCURACY_RULES = {
+    "labels": "the top category is the category holding most training objects of the object's label (reference "
+              "labels; mhdp calibration scores the most probable label instead: --reference label-posterior)",
+    "label-posterior": "the most probable label, sum_k P(k | X) P(label | k), is the object's label (reference "
+                       "label-posterior, the rule of mhdp calibration)",
+    "twins": "the top category is the category of the training object of the same id (reference twins)",
+    "given": "the top category is the given reference category",
+}
 
 
 def _strict(x):
@@ -421,7 +438,7 @@ def evaluate(perceiver, test, initial: Sequence[str], methods: Sequence[str] = (
     tasks = [(s * len(idx) + oi, oi, int(ref[j]), object_seeds[s][oi], s == 0) for s in range(seeds) for oi, j in enumerate(idx)]
     bar = None
     if progress:
-        from tqdm.auto import tqdm
+        from ._progress import tqdm
 
         bar = tqdm(total=len(tasks), desc="evaluate", unit="object", leave=False, disable=None)
     t0 = _time.perf_counter()
