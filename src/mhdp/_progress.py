@@ -43,7 +43,8 @@ class LogLines:
         of = f"/{self.total}" if self.total is not None else ""
         tail = f", {self.postfix}" if self.postfix else ""
         state = "done" if done else "in progress"
-        print(f"mhdp: {self.desc}: {self.n}{of} {self.unit}s, {time.monotonic() - self.t0:.0f} s, {state}{tail}",
+        unit = "" if self.unit in ("it", "", None) else f" {self.unit}{'' if self.n == 1 else 's'}"
+        print(f"mhdp: {self.desc}: {self.n}{of}{unit}, {time.monotonic() - self.t0:.0f} s, {state}{tail}",
               file=out, flush=True)
         self.lines += 1
 

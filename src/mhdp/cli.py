@@ -666,6 +666,22 @@ def _reproduce(args, ex, log):
     return 0
 
 
+def cmd_report(args):
+    from .data import load_dataset
+    from .report import _check_target, report
+
+    _check_target(args.output)
+    model = _load_model(args.model)
+    test = None if args.testdata is None else load_dataset(args.testdata, split="test", dims=model.dims_)
+    initial = None if args.observed is None else _names(args.observed, "--observed")
+    doc = report(model, args.output, test, initial=initial, obj=args.object, settings=_settings(args),
+                 random_state=args.seed, progress=not args.quiet, model_name=Path(args.model).name)
+    if not args.quiet:
+        _log(f"wrote {doc['page']} and {len(doc['figures'])} figure{'' if len(doc['figures']) == 1 else 's'} "
+             f"({', '.join(Path(p).name for p in doc['figures'].values())})")
+    return 0
+
+
 def cmd_serve(args):
     from .active import ActivePerception
     from .decision import DECISION_MC
@@ -909,6 +925,28 @@ def _parser_reproduce(sub):
     r.set_defaults(func=cmd_reproduce)
 
 
+def _parser_report(sub):
+    r = sub.add_parser("report", help="figures of a model (and of a test set) in one Markdown page",
+                       description="PNG figures of a model and one Markdown page, DIR/report.md, linking them: its "
+                                   "categories against the training labels (when it has labels) and, with a test set, "
+                                   "the information gain of each action for one test object, the calibration of the "
+                                   "predicted gain against what each action told, and the KL curves of greedy and "
+                                   "random selection. The folder is written whole or not at all.")
+    r.add_argument("model", help="model file (.npz)")
+    r.add_argument("testdata", nargs="?", default=None, help="held-out test dataset directory (optional)")
+    r.add_argument("-o", "--output", required=True, help="folder to create (must not exist, or be empty)")
+    r.add_argument("--observed", default=None, metavar="MODS",
+                   help="modalities observed first (comma list: v or v,h; default: the model's first modality)")
+    r.add_argument("--object", default=None, metavar="ID",
+                   help="the test object whose information gain is drawn (default: the first with the observed modalities)")
+    _add_samples(r, 1000)
+    r.add_argument("--calibrate", action=argparse.BooleanOptionalAction, default=True,
+                   help="calibrated information gain (default); --no-calibrate is the paper's estimator")
+    _add_seed(r)
+    _add_quiet(r, "no progress output or summary")
+    r.set_defaults(func=cmd_report, resamples=1)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="mhdp", description="Multimodal Hierarchical Dirichlet Process: categorisation, "
                                 "recognition and active perception.")
@@ -919,6 +957,7 @@ def build_parser() -> argparse.ArgumentParser:
     _parser_plan_evaluate(sub)
     _parser_reproduce(sub)
     _parser_bof(sub)
+    _parser_report(sub)
     d = sub.add_parser("demo", help="a short Experiment 2 on built-in synthetic data (no data needed)",
                        description="A short Experiment 2 on built-in synthetic data, with figures.")
     d.add_argument("-o", "--output", default="mhdp-demo", help="folder for figures and results (default ./mhdp-demo)")

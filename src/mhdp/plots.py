@@ -18,6 +18,9 @@ __all__ = [
     "posterior_steps",
     "ig_steps",
     "ig_sd_vs_k",
+    "confusion",
+    "ig_bars",
+    "calibration",
 ]
 
 
@@ -170,4 +173,70 @@ def ig_sd_vs_k(ks, sds: Mapping[str, Sequence[float]], path, title="SD of the IG
     ax.legend(fontsize=7)
     ax.grid(alpha=0.3)
     ax.set_title(title)
+    return _save(fig, path)
+
+
+def confusion(counts, rows: Sequence, cols: Sequence, path, title="Training objects: category against label",
+              xlabel="label", ylabel="category"):
+    """A table of counts (rows x columns) as a heat map with the counts written in the cells."""
+    plt = _plt()
+    counts = np.asarray(counts)
+    fig, ax = plt.subplots(figsize=(max(4, 0.45 * len(cols) + 2), max(3, 0.35 * len(rows) + 1.5)))
+    im = ax.imshow(counts, aspect="auto", cmap="Blues", interpolation="nearest", vmin=0)
+    ax.set_xticks(range(len(cols)))
+    ax.set_xticklabels([str(c) for c in cols], fontsize=7, rotation=90 if len(cols) > 12 else 0)
+    ax.set_yticks(range(len(rows)))
+    ax.set_yticklabels([str(r) for r in rows], fontsize=7)
+    if counts.size <= 900:
+        top = counts.max() if counts.size else 0
+        for (i, j), v in np.ndenumerate(counts):
+            if v:
+                ax.text(j, i, str(int(v)), ha="center", va="center", fontsize=6,
+                        color="white" if v > 0.6 * top else "black")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    fig.colorbar(im, ax=ax, fraction=0.04)
+    ax.set_title(title)
+    return _save(fig, path)
+
+
+def ig_bars(values: Mapping[str, float], path, stderr: Mapping[str, float] | None = None,
+            title="Information gain of each action"):
+    """One bar per action (highest first), with +-1 standard error."""
+    plt = _plt()
+    names = sorted(values, key=lambda a: -values[a])
+    fig, ax = plt.subplots(figsize=(max(4, 0.5 * len(names) + 2), 3.5))
+    err = None if stderr is None else [stderr.get(a, 0.0) for a in names]
+    ax.bar(range(len(names)), [values[a] for a in names], yerr=err, color="C0", capsize=3)
+    ax.set_xticks(range(len(names)))
+    ax.set_xticklabels(names, rotation=90 if len(names) > 10 else 0)
+    ax.set_ylabel("IG [nats]")
+    ax.set_title(title)
+    ax.grid(alpha=0.3, axis="y")
+    return _save(fig, path)
+
+
+def calibration(predicted: Mapping[str, float], realised: Mapping[str, float], path,
+                predicted_se: Mapping[str, float] | None = None, realised_se: Mapping[str, float] | None = None,
+                title="Predicted information gain against what each action told"):
+    """Per action: mean predicted IG (x) against mean realised KL (y), with the diagonal."""
+    plt = _plt()
+    names = [a for a in predicted if predicted[a] is not None and realised.get(a) is not None]
+    x = np.array([predicted[a] for a in names], dtype=float)
+    y = np.array([realised[a] for a in names], dtype=float)
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    xe = None if predicted_se is None else [predicted_se.get(a) or 0.0 for a in names]
+    ye = None if realised_se is None else [realised_se.get(a) or 0.0 for a in names]
+    ax.errorbar(x, y, xerr=xe, yerr=ye, fmt="o", color="C0", capsize=3)
+    for a, xi, yi in zip(names, x, y):
+        ax.annotate(a, (xi, yi), textcoords="offset points", xytext=(4, 4), fontsize=7)
+    top = float(max(x.max() if x.size else 1.0, y.max() if y.size else 1.0, 1e-9)) * 1.1
+    ax.plot([0, top], [0, top], color="grey", linestyle=":", label="realised = predicted")
+    ax.set_xlim(0, top)
+    ax.set_ylim(0, top)
+    ax.set_xlabel("predicted IG [nats]")
+    ax.set_ylabel("realised KL [nats]")
+    ax.set_title(title, fontsize=9)
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
     return _save(fig, path)
