@@ -497,7 +497,8 @@ def cmd_plan(args):
     models = _models(args, model)
     objs = _load_new_objects(args.objects, model.dims_)
     if len(objs) != 1:
-        raise InputError(f"plan takes one object; the files hold {len(objs)}: {[_safe(n) for n, _ in objs][:5]}")
+        raise InputError(f"plan takes one object; the files hold {len(objs)}: "
+                         f"{', '.join(_safe(n) for n, _ in objs[:5])}{', ...' if len(objs) > 5 else ''}")
     name, obs = objs[0]
     observed = _names(args.observed, "--observed")
     obs = _pick(model, name, obs, observed)
@@ -701,6 +702,10 @@ class _UsageError(InputError):
 
 
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs):  # one name per option: no abbreviation stands for a longer one
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
+
     def error(self, message):  # argparse prints the usage and exits; one line and status 2 instead
         cmd = self.prog.split(" ", 1)[1] if " " in self.prog else ""
         raise _UsageError(f"{cmd + ': ' if cmd else ''}{message} (see mhdp {cmd + ' ' if cmd else ''}--help)")
