@@ -5,7 +5,13 @@ module). Every error about the user's input is printed as one line,
 ``mhdp: error: ...``, with exit status 2 and no traceback; checks that can be
 made before a long computation (output paths, option values) are made first.
 ``--json [FILE]`` means the same everywhere: JSON to FILE, or to standard
-output when no file (or ``-``) is given. ``--seed`` defaults to 0 everywhere.
+output when no file (or ``-``) is given; its floats are the computed values at
+full precision (the shortest text that reads back as the same double: a value
+like 0.09449999999999999 is that double, not noise), and only the text output
+rounds. ``--seed`` defaults to 0 everywhere; ``-o/--output`` names what a
+command writes and ``-q`` silences its progress and notes. Away from a
+terminal, progress is a line on standard error every few seconds
+(:mod:`mhdp._progress`).
 """
 
 from __future__ import annotations
@@ -173,6 +179,11 @@ def _emit_json(doc, target) -> None:
         atomic_write_text(target, text + "\n")
 
 
+def _n(n, word: str, plural: str | None = None) -> str:
+    """``1 object``, ``3 objects``: a count and its noun."""
+    return f"{n} {word if n == 1 else plural or word + 's'}"
+
+
 def _log(msg) -> None:
     print(msg, file=sys.stderr, flush=True)
 
@@ -269,8 +280,9 @@ def cmd_fit(args):
         model.save(path)
     if not args.quiet:
         for model, path in zip(models, outputs):
-            _log(f"fitted {ds.n_objects} objects, {len(ds.modalities)} modalities ({', '.join(ds.modalities)}): "
-                 f"{model.n_categories_} categories, {model.n_tables_} tables; wrote {path}")
+            _log(f"fitted {_n(ds.n_objects, 'object')}, {_n(len(ds.modalities), 'modality', 'modalities')} "
+                 f"({', '.join(map(_safe, ds.modalities))}): {_n(model.n_categories_, 'category', 'categories')}, "
+                 f"{_n(model.n_tables_, 'table')}; wrote {path}")
             said = model.representation_.describe()
             if said:
                 _log(f"representation {args.representation}: {_safe(said)}")
@@ -411,7 +423,8 @@ def cmd_info(args):
     if target is not None:
         _emit_json(doc, target)
         return 0
-    print(f"{model.n_categories_} categories over {len(model.object_ids_)} training objects")
+    print(f"{_n(model.n_categories_, 'category', 'categories')} over "
+          f"{_n(len(model.object_ids_), 'training object')}")
     print("modality  bins  weight  alpha0  resampled to  balanced to  N^m (IG)  variables  temper")
     bal, var, temper = model.balance_, model.variables_, model.temper_
     for m in model.modalities_:
@@ -597,8 +610,8 @@ def cmd_calibration(args):
     def num(x, fmt="{:.3f}"):
         return "-" if x is None else fmt.format(x)
 
-    print(f"information gain about the {res['target']} against what each action told, {len(res['objects'])} test "
-          f"objects, from {'+'.join(map(_safe, res['initial']))}:")
+    print(f"information gain about the {res['target']} against what each action told, "
+          f"{_n(len(res['objects']), 'test object')}, from {'+'.join(map(_safe, res['initial']))}:")
     print(f"  {'action':<12s} {'objects':>7s}  {'predicted (SE)':>16s}  {'realised (SE)':>16s}  {'ratio':>6s}  label accuracy after")
     for a, v in res["actions"].items():
         print(f"  {_safe(a):<12s} {v['n']:7d}  {num(v['predicted']):>7s} ({num(v['predicted_se'])})  "
