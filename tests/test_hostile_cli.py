@@ -246,13 +246,17 @@ def test_evaluate_and_calibration_agree_on_the_same_rule(folders, capsys):
     assert abs(ev["random"]["accuracy"][0] - cal["accuracy_before"]) <= 0.13  # at most one object of eight
 
 
-@pytest.mark.parametrize("with_test, figures", [
-    (True, {"categories_labels.png", "information_gain.png", "calibration.png", "curves.png"}),
-    (False, {"categories_labels.png"}),
+ALL_FIGURES = {"categories_labels.png", "information_gain.png", "calibration.png", "curves.png"}
+
+
+@pytest.mark.parametrize("test, figures, scored", [
+    ("plain", ALL_FIGURES, True),            # test objects with labels: accuracy beside the KL
+    ("few", ALL_FIGURES, False),             # no labels, ids no training object has: the KL only
+    (None, {"categories_labels.png"}, False),  # the model alone
 ])
-def test_report_writes_linked_pngs(folders, with_test, figures, tmp_path, capsys):
+def test_report_writes_linked_pngs(folders, test, figures, scored, tmp_path, capsys):
     out = tmp_path / "rep"
-    argv = ["report", str(folders["models"]["plain"]), *([str(folders["plain"])] if with_test else []), "-o", str(out),
+    argv = ["report", str(folders["models"]["plain"]), *([str(folders[test])] if test else []), "-o", str(out),
             "--samples", "50", "-q"]
     assert main(argv) == 0
     assert {p.name for p in out.iterdir()} == figures | {"report.md"}
@@ -260,6 +264,7 @@ def test_report_writes_linked_pngs(folders, with_test, figures, tmp_path, capsys
     for f in figures:
         assert (out / f).read_bytes()[:8] == PNG and (out / f).stat().st_size > 2000
         assert f"]({f})" in page
+    assert ("acc@0" in page) == scored
     assert "['" not in page and "{'" not in page and "np." not in page  # no Python lists or dicts in the cells
     assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
 
@@ -368,3 +373,23 @@ def test_every_new_option_has_help():
 
 def test_cli_reads_no_abbreviation():
     assert isinstance(build_parser(), cli._Parser) and not build_parser().allow_abbrev
+
+
+@pytest.mark.parametrize("figure, error", [("confusion", OSError), ("kl_curves", RuntimeError), ("ig_bars", KeyboardInterrupt)])
+def test_report_is_written_whole_or_not_at_all(folders, figure, error, monkeypatch, tmp_path):
+    from mhdp import plots
+
+    def broken(*a, **kw):
+        raise error("disk full")
+
+    monkeypatch.setattr(plots, figure, broken)
+    out = tmp_path / "rep"
+    argv = ["report", str(folders["models"]["plain"]), str(folders["few"]), "-o", str(out), "--samples", "50", "-q"]
+    if error is OSError:
+        assert main(argv) == 2  # one line, as every refusal
+    elif error is KeyboardInterrupt:
+        assert main(argv) == 130
+    else:
+        with pytest.raises(error):
+            main(argv)
+    assert list(tmp_path.iterdir()) == []  # no folder, no temporary left
