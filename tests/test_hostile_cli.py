@@ -111,6 +111,8 @@ def test_one_message_per_bad_flag(argv, message, capsys):
     ("check_positive", (np.float64(7.25), 5), "got 7.25"),
     ("check_int", (np.float64(1.5),), "got 1.5"),
     ("check_int", (np.int64(-4), 0), "got -4"),
+    ("check_positive", (1e9, 1e6), "at most 1e+06, got 1000000000"),
+    ("check_real", (np.float64(3.0), 0, 2), "got 3"),
 ])
 def test_numbers_are_shown_plainly(check, args, shown):
     from mhdp import _validation

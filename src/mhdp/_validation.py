@@ -51,8 +51,8 @@ def shown(value) -> str:
     """``value`` for a message: numbers plainly (``1.5``, never ``np.float64(1.5)``), other values as ``repr``."""
     if isinstance(value, np.generic):
         value = value.item()
-    if isinstance(value, float) and math.isfinite(value):
-        return f"{value:.12g}" if value != int(value) or abs(value) >= 1e15 else repr(value)
+    if isinstance(value, float):
+        return f"{value:.12g}"  # 1.5, 2, 1e+09, nan, inf
     return repr(value)
 
 
@@ -76,7 +76,7 @@ def check_real(name: str, value, minimum: float | None = None, maximum: float | 
     if not math.isfinite(v):
         raise InputError(f"{name} must be a finite number, got {shown(value)}")
     if minimum is not None and v < minimum:
-        raise InputError(f"{name} must be >= {minimum}, got {shown(v)}")
+        raise InputError(f"{name} must be >= {shown(minimum)}, got {shown(v)}")
     if maximum is not None and v > maximum:
         raise InputError(f"{name} must be <= {maximum:g}, got {shown(v)}")
     return v
