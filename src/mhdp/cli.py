@@ -5,7 +5,13 @@ module). Every error about the user's input is printed as one line,
 ``mhdp: error: ...``, with exit status 2 and no traceback; checks that can be
 made before a long computation (output paths, option values) are made first.
 ``--json [FILE]`` means the same everywhere: JSON to FILE, or to standard
-output when no file (or ``-``) is given. ``--seed`` defaults to 0 everywhere.
+output when no file (or ``-``) is given; its floats are the computed values at
+full precision (the shortest text that reads back as the same double: a value
+like 0.09449999999999999 is that double, not noise), and only the text output
+rounds. ``--seed`` defaults to 0 everywhere; ``-o/--output`` names what a
+command writes and ``-q`` silences its progress and notes. Away from a
+terminal, progress is a line on standard error every few seconds
+(:mod:`mhdp._progress`).
 """
 
 from __future__ import annotations
@@ -69,21 +75,23 @@ def _number(what, positive=False, integer=False, maximum=None):
     return parse
 
 
-def _nonneg_int(text):
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 0")
-    return v
+def _int_at_least(minimum: int):
+    """An argparse type: an integer >= ``minimum``, refused with the same message whatever the value."""
+
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if v < minimum:
+            raise argparse.ArgumentTypeError(f"{text!r}: must be an integer >= {minimum}")
+        return v
+
+    return parse
 
 
-def _pos_int(text):
-    v = _nonneg_int(text)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"{text!r} must be >= 1")
-    return v
+_nonneg_int = _int_at_least(0)
+_pos_int = _int_at_least(1)
 
 
 def _names(text, what: str) -> list:
@@ -171,6 +179,11 @@ def _emit_json(doc, target) -> None:
         atomic_write_text(target, text + "\n")
 
 
+def _n(n, word: str, plural: str | None = None) -> str:
+    """``1 object``, ``3 objects``: a count and its noun."""
+    return f"{n} {word if n == 1 else plural or word + 's'}"
+
+
 def _log(msg) -> None:
     print(msg, file=sys.stderr, flush=True)
 
@@ -188,20 +201,40 @@ def _one_object_folder(p: Path) -> bool:
 
 def _load_new_objects(paths, dims, layout="auto"):
     """Objects for recognize / plan: histogram files, one-object folders, or a folder (dataset) of several objects
-    (any folder when ``layout`` is given)."""
+    (any folder when ``layout`` is given).
+
+    In the order given: the arguments' order, and a dataset folder's own (objects.txt) order inside it; files
+    ``<name>_<modality>.csv`` of one object are one object, where its first file is.
+    """
     from .data import load_dataset, load_objects
 
-    out, single = [], []
+    parts, single = [], []  # parts[i]: the objects of argument i (a dataset folder) or None (files, loaded below)
     for p in map(Path, paths):
         if p.is_dir() and (layout != "auto" or not _one_object_folder(p)):
             ds = load_dataset(p, split="test", dims=dims, layout=layout)
-            for j, oid in enumerate(ds.object_ids):
-                out.append((oid, {m: ds.counts[m][j] for m in ds.observed_modalities(j)}))
+            parts.append([(oid, {m: ds.counts[m][j] for m in ds.observed_modalities(j)}) for j, oid in enumerate(ds.object_ids)])
         else:
+            parts.append(None)
             single.append(p)
-    if single:
-        out.extend(load_objects(single, dims=dims))
+    loaded = load_objects(single, dims=dims) if single else []
+    # where each loaded object's first file or folder stands among the arguments
+    first = {}
+    for i, p in enumerate(map(Path, paths)):
+        if parts[i] is None:
+            first.setdefault(p.name if p.is_dir() else p.stem.rsplit("_", 1)[0], i)
+    order = sorted(range(len(loaded)), key=lambda k: (first.get(loaded[k][0], len(paths)), k))
+    by_arg = {}
+    for k in order:
+        by_arg.setdefault(first.get(loaded[k][0], len(paths)), []).append(loaded[k])
+    out = []
+    for i in range(len(paths) + 1):
+        out.extend(parts[i] if i < len(paths) and parts[i] is not None else by_arg.get(i, []))
     return out
+
+
+def _has_labels(labels) -> bool:
+    """Labels that say something: -1 is "no label", so an array of -1 only is no labels at all."""
+    return labels is not None and bool(np.any(np.asarray(labels) >= 0))
 
 
 # ---------------------------------------------------------------- commands
@@ -222,6 +255,7 @@ def cmd_fit(args):
     from .representation import PRESETS, Representation
     from .util import check_output_file
 
+    target = _json_target(args.json)
     outputs = _ensemble_outputs(args.output, args.ensemble)
     for path in outputs:
         check_output_file(path)
@@ -251,8 +285,9 @@ def cmd_fit(args):
     write_files_atomically(files)
     if not args.quiet:
         for model, path in zip(models, outputs):
-            _log(f"fitted {ds.n_objects} objects, {len(ds.modalities)} modalities ({', '.join(ds.modalities)}): "
-                 f"{model.n_categories_} categories, {model.n_tables_} tables; wrote {path}")
+            _log(f"fitted {_n(ds.n_objects, 'object')}, {_n(len(ds.modalities), 'modality', 'modalities')} "
+                 f"({', '.join(map(_safe, ds.modalities))}): {_n(model.n_categories_, 'category', 'categories')}, "
+                 f"{_n(model.n_tables_, 'table')}; wrote {path}")
             said = model.representation_.describe()
             if said:
                 _log(f"representation {args.representation}: {_safe(said)}")
@@ -268,6 +303,8 @@ def cmd_fit(args):
                  f"agreement between the models: ARI {np.mean(aris):.3f}. Use them together: mhdp serve "
                  f"{' '.join(str(p) for p in outputs)}, or mhdp plan {outputs[0]} OBJECT --ensemble "
                  f"{','.join(str(p) for p in outputs[1:])}")
+    if target is not None:  # what mhdp info --json says of each file written
+        _emit_json({"models": [{"file": str(path), **_info_doc(model)} for model, path in zip(models, outputs)]}, target)
     return 0
 
 
@@ -309,13 +346,28 @@ def cmd_recognize(args):
     ap = ActivePerception(model, settings=_settings(args))
     # recognised as mhdp plan, mhdp serve and a Session of the same seed recognise the object
     out = [(name, ap.recognize(_pick(model, name, obs, mods), random_state=args.seed)) for name, obs in objs]
-    if target is not None:
-        docs = [{"object": n, "posterior": r.posterior.tolist(), "argmax": r.argmax, "modalities": list(r.modalities)}
-                for n, r in out]
-        _emit_json(docs[0] if len(docs) == 1 else docs, target)
+    table = None
+    if _has_labels(model.training_labels_):  # P(label | observed) = sum_k P(k | observed) P(label | k)
+        from .labels import label_table
+
+        table = label_table(model)
+    if target is not None:  # always a list, one entry per object, in the order given
+        docs = []
+        for n, r in out:
+            doc = {"object": n, "posterior": r.posterior.tolist(), "argmax": r.argmax, "modalities": list(r.modalities)}
+            if table is not None:
+                lp = table.posterior(r)
+                doc.update(labels=table.labels.tolist(), label_posterior=lp.tolist(), label=int(table.labels[np.argmax(lp)]))
+            docs.append(doc)
+        _emit_json(docs, target)
     else:
         for n, r in out:
-            print(_posterior_line(n, r))
+            line = _posterior_line(n, r)
+            if table is not None:
+                lp = table.posterior(r)
+                top = np.argsort(-lp)[:3]
+                line += "; labels " + ", ".join(f"{table.labels[i]}: {lp[i]:.3f}" for i in top)
+            print(line)
     return 0
 
 
@@ -343,7 +395,7 @@ def _info_doc(model) -> dict:
     doc["final_log_joint"] = float(trace[-1]) if len(trace) else None
     doc["n_iter"] = len(trace)
     labels = model.training_labels_
-    if labels is not None:
+    if _has_labels(labels):  # all -1: no labels, as no labels.csv
         from sklearn.metrics import adjusted_rand_score, normalized_mutual_info_score
 
         from .labels import label_evidence
@@ -376,7 +428,8 @@ def cmd_info(args):
     if target is not None:
         _emit_json(doc, target)
         return 0
-    print(f"{model.n_categories_} categories over {len(model.object_ids_)} training objects")
+    print(f"{_n(model.n_categories_, 'category', 'categories')} over "
+          f"{_n(len(model.object_ids_), 'training object')}")
     print("modality  bins  weight  alpha0  resampled to  balanced to  N^m (IG)  variables  temper")
     bal, var, temper = model.balance_, model.variables_, model.temper_
     for m in model.modalities_:
@@ -406,7 +459,7 @@ def cmd_info(args):
         labs = ""
         if "category_labels" in doc and doc["category_labels"][k]:
             labs = "  labels " + ", ".join(f"{_safe(v)}: {c}" for v, c in list(doc["category_labels"][k].items())[:5])
-        print(f"  category {k}: {len(members)} objects  {' '.join(members[:12])}{' ...' if len(members) > 12 else ''}"
+        print(f"  category {k}: {len(members)} object{'' if len(members) == 1 else 's'}  {' '.join(members[:12])}{' ...' if len(members) > 12 else ''}"
               f"{labs}")
     return 0
 
@@ -462,7 +515,8 @@ def cmd_plan(args):
     models = _models(args, model)
     objs = _load_new_objects(args.objects, model.dims_, args.layout)
     if len(objs) != 1:
-        raise InputError(f"plan takes one object; the files hold {len(objs)}: {[_safe(n) for n, _ in objs][:5]}")
+        raise InputError(f"plan takes one object; the files hold {len(objs)}: "
+                         f"{', '.join(_safe(n) for n, _ in objs[:5])}{', ...' if len(objs) > 5 else ''}")
     name, obs = objs[0]
     observed = _names(args.observed, "--observed")
     obs = _pick(model, name, obs, observed)
@@ -552,6 +606,7 @@ def cmd_calibration(args):
     initial = _names(args.observed, "--observed")
     res = information_calibration(model, test, initial, settings=_settings(args), random_state=args.seed,
                                   progress=not args.quiet)
+    res["accuracy_rule"] = "label-posterior" if res["accuracy_before"] is not None else None
     if target is not None:
         _emit_json(res, target)
     if target == "-":
@@ -560,8 +615,8 @@ def cmd_calibration(args):
     def num(x, fmt="{:.3f}"):
         return "-" if x is None else fmt.format(x)
 
-    print(f"information gain about the {res['target']} against what each action told, {len(res['objects'])} test "
-          f"objects, from {'+'.join(map(_safe, res['initial']))}:")
+    print(f"information gain about the {res['target']} against what each action told, "
+          f"{_n(len(res['objects']), 'test object')}, from {'+'.join(map(_safe, res['initial']))}:")
     print(f"  {'action':<12s} {'objects':>7s}  {'predicted (SE)':>16s}  {'realised (SE)':>16s}  {'ratio':>6s}  label accuracy after")
     for a, v in res["actions"].items():
         print(f"  {_safe(a):<12s} {v['n']:7d}  {num(v['predicted']):>7s} ({num(v['predicted_se'])})  "
@@ -575,6 +630,9 @@ def cmd_calibration(args):
                     "of the objects")
     if tail:
         print("; ".join(tail))
+    if res["accuracy_before"] is not None:
+        print("label accuracy: the most probable label, sum_k P(k | X) P(label | k), is the object's label (the rule "
+              "of mhdp evaluate --reference label-posterior)")
     print("ratio = realised / predicted: near 1 where the objects follow the model; > 1 the model under-predicts "
           "what an action tells, < 1 it over-predicts")
     return 0
@@ -583,14 +641,19 @@ def cmd_calibration(args):
 def cmd_demo(args):
     from .experiments import demo
 
-    _, text = demo(out=args.out, seed=args.seed, quick=args.quick, progress=not args.quiet, log=None if args.quiet else _log)
-    print(text)
+    target = _json_target(args.json)
+    res, text = demo(out=args.output, seed=args.seed, quick=args.quick, progress=not args.quiet,
+                     log=None if args.quiet else _log)
+    if target is not None:
+        _emit_json(res, target)
+    if target != "-":
+        print(text)
     return 0
 
 
 def cmd_reproduce(args):
     if getattr(args, "experiment", None) is None:
-        raise InputError("say which experiment: mhdp reproduce exp1 --data DIR --out OUT, exp2 --out OUT or bundled --out OUT")
+        raise InputError("say which experiment: mhdp reproduce exp1 --data DIR -o OUT, exp2 -o OUT or bundled -o OUT")
     from ._parallel import cluster
 
     log = None if args.quiet else _log
@@ -602,18 +665,39 @@ def cmd_reproduce(args):
 def _reproduce(args, ex, log):
     from . import experiments
 
+    target = _json_target(args.json)
+    common = dict(seeds=args.seeds, n_samples=args.samples, n_iter=args.iterations, progress=not args.quiet,
+                  random_state=args.seed, log=log, **ex)
     if args.experiment == "exp1":
-        res = experiments.exp1(args.data, args.out, seeds=args.seeds, n_samples=args.samples, n_iter=args.iterations,
-                               sd_repeats=args.sd_repeats, progress=not args.quiet, random_state=args.seed, log=log, **ex)
-        print(experiments._exp1_report(res))
+        res = experiments.exp1(args.data, args.output, sd_repeats=args.sd_repeats, **common)
     elif args.experiment == "exp2":
-        res = experiments.exp2(args.out, seeds=args.seeds, n_samples=args.samples, n_iter=args.iterations,
-                               progress=not args.quiet, random_state=args.seed, log=log, **ex)
-        print(experiments._exp2_report(res))
+        res = experiments.exp2(args.output, **common)
     else:
-        res = experiments.bundled(args.out, seeds=args.seeds, n_samples=args.samples, n_iter=args.iterations,
-                                  progress=not args.quiet, random_state=args.seed, log=log, **ex)
-        print(res["report"])
+        res = experiments.bundled(args.output, **common)
+    if target is not None:
+        _emit_json(res, target)
+    if target != "-":  # a short summary and where the rest is (report.md holds the tables)
+        out = Path(args.output).resolve()
+        figures = list(res.get("figures", {}).values())
+        print(experiments.summary(res))
+        print(f"wrote {out / 'results.json'}, {out / 'report.md'}"
+              + (f" and {len(figures)} figure{'s' if len(figures) != 1 else ''} ({', '.join(figures)})" if figures else ""))
+    return 0
+
+
+def cmd_report(args):
+    from .data import load_dataset
+    from .report import _check_target, report
+
+    _check_target(args.output)
+    model = _load_model(args.model)
+    test = None if args.testdata is None else load_dataset(args.testdata, split="test", dims=model.dims_)
+    initial = None if args.observed is None else _names(args.observed, "--observed")
+    doc = report(model, args.output, test, initial=initial, obj=args.object, settings=_settings(args),
+                 random_state=args.seed, progress=not args.quiet, model_name=Path(args.model).name)
+    if not args.quiet:
+        _log(f"wrote {doc['page']} and {len(doc['figures'])} figure{'' if len(doc['figures']) == 1 else 's'} "
+             f"({', '.join(Path(p).name for p in doc['figures'].values())})")
     return 0
 
 
@@ -641,18 +725,26 @@ class _UsageError(InputError):
 
 
 class _Parser(argparse.ArgumentParser):
+    def __init__(self, *args, **kwargs):  # one name per option: no abbreviation stands for a longer one
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
+
     def error(self, message):  # argparse prints the usage and exits; one line and status 2 instead
         cmd = self.prog.split(" ", 1)[1] if " " in self.prog else ""
         raise _UsageError(f"{cmd + ': ' if cmd else ''}{message} (see mhdp {cmd + ' ' if cmd else ''}--help)")
 
 
-def _add_json(p):
+def _add_json(p, what="the result"):
     p.add_argument("--json", nargs="?", const="-", default=None, metavar="FILE",
-                   help="write JSON to FILE (to standard output when FILE is omitted or '-')")
+                   help=f"write {what} as JSON to FILE (to standard output when FILE is omitted or '-')")
 
 
-def _add_seed(p):
-    p.add_argument("--seed", type=_nonneg_int, default=0, help="random seed (default 0)")
+def _add_quiet(p, what="no progress output or summary on standard error"):
+    p.add_argument("-q", "--quiet", action="store_true", help=what + " (errors and warnings are still shown)")
+
+
+def _add_seed(p, what="random seed (default 0)"):
+    p.add_argument("--seed", type=_nonneg_int, default=0, help=what)
 
 
 def _add_workers(p):
@@ -745,7 +837,8 @@ def _parser_fit(sub):
     f.add_argument("--split", default=None, choices=["training", "test"], help="part of the authors' layout to read (default training)")
     f.add_argument("--layout", default="auto", choices=["auto", "generic", "authors", "objects"],
                    help="data layout (default: detected; ambiguous folders are refused)")
-    f.add_argument("-q", "--quiet", action="store_true", help="no progress bar or summary")
+    _add_json(f, "what was fitted (the files, and mhdp info's description of each model)")
+    _add_quiet(f)
     f.set_defaults(func=cmd_fit)
 
 
@@ -759,6 +852,7 @@ def _parser_recognize_info(sub):
     _add_recognition(r, target=False)
     _add_seed(r)
     _add_json(r)
+    _add_quiet(r, "no notes on standard error")
     r.set_defaults(func=cmd_recognize)
     i = sub.add_parser("info", help="describe a model file", description="Describe a model file.")
     i.add_argument("model", help="model file (.npz)")
@@ -802,6 +896,7 @@ def _parser_plan_evaluate(sub):
     _add_seed(p)
     _add_cost_options(p)
     _add_json(p)
+    _add_quiet(p, "no notes on standard error")
     p.set_defaults(func=cmd_plan)
 
     e = sub.add_parser("evaluate", help="the simulated active-perception protocol on a test set",
@@ -827,7 +922,7 @@ def _parser_plan_evaluate(sub):
                    help="adaptive Monte Carlo: refine each IG only to this standard error (nats) or until its comparison is settled")
     _add_workers(e)
     _add_json(e)
-    e.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _add_quiet(e, "no progress output")
     e.set_defaults(func=cmd_evaluate)
 
     c = sub.add_parser("calibration", help="predicted information gain against what each action really told, on a "
@@ -841,13 +936,13 @@ def _parser_plan_evaluate(sub):
     _add_recognition(c)
     _add_seed(c)
     _add_json(c)
-    c.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _add_quiet(c, "no progress output")
     c.set_defaults(func=cmd_calibration)
 
 
 def _parser_reproduce(sub):
     r = sub.add_parser("reproduce", help="reproduce the paper's experiments (tables, figures, report)",
-                       description="Reproduce the paper's experiments: results.json, report.md and figures in --out.")
+                       description="Reproduce the paper's experiments: results.json, report.md and figures in --output.")
     rs = r.add_subparsers(dest="experiment", metavar="EXPERIMENT")
     specs = [("exp1", "Experiment 1: the real robot data of 17 objects (vision first)", 5, 5000),
              ("exp2", "Experiment 2: synthetic data, 63 objects, 20 modalities (modality 1 first)", 1, 5000),
@@ -858,14 +953,37 @@ def _parser_reproduce(sub):
             e.add_argument("--data", required=True, help="the authors' data folder (holding training/ and test/)")
             e.add_argument("--sd-repeats", type=_number("--sd-repeats", integer=True, positive=True), default=100,
                            help="repeats per K for figure 12 (default 100, at least 2)")
-        e.add_argument("--out", required=True, help="output folder (created if needed)")
+        e.add_argument("-o", "--output", required=True, help="output folder (created if needed)")
         e.add_argument("--seeds", type=_pos_int, default=seeds, help=f"model (and data) seeds (default {seeds})")
         _add_samples(e, samples)
         e.add_argument("--iterations", type=_pos_int, default=200, help="Gibbs sweeps (default 200)")
-        e.add_argument("--seed", type=_nonneg_int, default=0, help="first seed (default 0)")
+        _add_seed(e, "first seed (default 0)")
         _add_workers(e)
-        e.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+        _add_json(e, "results.json's content")
+        _add_quiet(e, "no progress output")
     r.set_defaults(func=cmd_reproduce)
+
+
+def _parser_report(sub):
+    r = sub.add_parser("report", help="figures of a model (and of a test set) in one Markdown page",
+                       description="PNG figures of a model and one Markdown page, DIR/report.md, linking them: its "
+                                   "categories against the training labels (when it has labels) and, with a test set, "
+                                   "the information gain of each action for one test object, the calibration of the "
+                                   "predicted gain against what each action told, and the KL curves of greedy and "
+                                   "random selection. The folder is written whole or not at all.")
+    r.add_argument("model", help="model file (.npz)")
+    r.add_argument("testdata", nargs="?", default=None, help="held-out test dataset directory (optional)")
+    r.add_argument("-o", "--output", required=True, help="folder to create (must not exist, or be empty)")
+    r.add_argument("--observed", default=None, metavar="MODS",
+                   help="modalities observed first (comma list: v or v,h; default: the model's first modality)")
+    r.add_argument("--object", default=None, metavar="ID",
+                   help="the test object whose information gain is drawn (default: the first with the observed modalities)")
+    _add_samples(r, 1000)
+    r.add_argument("--calibrate", action=argparse.BooleanOptionalAction, default=True,
+                   help="calibrated information gain (default); --no-calibrate is the paper's estimator")
+    _add_seed(r)
+    _add_quiet(r, "no progress output or summary")
+    r.set_defaults(func=cmd_report, resamples=1)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -878,12 +996,14 @@ def build_parser() -> argparse.ArgumentParser:
     _parser_plan_evaluate(sub)
     _parser_reproduce(sub)
     _parser_bof(sub)
+    _parser_report(sub)
     d = sub.add_parser("demo", help="a short Experiment 2 on built-in synthetic data (no data needed)",
                        description="A short Experiment 2 on built-in synthetic data, with figures.")
-    d.add_argument("--out", default="mhdp-demo", help="folder for figures and results (default ./mhdp-demo)")
+    d.add_argument("-o", "--output", default="mhdp-demo", help="folder for figures and results (default ./mhdp-demo)")
     _add_seed(d)
     d.add_argument("--quick", action="store_true", help="an even shorter run (7 objects)")
-    d.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    _add_json(d, "results.json's content")
+    _add_quiet(d, "no progress output")
     d.set_defaults(func=cmd_demo)
     s = sub.add_parser("serve", help="active-perception sessions over JSON lines on stdin/stdout",
                        description="Active-perception sessions for a controller in any language: JSON lines on standard "
