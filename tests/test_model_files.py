@@ -374,17 +374,17 @@ def test_parameters_are_bounded(kw, synthetic_small):
 # ---------------------------------------------------------------- resources
 @pytest.mark.parametrize("kw", [dict(n_samples=10**9), dict(n_samples=10**7, n_chains=1)])
 def test_too_many_samples_refused_before_running(kw, small_model, synthetic_small, monkeypatch):
-    from mhdp import model as model_mod
+    from mhdp import _resources
 
-    monkeypatch.setattr(model_mod, "_memory_budget", lambda: 2**30)  # the same refusal on any machine
+    monkeypatch.setattr(_resources, "memory_budget", lambda: 2**30)  # the same refusal on any machine
     with pytest.raises(InputError, match="lower n_samples"):
         small_model.recognize(synthetic_small.observation(0), **kw)
 
 
 def test_huge_observation_refused(small_model, monkeypatch):
-    from mhdp import model as model_mod
+    from mhdp import _resources
 
-    monkeypatch.setattr(model_mod, "_memory_budget", lambda: 2**30)
+    monkeypatch.setattr(_resources, "memory_budget", lambda: 2**30)
     obs = {"m1": np.full(10, 2 * 10**8)}  # 2e9 features: under the data cap (2^31 - 1 per histogram), over the memory budget
     with pytest.raises(InputError, match="resample"):
         small_model.recognize(obs, 10)
@@ -393,9 +393,9 @@ def test_huge_observation_refused(small_model, monkeypatch):
 
 
 def test_huge_training_set_refused(monkeypatch):
-    from mhdp import model as model_mod
+    from mhdp import _resources
 
-    monkeypatch.setattr(model_mod, "_memory_budget", lambda: 2**30)
+    monkeypatch.setattr(_resources, "memory_budget", lambda: 2**30)
     ds = Dataset(("a",), {"a": np.array([[2 * 10**9, 5], [3, 4]])}, ["o1", "o2"])
     with pytest.raises(InputError, match="resample"):
         MHDP(n_iter=1).fit(ds)

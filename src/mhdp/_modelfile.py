@@ -3,8 +3,10 @@
 A model file (:meth:`mhdp.model.MHDP.save`) is a numpy ``.npz`` archive of plain
 numeric arrays and one JSON string of metadata, read with ``allow_pickle=False``.
 It is input from someone else: only the known members are read, every member's
-size is checked before it is decompressed, and the metadata, the arrays' shapes
-and their values are checked against each other. There is one format, written
+size, their sum and the memory loading them takes (:mod:`mhdp._resources`) are
+checked before anything is decompressed, every size and name the metadata
+gives is bounded, and the metadata, the arrays' shapes and their values are
+checked against each other. There is one format, written
 in full: every metadata key is present (``null`` where a value does not apply).
 """
 
@@ -16,11 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ._validation import MAX_PARAMETER, check_int, check_positive, check_real, is_int, normalize_actions, per_modality
+from . import _resources
+from ._validation import MAX_PARAMETER, check_int, check_name, printable, check_positive, check_real, is_int, normalize_actions, per_modality
 from .errors import InputError, ModelFileError
-from .representation import Representation, resolve_representation
+from .representation import MAX_TOTAL as MAX_REPRESENTATION_TOTAL, Representation, resolve_representation
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "MAX_MEMBER_BYTES", "read", "check_meta", "check_shapes", "check_values"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "MAX_MEMBER_BYTES", "MAX_TOTAL_BYTES", "read", "check_meta", "check_shapes", "check_values"]
 
 #: The ``format`` key of the metadata.
 FORMAT = "mhdp-model"
@@ -28,8 +31,12 @@ FORMAT = "mhdp-model"
 FORMAT_VERSION = 1
 #: The balance rules a fitted representation may record.
 _RULES = ("dispersion", "worth-median")
-#: Largest total or feature count a representation may record.
-_MAX_TOTAL = 10**7
+#: Largest total or feature count a representation may record (the largest a fit accepts).
+_MAX_TOTAL = MAX_REPRESENTATION_TOTAL
+#: Largest seed recorded (numpy seeds are any int; a file's are 128 bits at most).
+MAX_SEED = 2**128 - 1
+#: Largest number of sweeps a file's parameters may ask a refit for.
+MAX_ITER = 10**7
 
 
 def read(path, param_names: dict) -> tuple:
@@ -56,7 +63,13 @@ def read(path, param_names: dict) -> tuple:
 
 #: Largest member of a model file read (uncompressed), whatever the metadata says.
 MAX_MEMBER_BYTES = 2**30
-_MAX_META_BYTES = 2**28
+#: Largest sum of the members' uncompressed sizes, whatever the metadata says.
+MAX_TOTAL_BYTES = 2**32
+_MAX_META_BYTES = 2**26
+#: Memory parsing the metadata takes, per byte of its member (the JSON's Python objects), at most.
+_META_PARSE_FACTOR = 8
+#: Bytes read from a member at a time.
+_CHUNK = 2**24
 _META_KEYS = {"format", "format_version", "mhdp_version", "params", "seed", "modalities", "dims", "weights",
               "alpha0", "representation", "temper", "lam", "gamma", "n_tables", "object_ids", "actions", "chains"}
 _ARRAY_KINDS = {  # member -> accepted dtype kinds, dtype it is converted to
@@ -117,8 +130,12 @@ def _read_archive(path, check_shapes):
             members[key] = info
         if "meta" not in members:
             bad("no metadata")
+        total = sum(i.file_size for i in infos)
+        if total > MAX_TOTAL_BYTES:
+            bad(f"its members declare {total} bytes in all, more than the {MAX_TOTAL_BYTES} allowed")
         try:
             headers = {key: _member_header(zf, info, key, bad) for key, info in members.items()}
+            _check_load_memory(members, headers, bad)
             meta = _parse_meta(_member_data(zf, members["meta"], headers["meta"], "meta", bad), bad)
             meta = check_shapes(meta, {k: (h[0], h[2]) for k, h in headers.items() if k != "meta"})
             arrays = {k: _member_data(zf, members[k], h, k, bad) for k, h in headers.items() if k != "meta"}
@@ -139,14 +156,49 @@ def _member_header(zf, info, key, bad):
         return shape, fortran, dtype, f.tell()
 
 
+def _load_bytes(members, headers) -> int:
+    """Memory loading the members takes at most: each member's data, read once into its array; a copy where
+    it is converted (another dtype or Fortran order); the metadata's Python objects; and the model's
+    emission matrices (four (C+1, D) float arrays, :meth:`mhdp.model.MHDP._finish`)."""
+    need = 0
+    for key, info in members.items():
+        shape, fortran, dtype, offset = headers[key]
+        n = int(np.prod(shape, dtype=np.float64)) if shape else 1
+        need += info.file_size - offset
+        if key == "meta":
+            need += _META_PARSE_FACTOR * info.file_size
+        elif fortran or dtype.itemsize != 8 or not dtype.isnative or key == "category_tables":
+            need += 8 * n
+    shape = headers.get("category_counts", ((0, 0),))[0]
+    if len(shape) == 2:
+        need += 4 * 8 * (int(shape[0]) + 1) * int(shape[1])
+    return need
+
+
+def _check_load_memory(members, headers, bad):
+    need = _load_bytes(members, headers)
+    if need > _resources.memory_budget():
+        bad(f"loading it would take about {_resources.gib(need)} of memory, more than {_resources.describe_budget()}")
+
+
 def _member_data(zf, info, header, key, bad):
+    """A member's array, read in chunks into a buffer of its declared size (one copy of the data, writable)."""
     shape, fortran, dtype, offset = header
+    size = info.file_size - offset
+    buf = np.empty(size, dtype=np.uint8)
+    view = memoryview(buf)
+    got = 0
     with zf.open(info) as f:
         f.read(offset)
-        data = f.read(info.file_size - offset)
-    if len(data) != info.file_size - offset:
+        while got < size:
+            chunk = f.read(min(_CHUNK, size - got))
+            if not chunk:
+                break
+            view[got : got + len(chunk)] = chunk
+            got += len(chunk)
+    if got != size:
         bad(f"member {key!r} is truncated")
-    return np.frombuffer(data, dtype=dtype).reshape(shape, order="F" if fortran else "C")
+    return buf.view(dtype).reshape(shape, order="F" if fortran else "C")
 
 
 def _parse_meta(arr, bad):
@@ -183,6 +235,8 @@ def check_meta(meta, fail, param_names: dict) -> dict:
         fail("'modalities' must be a non-empty list of distinct names")
     out["modalities"] = mods = tuple(mods)
     try:
+        for m in mods:
+            _check_modality_name(m)
         out.update(_check_meta_values(meta, mods, param_names))
     except InputError as exc:
         fail(str(exc))
@@ -229,7 +283,7 @@ def check_values(meta, arrays, fail) -> None:
         low = -1 if key == LABELS else 0
         if a.dtype.kind in "iu" and a.size and (a.min() < low or a.max() > 2**62):
             fail(f"array {key!r} holds negative or too large {'labels' if key == LABELS else 'counts'}")
-        arrays[key] = np.array(a, dtype=_ARRAY_KINDS.get(key, ("iu", np.int64))[1], order="C")
+        arrays[key] = np.asarray(a, dtype=_ARRAY_KINDS.get(key, ("iu", np.int64))[1], order="C")
     tables = arrays["category_tables"]
     if tables.min() < 1:
         fail("every category must have at least one table (category_tables >= 1)")
@@ -246,6 +300,14 @@ def check_values(meta, arrays, fail) -> None:
             fail(f"{key} holds non-positive values")
     if meta["chains"]["n_chains"] == 1 and meta["chains"]["log_joint"] != [float(arrays["log_joint"][-1])]:
         fail("chains log_joint of a single chain must be the last value of the log-joint trace")
+
+
+def _check_modality_name(m) -> None:
+    """A modality name as a data folder could hold it (``<name>.csv``): a name without unsafe characters that is
+    a plain file name (no path separator, not ``.`` or ``..``); raises InputError."""
+    check_name("modality name", m)
+    if "/" in m or "\\" in m or m.strip() in (".", ".."):
+        raise InputError(f"modality name {m!r} is not a plain file name (it holds a path separator or is . or ..)")
 
 
 def _per_mod(meta, key, mods) -> dict:
@@ -292,18 +354,24 @@ def _check_meta_values(meta, mods, param_names) -> dict:
                      for m, x in _per_mod(meta, "temper", mods).items()}
     out["lam"] = check_positive("lam", meta["lam"], maximum=MAX_PARAMETER)
     out["gamma"] = check_positive("gamma", meta["gamma"], maximum=MAX_PARAMETER)
-    out["n_tables"] = check_int("n_tables", meta["n_tables"], minimum=1)
+    out["n_tables"] = check_int("n_tables", meta["n_tables"], minimum=1, maximum=2**62)
     ids = meta["object_ids"]
     if not isinstance(ids, list) or not ids or not all(isinstance(i, str) for i in ids):
         raise InputError("'object_ids' must be a non-empty list of strings")
-    if len(set(ids)) != len(ids):
-        raise InputError("'object_ids' must be distinct")
-    out["seed"] = check_int("seed", meta["seed"], minimum=0)
+    seen = {}
+    for j, i in enumerate(ids):
+        check_name("object id", i)
+        if i in seen:
+            raise InputError(f"'object_ids' must be distinct: {printable(i)!r} is object {seen[i]} and object {j}")
+        seen[i] = j
+    out["seed"] = check_int("seed", meta["seed"], minimum=0, maximum=MAX_SEED)
     actions = meta["actions"]
     if actions is not None:
         if not isinstance(actions, dict) or not actions or not all(
                 isinstance(v, list) and all(isinstance(x, str) for x in v) for v in actions.values()):
             raise InputError("'actions' must map action names to lists of modalities")
+        for a in actions:
+            check_name("action name", a)
         actions = {a: list(v) for a, v in normalize_actions(actions, mods).items()}
     out["actions"] = actions
     out["chains"] = _check_chains(meta["chains"])
@@ -344,12 +412,14 @@ def _check_params(params, mods, param_names: dict) -> dict:
         raise InputError(" ".join(([f"unknown parameters {unknown}."] if unknown else [])
                                   + ([f"parameters {lack} are missing."] if lack else [])))
     p = dict(params)
-    check_int("params n_iter", p["n_iter"], minimum=1)
+    check_int("params n_iter", p["n_iter"], minimum=1, maximum=MAX_ITER)
     check_positive("params lam", p["lam"], maximum=MAX_PARAMETER)
     check_positive("params gamma", p["gamma"], maximum=MAX_PARAMETER)
     check_int("params split_merge", p["split_merge"], minimum=0, maximum=10**6)
     r = p["representation"]  # a preset's name stays a name (as the caller gave it), an object becomes a Representation
     p["representation"] = resolve_representation(r) and r if isinstance(r, str) else Representation.from_json(r)
+    if not isinstance(r, str):
+        _check_representation_params(p["representation"], mods)
     for key, setting in (("alpha0", "alpha0"), ("weights", "weight")):
         v = p[key]
         if v is not None:
@@ -363,5 +433,21 @@ def _check_params(params, mods, param_names: dict) -> dict:
         raise InputError(f"params hyper_prior must be a pair, got {hp!r}")
     p["hyper_prior"] = tuple(check_positive("params hyper_prior", x, maximum=MAX_PARAMETER) for x in hp)
     if p["random_state"] is not None:
-        check_int("params random_state", p["random_state"], minimum=0)
+        check_int("params random_state", p["random_state"], minimum=0, maximum=MAX_SEED)
     return p
+
+
+def _check_representation_params(rep, mods) -> None:
+    """The sizes a stored ``Representation`` parameter asks a refit for, bounded (raises InputError)."""
+    for key, low, high in (("resample", 1, MAX_REPRESENTATION_TOTAL), ("balance", 1, MAX_REPRESENTATION_TOTAL),
+                           ("variables", 1, 2**31 - 1)):
+        v = getattr(rep, key)
+        if isinstance(v, dict):
+            unknown = sorted(set(map(str, v)) - set(mods))
+            if unknown:
+                raise InputError(f"params representation {key} names unknown modalities {unknown}")
+            for m, x in v.items():
+                if x is not None and not (key == "variables" and x == "auto"):
+                    check_int(f"params representation {key}[{m!r}]", x, minimum=low, maximum=high)
+        elif is_int(v):
+            check_int(f"params representation {key}", v, minimum=low, maximum=high)

@@ -54,7 +54,7 @@ from .decision import AdaptiveMC, Decided, combine, contenders, decision_loop, d
 from .ensemble import as_caches, as_models, ensemble_seeds
 from .infogain import IGEstimate, _information_gain_terms, _label_information_gain_terms
 from .labels import TARGETS, label_table
-from .model import Recognition
+from .model import MAX_BURN_IN, Recognition
 
 __all__ = [
     "ActivePerception",
@@ -196,7 +196,7 @@ class RecognitionSettings:
 
     def __post_init__(self):
         n_samples = check_int("n_samples", self.n_samples, minimum=2, maximum=self.MAX_SAMPLES)
-        check_int("burn_in", self.burn_in, minimum=0)
+        check_int("burn_in", self.burn_in, minimum=0, maximum=MAX_BURN_IN)
         check_int("n_chains", self.n_chains, minimum=1)
         n_resamples = check_int("n_resamples", self.n_resamples, minimum=1, maximum=64)
         if n_samples % n_resamples:

@@ -46,7 +46,7 @@ from typing import Sequence
 import numpy as np
 from scipy.special import gammaln, logsumexp
 
-from . import _ig_kernels
+from . import _ig_kernels, _resources
 from ._validation import check_random_state
 from .errors import InputError
 from .util import one_blas_thread
@@ -261,11 +261,12 @@ def _prepare(pi, emissions, counts, n_samples, random_state, check_rows=True):
     if n_u == 1 or not active:
         return None, IGEstimate(0.0, 0.0, k, int(n_u))
 
-    theta = _normalise_rows(rows[used])
-    w = np.bincount(own, minlength=n_u) / k
     dims = [e.shape[1] for e, _ in active]
     d_tot = sum(dims)
     k4 = -(-k // 4) * 4
+    _check_memory(k, k4, n_u, active)
+    theta = _normalise_rows(rows[used])
+    w = np.bincount(own, minlength=n_u) / k
     x = np.zeros((k4, d_tot))
     lt = np.empty((d_tot, n_u))
     off = 0
@@ -283,6 +284,27 @@ def _prepare(pi, emissions, counts, n_samples, random_state, check_rows=True):
         lt[off : off + d] = logp.T
         off += d
     return _Draws(x, lt, w, own, k, int(n_u), chain, theta), None
+
+
+def _ig_bytes(k: int, k4: int, n_u: int, active) -> int:
+    """Bytes :func:`_prepare` and the kernel allocate: the (K4, D) draws, the (D, U) log probabilities and the
+    mixtures, and for the largest part its alias tables and its K * N uniforms (one part at a time)."""
+    d_tot = sum(e.shape[1] for e, _ in active)
+    part = max(24 * n_u * e.shape[1] + 8 * k * n for e, n in active)
+    return 8 * k4 * d_tot + 16 * d_tot * n_u + part + 8 * (_ig_kernels.MAX_BLOCKS + 4) * n_u + 32 * k
+
+
+def _check_memory(k: int, k4: int, n_u: int, active) -> None:
+    """Refuse (InputError, before anything is allocated) an estimate that would not fit in the memory budget."""
+    need = _ig_bytes(k, k4, n_u, active)
+    if need > _resources.memory_budget():
+        bins = sum(e.shape[1] for e, _ in active)
+        most = max(n for _, n in active)
+        raise InputError(
+            f"the information gain of {len(active)} modality part(s) ({bins} bins, up to {most} features a virtual "
+            f"observation) from K = {k} samples would need about {_resources.gib(need)} of memory, more than "
+            f"{_resources.describe_budget()}: lower the posterior samples (n_samples / --samples) or the features "
+            "of a virtual observation (the model's resample N^m)")
 
 
 def _stderr(phi: np.ndarray, chain: bool, n_batches: int | None = None) -> float:

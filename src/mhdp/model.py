@@ -58,7 +58,7 @@ import numpy as np
 from sklearn.base import BaseEstimator, ClusterMixin
 from sklearn.exceptions import NotFittedError
 
-from . import _modelfile, _recognize
+from . import _modelfile, _recognize, _resources
 from ._balance import round_to_total, variable_blocks
 from ._gibbs import TrainState
 from ._validation import MAX_PARAMETER, check_int, check_known_modalities, check_positive, check_random_state, is_int, is_real, per_modality, spawn_seed
@@ -126,16 +126,12 @@ def _state_inputs(mats, mods, weights, alpha0, variables):
 
 #: Bytes per feature and chain of a recognition (the token array and the chain's per-table arrays).
 _REC_BYTES_PER_TOKEN = 96
+#: Largest burn-in of a recognition (sweeps per chain).
+MAX_BURN_IN = 10**6
+#: Largest thinning of a recognition.
+MAX_THIN = 10**4
 #: Bytes per feature of the training state (token, table and slot arrays, and the token build).
 _FIT_BYTES_PER_TOKEN = 40
-
-
-def _memory_budget() -> int:
-    """Memory a fit or a recognition may use: half of the machine's physical memory (8 GiB if unknown)."""
-    try:
-        return int(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")) // 2
-    except (AttributeError, ValueError, OSError):
-        return 8 * 2**30
 
 
 @dataclasses.dataclass
@@ -155,18 +151,16 @@ class _PilotRun:
 
 def _check_fit_memory(n_tok: int, n_jobs: int, what: str = "") -> None:
     """Refuse a fit (or a pilot fit, ``what``) of ``n_tok`` features, ``n_jobs`` chains at a time, that would need more
-    memory than :func:`_memory_budget` allows (InputError, before anything is allocated)."""
+    memory than :func:`mhdp._resources.memory_budget` allows (InputError, before anything is allocated)."""
     need = n_tok * _FIT_BYTES_PER_TOKEN * n_jobs
-    if need > _memory_budget():
+    if need > _resources.memory_budget():
         raise InputError(
-            f"{n_tok} features would need about {_gib(need)} of memory"
-            f"{f' ({n_jobs} chains at a time)' if n_jobs > 1 else ''}{f' for {what}' if what else ''}, more than the "
-            f"{_gib(_memory_budget())} allowed: resample the histograms to fewer features (resample=N^m)"
+            f"{n_tok} features would need about {_resources.gib(need)} of memory"
+            f"{f' ({n_jobs} chains at a time)' if n_jobs > 1 else ''}{f' for {what}' if what else ''}, more than "
+            f"{_resources.describe_budget()}: resample the histograms to fewer features (resample=N^m)"
             f"{' or run fewer chains at a time (n_jobs)' if n_jobs > 1 else ''}")
 
 
-def _gib(nbytes) -> str:
-    return f"{nbytes / 2**30:.3g} GiB"
 
 
 def _check_n_jobs(n_jobs, n_chains) -> int:
@@ -800,7 +794,7 @@ class MHDP(ClusterMixin, BaseEstimator):
             if n > max_tokens:
                 raise InputError(
                     f"an observation of {n} features is too large to recognise here (at most {max_tokens} with "
-                    f"these settings, {_gib(_memory_budget())} of memory allowed): resample it to fewer features "
+                    f"these settings, {_resources.describe_budget()}): resample it to fewer features "
                     "(mhdp.data.resample_counts, or a model fitted with resample=N^m) or use fewer chains")
         toks = []
         for i, m in enumerate(self.modalities_):
@@ -885,8 +879,8 @@ class MHDP(ClusterMixin, BaseEstimator):
             raise InputError("recognize_batch takes a list of observations (modality -> counts), got "
                              f"{type(observations).__name__}; for a dataset of new objects use predict_proba")
         n_samples = check_int("n_samples", n_samples, minimum=1)
-        burn_in = check_int("burn_in", burn_in, minimum=0)
-        thin = check_int("thin", thin, minimum=1)
+        burn_in = check_int("burn_in", burn_in, minimum=0, maximum=MAX_BURN_IN)
+        thin = check_int("thin", thin, minimum=1, maximum=MAX_THIN)
         n_chains = check_int("n_chains", n_chains, minimum=1)
         if n_samples % n_chains:
             raise InputError(f"n_samples ({n_samples}) must be a multiple of n_chains ({n_chains})")
@@ -894,12 +888,13 @@ class MHDP(ClusterMixin, BaseEstimator):
         per = n_samples // n_chains
         C1 = self._theta.shape[0]
         observations = list(observations)
-        room = _memory_budget() - 8 * C1 * n_samples * len(observations)
+        budget = _resources.memory_budget()
+        room = budget - 8 * C1 * n_samples * len(observations)
         if room < 0:
             raise InputError(
                 f"{n_samples} samples of {C1} categories for {len(observations)} object(s) need "
-                f"{_gib(8 * C1 * n_samples * len(observations))} of memory, more than the {_gib(_memory_budget())} "
-                "allowed: lower n_samples (or recognise fewer objects at once)")
+                f"{_resources.gib(8 * C1 * n_samples * len(observations))} of memory, more than "
+                f"{_resources.describe_budget()}: lower n_samples (or recognise fewer objects at once)")
         toks, used, seeds = [], [], []
         for obs in observations:
             t, u = self._tokens(obs, rng, resample, max_tokens=room // (_REC_BYTES_PER_TOKEN * n_chains))
@@ -911,10 +906,18 @@ class MHDP(ClusterMixin, BaseEstimator):
         obj_start = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
         tok = np.concatenate(toks) if toks else np.zeros(0, np.int64)
         out = np.zeros((len(toks), per, C1))
-        _recognize.recognize_many(
-            np.array(seeds, dtype=np.int64), obj_start, tok, self._bin_mod, self._wvec, self._theta,
-            self._log_theta, self._prior, float(self.lam_), burn_in, per, thin, out,
-        )
+        try:
+            _recognize.recognize_many(
+                np.array(seeds, dtype=np.int64), obj_start, tok, self._bin_mod, self._wvec, self._theta,
+                self._log_theta, self._prior, float(self.lam_), burn_in, per, thin, out,
+            )
+        except (MemoryError, SystemError) as exc:  # a chain's arrays did not fit after all (numba's threads say SystemError)
+            need = 8 * C1 * n_samples * len(observations) + int(lens.sum()) * _REC_BYTES_PER_TOKEN
+            raise InputError(
+                f"recognising {len(observations)} object(s) of {int(lens.sum()) // n_chains} features "
+                f"({n_chains} chains, {n_samples} samples) ran out of memory (about {_resources.gib(need)} estimated, "
+                f"{_resources.describe_budget()}): lower n_samples or n_chains, or resample the observation to "
+                f"fewer features") from None
         res = []
         for i, u in enumerate(used):
             smp = out[i * n_chains : (i + 1) * n_chains].reshape(n_samples, C1)
