@@ -296,6 +296,7 @@ def test_requests_beyond_the_limits_are_refused(case, fitted, monkeypatch):
     call, budget, words = REQUESTS[case]
     if budget is not None:
         monkeypatch.setattr(_resources, "memory_budget", lambda: budget)
+        monkeypatch.setattr(_resources, "SMALL", 0)  # no estimate is too small to check at this budget
     tracemalloc.start()
     try:
         with pytest.raises(InputError) as exc:
@@ -404,7 +405,8 @@ def test_every_check_uses_the_limit(fitted, monkeypatch):
     monkeypatch.setattr(_resources, "_cgroup_dirs", lambda: [])
     monkeypatch.setattr(_resources, "_rlimits", lambda: [(2**14, 2**14, "address-space limit (ulimit -v)")])
     for call in (lambda: fitted.recognize(_obs(fitted, 1), 1000),
-                 lambda: information_gain(np.eye(3)[[0, 1, 2] * 10], [np.full((3, 100), 0.01)], [50], n_samples=500),
+                 lambda: information_gain(np.eye(3)[[0, 1, 2] * 10], [np.full((3, 20000), 5e-5)], [50],
+                                          n_samples=500),  # 80 MB of draws
                  lambda: MHDP(n_iter=1).fit({"a": np.full((4, 3), 10**4)})):
         with pytest.raises(InputError, match="ulimit -v"):
             call()

@@ -21,6 +21,8 @@ __all__ = ["memory_budget", "memory_limit", "describe_budget", "gib"]
 
 #: Budget when nothing can be read (no physical memory size, no limit).
 DEFAULT_BUDGET = 8 * 2**30
+#: Estimates below this are never refused (no check reads the limits for them: reading them takes ~0.2 ms).
+SMALL = 2**26
 #: Values at or above this are "no limit" (cgroup v1 writes 2^63 rounded down to a page).
 _UNLIMITED = 2**60
 

@@ -297,7 +297,7 @@ def _ig_bytes(k: int, k4: int, n_u: int, active) -> int:
 def _check_memory(k: int, k4: int, n_u: int, active) -> None:
     """Refuse (InputError, before anything is allocated) an estimate that would not fit in the memory budget."""
     need = _ig_bytes(k, k4, n_u, active)
-    if need > _resources.memory_budget():
+    if need > _resources.SMALL and need > _resources.memory_budget():
         bins = sum(e.shape[1] for e, _ in active)
         most = max(n for _, n in active)
         raise InputError(
