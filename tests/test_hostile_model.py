@@ -437,3 +437,36 @@ def test_rlimit_as_in_a_subprocess():
                        env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     assert "REFUSED" in r.stdout and "ulimit -v" in r.stdout, r.stdout
+
+
+# ---------------------------------------------------------------- a saved file always loads: save applies the caps
+SAVE_CAPS = {  # case -> (attribute of _modelfile set lower, words)
+    "member_over_the_cap": ("MAX_MEMBER_BYTES", 4096, ["in one member"]),
+    "members_over_the_total": ("MAX_TOTAL_BYTES", 20_000, ["a model file may hold"]),
+    "meta_over_its_cap": ("_MAX_META_BYTES", 4096, ["meta", "in one member"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(SAVE_CAPS))
+def test_save_refuses_what_load_would(case, fitted, good_file, tmp_path, monkeypatch):
+    name, value, words = SAVE_CAPS[case]
+    monkeypatch.setattr(_modelfile, name, value)
+    with pytest.raises(ModelFileError):
+        MHDP.load(good_file)  # the file of this model exceeds the lowered cap ...
+    with pytest.raises(InputError, match="cannot save") as exc:
+        fitted.save(tmp_path / "m.npz")  # ... and so saving it is refused, nothing written
+    for w in words:
+        assert w in str(exc.value), str(exc.value)
+    assert not (tmp_path / "m.npz").exists()
+
+
+def test_save_estimates_at_least_the_declared_sizes(fitted, good_file):
+    meta, data = _read(good_file)
+    with zipfile.ZipFile(good_file) as zf:
+        declared = {i.filename[:-4]: i.file_size for i in zf.infolist()}
+    got = {}
+    _modelfile.check_sizes(json.dumps(meta), data, lambda msg: got.setdefault("msg", msg))
+    assert not got
+    assert 4 * len(json.dumps(meta)) + 128 >= declared["meta"]
+    for k, a in data.items():
+        assert a.nbytes + 128 >= declared[k], k

@@ -23,7 +23,7 @@ from ._validation import MAX_PARAMETER, check_int, check_name, printable, check_
 from .errors import InputError, ModelFileError
 from .representation import MAX_TOTAL as MAX_REPRESENTATION_TOTAL, Representation, resolve_representation
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "MAX_MEMBER_BYTES", "MAX_TOTAL_BYTES", "read", "check_meta", "check_shapes", "check_values"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "MAX_MEMBER_BYTES", "MAX_TOTAL_BYTES", "read", "check_meta", "check_sizes", "check_shapes", "check_values"]
 
 #: The ``format`` key of the metadata.
 FORMAT = "mhdp-model"
@@ -154,6 +154,19 @@ def _member_header(zf, info, key, bad):
         if f.tell() + nbytes != info.file_size:
             bad(f"member {key!r}: its header describes {nbytes} bytes of data, the archive {info.file_size - f.tell()}")
         return shape, fortran, dtype, f.tell()
+
+
+def check_sizes(meta_text: str, arrays: dict, fail) -> None:
+    """What :meth:`mhdp.model.MHDP.save` is about to write, against the caps :func:`read` applies (so that a saved
+    file loads): each member's size and their sum (``fail(message)`` raises)."""
+    sizes = {"meta": 4 * len(meta_text) + 128}
+    sizes.update({k: a.nbytes + 128 for k, a in arrays.items()})
+    for key, n in sizes.items():
+        cap = _MAX_META_BYTES if key == "meta" else MAX_MEMBER_BYTES
+        if n > cap:
+            fail(f"{key} would take {n} bytes, more than the {cap} a model file may hold in one member")
+    if sum(sizes.values()) > MAX_TOTAL_BYTES:
+        fail(f"its arrays would take {sum(sizes.values())} bytes, more than the {MAX_TOTAL_BYTES} a model file may hold")
 
 
 def _load_bytes(members, headers) -> int:

@@ -1051,6 +1051,7 @@ class MHDP(ClusterMixin, BaseEstimator):
             text = json.dumps(meta, allow_nan=False)
         except (TypeError, ValueError) as exc:
             refuse(f"the model's settings are not JSON numbers and strings ({exc})")
+        _modelfile.check_sizes(text, arrays, refuse)
         parent = path.parent if str(path.parent) else Path(".")
         if not parent.is_dir():
             raise InputError(f"cannot write {path}: no such directory {parent}")
