@@ -432,7 +432,9 @@ _SUBPROCESS = textwrap.dedent("""
 
 def test_rlimit_as_in_a_subprocess():
     limit = 3 * 2**30
-    env = {**os.environ, "PYTHONPATH": str(SRC)}
+    # few threads and malloc arenas: each reserves address space, which RLIMIT_AS counts
+    env = {**os.environ, "PYTHONPATH": str(SRC), "NUMBA_NUM_THREADS": "2", "MALLOC_ARENA_MAX": "2",
+           "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
     r = subprocess.run([sys.executable, "-c", _SUBPROCESS, str(limit)], capture_output=True, text=True, timeout=300,
                        env=env)
     assert r.returncode == 0, r.stderr[-2000:]
@@ -470,3 +472,31 @@ def test_save_estimates_at_least_the_declared_sizes(fitted, good_file):
     assert 4 * len(json.dumps(meta)) + 128 >= declared["meta"]
     for k, a in data.items():
         assert a.nbytes + 128 >= declared[k], k
+
+
+CGROUP_FILES = {  # case -> (/proc/self/cgroup, folders under the cgroup root, the folders found, own group first)
+    "v2_unified": ("0::/user.slice/app\n", ["cgroup.controllers", "user.slice/app"],
+                   [(2, "user.slice/app"), (2, "user.slice"), (2, "")]),
+    "v2_namespace_root": ("0::/\n", ["cgroup.controllers"], [(2, "")]),
+    "v1_memory": ("4:memory:/docker/abc\n1:cpu:/docker/abc\n", ["memory/docker/abc"],
+                  [(1, "memory/docker/abc"), (1, "memory/docker"), (1, "memory")]),
+    "v1_path_not_mounted": ("4:memory:/docker/abc\n", ["memory"], [(1, "memory")]),
+    "hybrid": ("4:cpu,memory:/a\n0::/a\n", ["memory/a", "unified/a"],
+               [(1, "memory/a"), (1, "memory"), (2, "unified/a"), (2, "unified")]),
+    "no_memory_controller": ("3:cpu:/a\n", ["cpu/a"], []),
+}
+
+
+@pytest.mark.parametrize("case", sorted(CGROUP_FILES))
+def test_cgroup_folders_are_found(case, tmp_path):
+    text, folders, want = CGROUP_FILES[case]
+    root = tmp_path / "cg"
+    for f in folders:
+        if f == "cgroup.controllers":
+            root.mkdir(exist_ok=True)
+            (root / f).write_text("memory\n")
+        else:
+            (root / f).mkdir(parents=True)
+    (tmp_path / "cgroup").write_text(text)
+    got = _resources._cgroup_dirs(tmp_path / "cgroup", root)
+    assert got == [(v, root / d if d else root) for v, d in want]

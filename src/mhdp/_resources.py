@@ -99,13 +99,13 @@ def _stat_field(path: Path, field: str) -> int:
     return 0
 
 
-def _cgroup_dirs() -> list:
+def _cgroup_dirs(proc_cgroup="/proc/self/cgroup", root="/sys/fs/cgroup") -> list:
     """``(version, directory)`` of this process's memory cgroup and its ancestors, own group first."""
     try:
-        lines = Path("/proc/self/cgroup").read_text().splitlines()
+        lines = Path(proc_cgroup).read_text().splitlines()
     except OSError:
         return []
-    root = Path("/sys/fs/cgroup")
+    root = Path(root)
     out = []
     for line in lines:
         parts = line.split(":", 2)
