@@ -161,8 +161,6 @@ def _check_fit_memory(n_tok: int, n_jobs: int, what: str = "") -> None:
             f"{' or run fewer chains at a time (n_jobs)' if n_jobs > 1 else ''}")
 
 
-
-
 def _check_n_jobs(n_jobs, n_chains) -> int:
     """Chains run at a time: None -> min(n_chains, cores), -1 -> cores, else an int >= 1."""
     cores = os.cpu_count() or 1
@@ -911,7 +909,7 @@ class MHDP(ClusterMixin, BaseEstimator):
                 np.array(seeds, dtype=np.int64), obj_start, tok, self._bin_mod, self._wvec, self._theta,
                 self._log_theta, self._prior, float(self.lam_), burn_in, per, thin, out,
             )
-        except (MemoryError, SystemError) as exc:  # a chain's arrays did not fit after all (numba's threads say SystemError)
+        except (MemoryError, SystemError):  # a chain's arrays did not fit after all (numba's threads say SystemError)
             need = 8 * C1 * n_samples * len(observations) + int(lens.sum()) * _REC_BYTES_PER_TOKEN
             raise InputError(
                 f"recognising {len(observations)} object(s) of {int(lens.sum()) // n_chains} features "
