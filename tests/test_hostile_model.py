@@ -446,6 +446,7 @@ SAVE_CAPS = {  # case -> (attribute of _modelfile set lower, words)
     "member_over_the_cap": ("MAX_MEMBER_BYTES", 4096, ["in one member"]),
     "members_over_the_total": ("MAX_TOTAL_BYTES", 20_000, ["a model file may hold"]),
     "meta_over_its_cap": ("_MAX_META_BYTES", 4096, ["meta", "in one member"]),
+    "more_members_than_allowed": ("MAX_MEMBERS", 10, ["arrays, more than the 10"]),
 }
 
 
@@ -500,3 +501,16 @@ def test_cgroup_folders_are_found(case, tmp_path):
     (tmp_path / "cgroup").write_text(text)
     got = _resources._cgroup_dirs(tmp_path / "cgroup", root)
     assert got == [(v, root / d if d else root) for v, d in want]
+
+
+def test_an_archive_of_many_members_is_refused_before_its_directory_is_read(good_file, tmp_path, monkeypatch):
+    buf = io.BytesIO(good_file.read_bytes())
+    with zipfile.ZipFile(buf, "a", compression=zipfile.ZIP_STORED) as zf:
+        for i in range(_modelfile.MAX_MEMBERS + 1):
+            zf.writestr(f"training_counts/x{i}.npy", b"")
+    p = tmp_path / "many.npz"
+    p.write_bytes(buf.getvalue())
+    opened = []
+    monkeypatch.setattr(_modelfile.zipfile, "ZipFile", lambda *a, **k: opened.append(a) or zipfile.ZipFile(*a, **k))
+    _refused(p, "members, more than the 4096 allowed")
+    assert not opened

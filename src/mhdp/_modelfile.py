@@ -63,6 +63,8 @@ def read(path, param_names: dict) -> tuple:
 
 #: Largest member of a model file read (uncompressed), whatever the metadata says.
 MAX_MEMBER_BYTES = 2**30
+#: Most members a model file may hold (its central directory is read only when it declares no more).
+MAX_MEMBERS = 4096
 #: Largest sum of the members' uncompressed sizes, whatever the metadata says.
 MAX_TOTAL_BYTES = 2**32
 _MAX_META_BYTES = 2**26
@@ -110,6 +112,9 @@ def _read_archive(path, check_shapes):
     def bad(msg):
         raise ModelFileError(f"{path}: not an mhdp model file ({msg})")
 
+    n = _declared_members(path)
+    if n is not None and n > MAX_MEMBERS:
+        bad(f"its archive declares {n} members, more than the {MAX_MEMBERS} allowed")
     try:
         zf = zipfile.ZipFile(path)
     except Exception as exc:  # zipfile.BadZipFile, OSError, ValueError, ... from a damaged archive
@@ -146,6 +151,19 @@ def _read_archive(path, check_shapes):
     return meta, arrays
 
 
+def _declared_members(path):
+    """The number of members the zip's end record declares (before the central directory is parsed), or None."""
+    end_record = getattr(zipfile, "_EndRecData", None)
+    if end_record is None:
+        return None
+    try:
+        with open(path, "rb") as f:
+            rec = end_record(f)
+    except Exception:  # a damaged archive: zipfile.ZipFile says what is wrong
+        return None
+    return None if rec is None else int(rec[zipfile._ECD_ENTRIES_TOTAL])
+
+
 def _member_header(zf, info, key, bad):
     """(shape, fortran_order, dtype, header length) of a member, its size checked against its header."""
     with zf.open(info) as f:
@@ -158,9 +176,11 @@ def _member_header(zf, info, key, bad):
 
 def check_sizes(meta_text: str, arrays: dict, fail) -> None:
     """What :meth:`mhdp.model.MHDP.save` is about to write, against the caps :func:`read` applies (so that a saved
-    file loads): each member's size and their sum (``fail(message)`` raises)."""
+    file loads): the number of members, each one's size and their sum (``fail(message)`` raises)."""
     sizes = {"meta": 4 * len(meta_text) + 128}
     sizes.update({k: a.nbytes + 128 for k, a in arrays.items()})
+    if len(sizes) > MAX_MEMBERS:
+        fail(f"it would hold {len(sizes)} arrays, more than the {MAX_MEMBERS} a model file may hold (fewer modalities)")
     for key, n in sizes.items():
         cap = _MAX_META_BYTES if key == "meta" else MAX_MEMBER_BYTES
         if n > cap:
