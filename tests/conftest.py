@@ -64,3 +64,24 @@ def write_generic(folder, ds, modalities=None, labels=True):
     if labels and ds.labels is not None:
         np.savetxt(folder / "labels.csv", ds.labels, fmt="%d")
     return folder
+
+
+def read_model_file(path):
+    """(metadata, arrays) of a model file, read as plain numpy (for tests that craft model files)."""
+    import json
+
+    import numpy as np
+
+    with np.load(path, allow_pickle=False) as z:
+        data = {k: z[k] for k in z.files}
+    return json.loads(str(data.pop("meta"))), data
+
+
+def write_model_file(path, meta, data, raw_meta=None):
+    """Write a crafted model file: ``meta`` as JSON (or ``raw_meta`` as given) beside the arrays ``data``."""
+    import json
+
+    import numpy as np
+
+    np.savez(path, meta=np.array(raw_meta if raw_meta is not None else json.dumps(meta)), **data)
+    return path

@@ -19,6 +19,7 @@ from mhdp import _modelfile, _resources
 from mhdp.active import ActivePerception, RecognitionSettings
 from mhdp.errors import InputError, ModelFileError
 from mhdp.infogain import information_gain, label_information_gain
+from conftest import read_model_file, write_model_file
 from mhdp.model import MHDP
 
 SRC = Path(__file__).resolve().parents[1] / "src"
@@ -34,15 +35,7 @@ def good_file(fitted, tmp_path_factory):
     return fitted.save(tmp_path_factory.mktemp("hostile") / "good.npz")
 
 
-def _read(path):
-    with np.load(path, allow_pickle=False) as z:
-        data = {k: z[k] for k in z.files}
-    return json.loads(str(data.pop("meta"))), data
-
-
-def _write(path, meta, data, raw_meta=None):
-    np.savez(path, meta=np.array(raw_meta if raw_meta is not None else json.dumps(meta)), **data)
-    return path
+_read, _write = read_model_file, write_model_file
 
 
 def _refused(path, *words, budget_peak=64 * 2**20):

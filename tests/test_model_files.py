@@ -12,6 +12,7 @@ import pytest
 from mhdp.data import Dataset
 from mhdp.errors import InputError, ModelFileError
 from mhdp._modelfile import MAX_MEMBER_BYTES
+from conftest import read_model_file, write_model_file
 from mhdp.model import MHDP
 
 
@@ -25,16 +26,7 @@ def model_file(small_model, tmp_path_factory):
     return small_model.save(tmp_path_factory.mktemp("model") / "model.npz")
 
 
-def _read(path):
-    with np.load(path, allow_pickle=False) as z:
-        data = {k: z[k] for k in z.files}
-    return json.loads(str(data.pop("meta"))), data
-
-
-def _write(path, meta, data, raw_meta=None):
-    meta_arr = np.array(raw_meta if raw_meta is not None else json.dumps(meta))
-    np.savez(path, meta=meta_arr, **data)
-    return path
+_read, _write = read_model_file, write_model_file
 
 
 def _assert_refused(path, *words):
