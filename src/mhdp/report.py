@@ -74,7 +74,7 @@ def report(model, out, test=None, *, initial=None, obj=None, settings=None, meth
         ``folder``, ``page`` (report.md), ``figures`` (name -> file) and the numbers drawn.
     """
     from . import plots
-    from .active import ActivePerception, RecognitionSettings
+    from .active import RecognitionSettings
 
     out = _check_target(out)
     settings = settings if settings is not None else RecognitionSettings()
