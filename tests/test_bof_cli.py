@@ -206,3 +206,31 @@ def test_the_fast_reader_agrees_with_the_checked_one():
     check()
     clean = "a,1,2\nb,3,4e1\n,,\n"
     assert _feature_rows_fast(clean) is not None  # the common case does take the fast path
+
+
+def test_bof_fit_with_a_model_is_the_three_steps_in_one(tmp_path, capsys):
+    """Raw features to a model in one command: the same encoder and the same model as bof fit, bof transform and fit
+    with the same seed, written as a set."""
+    from mhdp.model import MHDP
+
+    raw = _write_raw(tmp_path / "raw", skip_v=(4,))
+    assert main(["bof", "fit", str(raw), "-o", str(tmp_path / "e.npz"), "--words", "v=6", "--quantile", "q=4",
+                 "--model", str(tmp_path / "m.npz"), "--iterations", "20", "--seed", "3"]) == 0
+    assert "fitted the MHDP" in capsys.readouterr().err
+    assert main(["bof", "fit", str(raw), "-o", str(tmp_path / "e2.npz"), "--words", "v=6", "--quantile", "q=4",
+                 "--seed", "3", "-q"]) == 0
+    assert main(["bof", "transform", str(tmp_path / "e2.npz"), str(raw), "-o", str(tmp_path / "d"), "-q"]) == 0
+    assert main(["fit", str(tmp_path / "d"), "-o", str(tmp_path / "m2.npz"), "--iterations", "20", "--seed", "3",
+                 "-q"]) == 0
+    one, three = MHDP.load(tmp_path / "m.npz"), MHDP.load(tmp_path / "m2.npz")
+    np.testing.assert_array_equal(one.category_counts_, three.category_counts_)
+    assert one.variables_ == three.variables_ == {"v": None, "q": 4}
+    np.testing.assert_array_equal(one.training_labels_, three.training_labels_)
+    a, b = FeatureEncoder.load(tmp_path / "e.npz"), FeatureEncoder.load(tmp_path / "e2.npz")
+    tables, ids, _ = read_feature_folder(raw)
+    for m, c in a.transform(tables, ids).items():
+        np.testing.assert_array_equal(c, b.transform(tables, ids)[m])
+    # a model target that cannot be written is refused before anything is fitted or written
+    assert main(["bof", "fit", str(raw), "-o", str(tmp_path / "e3.npz"), "--model", str(tmp_path / "no" / "m.npz"),
+                 "-q"]) == 2
+    assert not (tmp_path / "e3.npz").exists()

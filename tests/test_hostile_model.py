@@ -507,3 +507,25 @@ def test_an_archive_of_many_members_is_refused_before_its_directory_is_read(good
     monkeypatch.setattr(_modelfile.zipfile, "ZipFile", lambda *a, **k: opened.append(a) or zipfile.ZipFile(*a, **k))
     _refused(p, "members, more than the 4096 allowed")
     assert not opened
+
+
+def test_an_encoder_file_whose_members_add_up_is_refused_before_decompression(tmp_path):
+    """Feature-encoder files go through the same archive check as model files (mhdp._modelfile.check_archive_sizes)."""
+    from mhdp.bof import FeatureEncoder
+
+    rng = np.random.default_rng(0)
+    ids = [f"o{j}" for j in range(10)]
+    tables = {"v": {o: rng.normal(size=(5, 3)) for o in ids}}
+    good = FeatureEncoder(words={"v": 3}, random_state=0).fit(tables, ids).save(tmp_path / "e.npz")
+    buf = io.BytesIO()
+    with zipfile.ZipFile(good) as src, zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
+        for info in src.infolist():
+            zf.writestr(info.filename, src.read(info))
+        for i in range(5):
+            zf.writestr(f"pad{i}.npy", _npy_header((1,)))
+    blob = buf.getvalue()
+    for i in range(5):
+        blob = _patch_declared_size(blob, f"pad{i}.npy", _modelfile.MAX_MEMBER_BYTES - 1)
+    (tmp_path / "bomb.npz").write_bytes(blob)
+    with pytest.raises(ModelFileError, match="in all"):
+        FeatureEncoder.load(tmp_path / "bomb.npz")

@@ -23,7 +23,7 @@ from ._validation import MAX_PARAMETER, check_int, check_name, printable, check_
 from .errors import InputError, ModelFileError
 from .representation import MAX_TOTAL as MAX_REPRESENTATION_TOTAL, Representation, resolve_representation
 
-__all__ = ["FORMAT", "FORMAT_VERSION", "MAX_MEMBER_BYTES", "MAX_TOTAL_BYTES", "read", "check_meta", "check_sizes", "check_shapes", "check_values"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "MAX_MEMBER_BYTES", "MAX_TOTAL_BYTES", "read", "check_archive_sizes", "check_meta", "check_sizes", "check_shapes", "check_values"]
 
 #: The ``format`` key of the metadata.
 FORMAT = "mhdp-model"
@@ -112,9 +112,7 @@ def _read_archive(path, check_shapes):
     def bad(msg):
         raise ModelFileError(f"{path}: not an mhdp model file ({msg})")
 
-    n = _declared_members(path)
-    if n is not None and n > MAX_MEMBERS:
-        bad(f"its archive declares {n} members, more than the {MAX_MEMBERS} allowed")
+    check_archive_sizes(path, bad)
     try:
         zf = zipfile.ZipFile(path)
     except Exception as exc:  # zipfile.BadZipFile, OSError, ValueError, ... from a damaged archive
@@ -135,9 +133,6 @@ def _read_archive(path, check_shapes):
             members[key] = info
         if "meta" not in members:
             bad("no metadata")
-        total = sum(i.file_size for i in infos)
-        if total > MAX_TOTAL_BYTES:
-            bad(f"its members declare {total} bytes in all, more than the {MAX_TOTAL_BYTES} allowed")
         try:
             headers = {key: _member_header(zf, info, key, bad) for key, info in members.items()}
             _check_load_memory(members, headers, bad)
@@ -149,6 +144,27 @@ def _read_archive(path, check_shapes):
         except Exception as exc:  # anything a damaged archive raises: zipfile, zlib, numpy's header parser
             bad(f"{type(exc).__name__}: {exc}")
     return meta, arrays
+
+
+def check_archive_sizes(path, bad, member_cap: int = None) -> None:
+    """The sizes an ``.npz`` archive declares, checked before anything is decompressed (``bad(message)`` raises):
+    at most :data:`MAX_MEMBERS` members (read from the end record, before the directory is parsed), each at most
+    ``member_cap`` (default :data:`MAX_MEMBER_BYTES`) and all of them at most :data:`MAX_TOTAL_BYTES`."""
+    cap = MAX_MEMBER_BYTES if member_cap is None else member_cap
+    n = _declared_members(path)
+    if n is not None and n > MAX_MEMBERS:
+        bad(f"its archive declares {n} members, more than the {MAX_MEMBERS} allowed")
+    try:
+        with zipfile.ZipFile(path) as zf:
+            infos = zf.infolist()
+    except Exception as exc:  # zipfile.BadZipFile, OSError, ValueError, ... from a damaged archive
+        bad(f"not a readable .npz archive: {exc}")
+    big = next((i for i in infos if i.file_size > cap), None)
+    if big is not None:
+        bad(f"member {big.filename!r} declares {big.file_size} bytes, more than the {cap} allowed")
+    total = sum(i.file_size for i in infos)
+    if total > MAX_TOTAL_BYTES:
+        bad(f"its members declare {total} bytes in all, more than the {MAX_TOTAL_BYTES} allowed")
 
 
 def _declared_members(path):

@@ -41,6 +41,7 @@ from sklearn.exceptions import ConvergenceWarning
 from sklearn.metrics import pairwise_distances_argmin
 from sklearn.utils.validation import check_is_fitted
 
+from mhdp._modelfile import check_archive_sizes
 from mhdp._validation import check_modality_name, check_random_state, is_int, spawn_seed
 from mhdp.errors import DataError, InputError, ModelFileError
 
@@ -1000,15 +1001,7 @@ class FeatureEncoder(BaseEstimator):
 
         if not path.exists():
             raise ModelFileError(f"{path}: no such feature-encoder file")
-        import zipfile
-
-        try:  # declared sizes first: a crafted archive must not decompress to gigabytes
-            with zipfile.ZipFile(path) as zf:
-                big = next((i for i in zf.infolist() if i.file_size > 2**30), None)
-        except Exception as exc:
-            bad(f"not a readable .npz archive: {exc}")
-        if big is not None:
-            bad(f"member {big.filename!r} declares {big.file_size} bytes, more than the 2**30 allowed")
+        check_archive_sizes(path, bad)  # declared sizes first: a crafted archive must not decompress to gigabytes
         try:
             with np.load(path, allow_pickle=False) as f:
                 arrays = {k: f[k] for k in f.files}

@@ -1046,10 +1046,25 @@ def cmd_bof_fit(args):
     both = sorted(set(words) & set(quantile)) if isinstance(words, dict) and isinstance(quantile, dict) else []
     if both:
         raise InputError(f"modality {_safe(both[0])!r} is given both words and quantile bins (--words, --quantile)")
-    tables, ids, _ = read_feature_folder(args.raw, single_row=tuple(quantile or ()) if isinstance(quantile, dict)
-                                         else ())
+    if args.model is not None:
+        check_output_file(args.model)
+    tables, ids, labels = read_feature_folder(args.raw, single_row=tuple(quantile or ()) if isinstance(quantile, dict)
+                                              else ())
     enc = FeatureEncoder(words=words, quantile=quantile, random_state=args.seed).fit(tables, ids)
-    enc.save(args.output)
+    if args.model is None:
+        enc.save(args.output)
+    else:  # raw features to a model in one step: the training objects encoded in memory, encoder and model one set
+        from .data import Dataset
+        from .model import MHDP
+        from .util import collect_writes, write_files_atomically
+
+        counts, settings = _encoded(enc, tables, ids)
+        ds = Dataset(enc.modalities_, counts, ids, labels, settings, source=str(args.raw))
+        model = MHDP(n_iter=args.iterations, random_state=args.seed).fit(ds, progress=not args.quiet)
+        with collect_writes() as files:
+            enc.save(args.output)
+            model.save(args.model)
+        write_files_atomically(files)
     if not args.quiet:
         parts = []
         for m in enc.modalities_:
@@ -1059,7 +1074,18 @@ def cmd_bof_fit(args):
             else:
                 parts.append(f"{_safe(m)}: {enc.dims_[m]} measurements in {enc.quantile_[m].n_bins} quantile bins")
         _log(f"fitted on {len(ids)} objects ({'; '.join(parts)}); wrote {args.output}")
+        if args.model is not None:
+            _log(f"fitted the MHDP on them: {model.n_categories_} categories; wrote {args.model} (mhdp info, "
+                 f"recognize and plan read it; new objects: mhdp bof transform {args.output} RAW -o FOLDER)")
     return 0
+
+
+def _encoded(enc, tables, ids) -> tuple:
+    """The objects' counts through a fitted encoder, and the per-modality settings a dataset of them carries
+    (each quantile modality's measurements, one categorical each in the model)."""
+    counts = enc.transform(tables, ids)
+    settings = {m: {"variables": enc.dims_[m]} for m in enc.modalities_ if enc.kinds_[m] == "quantile"}
+    return counts, settings
 
 
 def cmd_bof_transform(args):
@@ -1070,16 +1096,15 @@ def cmd_bof_transform(args):
     enc = FeatureEncoder.load(args.encoder)
     tables, ids, labels = read_feature_folder(args.raw, modalities=enc.modalities_,
                                               single_row=tuple(m for m in enc.modalities_ if enc.kinds_[m] == "quantile"))
-    counts = enc.transform(tables, ids)
+    counts, settings = _encoded(enc, tables, ids)
     files = {f"{m}.csv": "".join(",".join(map(str, row)) + "\n" for row in counts[m].tolist()) for m in counts}
     files["objects.txt"] = "".join(f"{o}\n" for o in ids)
     # the layout, said by the folder itself (a modality such as slow_audio.csv also fits <object>_<modality>.csv),
     # and each quantile modality's measurements (one categorical each in the model)
     toml = ['layout = "generic"  # written by mhdp bof transform\n']
-    for m in enc.modalities_:
-        if enc.kinds_[m] == "quantile":
-            toml.append(f"\n[{_toml_key(m)}]\nvariables = {enc.dims_[m]}  # measurements, in "
-                        f"{enc.quantile_[m].n_bins} quantile bins each\n")
+    for m, st in settings.items():
+        toml.append(f"\n[{_toml_key(m)}]\nvariables = {st['variables']}  # measurements, in "
+                    f"{enc.quantile_[m].n_bins} quantile bins each\n")
     files["modalities.toml"] = "".join(toml)
     if labels is not None:
         files["labels.csv"] = "".join(f"{v}\n" for v in labels.tolist())
@@ -1107,6 +1132,11 @@ def _parser_bof(sub):
     f.add_argument("--quantile", default=None, help="modalities of measurements (one row per object) and their bins "
                    "per measurement: q=8, or one number for every modality not in --words (a codebook fitted on "
                    "one row per object is warned about)")
+    f.add_argument("--model", default=None, metavar="MODEL",
+                   help="also fit the MHDP (its defaults) on the encoded training objects and write it to MODEL: raw "
+                   "features to a model in one step, encoder and model written as a set (for other fit settings: "
+                   "mhdp bof transform, then mhdp fit)")
+    f.add_argument("--iterations", type=_pos_int, default=200, help="Gibbs sweeps of the --model fit (default 200)")
     _add_seed(f)
     f.add_argument("-q", "--quiet", action="store_true", help="no summary")
     f.set_defaults(func=cmd_bof_fit)
