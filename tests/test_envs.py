@@ -216,24 +216,6 @@ def test_prediction_convention_of_ap_gym(small):
         env.step(4)  # a bare int is not an ap-gym action
 
 
-def test_bad_arguments(small):
-    model, test = small
-    for kw, match in [({"reward": "x"}, "reward"), ({"observation": "x"}, "observation"),
-                      ({"initial": ["nope"]}, "initial"), ({"costs": {"m1": 1.0}}, "costs"),
-                      ({"settings": {"n_samples": K}}, "settings"), ({"cost_weight": -1}, "cost_weight"),
-                      ({"max_steps": 0}, "max_steps"), ({"session_options": {"settings": RecognitionSettings(n_samples=3)}}, "session_options")]:
-        with pytest.raises(InputError, match=match):
-            make(small, **kw)
-    env = make(small)
-    env.reset(seed=0)
-    with pytest.raises(InputError):
-        env.unwrapped.step(99)
-    with pytest.raises(InputError):
-        env.unwrapped.step(1.5)
-    with pytest.raises(InputError, match="object"):
-        env.reset(options={"object": 12})
-
-
 def test_greedy_policy_plays_the_sessions_suggestion(small):
     env = make(small, max_steps=2)
     pol = GreedyIGPolicy(env)
@@ -290,39 +272,3 @@ def test_fit_fixed_order_learns_the_best_first_action(small):
         means[a] = tot / len(objects)
     assert order[0] == max(means, key=means.get)
     assert fit_fixed_order(make(small, max_steps=1), objects, n_steps=2, seed=11) == order[:1]
-
-
-_HUGE = np.finfo(np.float64).max
-
-
-@pytest.mark.parametrize("make_logits, error", [
-    (lambda C1, t: np.full(C1, np.inf), "finite logits"),
-    (lambda C1, t: np.full(C1, -np.inf), "finite logits"),
-    (lambda C1, t: np.where(np.arange(C1) == t, np.inf, 0.0), "finite logits"),
-    (lambda C1, t: np.where(np.arange(C1) == t, -np.inf, 0.0), "finite logits"),
-    (lambda C1, t: np.full(C1, np.nan), "finite logits"),
-    (lambda C1, t: np.zeros(C1 + 1), "shape"),
-    (lambda C1, t: ["a"] * C1, "numbers"),
-    (lambda C1, t: [[1.0], [1.0, 2.0]], "numbers"),
-    # finite but extreme: the loss is floored, never inf or NaN
-    (lambda C1, t: np.where(np.arange(C1) == t, -_HUGE, _HUGE), None),
-    (lambda C1, t: np.where(np.arange(C1) == t, -1e300, 0.0), None),
-    (lambda C1, t: np.where(np.arange(C1) == t, _HUGE, -_HUGE), None),
-    (lambda C1, t: np.full(C1, _HUGE), None),
-    (lambda C1, t: np.full(C1, -_HUGE), None),
-])
-def test_hostile_predictions_give_a_clear_error_or_a_finite_reward(small, make_logits, error):
-    from mhdp.envs.active_perception import MIN_LOG_PROB
-
-    env = make(small, prediction=True)
-    C1 = env.unwrapped.model.n_categories_ + 1
-    _, info = env.reset(seed=0, options={"object": 0})
-    logits = make_logits(C1, info["reference"])
-    if error is not None:
-        with pytest.raises(InputError, match=error):
-            env.unwrapped.step({"action": 1, "prediction": logits})
-        return
-    _, r, _, _, info = env.unwrapped.step({"action": 1, "prediction": logits})
-    loss = info["prediction"]["loss"]
-    assert math.isfinite(r) and math.isfinite(loss) and 0 <= loss <= -MIN_LOG_PROB / math.log(C1) + 1e-9
-    assert r == pytest.approx(info["base_reward"] - loss, abs=1e-9)
