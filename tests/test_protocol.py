@@ -210,7 +210,6 @@ def test_missing_modality_is_never_revealed(small_model, small_data):
     (dict(initial=["m1"], methods=[]), "at least one method"),
     (dict(initial=["m1"], methods=["magic"]), "unknown method"),
     (dict(initial=["m1"], methods=["greedy", "greedy"]), "twice"),
-    (dict(initial=[], methods=["greedy"]), "at least one initial"),
     (dict(initial=["zz"], methods=["greedy"]), "unknown initial modality"),
     (dict(initial=["m1", "m2", "m3", "m4", "m5"], methods=["greedy"]), "nothing to choose"),
     (dict(initial=["m1"], methods=["greedy"], costs={"m2": 1.0}), "no cost given"),

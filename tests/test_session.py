@@ -124,8 +124,6 @@ def test_bundled_actions_and_costs(small_model, small_data):
 
 
 def test_bad_sessions(small_model, small_data):
-    with pytest.raises(InputError, match="at least one observed"):
-        Session(small_model, {})
     with pytest.raises(InputError, match="unknown modality"):
         Session(small_model, {"zz": [1, 2]})
     with pytest.raises(InputError, match="unknown selection method"):

@@ -174,9 +174,7 @@ def make_setup(ap: ActivePerception, test, initial, methods, options) -> Setup:
     model = ap.model
     model._check_fitted()
     methods = check_methods(methods)
-    initial = tuple(initial)
-    if not initial:
-        raise InputError("name at least one initial (observed) modality")
+    initial = tuple(initial)  # () : every object starts from nothing observed (the first action from the prior)
     for m in initial:
         if m not in model.modalities_:
             raise InputError(f"unknown initial modality {m!r}; the model has {list(model.modalities_)}")

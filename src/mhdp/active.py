@@ -448,9 +448,8 @@ class ActivePerception:
         the same object with the same seed has the same posterior whichever of them is asked.
         """
         cache = self.caches(object_seed(random_state))[0]
-        if not cache.add(observation):
-            raise InputError("nothing observed: a recognition needs at least one observed modality with counts")
-        return cache(cache.observed)
+        cache.add(observation)
+        return cache(cache.observed)  # nothing observed: the prior (MHDP.recognize)
 
     def caches(self, seed: int) -> list:
         """One new :class:`RecognitionCache` per model for one object, seeded ``ensemble_seeds(C, seed)`` (the first ``seed``)."""
@@ -697,8 +696,6 @@ class RecognitionCache:
             missing = sorted(key - set(self.observed))
             if missing:
                 raise InputError(f"modality {missing[0]!r} has not been observed")
-            if not key:
-                raise InputError("nothing observed yet: a recognition needs at least one observed modality")
             rng = np.random.default_rng([self.seed, 1 + set_code(self.ap.model.modalities_, key)])
             self.recs[key], self.split[key] = self._recognize(key, rng)
         return self.recs[key]

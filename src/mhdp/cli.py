@@ -103,6 +103,12 @@ def _names(text, what: str) -> list:
     return names
 
 
+def _observed_arg(text) -> list:
+    """``--observed`` of plan / evaluate: modality names, or ``none`` (nothing observed: the first action is chosen
+    from the prior)."""
+    return [] if (text or "").strip().lower() == "none" else _names(text, "--observed")
+
+
 def _resample_arg(text):
     if text is None:
         return None
@@ -518,7 +524,7 @@ def cmd_plan(args):
         raise InputError(f"plan takes one object; the files hold {len(objs)}: "
                          f"{', '.join(_safe(n) for n, _ in objs[:5])}{', ...' if len(objs) > 5 else ''}")
     name, obs = objs[0]
-    observed = _names(args.observed, "--observed")
+    observed = _observed_arg(args.observed)
     obs = _pick(model, name, obs, observed)
     actions = normalize_actions(_actions_arg(args.actions) or model.actions_, model.modalities_)
     cand = remaining_actions(actions, observed)
@@ -555,7 +561,7 @@ def cmd_plan(args):
     cat = "new (not yet seen)" if rec.argmax == model.n_categories_ else rec.argmax
     belief = (f"category {cat} (p = {rec.posterior.max():.3f})" if one else
               f"an ensemble of {len(models)} models (the first model's category {cat}, p = {rec.posterior.max():.3f})")
-    print(f"{_safe(name)}: observed {','.join(observed)}; {belief}")
+    print(f"{_safe(name)}: observed {','.join(observed) or 'nothing (the prior)'}; {belief}")
     for a, e in sorted(single.items(), key=lambda kv: -kv[1].value):
         print(f"  IG({_safe(a)}) = {e.value:.4f} ± {e.stderr:.4f} nats" + ("" if one else " (mean over the models)"))
     if res.sequence:
@@ -581,7 +587,7 @@ def cmd_evaluate(args):
     models = _models(args, model)
     test = load_dataset(args.testdata, split="test", dims=model.dims_, layout=args.layout)
     methods = _names(args.methods, "--methods")
-    initial = _names(args.observed, "--observed")
+    initial = _observed_arg(args.observed)
     actions = normalize_actions(_actions_arg(args.actions) or model.actions_, model.modalities_)
     costs = _costs(args, actions, remaining_actions(actions, initial))
     mc = DECISION_MC if args.adaptive_mc is None else AdaptiveMC(target_se=args.adaptive_mc, max_draws=DECISION_MC.max_draws)
@@ -791,9 +797,10 @@ def _add_cost_options(p):
     p.add_argument("--actions", default=None, help="actions yielding several modalities: shake=as+h;hit=ah (default: the model's)")
 
 
-def _observed_option(p, required):
+def _observed_option(p, required, nothing=False):
     p.add_argument("--observed", dest="observed", required=required, metavar="MODS",
-                   help="modalities observed (comma list: v or v,h)" + ("" if required else "; default: all the object has"))
+                   help="modalities observed (comma list: v or v,h)" + ("" if required else "; default: all the object has")
+                   + ("; none: nothing yet (the first action from the prior)" if nothing else ""))
 
 
 def _add_layout(p):
@@ -886,7 +893,7 @@ def _parser_plan_evaluate(sub):
                        description="The next action(s) by information gain, from the observed modalities only.")
     p.add_argument("model", help="model file (.npz)")
     p.add_argument("objects", nargs="+", metavar="OBJECT", help="histogram files <name>_<modality>.csv or a folder (one object)")
-    _observed_option(p, True)
+    _observed_option(p, True, nothing=True)
     _add_layout(p)
     p.add_argument("--budget", type=_pos_int, default=1, help="number of actions to plan (default 1)")
     p.add_argument("--method", default="lazy", choices=sorted(OPTIMIZERS), help="optimizer (default lazy)")
@@ -903,7 +910,7 @@ def _parser_plan_evaluate(sub):
                        description="The simulated active-perception protocol of the paper on a test set.")
     e.add_argument("model", help="model file (.npz)")
     e.add_argument("testdata", help="test dataset directory (e.g. the authors' test/ folder)")
-    _observed_option(e, True)
+    _observed_option(e, True, nothing=True)
     _add_layout(e)
     e.add_argument("--methods", default="greedy,lazy,random", help=f"comma list of {','.join(EVAL_METHODS)} (default greedy,lazy,random)")
     _add_recognition(e)

@@ -786,6 +786,8 @@ class MHDP(ClusterMixin, BaseEstimator):
         return self.representation_.transform(validate_observation(observation, self.dims_), rng, resample)
 
     def _tokens(self, observation, rng, resample: bool, max_tokens=None):
+        if isinstance(observation, Mapping) and not observation:  # nothing observed yet: the prior (see recognize)
+            return np.zeros(0, np.int64), ()
         obs = self.prepare_observation(observation, rng, resample)
         if max_tokens is not None:
             n = sum(int(c.sum()) for c in obs.values())
@@ -837,6 +839,11 @@ class MHDP(ClusterMixin, BaseEstimator):
         ----------
         observation : mapping
             Modality name -> (d_m,) counts; modalities left out are unobserved.
+            An empty mapping (nothing observed yet) gives the prior of a new
+            object's category: each sample is the dish of its first table,
+            drawn from P(k) = M_k / (M + gamma) (a new category:
+            gamma / (M + gamma)) as a one-hot row, so that the information
+            gain of a first action is I(k; X^a) under that prior.
         n_samples : int, default=1000
             Posterior samples kept (in total, over all chains).
         burn_in : int, default=100
@@ -900,15 +907,20 @@ class MHDP(ClusterMixin, BaseEstimator):
             toks.extend([t] * n_chains)
             used.append(u)
             seeds.extend(int(s) for s in rng.integers(0, _U32, size=n_chains))
-        lens = np.array([t.shape[0] for t in toks], dtype=np.int64)
+        # chains of objects with features go to the kernel; an object with none is its prior (below)
+        run = [c for c, t in enumerate(toks) if t.shape[0] > 0]
+        lens = np.array([toks[c].shape[0] for c in run], dtype=np.int64)
         obj_start = np.concatenate([[0], np.cumsum(lens)]).astype(np.int64)
-        tok = np.concatenate(toks) if toks else np.zeros(0, np.int64)
+        tok = np.concatenate([toks[c] for c in run]) if run else np.zeros(0, np.int64)
         out = np.zeros((len(toks), per, C1))
+        ran = np.zeros((len(run), per, C1))
         try:
-            _recognize.recognize_many(
-                np.array(seeds, dtype=np.int64), obj_start, tok, self._bin_mod, self._wvec, self._theta,
-                self._log_theta, self._prior, float(self.lam_), burn_in, per, thin, out,
-            )
+            if run:
+                _recognize.recognize_many(
+                    np.array([seeds[c] for c in run], dtype=np.int64), obj_start, tok, self._bin_mod, self._wvec,
+                    self._theta, self._log_theta, self._prior, float(self.lam_), burn_in, per, thin, ran,
+                )
+            out[run] = ran
         except (MemoryError, SystemError):  # a chain's arrays did not fit after all (numba's threads say SystemError)
             need = 8 * C1 * n_samples * len(observations) + int(lens.sum()) * _REC_BYTES_PER_TOKEN
             raise InputError(
@@ -916,6 +928,11 @@ class MHDP(ClusterMixin, BaseEstimator):
                 f"({n_chains} chains, {n_samples} samples) ran out of memory (about {_resources.gib(need)} estimated, "
                 f"{_resources.describe_budget()}): lower n_samples or n_chains, or resample the observation to "
                 f"fewer features") from None
+        prior = self._prior / self._prior.sum()
+        for c, t in enumerate(toks):
+            if t.shape[0] == 0:  # no feature yet: each sample is the dish of the object's first table, drawn from
+                # its prior M_k / (M + gamma) (a one-hot P(k | X_j), as an object of one table has)
+                out[c, np.arange(per), np.random.default_rng(seeds[c]).choice(C1, size=per, p=prior)] = 1.0
         res = []
         for i, u in enumerate(used):
             smp = out[i * n_chains : (i + 1) * n_chains].reshape(n_samples, C1)

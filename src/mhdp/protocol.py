@@ -224,7 +224,7 @@ class EvaluationResult:
     def to_text(self) -> str:
         """A plain-text table."""
         ens = f"; an ensemble of {self.n_models} models (scored on the first)" if self.n_models > 1 else ""
-        lines = [f"initial {','.join(self.initial)}; {len(self.objects)} object{'' if len(self.objects) == 1 else 's'}; K = {self.n_samples}; seeds {self.seeds}; "
+        lines = [f"initial {','.join(self.initial) or 'none (the prior)'}; {len(self.objects)} object{'' if len(self.objects) == 1 else 's'}; K = {self.n_samples}; seeds {self.seeds}; "
                  f"reference: {self.reference_rule}{ens}"]
         lines.append(f"acc@: {ACCURACY_RULES.get(self.reference_rule, self.reference_rule)}")
         n_steps = len(self.candidates) + 1

@@ -358,8 +358,9 @@ class Session:
         their top category's probability. An ensemble of one model is that
         model (the same session bit for bit).
     observed : mapping
-        Modality -> (d_m,) counts observed before the session starts (at
-        least one modality).
+        Modality -> (d_m,) counts observed before the session starts; ``{}``
+        when nothing is observed yet: the first action is then chosen from the
+        prior of a new object's category (:meth:`mhdp.model.MHDP.recognize`).
     method : {"greedy", "lazy", "random"}, default="greedy"
     actions : dict, optional
         Action name -> modalities it yields (default: the model's actions,
@@ -433,8 +434,7 @@ class Session:
             added = {}
             for c in caches:
                 added = c.add(observed)
-            if not added:
-                raise InputError("a session starts from at least one observed modality with counts")
+            # nothing observed ({}): the first action is chosen from the prior (MHDP.recognize of nothing)
             self._log.append(["observe", None, {m: np.asarray(c).tolist() for m, c in observed.items()}])
             self._given = {m: np.asarray(observed[m]) for m in added}  # the counts as given, modality by modality
             initial = list(added)
