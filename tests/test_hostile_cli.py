@@ -50,6 +50,7 @@ JSON = ["fit", "info", "recognize", "plan", "evaluate", "calibration", "demo", "
         "reproduce bundled"]
 SEED = ["fit", "recognize", "plan", "evaluate", "calibration", "report", "demo", "reproduce exp1", "reproduce exp2",
         "reproduce bundled", "bof fit"]
+WORKERS = ["evaluate", "calibration", "reproduce exp1", "reproduce exp2", "reproduce bundled"]
 QUIET = ["fit", "recognize", "plan", "evaluate", "calibration", "report", "demo", "reproduce exp1", "reproduce exp2",
          "reproduce bundled", "bof fit", "bof transform"]
 
@@ -62,7 +63,8 @@ QUIET = ["fit", "recognize", "plan", "evaluate", "calibration", "report", "demo"
     *[(c, "--seed", True) for c in SEED],
     ("info", "--seed", False),  # nothing random in describing a model file: not offered, not claimed
     *[(c, "-q", True) for c in QUIET],
-    ("calibration", "--workers", False),  # not yet: information_calibration runs in this process
+    *[(c, flag, True) for c in WORKERS for flag in ("--workers", "--ray", "--threads")],
+    *[(c, "--workers", False) for c in COMMANDS if c not in WORKERS],
 ])
 def test_the_same_flag_on_every_command(cmd, flag, present):
     assert (flag in _flags(cmd)) == present, f"mhdp {cmd}: {flag} {'missing' if present else 'offered'}"
@@ -75,7 +77,7 @@ def _readme_list(flag):
     return {c.split()[0] if c.startswith("reproduce") else c for c in re.findall(r"`([a-z ]+)`", m.group(1))}
 
 
-@pytest.mark.parametrize("flag", ["--json", "--seed"])
+@pytest.mark.parametrize("flag", ["--json", "--seed", "--workers"])
 def test_the_readme_list_of_commands_is_true_and_complete(flag):
     have = {c.split()[0] if c.startswith("reproduce") else c for c in COMMANDS if flag in _flags(c)}
     assert _readme_list(flag) == have

@@ -418,6 +418,39 @@ def test_the_ray_path_with_a_fake_ray_gives_the_serial_result(small_model, small
     assert faked == serial
 
 
+def test_the_calibration_on_a_fake_ray_gives_the_serial_result(small_model, small_data, monkeypatch, listener):
+    from mhdp.active import RecognitionSettings
+    from mhdp.diagnostics import information_calibration
+
+    kw = dict(settings=RecognitionSettings(n_samples=100), objects=[0, 11, 33], random_state=3)
+    serial = information_calibration(small_model, small_data, ["m1"], **kw)
+    ray = FakeRay()
+    monkeypatch.setitem(sys.modules, "ray", ray)
+    monkeypatch.setattr(_parallel, "_STATE", {})
+    faked = information_calibration(small_model, small_data, ["m1"], backend="ray", ray_address=listener, workers=2, **kw)
+    assert ray.init_kw["address"] == listener and ray.shutdowns == 1
+    assert _parallel._STATE["run"] is _parallel.TASK_KINDS["calibration"]  # the tasks ran through the Ray path
+    assert faked == serial and all(v["n"] == 3 for v in serial["actions"].values())
+
+
+@pytest.mark.parametrize("flag, fake, message", [RAY_CASES[i] for i in (0, 2, 8)],
+                         ids=["local-start-fails", "nothing-listens", "node-dies"])
+def test_calibration_ray_failures_are_one_line(eval_files, monkeypatch, capsys, listener, full_listener, flag, fake,
+                                               message):
+    import re
+
+    ray = FakeRay(**fake)
+    monkeypatch.setitem(sys.modules, "ray", ray)
+    monkeypatch.setattr(_parallel, "RAY_CONNECT_TIMEOUT", 0.5)
+    model, test = eval_files
+    rc = main(["calibration", str(model), str(test), "--observed", "m1", "--samples", "60", "-q",
+               flag(listener, _closed_port(), full_listener)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "Traceback" not in err and err.count("\n") == 1, err
+    assert re.search(message, err.strip().removeprefix("mhdp: error: ")), err
+    assert not ray.initialized
+
+
 @pytest.mark.parametrize("deaths, restarts", [(1, 0), (4, 3)])
 def test_workers_that_keep_dying_are_one_line(tmp_path, deaths, restarts):
     spec = {"key": "k", "model_paths": [str(tmp_path / "missing.npz")], "counts": {}}  # no worker can start

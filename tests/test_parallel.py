@@ -213,6 +213,68 @@ def test_ray_missing_is_a_clear_error(small_model, small_data, monkeypatch):
         evaluate(small_model, small_data, ["m1"], ["random"], settings=RecognitionSettings(n_samples=100), objects=[0], backend="ray", workers=1)
 
 
+# --------------------------------------------------------------------------- information_calibration
+
+
+CAL_KW = dict(settings=RecognitionSettings(n_samples=150), random_state=7)
+
+
+def _cal(small_model, data, **kw):
+    from mhdp.diagnostics import information_calibration
+
+    return information_calibration(small_model, data, ["m1"], **CAL_KW, **kw)
+
+
+@pytest.fixture(scope="module")
+def cal_serial(small_model, small_data):
+    return _cal(small_model, small_data, objects=OBJECTS)
+
+
+@pytest.mark.parametrize("extra", [dict(workers=2), dict(workers=2, threads=1), dict(workers=3), dict(threads=1)],
+                         ids=["2-workers", "2-workers-1-thread", "3-workers", "serial-1-thread"])
+def test_calibration_on_workers_identical_to_serial(small_model, small_data, cal_serial, extra):
+    par = _cal(small_model, small_data, objects=OBJECTS, **extra)
+    assert json.dumps(par, sort_keys=True) == json.dumps(cal_serial, sort_keys=True)
+    # a real result, not empty against empty: every action on every object, with labels
+    assert all(v["n"] == len(OBJECTS) and v["predicted"] > 0 for v in cal_serial["actions"].values())
+    assert cal_serial["accuracy_before"] is not None and cal_serial["top_agreement"] is not None
+
+
+def test_calibration_object_seed_does_not_depend_on_the_other_objects(small_model, small_data, cal_serial):
+    # object j's seed is derived from the run's seed and j alone: alone or beside others, it gives the same numbers
+    alone = [_cal(small_model, small_data, objects=[j]) for j in (5, 11)]
+    both = _cal(small_model, small_data, objects=[5, 11])
+    for a, v in both["actions"].items():
+        assert v["predicted"] == np.mean([r["actions"][a]["predicted"] for r in alone])
+        assert v["realised"] == np.mean([r["actions"][a]["realised"] for r in alone])
+    rev = _cal(small_model, small_data, objects=OBJECTS[::-1], workers=2)
+    assert rev["objects"] == cal_serial["objects"][::-1]
+    for a, v in rev["actions"].items():  # the same per-object values, summed in another order
+        assert v["predicted"] == pytest.approx(cal_serial["actions"][a]["predicted"], rel=1e-12)
+
+
+def test_calibration_bad_object_error_names_it_from_a_worker(small_model, small_data):
+    from mhdp.data import Dataset
+
+    counts = {m: small_data.counts[m][:4].copy() for m in small_data.modalities}
+    counts["m1"][2] = 0  # object 2 has no m1 histogram to start from
+    data = Dataset(small_data.modalities, counts, small_data.object_ids[:4], small_data.labels[:4])
+    for w in (1, 2):
+        with pytest.raises(InputError, match=f"test object {small_data.object_ids[2]!r}: modality 'm1' has not been observed"):
+            _cal(small_model, data, workers=w)
+
+
+@pytest.mark.parametrize("kw, message", [
+    (dict(workers=0), "workers"),
+    (dict(workers=None), "workers=None"),
+    (dict(backend="mpi"), "backend"),
+    (dict(threads=0), "threads"),
+])
+def test_calibration_execution_options_are_checked(small_model, small_data, kw, message):
+    with pytest.raises(InputError, match=message):
+        _cal(small_model, small_data, objects=[0], **kw)
+
+
 # --------------------------------------------------------------------------- CLI and experiments
 
 
@@ -248,6 +310,21 @@ def test_cli_evaluate_workers_same_json(cli_files, tmp_path):
     assert docs[0][0]["backend"] == "serial" and docs[1][0]["workers"] == 2 and docs[2][0]["threads"] == 1
     assert docs[0][1] == docs[1][1] == docs[2][1]
     assert len(docs[0][1]["greedy"]["sequences"]) == len(OBJECTS)
+
+
+def test_cli_calibration_workers_same_json(cli_files, tmp_path):
+    from mhdp.cli import main
+
+    model, test = cli_files
+    texts = []
+    for extra in ([], ["--workers", "2"], ["--workers", "2", "--threads", "1"]):
+        out = tmp_path / f"cal{len(texts)}.json"
+        assert main(["calibration", str(model), str(test), "--observed", "m1", "--samples", "120", "--seed", "4",
+                     "--json", str(out), "-q", *extra]) == 0
+        texts.append(out.read_text())
+    assert texts[0] == texts[1] == texts[2]  # the bytes of the JSON
+    doc = json.loads(texts[0])
+    assert len(doc["objects"]) == len(OBJECTS) and all(v["n"] == len(OBJECTS) for v in doc["actions"].values())
 
 
 def test_cli_workers_and_ray_reach_the_experiments(monkeypatch, tmp_path):

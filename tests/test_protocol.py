@@ -305,8 +305,9 @@ def test_information_calibration_is_the_hand_computation(small_model, small_data
     rng = check_random_state(5)
     table = label_table(small_model)
     pred, real, acc = {}, {}, {}
+    base = spawn_seed(rng)  # one draw; object j gets base + j (the seeds of evaluate)
     for j in objs:
-        seed = spawn_seed(rng)
+        seed = base + j
         cache = ap.cache(seed)
         cache.add(small_data.observation(j))
         r0 = cache(frozenset(["m1"]))

@@ -1,8 +1,12 @@
-"""Running the protocol's per-object tasks on worker processes or on a Ray cluster.
+"""Running the per-object tasks of evaluate and of the calibration on worker processes or on a Ray cluster.
 
 :func:`mhdp.protocol.evaluate` splits its work into *tasks*: one test object
 for one seed, every method of that object together (they share the object's
-recognitions, which is what makes the comparison paired). Each task is a pure
+recognitions, which is what makes the comparison paired);
+:func:`mhdp.diagnostics.information_calibration` into one task per test object
+(every action's predicted and realised gain). The spec's ``kind``
+(``"evaluate"`` or ``"calibration"``) says which task function of
+:mod:`mhdp._tasks` the workers run (:data:`TASK_KINDS`). Each task is a pure
 function of plain data -- the object's counts, its reference category, its
 seed (derived up front from the run's seed and the task's position, never
 from the order of completion) -- and of the run's settings, so the tasks can
@@ -77,21 +81,24 @@ import sys
 import time
 from pathlib import Path
 
-from ._tasks import Setup, run_task
+from ._tasks import Setup, calibration_task, run_task
 from .active import ActivePerception, RecognitionSettings
 from .decision import AdaptiveMC
+from ._validation import check_int
 from .errors import InputError
 from .model import MHDP
 from .selection import StopRule
 from .util import temporary_folder
 
-__all__ = ["BACKENDS", "ClusterError", "ExecutionError", "WorkerDied", "available_cores", "cluster", "default_threads",
-           "run_tasks"]
+__all__ = ["BACKENDS", "TASK_KINDS", "ClusterError", "ExecutionError", "WorkerDied", "available_cores", "check_execution",
+           "cluster", "default_threads", "execute", "local_threads", "run_tasks"]
 
 BACKENDS = ("processes", "ray")
 CRASH_HOOK = "MHDP_TEST_CRASH_ONCE"
 CRASH_ALWAYS_HOOK = "MHDP_TEST_CRASH_ALWAYS"
 RAY_CONNECT_TIMEOUT = 5.0  # seconds: the probe of a --ray address before Ray is asked to connect
+#: The task function of each kind of spec: ``fn(setup, counts, task) -> dict`` (see :mod:`mhdp._tasks`).
+TASK_KINDS = {"evaluate": run_task, "calibration": calibration_task}
 
 # per worker process: the setup built from the spec, keyed by the spec's digest
 _STATE: dict = {}
@@ -133,7 +140,7 @@ def _set_threads(threads) -> None:
 
 
 def _build_setup(spec: dict):
-    """The protocol's setup from the plain spec (the models read from their .npz, allow_pickle=False)."""
+    """The run's setup from the plain spec (the models read from their .npz, allow_pickle=False)."""
     if spec.get("model_paths") is not None:
         models = [MHDP.load(p) for p in spec["model_paths"]]
     else:
@@ -144,8 +151,10 @@ def _build_setup(spec: dict):
                 path.write_bytes(blob)
                 models.append(MHDP.load(path))
     opt = dict(spec["options"])
-    opt["mc"] = None if opt["mc"] is None else AdaptiveMC(**opt["mc"])
-    opt["stop"] = StopRule(**opt["stop"])
+    if "mc" in opt:  # evaluate's decision options (the calibration has none)
+        opt["mc"] = None if opt["mc"] is None else AdaptiveMC(**opt["mc"])
+    if "stop" in opt:
+        opt["stop"] = StopRule(**opt["stop"])
     ap = ActivePerception(models, {a: tuple(v) for a, v in spec["actions"].items()}, RecognitionSettings(**spec["settings"]))
     return Setup(ap, tuple(spec["initial"]), tuple(spec["methods"]), list(spec["cand"]), opt)
 
@@ -155,6 +164,7 @@ def _setup_for(spec: dict):
         _STATE.clear()
         _STATE["setup"] = _build_setup(spec)
         _STATE["counts"] = spec["counts"]
+        _STATE["run"] = TASK_KINDS[spec.get("kind", "evaluate")]
         _STATE["key"] = spec["key"]
     return _STATE["setup"]
 
@@ -182,13 +192,28 @@ def _init_process_worker(spec: dict, threads) -> None:
 
 def _process_task(task: tuple) -> dict:
     _crash_hook(task[0])
-    return run_task(_STATE["setup"], _STATE["counts"], task)
+    return _STATE["run"](_STATE["setup"], _STATE["counts"], task)
 
 
 def _ray_task(spec: dict, threads, task: tuple) -> dict:
     _set_threads(threads)
     _crash_hook(task[0])
-    return run_task(_setup_for(spec), _STATE["counts"], task)
+    setup = _setup_for(spec)
+    return _STATE["run"](setup, _STATE["counts"], task)
+
+
+@contextlib.contextmanager
+def local_threads(threads):
+    """numba's kernel threads set to ``threads`` in this process for the block (None: unchanged)."""
+    if threads is None:
+        yield
+        return
+    previous = kernel_threads()
+    _set_threads(threads)
+    try:
+        yield
+    finally:
+        _set_threads(previous)
 
 
 # ---------------------------------------------------------------------------
@@ -216,6 +241,48 @@ def _first_line(exc) -> str:
     return printable(text if len(text) <= 300 else text[:297] + "...")
 
 
+def check_execution(workers, backend, threads):
+    """``(workers, backend, threads)`` checked: the execution options of evaluate and of the calibration."""
+    if backend not in BACKENDS:
+        raise InputError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if workers is None:
+        if backend != "ray":
+            raise InputError("workers=None (as many as the cluster allows) needs backend='ray'")
+    else:
+        workers = check_int("workers", workers, minimum=1)
+    if threads is not None:
+        threads = check_int("threads", threads, minimum=1)
+    return workers, backend, threads
+
+
+def execute(kind: str, setup: Setup, plain_options: dict, models, counts: dict, tasks: list, *, workers, backend: str,
+            threads=None, ray_address=None, on_result=None) -> list:
+    """The results of ``tasks`` of ``kind`` (:data:`TASK_KINDS`) in task order: in this process, or on workers.
+
+    ``workers=1`` with the processes backend runs them here on ``setup`` (with
+    ``threads`` kernel threads when given); otherwise the setup travels as a
+    spec (its options as ``plain_options``) to :func:`run_tasks`. A task's bad
+    input raises :class:`_TaskError` (the caller names the object).
+    """
+    fn = TASK_KINDS[kind]
+    if workers == 1 and backend == "processes":
+        out = []
+        with local_threads(threads):
+            for task in tasks:
+                res = fn(setup, counts, task)
+                if "error" in res:
+                    raise _TaskError(res["row"], res["error"])
+                out.append(res)
+                if on_result is not None:
+                    on_result(res)
+        return out
+    spec = {"kind": kind, "initial": list(setup.initial), "methods": list(setup.methods), "cand": list(setup.cand),
+            "actions": {a: list(v) for a, v in setup.ap.actions.items()}, "settings": setup.ap.settings.to_dict(),
+            "options": plain_options, "counts": counts}
+    return run_tasks(spec, models, tasks, workers=workers, backend=backend, threads=threads, ray_address=ray_address,
+                     on_result=on_result)
+
+
 def run_tasks(spec: dict, models, tasks: list, *, workers: int | None, backend: str, threads=None, ray_address=None,
               on_result=None, max_restarts: int = 3) -> list:
     """Run ``tasks`` on ``workers`` workers; the results in task order.
@@ -224,13 +291,15 @@ def run_tasks(spec: dict, models, tasks: list, *, workers: int | None, backend: 
     ----------
     spec : dict
         The setup as plain data (see :func:`_build_setup`), without the model;
-        ``counts`` holds the evaluated objects' rows (modality -> array).
+        ``counts`` holds the evaluated objects' rows (modality -> array);
+        ``kind`` names the task function (:data:`TASK_KINDS`, default ``"evaluate"``).
     models : sequence of MHDP
         The model, or every model of an ensemble: each written once to a
         temporary ``.npz`` (processes: their paths are sent; Ray: their bytes,
         put once in the object store).
     tasks : list of tuple
-        ``(index, row, reference, object seed, keep details)``, index = position.
+        evaluate: ``(index, row, reference, object seed, keep details)``; calibration:
+        ``(index, row, label, object seed)``; index = position.
     workers : int or None
         Processes, or Ray tasks in flight (None: as many as the cluster's CPUs allow).
     backend : {"processes", "ray"}

@@ -1,9 +1,11 @@
 """The protocol's tasks: one object for one seed, every method on it (:func:`mhdp.protocol.evaluate`).
 
-What the parent process (:mod:`mhdp.protocol`) and the workers (:mod:`mhdp._parallel`) share: the
-:class:`Setup` of a run (one :class:`~mhdp.active.ActivePerception` per model, the methods and options),
-:func:`make_setup` that checks and builds it, and :func:`run_task` / :func:`object_runs` that run every method
-on one object (paired: the methods share its recognitions). Both import this module; it imports neither.
+What the parent process (:mod:`mhdp.protocol`, :mod:`mhdp.diagnostics`) and the workers (:mod:`mhdp._parallel`)
+share: the :class:`Setup` of a run (one :class:`~mhdp.active.ActivePerception` per model, the methods and options),
+:func:`make_setup` that checks and builds it, :func:`run_task` / :func:`object_runs` that run every method
+on one object (paired: the methods share its recognitions), and :func:`calibration_task` /
+:func:`calibration_object`, one object of :func:`mhdp.diagnostics.information_calibration`. They import this
+module; it imports none of them.
 """
 
 from __future__ import annotations
@@ -21,7 +23,8 @@ from .errors import InputError
 from .labels import LabelTable, mean_label_posterior
 from .session import Session
 
-__all__ = ["ADAPTIVE_METHODS", "Run", "Setup", "make_setup", "object_runs", "run_task"]
+__all__ = ["ADAPTIVE_METHODS", "Run", "Setup", "calibration_object", "calibration_task", "make_setup", "object_runs",
+           "run_task"]
 
 ADAPTIVE_METHODS = ("greedy", "lazy", "random")
 
@@ -218,3 +221,56 @@ def run_task(setup, counts: dict, task: tuple) -> dict:
         return {"index": index, "row": row, "error": str(exc)}
     return {"index": index, "runs": {m: dataclasses.asdict(r) for m, r in res["runs"].items()}, "full": res["full"],
             "seconds": time.perf_counter() - t0}
+
+
+def calibration_object(member, initial, cand, full_obs: dict, label: int, seed: int, table) -> dict | None:
+    """One object of :func:`~mhdp.diagnostics.information_calibration`; None when it lacks an initial modality.
+
+    ``member`` is the model's :class:`~mhdp.active.ModelPerception`, ``table``
+    its :class:`~mhdp.labels.LabelTable` (None without labels and
+    ``target="categories"``), ``label`` the object's label (-1: none). The
+    recognitions come from one cache seeded ``seed``; action ``i`` of ``cand``
+    has its gain estimated with ``default_rng([seed, i])``. Returns
+    ``{"before": correct before any action or None, "actions": {action: [predicted, realised, correct after or
+    None]}}`` for the actions whose modalities the object has, in ``cand`` order.
+    """
+    if not all(m in full_obs for m in initial):
+        return None
+    target = member.target
+    cache = member.cache(seed)
+    cache.add(full_obs)
+    init = frozenset(initial)
+    r0 = cache(init)
+    before = float(table.predict(r0) == label) if label >= 0 else None
+    acts = {}
+    for i, a in enumerate(cand):
+        mods = frozenset(member.actions[a])
+        if not mods <= set(cache.observed):
+            continue
+        g = member.set_gain(r0, [a], random_state=np.random.default_rng([seed, i])).value
+        r1 = cache(init | mods)
+        if target == "labels":
+            k = kl_divergence(table.posterior(r1), table.posterior(r0))
+        else:
+            k = kl_divergence(r1.posterior, r0.posterior)
+        acts[a] = [g, k, float(table.predict(r1) == label) if label >= 0 else None]
+    return {"before": before, "actions": acts}
+
+
+def calibration_task(setup, counts: dict, task: tuple) -> dict:
+    """One task ``(index, row, label, object seed)`` of information_calibration on a setup: plain results.
+
+    ``setup.options["label_table"]`` is the label table as plain data (or
+    None). Returns ``{"index", "object": calibration_object's result, "seconds"}``,
+    or ``{"index", "row", "error": message}`` for bad input.
+    """
+    index, row, label, seed = task
+    obs = {m: c[row].copy() for m, c in counts.items()}
+    t = setup.options.get("label_table")
+    table = None if t is None else LabelTable(np.asarray(t["labels"], dtype=np.int64), np.asarray(t["prob"], dtype=np.float64))
+    t0 = time.perf_counter()
+    try:
+        res = calibration_object(setup.ap.members[0], setup.initial, setup.cand, obs, label, seed, table)
+    except InputError as exc:
+        return {"index": index, "row": row, "error": str(exc)}
+    return {"index": index, "object": res, "seconds": time.perf_counter() - t0}

@@ -605,7 +605,7 @@ def cmd_calibration(args):
     test = load_dataset(args.testdata, split="test", dims=model.dims_, layout=args.layout)
     initial = _names(args.observed, "--observed")
     res = information_calibration(model, test, initial, settings=_settings(args), random_state=args.seed,
-                                  progress=not args.quiet)
+                                  progress=not args.quiet, **_execution(args))
     res["accuracy_rule"] = "label-posterior" if res["accuracy_before"] is not None else None
     if target is not None:
         _emit_json(res, target)
@@ -759,7 +759,7 @@ def _add_workers(p):
 
 
 def _execution(args) -> dict:
-    """The evaluate() keywords of --workers / --ray / --threads."""
+    """The keywords of --workers / --ray / --threads (evaluate, information_calibration, the reproductions)."""
     if args.ray is None:
         return {"workers": args.workers or 1, "backend": "processes", "threads": args.threads}
     return {"workers": args.workers, "backend": "ray", "ray_address": args.ray or None, "threads": args.threads}
@@ -935,6 +935,7 @@ def _parser_plan_evaluate(sub):
     _add_layout(c)
     _add_recognition(c)
     _add_seed(c)
+    _add_workers(c)
     _add_json(c)
     _add_quiet(c, "no progress output")
     c.set_defaults(func=cmd_calibration)

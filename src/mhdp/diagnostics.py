@@ -17,7 +17,7 @@ import numpy as np
 from . import selection as _sel
 from ._tasks import make_setup, object_caches
 from ._validation import check_int, check_random_state, remaining_actions, spawn_seed
-from .active import RecognitionSettings, as_perceiver, kl_divergence
+from .active import RecognitionSettings, as_perceiver
 from .decision import AdaptiveMC
 from .ensemble import ensemble_seeds
 from .errors import InputError
@@ -214,7 +214,8 @@ def _compare_object(ap, full_obs, initial, cand, meth, mc, seed, tally: _McTally
 
 
 def information_calibration(perceiver, test, initial, *, actions=None, settings: RecognitionSettings | None = None,
-                            objects=None, random_state=0, progress: bool = False) -> dict:
+                            objects=None, random_state=0, progress: bool = False, workers: int | None = 1,
+                            backend: str = "processes", ray_address: str | None = None, threads: int | None = None) -> dict:
     """Each action's predicted information gain beside what it really told, on objects the model has not seen.
 
     For every test object, recognised from the ``initial`` modalities, and
@@ -228,8 +229,14 @@ def information_calibration(perceiver, test, initial, *, actions=None, settings:
     With labels on both sides (``model.training_labels_`` and ``test.labels``)
     also the label-posterior accuracy before and after each action. Every
     action sees the same recognition from ``initial`` (one
-    :class:`~mhdp.active.RecognitionCache` per object, seeded from
-    ``random_state``).
+    :class:`~mhdp.active.RecognitionCache` per object, seeded as
+    :func:`mhdp.protocol.evaluate` seeds the object: one seed ``s`` drawn from
+    ``random_state``, object ``j`` (its index in ``test``) gets ``s + j``; the
+    gain of the ``i``-th candidate action is estimated with
+    ``default_rng([s + j, i])``). Each object is one task
+    (:func:`mhdp._tasks.calibration_task`), so the result is bit for bit the
+    same whatever ``workers`` and ``backend``, and whatever ``objects`` holds
+    beside an object.
 
     Parameters
     ----------
@@ -245,6 +252,8 @@ def information_calibration(perceiver, test, initial, *, actions=None, settings:
         Test objects to use (default all).
     random_state : None, int or numpy.random.Generator
     progress : bool
+    workers, backend, ray_address, threads
+        Where the objects run, as for :func:`mhdp.protocol.evaluate` (default: in this process).
 
     Returns
     -------
@@ -257,6 +266,8 @@ def information_calibration(perceiver, test, initial, *, actions=None, settings:
         highest predicted gain also told the most); ``initial``, ``target``,
         ``objects``.
     """
+    from . import _parallel as _par
+
     perc = as_perceiver(perceiver, actions, settings)
     if perc.n_models != 1:
         raise InputError(f"information_calibration takes one model, got an ensemble of {perc.n_models}")
@@ -266,53 +277,50 @@ def information_calibration(perceiver, test, initial, *, actions=None, settings:
     rng = check_random_state(random_state)
     idx = list(range(test.n_objects)) if objects is None else [check_int("object", j, minimum=0, maximum=test.n_objects - 1)
                                                                for j in objects]
+    workers, backend, threads = _par.check_execution(workers, backend, threads)
     labelled = all(lab is not None and np.any(np.asarray(lab) >= 0)  # all -1: no labels
                    for lab in (getattr(model, "training_labels_", None), test.labels))
     table = (ap.label_table if ap.label_table is not None else label_table(model)) if (labelled or target == "labels") else None
-    pred = {a: [] for a in cand}
-    real = {a: [] for a in cand}
-    right = {a: [] for a in cand}
-    before, top = [], []
+    setup.options["label_table"] = None if table is None else {"labels": table.labels.tolist(), "prob": table.prob.tolist()}
+    base = spawn_seed(rng)
+    counts = {m: test.counts[m][idx] for m in test.modalities}  # the objects' rows, as arrays
+    tasks = [(oi, oi, int(test.labels[j]) if labelled else -1, base + j) for oi, j in enumerate(idx)]
     bar = None
     if progress:
         from ._progress import tqdm
 
         bar = tqdm(total=len(idx), desc="information gain vs realised", leave=False, disable=None)
+
+    def tick(_res):
+        if bar is not None:
+            bar.update(1)
+
     try:
-        for j in idx:
-            seed = spawn_seed(rng)
-            full = test.observation(j)
-            if not all(m in full for m in initial):
-                continue
-            cache = ap.cache(seed)
-            cache.add(full)
-            r0 = cache(frozenset(initial))
-            lab = int(test.labels[j]) if labelled else -1
-            if lab >= 0:
-                before.append(float(table.predict(r0) == lab))
-            gains = {}
-            for i, a in enumerate(cand):
-                mods = frozenset(ap.actions[a])
-                if not mods <= set(cache.observed):
-                    continue
-                g = ap.set_gain(r0, [a], random_state=np.random.default_rng([seed, i])).value
-                r1 = cache(frozenset(initial) | mods)
-                if target == "labels":
-                    k = kl_divergence(table.posterior(r1), table.posterior(r0))
-                else:
-                    k = kl_divergence(r1.posterior, r0.posterior)
-                pred[a].append(g)
-                real[a].append(k)
-                gains[a] = (g, k)
-                if lab >= 0:
-                    right[a].append(float(table.predict(r1) == lab))
-            if len(gains) >= 2:
-                top.append(float(max(gains, key=lambda a: gains[a][0]) == max(gains, key=lambda a: gains[a][1])))
-            if bar is not None:
-                bar.update(1)
+        results = _par.execute("calibration", setup, dict(setup.options), perc.models, counts, tasks, workers=workers,
+                               backend=backend, threads=threads, ray_address=ray_address, on_result=tick)
+    except _par._TaskError as exc:
+        raise InputError(f"test object {test.object_ids[idx[exc.row]]!r}: {exc.message}") from None
     finally:
         if bar is not None:
             bar.close()
+    pred = {a: [] for a in cand}
+    real = {a: [] for a in cand}
+    right = {a: [] for a in cand}
+    before, top = [], []
+    for res in results:  # in the objects' order, as a serial run appends them
+        obj = res["object"]
+        if obj is None:  # the object lacks an initial modality
+            continue
+        if obj["before"] is not None:
+            before.append(obj["before"])
+        gains = obj["actions"]
+        for a, (g, k, ok) in gains.items():
+            pred[a].append(g)
+            real[a].append(k)
+            if ok is not None:
+                right[a].append(ok)
+        if len(gains) >= 2:
+            top.append(float(max(gains, key=lambda a: gains[a][0]) == max(gains, key=lambda a: gains[a][1])))
 
     def mean_se(v):
         v = np.asarray(v, dtype=np.float64)

@@ -32,7 +32,7 @@ import numpy as np
 
 from . import _parallel as _par
 from .active import RecognitionSettings, as_perceiver
-from ._tasks import ADAPTIVE_METHODS, Run, make_setup, run_task
+from ._tasks import ADAPTIVE_METHODS, Run, make_setup
 from ._validation import EVAL_METHODS, REFERENCES, check_int, check_random_state, spawn_seed
 from .decision import DECISION_MC, AdaptiveMC
 from .diagnostics import stopping_analysis
@@ -432,7 +432,7 @@ def evaluate(perceiver, test, initial: Sequence[str], methods: Sequence[str] = (
     idx = list(range(test.n_objects)) if objects is None else [check_int("object index", j, 0, test.n_objects - 1) for j in objects]
     seed_runs = [spawn_seed(rng) for _ in range(seeds)]
     object_seeds = [[s + j for j in idx] for s in seed_runs]
-    workers, backend, threads = _check_execution(workers, backend, threads)
+    workers, backend, threads = _par.check_execution(workers, backend, threads)
     # every task is (position, row in ``counts``, reference, object seed, keep details); its seed is fixed above
     counts = {m: test.counts[m][idx] for m in test.modalities}  # the evaluated objects' rows, as arrays
     tasks = [(s * len(idx) + oi, oi, int(ref[j]), object_seeds[s][oi], s == 0) for s in range(seeds) for oi, j in enumerate(idx)]
@@ -466,52 +466,16 @@ def evaluate(perceiver, test, initial: Sequence[str], methods: Sequence[str] = (
                             wall=wall, n_models=len(models))
 
 
-def _check_execution(workers, backend, threads):
-    if backend not in _par.BACKENDS:
-        raise InputError(f"backend must be one of {', '.join(_par.BACKENDS)}, got {backend!r}")
-    if workers is None:
-        if backend != "ray":
-            raise InputError("workers=None (as many as the cluster allows) needs backend='ray'")
-    else:
-        workers = check_int("workers", workers, minimum=1)
-    if threads is not None:
-        threads = check_int("threads", threads, minimum=1)
-    return workers, backend, threads
-
-
 def _run_tasks(setup, models, counts, tasks, workers, backend, threads, ray_address, bar) -> list:
     """The results of the tasks in task order: in this process, or on workers (:mod:`mhdp._parallel`)."""
     def tick(_res):
         if bar is not None:
             bar.update(1)
 
-    if workers == 1 and backend == "processes":
-        previous = None
-        if threads is not None:
-            import numba
-
-            previous = numba.get_num_threads()
-            _par._set_threads(threads)
-        try:
-            out = []
-            for task in tasks:
-                res = run_task(setup, counts, task)
-                if "error" in res:
-                    raise _par._TaskError(res["row"], res["error"])
-                res["runs"] = {m: Run(**d) for m, d in res["runs"].items()}
-                out.append(res)
-                tick(res)
-            return out
-        finally:
-            if previous is not None:
-                _par._set_threads(previous)
-    spec = {"initial": list(setup.initial), "methods": list(setup.methods), "cand": list(setup.cand),
-            "actions": {a: list(v) for a, v in setup.ap.actions.items()}, "settings": setup.ap.settings.to_dict(),
-            "options": dict(setup.options, mc=None if setup.options["mc"] is None else dataclasses.asdict(setup.options["mc"]),
-                            stop=setup.options["stop"].to_dict()),
-            "counts": counts}
-    out = _par.run_tasks(spec, models, tasks, workers=workers, backend=backend, threads=threads, ray_address=ray_address,
-                         on_result=tick)
+    plain = dict(setup.options, mc=None if setup.options["mc"] is None else dataclasses.asdict(setup.options["mc"]),
+                 stop=setup.options["stop"].to_dict())
+    out = _par.execute("evaluate", setup, plain, models, counts, tasks, workers=workers, backend=backend, threads=threads,
+                       ray_address=ray_address, on_result=tick)
     for res in out:
         res["runs"] = {m: Run(**d) for m, d in res["runs"].items()}
     return out
