@@ -397,3 +397,8 @@ def test_report_is_written_whole_or_not_at_all(folders, figure, error, monkeypat
         with pytest.raises(error):
             main(argv)
     assert list(tmp_path.iterdir()) == []  # no folder, no temporary left
+
+
+@pytest.mark.parametrize("command", ["fit", "recognize", "plan", "evaluate", "calibration", "report"])
+def test_every_command_that_reads_a_dataset_takes_layout(command):
+    assert "--layout" in _flags(command), command

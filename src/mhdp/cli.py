@@ -697,7 +697,8 @@ def cmd_report(args):
 
     _check_target(args.output)
     model = _load_model(args.model)
-    test = None if args.testdata is None else load_dataset(args.testdata, split="test", dims=model.dims_)
+    test = None if args.testdata is None else load_dataset(args.testdata, split="test", dims=model.dims_,
+                                                           layout=args.layout)
     initial = None if args.observed is None else _names(args.observed, "--observed")
     doc = report(model, args.output, test, initial=initial, obj=args.object, settings=_settings(args),
                  random_state=args.seed, progress=not args.quiet, model_name=Path(args.model).name)
@@ -990,6 +991,7 @@ def _parser_report(sub):
     r.add_argument("--calibrate", action=argparse.BooleanOptionalAction, default=True,
                    help="calibrated information gain (default); --no-calibrate is the paper's estimator")
     _add_seed(r)
+    _add_layout(r)
     _add_quiet(r, "no progress output or summary")
     r.set_defaults(func=cmd_report, resamples=1)
 
