@@ -85,3 +85,17 @@ def write_model_file(path, meta, data, raw_meta=None):
 
     np.savez(path, meta=np.array(raw_meta if raw_meta is not None else json.dumps(meta)), **data)
     return path
+
+
+def patch_declared_size(blob, member, size):
+    """Set the uncompressed size a zip's central directory declares for ``member`` (crafted archives)."""
+    name = member.encode()
+    out = bytearray(blob)
+    pos = out.find(b"PK\x01\x02")
+    while pos >= 0:
+        n = int.from_bytes(out[pos + 28 : pos + 30], "little")
+        if bytes(out[pos + 46 : pos + 46 + n]) == name:
+            out[pos + 24 : pos + 28] = size.to_bytes(4, "little")
+            return bytes(out)
+        pos = out.find(b"PK\x01\x02", pos + 4)
+    raise AssertionError(f"{member} not in the archive")

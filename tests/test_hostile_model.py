@@ -19,7 +19,7 @@ from mhdp import _modelfile, _resources
 from mhdp.active import ActivePerception, RecognitionSettings
 from mhdp.errors import InputError, ModelFileError
 from mhdp.infogain import information_gain, label_information_gain
-from conftest import read_model_file, write_model_file
+from conftest import patch_declared_size, read_model_file, write_model_file
 from mhdp.model import MHDP
 
 SRC = Path(__file__).resolve().parents[1] / "src"
@@ -171,18 +171,7 @@ def _npy(arr):
     return buf.getvalue()
 
 
-def _patch_declared_size(blob, member, size):
-    """Set the uncompressed size the zip's central directory declares for ``member``."""
-    name = member.encode()
-    out = bytearray(blob)
-    pos = out.find(b"PK\x01\x02")
-    while pos >= 0:
-        n = int.from_bytes(out[pos + 28 : pos + 30], "little")
-        if bytes(out[pos + 46 : pos + 46 + n]) == name:
-            out[pos + 24 : pos + 28] = size.to_bytes(4, "little")
-            return bytes(out)
-        pos = out.find(b"PK\x01\x02", pos + 4)
-    raise AssertionError(f"{member} not in the archive")
+_patch_declared_size = patch_declared_size
 
 
 def _bomb(good_file, members, n_rows=63):

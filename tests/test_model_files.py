@@ -12,7 +12,7 @@ import pytest
 from mhdp.data import Dataset
 from mhdp.errors import InputError, ModelFileError
 from mhdp._modelfile import MAX_MEMBER_BYTES
-from conftest import read_model_file, write_model_file
+from conftest import patch_declared_size, read_model_file, write_model_file
 from mhdp.model import MHDP
 
 
@@ -83,18 +83,7 @@ def test_missing_file_and_directory(tmp_path):
 
 
 # ---------------------------------------------------------------- members: only the known ones, sizes capped
-def _patch_declared_size(blob, member, size):
-    """Set the uncompressed size a zip's central directory declares for ``member``."""
-    name = member.encode()
-    out = bytearray(blob)
-    pos = out.find(b"PK\x01\x02")
-    while pos >= 0:
-        n = int.from_bytes(out[pos + 28 : pos + 30], "little")
-        if bytes(out[pos + 46 : pos + 46 + n]) == name:
-            out[pos + 24 : pos + 28] = size.to_bytes(4, "little")
-            return bytes(out)
-        pos = out.find(b"PK\x01\x02", pos + 4)
-    raise AssertionError(f"{member} not in the archive")
+_patch_declared_size = patch_declared_size
 
 
 def _add_member(blob, name, payload, compress=True):
