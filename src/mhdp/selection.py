@@ -38,11 +38,11 @@ import itertools
 import math
 import numbers
 from dataclasses import dataclass, field
-from typing import Callable, Iterable, Iterator, Protocol, Sequence, runtime_checkable
+from typing import Callable, Iterable, Iterator, Sequence
 
 from ._validation import check_random_state, is_real
 from .errors import InputError
-from .objectives import Objective, SetFunctionObjective, check_action_names
+from .objectives import check_action_names
 
 __all__ = [
     "SelectionResult",
