@@ -693,9 +693,10 @@ def _reproduce(args, ex, log):
 
 def cmd_report(args):
     from .data import load_dataset
-    from .report import _check_target, report
+    from .report import report
+    from .util import check_output_folder
 
-    _check_target(args.output)
+    check_output_folder(args.output)
     model = _load_model(args.model)
     test = None if args.testdata is None else load_dataset(args.testdata, split="test", dims=model.dims_,
                                                            layout=args.layout)

@@ -24,20 +24,11 @@ import numpy as np
 
 from ._validation import printable
 from .errors import InputError
+from .util import check_output_folder
 
 __all__ = ["report"]
 
 
-def _check_target(out) -> Path:
-    out = Path(out)
-    parent = out.parent if str(out.parent) else Path(".")
-    if out.is_symlink() or (out.exists() and (not out.is_dir() or any(out.iterdir()))):
-        raise InputError(f"{out}: exists and is not an empty folder; name a new output folder")
-    if not parent.is_dir():
-        raise InputError(f"cannot write {out}: no such directory {parent}")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError(f"cannot write {out}: the folder {parent} is not writable")
-    return out
 
 
 def _num(x, fmt="{:.3f}") -> str:
@@ -76,7 +67,7 @@ def report(model, out, test=None, *, initial=None, obj=None, settings=None, meth
     from . import plots
     from .active import RecognitionSettings
 
-    out = _check_target(out)
+    out = check_output_folder(out)
     settings = settings if settings is not None else RecognitionSettings()
     initial = list(initial) if initial is not None else [model.modalities_[0]]
     unknown = [m for m in initial if m not in model.dims_]

@@ -426,6 +426,20 @@ def dumps_strict(obj, **kwargs) -> str:
     return json.dumps(_finite(obj), allow_nan=False, **kwargs)
 
 
+def check_output_folder(path) -> Path:
+    """A folder to create, checked before any work: it must not exist or be empty, and its parent must be a
+    writable folder (InputError otherwise)."""
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if path.is_symlink() or (path.exists() and (not path.is_dir() or any(path.iterdir()))):
+        raise InputError(f"{path}: exists and is not an empty folder; name a new output folder")
+    if not parent.is_dir():
+        raise InputError(f"cannot write {path}: no such directory {parent}")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise InputError(f"cannot write {path}: the folder {parent} is not writable")
+    return path
+
+
 def write_folder_atomically(path, files: dict) -> Path:
     """Write the folder ``path`` holding ``files`` (name -> text) whole or not at all.
 
@@ -434,12 +448,8 @@ def write_folder_atomically(path, files: dict) -> Path:
     """
     import shutil
 
-    path = Path(path)
+    path = check_output_folder(path)
     parent = path.parent if str(path.parent) else Path(".")
-    if path.is_symlink() or (path.exists() and (not path.is_dir() or any(path.iterdir()))):
-        raise InputError(f"{path}: exists and is not an empty folder; name a new output folder")
-    if not parent.is_dir():
-        raise InputError(f"cannot write {path}: no such directory {parent}")
     try:
         with signals_held():
             tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=parent))
